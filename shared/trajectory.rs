@@ -1,0 +1,75 @@
+//! `trajectory.csv` (DESIGN.md §6): one row per cycle, written identically by `finstack sim`
+//! and by the logger of `finstack run`, floats printed round-trip exact (Rust `{}` of f64).
+
+use std::io::{self, BufRead, Write};
+
+/// The header line of `trajectory.csv`.
+pub const TRAJECTORY_HEADER: &str = "k,t_s,z_d_mm,z_mm,z1_hat_mm,z2_hat,u_v,r_mm";
+
+/// Row k: the measurement y_k (`z_mm`), the estimates ẑ1_k, ẑ2_k used in cycle k (before the
+/// observer update), the command u_k and the error r_k.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct TrajectoryRow {
+    /// Cycle index from 0.
+    pub k: u64,
+    /// t_k = k·period_s.
+    pub t_s: f64,
+    /// Reference z_d(t_k), mm.
+    pub z_d_mm: f64,
+    /// Measured position y_k, mm.
+    pub z_mm: f64,
+    /// ẑ1_k, mm.
+    pub z1_hat_mm: f64,
+    /// ẑ2_k, mm/s.
+    pub z2_hat: f64,
+    /// u_k, V.
+    pub u_v: f64,
+    /// r_k = z_d − y, mm.
+    pub r_mm: f64,
+}
+
+impl TrajectoryRow {
+    /// Writes the row as one CSV line.
+    pub fn write_csv<W: Write>(&self, w: &mut W) -> io::Result<()> {
+        writeln!(
+            w,
+            "{},{},{},{},{},{},{},{}",
+            self.k, self.t_s, self.z_d_mm, self.z_mm, self.z1_hat_mm, self.z2_hat, self.u_v, self.r_mm
+        )
+    }
+
+    /// Parses one CSV line written by [`TrajectoryRow::write_csv`].
+    pub fn parse_csv(line: &str) -> Option<Self> {
+        let mut it = line.trim_end().split(',');
+        let k = it.next()?.parse().ok()?;
+        let mut f = || it.next()?.parse::<f64>().ok();
+        let row = Self { k, t_s: f()?, z_d_mm: f()?, z_mm: f()?, z1_hat_mm: f()?, z2_hat: f()?, u_v: f()?, r_mm: f()? };
+        Some(row)
+    }
+}
+
+/// Writes a whole trajectory (header and rows).
+pub fn write_trajectory<W: Write>(w: &mut W, rows: &[TrajectoryRow]) -> io::Result<()> {
+    writeln!(w, "{TRAJECTORY_HEADER}")?;
+    for row in rows {
+        row.write_csv(w)?;
+    }
+    Ok(())
+}
+
+/// Reads a `trajectory.csv`; fails on a wrong header or a malformed row.
+pub fn read_trajectory<R: BufRead>(r: R) -> io::Result<Vec<TrajectoryRow>> {
+    let mut lines = r.lines();
+    let header = lines.next().transpose()?.unwrap_or_default();
+    if header.trim_end() != TRAJECTORY_HEADER {
+        return Err(io::Error::new(io::ErrorKind::InvalidData, format!("unexpected header {header:?}")));
+    }
+    let mut rows = Vec::new();
+    for (i, line) in lines.enumerate() {
+        let line = line?;
+        let row = TrajectoryRow::parse_csv(&line)
+            .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidData, format!("malformed row {}: {line:?}", i + 1)))?;
+        rows.push(row);
+    }
+    Ok(rows)
+}

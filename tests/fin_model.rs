@@ -1,0 +1,132 @@
+//! The fin model of DESIGN.md §4 (paper eqs. 1–5).
+
+use finstack::{FinModel, FinPlant, FnSpec, PlantConfig, Wave};
+
+/// Values are a few tens of mm computed in a handful of operations.
+const EPS_MM: f64 = 1e-9;
+
+fn cfg_with(theta_deg: f64, psi_deg: f64, s1: f64, s2: f64, s_mm: f64) -> PlantConfig {
+    PlantConfig {
+        s_mm,
+        f_mm: FnSpec::constant(4.0),
+        f_theta_deg: FnSpec::constant(theta_deg),
+        f_psi_deg: FnSpec::constant(psi_deg),
+        f_s1_mm: FnSpec::constant(s1),
+        f_s2_mm: FnSpec::constant(s2),
+        ..PlantConfig::default()
+    }
+}
+
+#[test]
+fn no_input_gives_the_disturbance_alone() {
+    let m = FinModel::new(&PlantConfig::default());
+    for i in 0..50 {
+        let t = i as f64 * 0.2;
+        assert_eq!(m.z_mm(0.0, t), m.f_mm(t));
+    }
+    // the paper's literal constant: f = 4 cos(0.8π)
+    assert!((m.f_mm(3.0) - 4.0 * (0.8 * std::f64::consts::PI).cos()).abs() < EPS_MM);
+}
+
+#[test]
+fn reversing_u_mirrors_the_deflection_about_f() {
+    let m = FinModel::new(&PlantConfig::default());
+    for i in 1..100 {
+        let u = i as f64 * 0.05;
+        let t = i as f64 * 0.1;
+        let up = m.z_mm(u, t) - m.f_mm(t);
+        let down = m.z_mm(-u, t) - m.f_mm(t);
+        assert!((down + up).abs() < EPS_MM, "u={u}: {down} vs {up}");
+        assert!(up > 0.0 || u > 1.5, "positive u bends toward +z for moderate u (u={u}, z̄={up})");
+    }
+}
+
+#[test]
+fn a_straight_fin_bent_to_90_degrees_reaches_height_s() {
+    // θ = 90°, ψ = 180° (no kink), no rod contraction: every branch gives z̄ = s.
+    for s in [10.0, 17.5, 35.0, 52.5, 70.0, 90.0, 105.0] {
+        let m = FinModel::new(&cfg_with(90.0, 0.0, 0.0, 0.0, s));
+        assert!((m.z_mm(1.0, 0.0) - (4.0 + s)).abs() < EPS_MM, "s={s}");
+    }
+}
+
+#[test]
+fn a_hand_worked_point_on_each_branch() {
+    // u = 0.5 V, f_θ = 60°/V → θ = 30°; f_ψ = −40°/V → ψ = 160°, ψ − θ = 130°;
+    // f_s1 = −4 mm/V → s1 = −2; f_s2 = 6 mm/V → s2 = 3; L = 35.
+    let (sin30, sin130) = (0.5, 130f64.to_radians().sin());
+    let cases = [
+        (20.0, (20.0 + (-2.0) * 20.0 / 35.0) * sin30),
+        (50.0, (35.0 - 2.0) * sin30 + (50.0 - 35.0) * (1.0 + 3.0 / 35.0) * sin130),
+        (105.0, (35.0 - 2.0) * sin30 + (105.0 - 35.0 + 3.0) * sin130),
+    ];
+    for (s, z_bar) in cases {
+        let m = FinModel::new(&cfg_with(60.0, -40.0, -4.0, 6.0, s));
+        assert!((m.z_mm(0.5, 0.0) - (4.0 + z_bar)).abs() < EPS_MM, "s={s}");
+        assert!((m.z_mm(-0.5, 0.0) - (4.0 - z_bar)).abs() < EPS_MM, "s={s}");
+    }
+    // 105 mm: 16.5 + 73·0.766044… = 72.4212…
+    let m = FinModel::new(&cfg_with(60.0, -40.0, -4.0, 6.0, 105.0));
+    assert!((m.z_mm(0.5, 0.0) - 76.42122).abs() < 1e-4);
+}
+
+#[test]
+fn z_is_continuous_where_the_branches_meet() {
+    let m = FinModel::new(&cfg_with(40.0, -20.0, -3.5, -3.5, 105.0));
+    for s_join in [35.0, 70.0] {
+        for u in [0.3, 0.8, 1.4, -0.9] {
+            let below = m.z_mm_at(s_join - 1e-9, u, 0.0);
+            let at = m.z_mm_at(s_join, u, 0.0);
+            assert!((below - at).abs() < 1e-6, "jump at s={s_join}, u={u}: {below} vs {at}");
+        }
+    }
+}
+
+#[test]
+fn functions_follow_offset_amplitude_wave_omega_phase() {
+    let spec = FnSpec { offset: 1.0, amplitude: 2.0, wave: Wave::Cos, omega_rad_s: 3.0, phase_rad: 0.5 };
+    assert!((spec.eval(0.7) - (1.0 + 2.0 * (3.0f64 * 0.7 + 0.5).cos())).abs() < 1e-15);
+}
+
+#[test]
+fn actuator_lag_is_the_exact_first_order_response() {
+    let tau = 0.02;
+    let h = 0.01;
+    let cfg = PlantConfig { actuator_lag_s: tau, ..PlantConfig::default() };
+    let mut plant = FinPlant::new(&cfg, h);
+    let mut expected = 0.0;
+    for _ in 0..20 {
+        let out = plant.advance(1.0);
+        expected = 1.0 + (expected - 1.0) * (-h / tau).exp();
+        assert!((out.u_eff_v - expected).abs() < 1e-15);
+        assert_eq!(out.z_mm, plant.model().z_mm(expected, out.t_s));
+    }
+    // after 10 τ the lag has settled within e^-10
+    assert!((expected - 1.0).abs() < 1e-4);
+}
+
+#[test]
+fn the_static_plant_outputs_z_of_the_previous_input() {
+    let mut plant = FinPlant::new(&PlantConfig::default(), 0.01);
+    assert_eq!(plant.output().z_mm, plant.model().f_mm(0.0));
+    let out = plant.advance(0.7);
+    assert_eq!((out.k, out.u_eff_v), (1, 0.7));
+    assert_eq!(out.z_mm, plant.model().z_mm(0.7, 0.01));
+}
+
+#[test]
+fn noise_is_seeded_and_has_the_configured_spread() {
+    let cfg = PlantConfig { noise_std_mm: 0.5, seed: 42, ..PlantConfig::default() };
+    let draw = |cfg: &PlantConfig| {
+        let mut p = FinPlant::new(cfg, 0.01);
+        (0..4000).map(|_| p.advance(0.0)).map(|o| o.y_mm - o.z_mm).collect::<Vec<_>>()
+    };
+    let a = draw(&cfg);
+    assert_eq!(a, draw(&cfg), "same seed, same noise");
+    assert_ne!(a, draw(&PlantConfig { seed: 43, ..cfg.clone() }));
+    let mean = a.iter().sum::<f64>() / a.len() as f64;
+    let std = (a.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / a.len() as f64).sqrt();
+    // 4000 draws: the standard error of σ̂ is σ/√8000 ≈ 0.0056; allow 5×.
+    assert!((std - 0.5).abs() < 0.03, "σ̂ = {std}");
+    assert!(mean.abs() < 0.05, "mean = {mean}");
+}

@@ -1,0 +1,86 @@
+//! The paper's claims (DESIGN.md §5), reproduced by the real `finstack sim` binary on
+//! `config/paper-sine.toml` (Table 1) and `config/paper-step.toml` (Table 2).
+//!
+//! Thresholds are the paper's own (|r| < 5 mm after 1 s, response < 0.5 s), plus the issue's
+//! "little overshoot" = < 1 mm and "steady-state error → 0" = < 0.01 mm.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use finstack::{read_trajectory, RunSummary, TRAJECTORY_HEADER};
+
+fn sim(config: &str, out: &Path) -> RunSummary {
+    let cfg = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config").join(config);
+    let status = Command::new(env!("CARGO_BIN_EXE_finstack"))
+        .args(["sim", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .expect("runs finstack");
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    RunSummary::read(&out.join("summary.json")).unwrap()
+}
+
+#[test]
+fn sine_tracks_within_5_mm_after_the_first_second() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = sim("paper-sine.toml", dir.path());
+    assert_eq!(s.cycles, 1001);
+    assert!(s.tracking.max_abs_error_after_1s_mm < 5.0, "{:?}", s.tracking);
+    assert!(s.tracking.max_abs_observer_error_after_1s_mm < 5.0, "ẑ1 must follow z: {:?}", s.tracking);
+    // the trajectory file has the contract's header and one row per cycle
+    let text = std::fs::read_to_string(dir.path().join("trajectory.csv")).unwrap();
+    assert_eq!(text.lines().next(), Some(TRAJECTORY_HEADER));
+    let rows = read_trajectory(text.as_bytes()).unwrap();
+    assert_eq!(rows.len(), 1001);
+    assert!(rows.iter().enumerate().all(|(i, r)| r.k == i as u64 && r.t_s == i as f64 * 0.01));
+    // and it really swings both ways (the |u|/sign(u) reading of eq. 1)
+    let (lo, hi) = rows.iter().fold((0.0f64, 0.0f64), |(lo, hi), r| (lo.min(r.z_mm), hi.max(r.z_mm)));
+    assert!(lo < -65.0 && hi > 65.0, "z range {lo}..{hi}");
+}
+
+#[test]
+fn steps_respond_within_half_a_second_without_overshoot() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = sim("paper-step.toml", dir.path());
+    assert_eq!(s.cycles, 901);
+    let targets: Vec<f64> = s.tracking.steps.iter().map(|st| st.target_mm).collect();
+    assert_eq!(targets, [35.0, 70.0, 55.0]);
+    for st in &s.tracking.steps {
+        let rt = st.response_time_s.expect("settles");
+        assert!(rt < 0.5, "{st:?}");
+        assert!(st.overshoot_mm < 1.0, "{st:?}");
+        assert!(st.steady_state_error_mm < 0.01, "{st:?}");
+    }
+}
+
+#[test]
+fn sim_output_is_reproducible_byte_for_byte() {
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    sim("paper-sine.toml", a.path());
+    sim("paper-sine.toml", b.path());
+    let read = |d: &Path| std::fs::read(d.join("trajectory.csv")).unwrap();
+    assert_eq!(read(a.path()), read(b.path()));
+}
+
+#[test]
+fn an_invalid_config_exits_2_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "[controller]\nalpha = 1.5\n").unwrap();
+    let out = dir.path().join("run");
+    let res = Command::new(env!("CARGO_BIN_EXE_finstack"))
+        .args(["sim", "--config"])
+        .arg(&bad)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(res.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(stderr.contains("controller.alpha = 1.5: must satisfy 0 < alpha < 1"), "{stderr}");
+    assert!(!out.exists());
+    let check = Command::new(env!("CARGO_BIN_EXE_finstack")).args(["check", "--config"]).arg(&bad).output().unwrap();
+    assert_eq!(check.status.code(), Some(2));
+}
