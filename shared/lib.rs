@@ -8,14 +8,25 @@
 
 pub mod adrc;
 pub mod config;
+pub mod controller;
 pub mod cycle;
 pub mod fin_model;
+pub mod ipc;
+pub mod latency;
 pub mod metrics;
+pub mod plant_emulator;
+pub mod platform;
+pub mod process;
+pub mod recorder;
 pub mod reference;
+pub mod rt;
+pub mod rt_alloc;
+pub mod samples;
 pub mod sim;
 pub mod summary;
 pub mod trajectory;
 pub mod valve;
+pub mod valve_driver;
 
 pub use adrc::{fal, Adrc, AdrcStep, Eso, Fal, Nlef};
 pub use config::{

@@ -43,32 +43,32 @@ impl ValveChannels {
     }
 }
 
-/// Counts periods without a fresh command; trips after `limit` of them.
+/// Trips when no fresh command arrived for `timeout_ns` (`watchdog_periods` periods). It is
+/// armed by the first command: an idle driver that never saw one is vented but not tripped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Watchdog {
-    limit: u32,
-    silent: u32,
+    timeout_ns: u64,
+    last_feed_ns: Option<u64>,
 }
 
 impl Watchdog {
-    /// Trips after `limit` consecutive silent periods.
-    pub fn new(limit: u32) -> Self {
-        Self { limit, silent: 0 }
+    /// Trips `timeout_ns` after the last feed.
+    pub fn new(timeout_ns: u64) -> Self {
+        Self { timeout_ns, last_feed_ns: None }
     }
 
-    /// A fresh command arrived: re-arm.
-    pub fn feed(&mut self) {
-        self.silent = 0;
+    /// A fresh command arrived at `now_ns`: re-arm.
+    pub fn feed(&mut self, now_ns: u64) {
+        self.last_feed_ns = Some(now_ns);
     }
 
-    /// One more period passed without a command; returns whether the watchdog is now tripped.
-    pub fn tick_silent(&mut self) -> bool {
-        self.silent = self.silent.saturating_add(1);
-        self.tripped()
+    /// Whether, at `now_ns`, the last command is older than the timeout.
+    pub fn expired(&self, now_ns: u64) -> bool {
+        self.last_feed_ns.is_some_and(|t| now_ns.saturating_sub(t) >= self.timeout_ns)
     }
 
-    /// Whether `limit` periods passed without a command.
-    pub fn tripped(&self) -> bool {
-        self.silent >= self.limit
+    /// When the watchdog will trip if nothing arrives (`None` before the first command).
+    pub fn deadline_ns(&self) -> Option<u64> {
+        self.last_feed_ns.map(|t| t + self.timeout_ns)
     }
 }

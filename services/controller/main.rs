@@ -1,1 +1,53 @@
-fn main() {}
+//! `fin-controller`: the hard-real-time ESO + NLEF loop of one fin.
+
+use std::process::ExitCode;
+use std::time::Duration;
+
+use clap::Parser;
+use finstack::controller::{ControllerLoop, ControllerPorts};
+use finstack::ipc::Ipc;
+use finstack::process::{self, ProcessArgs};
+use finstack::rt_alloc::{self, RtAllocator};
+use finstack::{latency, rt};
+
+#[global_allocator]
+static ALLOC: RtAllocator = RtAllocator;
+
+const NAME: &str = "fin-controller";
+
+/// The real-time control loop: pinned, SCHED_FIFO, mlockall'd; absolute-time releases every
+/// period; publishes command and telemetry over iceoryx2.
+#[derive(Parser)]
+#[command(name = NAME, version)]
+struct Cli {
+    #[command(flatten)]
+    args: ProcessArgs,
+}
+
+fn run(cli: Cli) -> Result<(), ExitCode> {
+    let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
+    let cfg = cli.args.load_or_exit(NAME)?;
+    rt::install_termination_handler();
+    let request = process::rt_request(&cfg, cfg.rt.controller_core, Some(cfg.rt.controller_priority));
+    let (rt_report, _rt_guard) = rt::setup(&request).map_err(|e| fail(&e))?;
+    process::warn_rt(NAME, &rt_report);
+    let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
+    let mut control = ControllerLoop::new(&cfg, ControllerPorts::open(&ipc).map_err(|e| fail(&e))?);
+    process::announce_ready(NAME);
+    if !control.wait_for_first_state(Duration::from_secs(10)).map_err(|e| fail(&e))? {
+        return Err(fail(&"no state sample from a plant or driver within 10 s"));
+    }
+    control.start(rt::now_ns() + cfg.loop_.period_ns());
+    rt_alloc::enter_rt();
+    let result = control.run();
+    rt_alloc::leave_rt();
+    let report = control.report(rt_report, rt_alloc::stats());
+    latency::write_hgrm_files(&cli.args.out, &control.named_histograms())
+        .and_then(|()| process::write_report(&cli.args.out, "controller.json", &report))
+        .map_err(|e| fail(&format!("writing results to {}: {e}", cli.args.out.display())))?;
+    result.map_err(|e| fail(&e))
+}
+
+fn main() -> ExitCode {
+    run(Cli::parse()).err().unwrap_or(ExitCode::SUCCESS)
+}

@@ -1,1 +1,38 @@
-fn main() {}
+//! `fin-logger`: records every sample of every topic of one fin (MCAP + trajectory.csv).
+
+use std::process::ExitCode;
+
+use clap::Parser;
+use finstack::ipc::Ipc;
+use finstack::process::{self, ProcessArgs};
+use finstack::recorder::Recorder;
+use finstack::rt;
+
+const NAME: &str = "fin-logger";
+
+/// The logger: subscribes to state, command, valve and telemetry; writes recording.mcap,
+/// trajectory.csv and logger.json; flushes on SIGINT/SIGTERM. Never blocks the others.
+#[derive(Parser)]
+#[command(name = NAME, version)]
+struct Cli {
+    #[command(flatten)]
+    args: ProcessArgs,
+}
+
+fn run(cli: Cli) -> Result<(), ExitCode> {
+    let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
+    let cfg = cli.args.load_or_exit(NAME)?;
+    rt::install_termination_handler();
+    let (rt_report, _rt_guard) = rt::setup(&process::rt_request(&cfg, cfg.rt.io_core, None)).map_err(|e| fail(&e))?;
+    process::warn_rt(NAME, &rt_report);
+    let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
+    let recorder = Recorder::new(&ipc, &cli.args.out).map_err(|e| fail(&e))?;
+    process::announce_ready(NAME);
+    let report = recorder.run().map_err(|e| fail(&e))?;
+    process::write_report(&cli.args.out, "logger.json", &report)
+        .map_err(|e| fail(&format!("writing results to {}: {e}", cli.args.out.display())))
+}
+
+fn main() -> ExitCode {
+    run(Cli::parse()).err().unwrap_or(ExitCode::SUCCESS)
+}

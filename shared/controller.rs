@@ -1,0 +1,417 @@
+//! The hard-real-time control loop of `fin-controller` (DESIGN.md §2–3).
+//!
+//! Each cycle k, released at the absolute time t_k = t_0 + k·period:
+//! 1. take the newest state sample (drain the subscriber; no blocking, except in lockstep
+//!    emulation, where it waits — bounded by half the deadline — for the state of cycle k);
+//! 2. run one ADRC step ([`crate::cycle::control_cycle`]), or hold (u = 0, observer frozen)
+//!    when no fresh state is available;
+//! 3. loan → write → send the command and notify the valve driver;
+//! 4. publish telemetry;
+//! 5. record `wake`, `compute`, `response`, `state_age` into preallocated histograms, count
+//!    misses and skipped periods.
+//!
+//! The cycle allocates nothing, takes no lock shared with non-real-time code, formats no log
+//! line and does no file I/O: everything is created before the first release and reported
+//! after the last one (`tests/no_alloc.rs` proves the allocation part).
+
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use crate::adrc::Adrc;
+use crate::config::{Config, PlantMode};
+use crate::cycle::control_cycle;
+use crate::fin_model::sample_time_s;
+use crate::ipc::{Ipc, IpcError, TopicPublisher, TopicSubscriber};
+use crate::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
+use crate::reference::Reference;
+use crate::rt::{now_ns, termination_requested, PeriodicClock, Release, RtReport};
+use crate::samples::{command_flags, CommandSample, StateSample, TelemetrySample};
+use crate::trajectory::TrajectoryRow;
+
+/// Outliers (misses, skips) kept by cycle number; more are only counted.
+pub const OUTLIER_CAPACITY: usize = 4096;
+/// `source_id` of the controller's samples.
+pub const CONTROLLER_SOURCE_ID: u32 = 1;
+
+/// The controller's ports.
+#[derive(Debug)]
+pub struct ControllerPorts {
+    /// `fin/<id>/state`, newest wins.
+    pub state: TopicSubscriber<StateSample>,
+    /// `fin/<id>/command`.
+    pub command: TopicPublisher<CommandSample>,
+    /// `fin/<id>/telemetry`.
+    pub telemetry: TopicPublisher<TelemetrySample>,
+}
+
+impl ControllerPorts {
+    /// Opens the three ports on `ipc`'s fin.
+    pub fn open(ipc: &Ipc) -> Result<Self, IpcError> {
+        Ok(Self {
+            state: ipc.subscriber::<StateSample>(16)?,
+            command: ipc.publisher::<CommandSample>()?,
+            telemetry: ipc.publisher::<TelemetrySample>()?,
+        })
+    }
+}
+
+/// The four per-cycle measures of DESIGN.md §3.
+#[derive(Debug, Clone, Default)]
+pub struct ControllerHistograms {
+    /// actual wake − t_k.
+    pub wake: LatencyHistogram,
+    /// command published − actual wake.
+    pub compute: LatencyHistogram,
+    /// command published − t_k.
+    pub response: LatencyHistogram,
+    /// t_k − sample time of the state used.
+    pub state_age: LatencyHistogram,
+}
+
+/// Counters of one run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ControllerCounters {
+    /// Cycles run.
+    pub cycles: u64,
+    /// Cycles whose `response` exceeded the deadline.
+    pub misses: u64,
+    /// Releases never run because the loop woke too late.
+    pub skipped_periods: u64,
+    /// State samples received.
+    pub states_received: u64,
+    /// Cycles that found no new state since the previous cycle (the previous one was reused).
+    pub stale_states: u64,
+    /// Cycles in hold (no fresh state within `stale_after_periods`).
+    pub held_cycles: u64,
+    /// Cycles in lockstep mode that had to wait for their state.
+    pub lockstep_waits: u64,
+    /// Failed publishes (command or telemetry).
+    pub publish_errors: u64,
+}
+
+/// What `fin-controller` writes to `controller.json` after its last cycle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ControllerReport {
+    /// Scheduling and memory set-up actually obtained.
+    pub rt: RtReport,
+    /// Period, ns.
+    pub period_ns: u64,
+    /// Deadline, ns.
+    pub deadline_ns: u64,
+    /// Counters.
+    pub counters: ControllerCounters,
+    /// `wake`, `compute`, `response`, `state_age`, and the coordinated-omission-corrected
+    /// `wake_co`, `response_co`.
+    pub latency_ns: BTreeMap<String, LatencyFigures>,
+    /// Cycles that missed the deadline (k, release, response).
+    pub miss_events: Vec<Outlier>,
+    /// Cycles after which releases were skipped (k, release, cycle end − release).
+    pub skip_events: Vec<Outlier>,
+    /// Outliers not kept because the logs were full.
+    pub outliers_dropped: u64,
+    /// Allocator activity inside the loop (`None` when `RtAllocator` is not installed).
+    pub loop_allocations: Option<crate::rt_alloc::RtAllocStats>,
+}
+
+/// The loop's fixed settings, derived from the config once.
+#[derive(Debug, Clone, Copy)]
+struct Settings {
+    period_s: f64,
+    period_ns: u64,
+    deadline_ns: u64,
+    last_k: u64,
+    lockstep: bool,
+    stale_after_ns: u64,
+    stale_after_periods: u64,
+}
+
+/// The control loop: owns the controller, the ports, the clock and the histograms.
+#[derive(Debug)]
+pub struct ControllerLoop {
+    s: Settings,
+    ctl: Adrc,
+    reference: Reference,
+    ports: ControllerPorts,
+    hist: ControllerHistograms,
+    miss_events: OutlierLog,
+    skip_events: OutlierLog,
+    counters: ControllerCounters,
+    clock: Option<PeriodicClock>,
+    newest: Option<StateSample>,
+    last_used_seq: Option<u64>,
+    consecutive_reused: u64,
+    holding: bool,
+    k: u64,
+    done: bool,
+}
+
+impl ControllerLoop {
+    /// A loop for `cfg` on `ports`; allocates everything it will ever need.
+    pub fn new(cfg: &Config, ports: ControllerPorts) -> Self {
+        let period_ns = cfg.loop_.period_ns();
+        let s = Settings {
+            period_s: cfg.loop_.period_s,
+            period_ns,
+            deadline_ns: cfg.loop_.deadline_ns(),
+            last_k: cfg.loop_.last_k(),
+            lockstep: cfg.plant.mode == PlantMode::Lockstep,
+            stale_after_ns: u64::from(cfg.controller.stale_after_periods) * period_ns,
+            stale_after_periods: u64::from(cfg.controller.stale_after_periods),
+        };
+        Self {
+            s,
+            ctl: Adrc::new(&cfg.controller, cfg.loop_.period_s),
+            reference: Reference::new(&cfg.reference),
+            ports,
+            hist: ControllerHistograms::default(),
+            miss_events: OutlierLog::with_capacity(OUTLIER_CAPACITY),
+            skip_events: OutlierLog::with_capacity(OUTLIER_CAPACITY),
+            counters: ControllerCounters::default(),
+            clock: None,
+            newest: None,
+            last_used_seq: None,
+            consecutive_reused: 0,
+            holding: false,
+            k: 0,
+            done: false,
+        }
+    }
+
+    /// Waits (up to `timeout`) for the first state sample; returns whether one arrived.
+    pub fn wait_for_first_state(&mut self, timeout: Duration) -> Result<bool, IpcError> {
+        let end = now_ns() + timeout.as_nanos() as u64;
+        loop {
+            self.drain_states()?;
+            if self.newest.is_some() {
+                return Ok(true);
+            }
+            let now = now_ns();
+            if now >= end || termination_requested() {
+                return Ok(false);
+            }
+            self.ports.state.wait(Duration::from_nanos((end - now).min(50_000_000)))?;
+        }
+    }
+
+    /// Sets the first release t_0.
+    pub fn start(&mut self, t0_ns: u64) {
+        self.clock = Some(PeriodicClock::new(t0_ns, self.s.period_ns));
+    }
+
+    /// Whether the last cycle (k = round(duration/period)) has run.
+    pub fn is_done(&self) -> bool {
+        self.done
+    }
+
+    /// The counters so far.
+    pub fn counters(&self) -> ControllerCounters {
+        self.counters
+    }
+
+    /// The histograms so far.
+    pub fn histograms(&self) -> &ControllerHistograms {
+        &self.hist
+    }
+
+    /// Runs cycles until the last one, or until SIGINT/SIGTERM.
+    pub fn run(&mut self) -> Result<(), IpcError> {
+        while !self.done && !termination_requested() {
+            self.run_cycle()?;
+        }
+        Ok(())
+    }
+
+    fn drain_states(&mut self) -> Result<(), IpcError> {
+        let mut newest = self.newest;
+        let n = self.ports.state.drain(|s| {
+            // Newest by sample time: a late sample from a slower source never replaces a
+            // newer one.
+            if newest.is_none_or(|cur| s.sample_time_ns >= cur.sample_time_ns) {
+                newest = Some(s);
+            }
+        })?;
+        self.counters.states_received += n as u64;
+        self.newest = newest;
+        Ok(())
+    }
+
+    /// In lockstep, waits for the state of cycle `k` until `limit_ns`.
+    fn wait_for_lockstep_state(&mut self, k: u64, limit_ns: u64) -> Result<(), IpcError> {
+        let mut waited = false;
+        while self.newest.is_none_or(|s| s.k < k) {
+            let now = now_ns();
+            if now >= limit_ns || termination_requested() {
+                break;
+            }
+            waited = true;
+            self.ports.state.wait(Duration::from_nanos(limit_ns - now))?;
+            self.drain_states()?;
+        }
+        self.counters.lockstep_waits += u64::from(waited);
+        Ok(())
+    }
+
+    /// Sleeps until the next release and runs one cycle.
+    pub fn run_cycle(&mut self) -> Result<(), IpcError> {
+        let rel = self.clock.as_mut().expect("start() before run_cycle()").wait();
+        if termination_requested() {
+            return Ok(());
+        }
+        self.drain_states()?;
+        // Lockstep emulation: the cycle index is the emulated sample index, one per cycle run.
+        // Freerun (hardware time): it is the release index, so skips leave gaps.
+        let k = if self.s.lockstep { self.k } else { rel.index };
+        if self.s.lockstep {
+            self.wait_for_lockstep_state(k, rel.release_ns + self.s.deadline_ns / 2)?;
+        }
+        let (row, flags, state) = self.compute(k, &rel);
+        let last = k >= self.s.last_k;
+        let flags = flags | if last { command_flags::LAST } else { 0 };
+        let seq = self.counters.cycles;
+        let command = CommandSample {
+            seq,
+            k,
+            release_ns: rel.release_ns,
+            publish_ns: now_ns(),
+            state_seq: state.map_or(u64::MAX, |s| s.seq),
+            u_v: row.u_v,
+            source_id: CONTROLLER_SOURCE_ID,
+            flags,
+        };
+        let sent = self.ports.command.publish(command);
+        let publish_ns = now_ns();
+        self.counters.publish_errors += u64::from(sent.is_err());
+
+        let response = publish_ns - rel.release_ns;
+        let missed = response > self.s.deadline_ns;
+        self.hist.wake.record(rel.wake_ns - rel.release_ns);
+        self.hist.compute.record(publish_ns - rel.wake_ns);
+        self.hist.response.record(response);
+        if let Some(s) = state {
+            self.hist.state_age.record(rel.release_ns.saturating_sub(s.sample_time_ns));
+        }
+        if missed {
+            self.counters.misses += 1;
+            self.miss_events.push(Outlier { k, release_ns: rel.release_ns, value_ns: response });
+        }
+        let telemetry = TelemetrySample {
+            seq,
+            k,
+            release_index: rel.index,
+            release_ns: rel.release_ns,
+            wake_ns: rel.wake_ns,
+            publish_ns,
+            state_seq: command.state_seq,
+            state_sample_ns: state.map_or(0, |s| s.sample_time_ns),
+            t_s: row.t_s,
+            z_d_mm: row.z_d_mm,
+            z_mm: row.z_mm,
+            z1_hat_mm: row.z1_hat_mm,
+            z2_hat: row.z2_hat,
+            u_v: row.u_v,
+            r_mm: row.r_mm,
+            skipped_periods: self.counters.skipped_periods,
+            misses: self.counters.misses,
+            source_id: CONTROLLER_SOURCE_ID,
+            state_source_id: state.map_or(0, |s| s.source_id),
+            flags: flags | if missed { command_flags::DEADLINE_MISS } else { 0 },
+            reserved: 0,
+        };
+        self.counters.publish_errors += u64::from(self.ports.telemetry.publish(telemetry).is_err());
+        self.counters.cycles += 1;
+        self.k = k + 1;
+        self.done = last;
+
+        let end_ns = now_ns();
+        let skipped = self.clock.as_mut().expect("started").finish(end_ns);
+        if skipped > 0 {
+            self.counters.skipped_periods += skipped;
+            self.skip_events.push(Outlier { k, release_ns: rel.release_ns, value_ns: end_ns - rel.release_ns });
+        }
+        Ok(())
+    }
+
+    /// The control decision of cycle k: a normal ADRC step on a fresh state, or hold.
+    fn compute(&mut self, k: u64, rel: &Release) -> (TrajectoryRow, u32, Option<StateSample>) {
+        let mut flags = if rel.skipped_before > 0 { command_flags::AFTER_SKIP } else { 0 };
+        let state = self.newest;
+        let reused = state.is_some() && state.map(|s| s.seq) == self.last_used_seq;
+        if reused {
+            self.counters.stale_states += 1;
+            flags |= command_flags::STALE_STATE;
+        }
+        self.consecutive_reused = if reused { self.consecutive_reused + 1 } else { 0 };
+        // Lockstep time is emulated, so staleness is counted in cycles without a new state;
+        // in freerun it is the wall-clock age of the measurement.
+        let fresh = state.filter(|s| {
+            if self.s.lockstep {
+                self.consecutive_reused < self.s.stale_after_periods
+            } else {
+                rel.release_ns.saturating_sub(s.sample_time_ns) <= self.s.stale_after_ns
+            }
+        });
+        match fresh {
+            Some(s) => {
+                if self.holding {
+                    // Resume without a kick: ẑ1 = y, ẑ2 kept from before the outage.
+                    let z2 = self.ctl.eso().z2_hat();
+                    self.ctl.eso_mut().set_estimates(s.y_mm, z2);
+                    self.holding = false;
+                }
+                self.last_used_seq = Some(s.seq);
+                (control_cycle(&mut self.ctl, &self.reference, k, self.s.period_s, s.y_mm), flags, Some(s))
+            }
+            None => {
+                self.holding = true;
+                self.counters.held_cycles += 1;
+                let z_d_mm = self.reference.at_sample(k, self.s.period_s);
+                let y = state.map_or(f64::NAN, |s| s.y_mm);
+                let row = TrajectoryRow {
+                    k,
+                    t_s: sample_time_s(k, self.s.period_s),
+                    z_d_mm,
+                    z_mm: y,
+                    z1_hat_mm: self.ctl.eso().z1_hat_mm(),
+                    z2_hat: self.ctl.eso().z2_hat(),
+                    u_v: 0.0,
+                    r_mm: z_d_mm - y,
+                };
+                (row, flags | command_flags::HOLD, state)
+            }
+        }
+    }
+
+    /// The report of the run so far.
+    pub fn report(&self, rt: RtReport, loop_allocations: Option<crate::rt_alloc::RtAllocStats>) -> ControllerReport {
+        let mut latency_ns = BTreeMap::new();
+        for (name, h) in self.named_histograms() {
+            latency_ns.insert(name.to_string(), h.figures());
+        }
+        ControllerReport {
+            rt,
+            period_ns: self.s.period_ns,
+            deadline_ns: self.s.deadline_ns,
+            counters: self.counters,
+            latency_ns,
+            miss_events: self.miss_events.events().to_vec(),
+            skip_events: self.skip_events.events().to_vec(),
+            outliers_dropped: self.miss_events.dropped() + self.skip_events.dropped(),
+            loop_allocations,
+        }
+    }
+
+    /// The measures with their names, plus the coordinated-omission-corrected variants.
+    pub fn named_histograms(&self) -> Vec<(&'static str, LatencyHistogram)> {
+        let p = self.s.period_ns;
+        vec![
+            ("wake", self.hist.wake.clone()),
+            ("compute", self.hist.compute.clone()),
+            ("response", self.hist.response.clone()),
+            ("state_age", self.hist.state_age.clone()),
+            ("wake_co", self.hist.wake.corrected(p)),
+            ("response_co", self.hist.response.corrected(p)),
+        ]
+    }
+}

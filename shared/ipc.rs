@@ -1,0 +1,328 @@
+//! The one place where services are opened: every process gets its ports from here, so all
+//! of them agree on names, QoS and payload types (DESIGN.md §2).
+//!
+//! Each topic `fin/<id>/<topic>` is a publish-subscribe service plus an event service of the
+//! same name: a publisher sends, then notifies; a receiver blocks on its listener and drains
+//! the subscriber (events are coalesced, so it always drains to empty). The iceoryx2 prefix
+//! (`[ipc] prefix`) isolates whole stacks from each other — and parallel tests.
+//!
+//! ```no_run
+//! use finstack::ipc::Ipc;
+//! use finstack::samples::StateSample;
+//! let ipc = Ipc::open("iox2_", "example", 0)?;
+//! let state = ipc.publisher::<StateSample>()?;
+//! state.publish(StateSample { seq: 0, y_mm: 4.0, ..Default::default() })?;
+//! # Ok::<(), finstack::ipc::IpcError>(())
+//! ```
+
+use std::fmt::Debug;
+use std::time::Duration;
+
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+
+use crate::samples::{CommandSample, StateSample, TelemetrySample, ValveSample};
+
+/// Samples a late subscriber receives on connecting (the newest one).
+pub const HISTORY_SIZE: usize = 1;
+/// Largest subscriber buffer the services allow; the logger uses all of it.
+pub const MAX_SUBSCRIBER_BUFFER: usize = 1024;
+/// Publishers per topic: 2, so that a replacement driver can start before the old one stops.
+pub const MAX_PUBLISHERS: usize = 2;
+/// Subscribers per topic (controller, valve, plant, logger, `finstack top`, tools).
+pub const MAX_SUBSCRIBERS: usize = 8;
+/// Nodes per service.
+pub const MAX_NODES: usize = 20;
+/// Event id sent to listeners when a dead notifier of the topic is cleaned up.
+pub const NOTIFIER_DEAD_EVENT: usize = 254;
+
+/// A sample type and the topic it travels on.
+pub trait TopicSample: Debug + Copy + Default + ZeroCopySend + 'static {
+    /// The last component of the service name, `fin/<id>/<TOPIC>`.
+    const TOPIC: &'static str;
+}
+
+impl TopicSample for StateSample {
+    const TOPIC: &'static str = "state";
+}
+impl TopicSample for CommandSample {
+    const TOPIC: &'static str = "command";
+}
+impl TopicSample for ValveSample {
+    const TOPIC: &'static str = "valve";
+}
+impl TopicSample for TelemetrySample {
+    const TOPIC: &'static str = "telemetry";
+}
+
+/// The service name of a topic: `fin/<fin_id>/<topic>`.
+pub fn service_name(fin_id: u32, topic: &str) -> String {
+    format!("fin/{fin_id}/{topic}")
+}
+
+/// Why an IPC operation failed. iceoryx2's own error is kept as text.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum IpcError {
+    /// The prefix or node name is not a valid iceoryx2 name.
+    #[error("invalid iceoryx2 name {name:?}: {detail}")]
+    InvalidName {
+        /// The name.
+        name: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
+    /// The node could not be created.
+    #[error("cannot create iceoryx2 node {node:?}: {detail}")]
+    Node {
+        /// Node name.
+        node: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
+    /// A service could not be opened or created (e.g. an incompatible sample layout).
+    #[error("cannot open service {service}: {detail}")]
+    Service {
+        /// Service name.
+        service: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
+    /// A port could not be created (e.g. the service's publisher slots are taken).
+    #[error("cannot create a {port} on {service}: {detail}")]
+    Port {
+        /// `publisher`, `subscriber`, `notifier` or `listener`.
+        port: &'static str,
+        /// Service name.
+        service: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
+    /// Sending, receiving or waiting failed. Carries no text, so that building it never
+    /// allocates inside the real-time loop.
+    #[error("{op} on the {topic} topic failed")]
+    Transfer {
+        /// `loan`, `send`, `notify`, `receive` or `wait`.
+        op: &'static str,
+        /// The topic.
+        topic: &'static str,
+    },
+}
+
+/// A process's iceoryx2 node for one fin, with the stack's prefix.
+#[derive(Debug)]
+pub struct Ipc {
+    node: Node<ipc::Service>,
+    fin_id: u32,
+    prefix: String,
+}
+
+/// Quiet iceoryx2's console logger to warnings unless `IOX2_LOG_LEVEL` says otherwise.
+fn init_iceoryx2_logging() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Warn));
+}
+
+/// An iceoryx2 config with `global.prefix = prefix` and everything else at its default.
+pub fn iceoryx2_config(prefix: &str) -> Result<iceoryx2::config::Config, IpcError> {
+    let mut cfg = iceoryx2::config::Config::default();
+    cfg.global.prefix = FileName::new(prefix.as_bytes())
+        .map_err(|e| IpcError::InvalidName { name: prefix.into(), detail: format!("{e:?}") })?;
+    Ok(cfg)
+}
+
+impl Ipc {
+    /// Creates the node `node_name` under `prefix` for fin `fin_id`, and cleans up the
+    /// resources of dead nodes (a SIGKILLed predecessor) under that prefix.
+    pub fn open(prefix: &str, node_name: &str, fin_id: u32) -> Result<Self, IpcError> {
+        init_iceoryx2_logging();
+        let cfg = iceoryx2_config(prefix)?;
+        let name = NodeName::new(node_name)
+            .map_err(|e| IpcError::InvalidName { name: node_name.into(), detail: format!("{e:?}") })?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&cfg)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| IpcError::Node { node: node_name.into(), detail: format!("{e:?}") })?;
+        let _ = node.try_cleanup_dead_nodes();
+        Ok(Self { node, fin_id, prefix: prefix.into() })
+    }
+
+    /// The node.
+    pub fn node(&self) -> &Node<ipc::Service> {
+        &self.node
+    }
+
+    /// The fin this node serves.
+    pub fn fin_id(&self) -> u32 {
+        self.fin_id
+    }
+
+    /// The iceoryx2 prefix.
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    /// Removes what dead nodes under this prefix left behind; returns how many were cleaned.
+    /// Takes milliseconds when something is dead: never call it from the real-time loop.
+    pub fn cleanup_dead_nodes(&self) -> u64 {
+        self.node.try_cleanup_dead_nodes().cleanups
+    }
+
+    fn services<T: TopicSample>(&self) -> Result<TopicServices<T>, IpcError> {
+        let service = service_name(self.fin_id, T::TOPIC);
+        let name = ServiceName::new(&service)
+            .map_err(|e| IpcError::InvalidName { name: service.clone(), detail: format!("{e:?}") })?;
+        let err = |e: &dyn Debug| IpcError::Service { service: service.clone(), detail: format!("{e:?}") };
+        let pubsub = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<T>()
+            .history_size(HISTORY_SIZE)
+            .subscriber_max_buffer_size(MAX_SUBSCRIBER_BUFFER)
+            .subscriber_max_borrowed_samples(2)
+            .max_publishers(MAX_PUBLISHERS)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_NODES)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| err(&e))?;
+        let event = self
+            .node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(2 * MAX_PUBLISHERS)
+            .max_listeners(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_NODES)
+            .notifier_dead_event(EventId::new(NOTIFIER_DEAD_EVENT))
+            .open_or_create()
+            .map_err(|e| err(&e))?;
+        Ok(TopicServices { pubsub, event, service })
+    }
+
+    /// A publisher (with its notifier) for `T`'s topic. Retries once after dead-node cleanup
+    /// when the publisher slots are held by a dead process.
+    pub fn publisher<T: TopicSample>(&self) -> Result<TopicPublisher<T>, IpcError> {
+        let s = self.services::<T>()?;
+        let port_err =
+            |port, e: &dyn Debug| IpcError::Port { port, service: s.service.clone(), detail: format!("{e:?}") };
+        let publisher = match s.pubsub.publisher_builder().max_loaned_samples(2).create() {
+            Ok(p) => p,
+            Err(_) => {
+                s.pubsub.blocking_cleanup_dead_nodes(Duration::from_millis(100));
+                s.pubsub.publisher_builder().max_loaned_samples(2).create().map_err(|e| port_err("publisher", &e))?
+            }
+        };
+        let notifier = s.event.notifier_builder().create().map_err(|e| port_err("notifier", &e))?;
+        Ok(TopicPublisher { publisher, notifier, topic: T::TOPIC })
+    }
+
+    /// A subscriber (with its listener) for `T`'s topic holding up to `buffer` unread samples
+    /// (clamped to [`MAX_SUBSCRIBER_BUFFER`]); when full, the oldest is overwritten.
+    pub fn subscriber<T: TopicSample>(&self, buffer: usize) -> Result<TopicSubscriber<T>, IpcError> {
+        let s = self.services::<T>()?;
+        let port_err =
+            |port, e: &dyn Debug| IpcError::Port { port, service: s.service.clone(), detail: format!("{e:?}") };
+        let subscriber = s
+            .pubsub
+            .subscriber_builder()
+            .buffer_size(buffer.clamp(1, MAX_SUBSCRIBER_BUFFER))
+            .create()
+            .map_err(|e| port_err("subscriber", &e))?;
+        let listener = s.event.listener_builder().create().map_err(|e| port_err("listener", &e))?;
+        Ok(TopicSubscriber { subscriber, listener, topic: T::TOPIC })
+    }
+}
+
+struct TopicServices<T: TopicSample> {
+    pubsub: iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+    event: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+    service: String,
+}
+
+/// Sends samples of one topic and wakes its receivers.
+#[derive(Debug)]
+pub struct TopicPublisher<T: TopicSample> {
+    publisher: Publisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    topic: &'static str,
+}
+
+impl<T: TopicSample> TopicPublisher<T> {
+    /// Loans a slot in shared memory, writes `value` into it, sends it and notifies the
+    /// listeners. Returns the number of subscribers reached. No heap allocation while the set
+    /// of peers is unchanged.
+    pub fn publish(&self, value: T) -> Result<usize, IpcError> {
+        let err = |op| IpcError::Transfer { op, topic: self.topic };
+        let sample = self.publisher.loan_uninit().map_err(|_| err("loan"))?;
+        let reached = sample.write_payload(value).send().map_err(|_| err("send"))?;
+        self.notifier.notify().map_err(|_| err("notify"))?;
+        Ok(reached)
+    }
+
+    /// Connects subscribers that appeared since the last send and delivers their history
+    /// (iceoryx2 has no background thread: a publisher that is not sending must call this
+    /// for a late subscriber to receive the newest sample).
+    pub fn update_connections(&self) -> Result<(), IpcError> {
+        self.publisher
+            .update_connections()
+            .map_err(|_| IpcError::Transfer { op: "update connections", topic: self.topic })
+    }
+}
+
+/// Receives samples of one topic; blocks on the paired event instead of polling.
+#[derive(Debug)]
+pub struct TopicSubscriber<T: TopicSample> {
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+    topic: &'static str,
+}
+
+impl<T: TopicSample> TopicSubscriber<T> {
+    /// Takes the next unread sample, if any (non-blocking).
+    pub fn try_next(&self) -> Result<Option<T>, IpcError> {
+        match self.subscriber.receive() {
+            Ok(Some(s)) => Ok(Some(*s.payload())),
+            Ok(None) => Ok(None),
+            Err(_) => Err(IpcError::Transfer { op: "receive", topic: self.topic }),
+        }
+    }
+
+    /// Calls `f` on every unread sample in order; returns how many there were.
+    pub fn drain(&self, mut f: impl FnMut(T)) -> Result<usize, IpcError> {
+        let mut n = 0;
+        while let Some(v) = self.try_next()? {
+            f(v);
+            n += 1;
+        }
+        Ok(n)
+    }
+
+    /// Blocks until a publisher notifies or `timeout` passes, consuming the pending events.
+    /// Returns whether an event arrived. Call [`TopicSubscriber::drain`] afterwards.
+    pub fn wait(&self, timeout: Duration) -> Result<bool, IpcError> {
+        match self.listener.timed_wait(|_| {}, timeout) {
+            Ok(n) => Ok(n > 0),
+            // A signal (e.g. SIGTERM) interrupted the wait: the caller looks at its flags.
+            Err(ListenerWaitError::InterruptSignal) => Ok(false),
+            Err(_) => Err(IpcError::Transfer { op: "wait", topic: self.topic }),
+        }
+    }
+
+    /// Consumes pending events without blocking.
+    pub fn clear_events(&self) -> Result<(), IpcError> {
+        match self.listener.try_wait(|_| {}) {
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(_) => Err(IpcError::Transfer { op: "wait", topic: self.topic }),
+        }
+    }
+
+    /// The listener, to attach to a WaitSet.
+    pub fn listener(&self) -> &Listener<ipc::Service> {
+        &self.listener
+    }
+}

@@ -1,0 +1,83 @@
+//! What machine a run was measured on: every latency report is stamped with it (kernel,
+//! preemption model, CPU, cores, RT throttling), as cyclictest and LinuxCNC's
+//! latency-histogram do.
+
+use serde::{Deserialize, Serialize};
+
+/// Facts about the host, read from `uname`, `/proc` and `/sys`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub struct HostInfo {
+    /// Host name.
+    pub hostname: String,
+    /// `uname -r`.
+    pub kernel_release: String,
+    /// `uname -v` (names PREEMPT_RT / PREEMPT_DYNAMIC).
+    pub kernel_version: String,
+    /// `PREEMPT_RT` when `/sys/kernel/realtime` is 1, else what `uname -v` says.
+    pub preempt_model: String,
+    /// CPU model name.
+    pub cpu_model: String,
+    /// Online cores.
+    pub cores: usize,
+    /// Whether the CPU flags include `hypervisor` (a VM).
+    pub virtualized: bool,
+    /// `/proc/sys/kernel/sched_rt_runtime_us` (−1: RT throttling off).
+    pub sched_rt_runtime_us: Option<i64>,
+}
+
+fn read(path: &str) -> Option<String> {
+    std::fs::read_to_string(path).ok().map(|s| s.trim().to_string())
+}
+
+impl HostInfo {
+    /// Reads the facts of this machine.
+    pub fn current() -> Self {
+        // SAFETY: uname fills a zeroed struct.
+        let (release, version, node) = unsafe {
+            let mut u: libc::utsname = std::mem::zeroed();
+            libc::uname(&mut u);
+            let s = |b: &[libc::c_char]| std::ffi::CStr::from_ptr(b.as_ptr()).to_string_lossy().into_owned();
+            (s(&u.release), s(&u.version), s(&u.nodename))
+        };
+        let cpuinfo = read("/proc/cpuinfo").unwrap_or_default();
+        let cpu_model = cpuinfo
+            .lines()
+            .find(|l| l.starts_with("model name"))
+            .and_then(|l| l.split(':').nth(1))
+            .map_or_else(String::new, |s| s.trim().to_string());
+        let virtualized =
+            cpuinfo.lines().any(|l| l.starts_with("flags") && l.split_whitespace().any(|f| f == "hypervisor"));
+        let preempt_model = if read("/sys/kernel/realtime").as_deref() == Some("1") || version.contains("PREEMPT_RT") {
+            "PREEMPT_RT".to_string()
+        } else if version.contains("PREEMPT_DYNAMIC") {
+            "PREEMPT_DYNAMIC (not RT)".to_string()
+        } else if version.contains("PREEMPT") {
+            "PREEMPT (not RT)".to_string()
+        } else {
+            "none (not RT)".to_string()
+        };
+        Self {
+            hostname: node,
+            kernel_release: release,
+            kernel_version: version,
+            preempt_model,
+            cpu_model,
+            cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            virtualized,
+            sched_rt_runtime_us: read("/proc/sys/kernel/sched_rt_runtime_us").and_then(|s| s.parse().ok()),
+        }
+    }
+
+    /// One line for a report header.
+    pub fn one_line(&self) -> String {
+        format!(
+            "{} | Linux {} {} | {} | {} cores{}",
+            self.hostname,
+            self.kernel_release,
+            self.preempt_model,
+            self.cpu_model,
+            self.cores,
+            if self.virtualized { " | VM" } else { "" }
+        )
+    }
+}

@@ -1,0 +1,92 @@
+//! What every stack process shares: its command line, config loading with overrides, the
+//! readiness line the launcher waits for, and the report file it leaves in the run directory.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use crate::config::{Config, ConfigError};
+use crate::rt::{RtReport, RtRequest};
+
+/// The line a process prints on stdout once every port is open and it is ready for the first
+/// release: `READY <process> <pid>`.
+pub const READY_PREFIX: &str = "READY";
+
+/// Command line shared by `fin-controller`, `fin-valve`, `fin-plant` and `fin-logger`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ProcessArgs {
+    /// Config file (TOML); the embedded config/default.toml when omitted.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run directory for this process's report, histograms and recordings.
+    #[arg(long, default_value = ".")]
+    pub out: PathBuf,
+    /// Override `[ipc] prefix` (isolates stacks and tests from each other).
+    #[arg(long)]
+    pub ipc_prefix: Option<String>,
+    /// Override `[fin] id`.
+    #[arg(long)]
+    pub fin: Option<u32>,
+}
+
+impl ProcessArgs {
+    /// Loads the config, applies the overrides and validates the result.
+    pub fn load(&self) -> Result<Config, ConfigError> {
+        let mut cfg = Config::load(self.config.as_deref())?;
+        if let Some(p) = &self.ipc_prefix {
+            cfg.ipc.prefix = p.clone();
+        }
+        if let Some(f) = self.fin {
+            cfg.fin.id = f;
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Like [`ProcessArgs::load`], printing the error and returning exit code 2 on failure.
+    pub fn load_or_exit(&self, process: &str) -> Result<Config, ExitCode> {
+        self.load().map_err(|e| {
+            eprintln!("{process}: invalid config: {}", e.to_string().replace('\n', "; "));
+            ExitCode::from(2)
+        })
+    }
+}
+
+/// Prints the readiness line and flushes stdout.
+pub fn announce_ready(process: &str) {
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{READY_PREFIX} {process} {}", std::process::id());
+    let _ = out.flush();
+}
+
+/// Prints real-time set-up warnings loudly on stderr.
+pub fn warn_rt(process: &str, rt: &RtReport) {
+    for w in &rt.warnings {
+        eprintln!("{process}: WARNING: {w} — latency figures of this run are not real-time figures");
+    }
+}
+
+/// The real-time request of one of the stack's processes.
+pub fn rt_request(cfg: &Config, core: usize, fifo_priority: Option<i32>) -> RtRequest {
+    RtRequest {
+        core: Some(core),
+        fifo_priority,
+        lock_memory: true,
+        prefault_stack_bytes: 512 * 1024,
+        cpu_dma_latency_zero: fifo_priority.is_some(),
+        require: cfg.rt.require_rt,
+    }
+}
+
+/// Writes `value` as pretty JSON to `dir/name`.
+pub fn write_report<T: serde::Serialize>(dir: &Path, name: &str, value: &T) -> std::io::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    let text = serde_json::to_string_pretty(value).map_err(std::io::Error::other)?;
+    std::fs::write(dir.join(name), text + "\n")
+}
+
+/// Prints a runtime error and returns exit code 1.
+pub fn fail(process: &str, what: impl std::fmt::Display) -> ExitCode {
+    eprintln!("{process}: error: {what}");
+    ExitCode::FAILURE
+}

@@ -1,0 +1,182 @@
+//! The wire types: fixed-size `#[repr(C)]` samples exchanged over iceoryx2 (DESIGN.md §2).
+//!
+//! Every sample carries a sequence number, CLOCK_MONOTONIC timestamps in nanoseconds
+//! (comparable across processes on one host) and the `source_id` of its producer, so that a
+//! hot swap is visible in the record. Type names are explicit and versioned: a process built
+//! from an incompatible layout fails to open the service instead of misreading it.
+
+use iceoryx2::prelude::ZeroCopySend;
+use serde::Serialize;
+
+/// Flag bits of [`StateSample::flags`].
+pub mod state_flags {
+    /// The plant emulator runs in lockstep with the controller.
+    pub const LOCKSTEP: u32 = 1 << 0;
+}
+
+/// Flag bits of [`CommandSample::flags`] and [`TelemetrySample::flags`].
+pub mod command_flags {
+    /// The controller is holding (u = 0, observer frozen): no fresh valid state.
+    pub const HOLD: u32 = 1 << 0;
+    /// The state used in this cycle was stale (older than `stale_after_periods`).
+    pub const STALE_STATE: u32 = 1 << 1;
+    /// This cycle's `response` exceeded the deadline.
+    pub const DEADLINE_MISS: u32 = 1 << 2;
+    /// One or more releases before this cycle were skipped.
+    pub const AFTER_SKIP: u32 = 1 << 3;
+    /// The last cycle of the run.
+    pub const LAST: u32 = 1 << 4;
+}
+
+/// Flag bits of [`ValveSample::flags`].
+pub mod valve_flags {
+    /// Produced in response to a command (the lockstep plant advances only on these).
+    pub const FROM_COMMAND: u32 = 1 << 0;
+    /// The watchdog vented both channels: no fresh command for `watchdog_periods`.
+    pub const WATCHDOG_VENTED: u32 = 1 << 1;
+    /// Vented because the driver is shutting down.
+    pub const SHUTDOWN_VENTED: u32 = 1 << 2;
+    /// The command was clamped to the valve range.
+    pub const CLAMPED: u32 = 1 << 3;
+    /// The command was not finite and was replaced by venting.
+    pub const REJECTED_COMMAND: u32 = 1 << 4;
+}
+
+/// `fin/<id>/state`: one measurement of the fin, from the plant emulator or a hardware driver.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[type_name("finstack.StateSample.v1")]
+#[repr(C)]
+pub struct StateSample {
+    /// Per-source sequence number, from 0.
+    pub seq: u64,
+    /// Model sample index k of this measurement (lockstep: the controller cycle it is for).
+    pub k: u64,
+    /// CLOCK_MONOTONIC time the measurement was taken, ns.
+    pub sample_time_ns: u64,
+    /// Model time t_k, s.
+    pub t_s: f64,
+    /// Measured position y, mm.
+    pub y_mm: f64,
+    /// True position z (emulator only; NaN from hardware), mm.
+    pub z_mm: f64,
+    /// Effective input the fin saw, V.
+    pub u_eff_v: f64,
+    /// Producer id.
+    pub source_id: u32,
+    /// [`state_flags`].
+    pub flags: u32,
+}
+
+/// `fin/<id>/command`: the controller's output for cycle k.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[type_name("finstack.CommandSample.v1")]
+#[repr(C)]
+pub struct CommandSample {
+    /// Cycles run before this one, from 0 (contiguous: a gap is a lost sample).
+    pub seq: u64,
+    /// Cycle index k (lockstep: = seq; freerun: the release index, so skips leave gaps).
+    pub k: u64,
+    /// Release time t_k, CLOCK_MONOTONIC ns.
+    pub release_ns: u64,
+    /// When the command was handed to iceoryx2, CLOCK_MONOTONIC ns.
+    pub publish_ns: u64,
+    /// `seq` of the state sample used.
+    pub state_seq: u64,
+    /// Command u_k, V.
+    pub u_v: f64,
+    /// Controller id.
+    pub source_id: u32,
+    /// [`command_flags`].
+    pub flags: u32,
+}
+
+/// `fin/<id>/valve`: what the valve driver applied.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[type_name("finstack.ValveSample.v1")]
+#[repr(C)]
+pub struct ValveSample {
+    /// Per-driver sequence number, from 0.
+    pub seq: u64,
+    /// `k` of the command applied, or of the last one when vented.
+    pub command_k: u64,
+    /// Release time of that command, CLOCK_MONOTONIC ns.
+    pub release_ns: u64,
+    /// When the output was applied, CLOCK_MONOTONIC ns.
+    pub applied_ns: u64,
+    /// Lower-chamber channel, V.
+    pub lower_v: f64,
+    /// Upper-chamber channel, V.
+    pub upper_v: f64,
+    /// The command as received, V.
+    pub u_cmd_v: f64,
+    /// Driver id.
+    pub source_id: u32,
+    /// [`valve_flags`].
+    pub flags: u32,
+}
+
+/// `fin/<id>/telemetry`: everything about controller cycle k — the paper's figures (z_d, z,
+/// ẑ1, ẑ2, u, r) and the cycle's timestamps.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[type_name("finstack.TelemetrySample.v1")]
+#[repr(C)]
+pub struct TelemetrySample {
+    /// Cycles run before this one, from 0 (contiguous: a gap is a lost sample).
+    pub seq: u64,
+    /// Cycle index k: the trajectory row.
+    pub k: u64,
+    /// Release index (k plus the releases skipped so far).
+    pub release_index: u64,
+    /// Release time t_k, CLOCK_MONOTONIC ns.
+    pub release_ns: u64,
+    /// Actual wake-up, CLOCK_MONOTONIC ns.
+    pub wake_ns: u64,
+    /// Command published, CLOCK_MONOTONIC ns.
+    pub publish_ns: u64,
+    /// `seq` of the state used.
+    pub state_seq: u64,
+    /// `sample_time_ns` of the state used.
+    pub state_sample_ns: u64,
+    /// t_k = k·period, s.
+    pub t_s: f64,
+    /// z_d(t_k), mm.
+    pub z_d_mm: f64,
+    /// y_k, mm.
+    pub z_mm: f64,
+    /// ẑ1_k, mm.
+    pub z1_hat_mm: f64,
+    /// ẑ2_k, mm/s.
+    pub z2_hat: f64,
+    /// u_k, V.
+    pub u_v: f64,
+    /// r_k, mm.
+    pub r_mm: f64,
+    /// Total releases skipped so far.
+    pub skipped_periods: u64,
+    /// Total deadline misses so far.
+    pub misses: u64,
+    /// Controller id.
+    pub source_id: u32,
+    /// `source_id` of the state used.
+    pub state_source_id: u32,
+    /// [`command_flags`].
+    pub flags: u32,
+    /// Padding to a multiple of 8 bytes.
+    pub reserved: u32,
+}
+
+impl TelemetrySample {
+    /// The trajectory row this telemetry sample records.
+    pub fn trajectory_row(&self) -> crate::trajectory::TrajectoryRow {
+        crate::trajectory::TrajectoryRow {
+            k: self.k,
+            t_s: self.t_s,
+            z_d_mm: self.z_d_mm,
+            z_mm: self.z_mm,
+            z1_hat_mm: self.z1_hat_mm,
+            z2_hat: self.z2_hat,
+            u_v: self.u_v,
+            r_mm: self.r_mm,
+        }
+    }
+}

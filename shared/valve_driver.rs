@@ -1,0 +1,205 @@
+//! `fin-valve`: maps each command to the two proportional-valve channels and applies it
+//! (DESIGN.md §2). Blocks on the command event (no polling); the watchdog vents both channels
+//! when commands stop for `watchdog_periods` periods, flagged in its samples until commands
+//! return; on shutdown it vents and says so.
+
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::Config;
+use crate::ipc::{Ipc, IpcError, TopicPublisher, TopicSubscriber};
+use crate::latency::{LatencyFigures, LatencyHistogram};
+use crate::rt::{now_ns, termination_requested, RtReport};
+use crate::samples::{valve_flags, CommandSample, ValveSample};
+use crate::valve::{ValveChannels, Watchdog};
+
+/// Counters of one valve-driver run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ValveCounters {
+    /// Commands received.
+    pub commands: u64,
+    /// Commands applied (the newest of each wake-up).
+    pub applied: u64,
+    /// Commands superseded by a newer one before they could be applied.
+    pub superseded: u64,
+    /// Commands whose `actuation` exceeded the deadline.
+    pub misses: u64,
+    /// Times the watchdog tripped.
+    pub watchdog_trips: u64,
+    /// Vent samples published by the watchdog.
+    pub watchdog_vent_samples: u64,
+    /// Non-finite commands rejected.
+    pub rejected: u64,
+    /// Commands clamped to the valve range.
+    pub clamped: u64,
+    /// Failed publishes.
+    pub publish_errors: u64,
+}
+
+/// What `fin-valve` writes to `valve.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ValveReport {
+    /// Scheduling obtained.
+    pub rt: RtReport,
+    /// Counters.
+    pub counters: ValveCounters,
+    /// `actuation` = valve output applied − t_k.
+    pub latency_ns: std::collections::BTreeMap<String, LatencyFigures>,
+    /// Whether both channels were vented when the driver stopped.
+    pub vented_on_exit: bool,
+}
+
+/// The valve driver.
+#[derive(Debug)]
+pub struct ValveDriver {
+    commands: TopicSubscriber<CommandSample>,
+    output: TopicPublisher<ValveSample>,
+    max_v: f64,
+    period_ns: u64,
+    deadline_ns: u64,
+    source_id: u32,
+    watchdog: Watchdog,
+    tripped: bool,
+    seq: u64,
+    last: Option<CommandSample>,
+    channels: ValveChannels,
+    actuation: LatencyHistogram,
+    counters: ValveCounters,
+}
+
+impl ValveDriver {
+    /// Opens the ports on `ipc` and sets up the driver for `cfg`.
+    pub fn new(cfg: &Config, ipc: &Ipc) -> Result<Self, IpcError> {
+        let period_ns = cfg.loop_.period_ns();
+        Ok(Self {
+            commands: ipc.subscriber::<CommandSample>(64)?,
+            output: ipc.publisher::<ValveSample>()?,
+            max_v: cfg.valve.max_v,
+            period_ns,
+            deadline_ns: cfg.loop_.deadline_ns(),
+            source_id: cfg.valve.source_id,
+            watchdog: Watchdog::new(u64::from(cfg.valve.watchdog_periods) * period_ns),
+            tripped: false,
+            seq: 0,
+            last: None,
+            channels: ValveChannels::VENTED,
+            actuation: LatencyHistogram::new(),
+            counters: ValveCounters::default(),
+        })
+    }
+
+    /// Runs until SIGINT/SIGTERM, then vents.
+    pub fn run(&mut self) -> Result<(), IpcError> {
+        while !termination_requested() {
+            let now = now_ns();
+            let wait_ns = match self.watchdog.deadline_ns() {
+                Some(d) if !self.tripped => d.saturating_sub(now).clamp(100_000, self.period_ns),
+                _ => self.period_ns,
+            };
+            self.commands.wait(Duration::from_nanos(wait_ns))?;
+            self.step()?;
+        }
+        self.vent(valve_flags::SHUTDOWN_VENTED)?;
+        Ok(())
+    }
+
+    /// Applies the newest pending command, or runs the watchdog when there is none.
+    pub fn step(&mut self) -> Result<(), IpcError> {
+        let mut newest: Option<CommandSample> = None;
+        let mut n = 0u64;
+        self.commands.drain(|c| {
+            n += 1;
+            newest = Some(c);
+        })?;
+        self.counters.commands += n;
+        match newest {
+            Some(c) => {
+                self.counters.superseded += n - 1;
+                self.apply(c)
+            }
+            None => {
+                if self.watchdog.expired(now_ns()) {
+                    if !self.tripped {
+                        self.counters.watchdog_trips += 1;
+                        self.tripped = true;
+                    }
+                    self.counters.watchdog_vent_samples += 1;
+                    self.vent(valve_flags::WATCHDOG_VENTED)?;
+                }
+                Ok(())
+            }
+        }
+    }
+
+    fn apply(&mut self, c: CommandSample) -> Result<(), IpcError> {
+        let mut flags = valve_flags::FROM_COMMAND;
+        if !c.u_v.is_finite() {
+            flags |= valve_flags::REJECTED_COMMAND;
+            self.counters.rejected += 1;
+        } else if c.u_v.abs() > self.max_v {
+            flags |= valve_flags::CLAMPED;
+            self.counters.clamped += 1;
+        }
+        self.channels = ValveChannels::from_command(c.u_v, self.max_v);
+        self.tripped = false;
+        let applied_ns = now_ns();
+        self.watchdog.feed(applied_ns);
+        self.last = Some(c);
+        self.publish(c.k, c.release_ns, applied_ns, c.u_v, flags)?;
+        let actuation = applied_ns.saturating_sub(c.release_ns);
+        self.actuation.record(actuation);
+        self.counters.misses += u64::from(actuation > self.deadline_ns);
+        self.counters.applied += 1;
+        Ok(())
+    }
+
+    fn vent(&mut self, flag: u32) -> Result<(), IpcError> {
+        self.channels = ValveChannels::VENTED;
+        let (k, release, u) = self.last.map_or((0, 0, 0.0), |c| (c.k, c.release_ns, c.u_v));
+        self.publish(k, release, now_ns(), u, flag)
+    }
+
+    fn publish(
+        &mut self,
+        command_k: u64,
+        release_ns: u64,
+        applied_ns: u64,
+        u_cmd_v: f64,
+        flags: u32,
+    ) -> Result<(), IpcError> {
+        let sample = ValveSample {
+            seq: self.seq,
+            command_k,
+            release_ns,
+            applied_ns,
+            lower_v: self.channels.lower_v,
+            upper_v: self.channels.upper_v,
+            u_cmd_v,
+            source_id: self.source_id,
+            flags,
+        };
+        self.seq += 1;
+        if self.output.publish(sample).is_err() {
+            self.counters.publish_errors += 1;
+        }
+        Ok(())
+    }
+
+    /// The channels currently applied.
+    pub fn channels(&self) -> ValveChannels {
+        self.channels
+    }
+
+    /// The `actuation` histogram.
+    pub fn actuation(&self) -> &LatencyHistogram {
+        &self.actuation
+    }
+
+    /// The report of the run so far.
+    pub fn report(&self, rt: RtReport) -> ValveReport {
+        let mut latency_ns = std::collections::BTreeMap::new();
+        latency_ns.insert("actuation".to_string(), self.actuation.figures());
+        ValveReport { rt, counters: self.counters, latency_ns, vented_on_exit: self.channels == ValveChannels::VENTED }
+    }
+}
