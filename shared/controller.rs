@@ -32,6 +32,8 @@ use crate::trajectory::TrajectoryRow;
 
 /// Outliers (misses, skips) kept by cycle number; more are only counted.
 pub const OUTLIER_CAPACITY: usize = 4096;
+/// Lockstep: how much of the deadline a cycle may wait for its state.
+pub const LOCKSTEP_WAIT_FRACTION: f64 = 0.9;
 /// `source_id` of the controller's samples.
 pub const CONTROLLER_SOURCE_ID: u32 = 1;
 
@@ -85,8 +87,12 @@ pub struct ControllerCounters {
     pub stale_states: u64,
     /// Cycles in hold (no fresh state within `stale_after_periods`).
     pub held_cycles: u64,
-    /// Cycles in lockstep mode that had to wait for their state.
+    /// Lockstep: cycles that had to wait for their state.
     pub lockstep_waits: u64,
+    /// Lockstep: releases at which the state of cycle k had not arrived within
+    /// [`LOCKSTEP_WAIT_FRACTION`] of the deadline; the cycle ran at the next release instead,
+    /// so that the emulated trajectory stays exact.
+    pub lockstep_stalls: u64,
     /// Failed publishes (command or telemetry).
     pub publish_errors: u64,
 }
@@ -141,7 +147,7 @@ pub struct ControllerLoop {
     clock: Option<PeriodicClock>,
     newest: Option<StateSample>,
     last_used_seq: Option<u64>,
-    consecutive_reused: u64,
+    consecutive_stalls: u64,
     holding: bool,
     k: u64,
     done: bool,
@@ -172,7 +178,7 @@ impl ControllerLoop {
             clock: None,
             newest: None,
             last_used_seq: None,
-            consecutive_reused: 0,
+            consecutive_stalls: 0,
             holding: false,
             k: 0,
             done: false,
@@ -237,8 +243,9 @@ impl ControllerLoop {
         Ok(())
     }
 
-    /// In lockstep, waits for the state of cycle `k` until `limit_ns`.
-    fn wait_for_lockstep_state(&mut self, k: u64, limit_ns: u64) -> Result<(), IpcError> {
+    /// In lockstep, waits for the state of cycle `k` until `limit_ns`; returns whether it
+    /// arrived.
+    fn wait_for_lockstep_state(&mut self, k: u64, limit_ns: u64) -> Result<bool, IpcError> {
         let mut waited = false;
         while self.newest.is_none_or(|s| s.k < k) {
             let now = now_ns();
@@ -250,7 +257,7 @@ impl ControllerLoop {
             self.drain_states()?;
         }
         self.counters.lockstep_waits += u64::from(waited);
-        Ok(())
+        Ok(self.newest.is_some_and(|s| s.k >= k))
     }
 
     /// Sleeps until the next release and runs one cycle.
@@ -263,10 +270,27 @@ impl ControllerLoop {
         // Lockstep emulation: the cycle index is the emulated sample index, one per cycle run.
         // Freerun (hardware time): it is the release index, so skips leave gaps.
         let k = if self.s.lockstep { self.k } else { rel.index };
+        let mut lockstep_arrived = None;
         if self.s.lockstep {
-            self.wait_for_lockstep_state(k, rel.release_ns + self.s.deadline_ns / 2)?;
+            // While holding, do not wait: the plant is gone until a state shows up by itself.
+            let wait_ns = if self.holding { 0 } else { (self.s.deadline_ns as f64 * LOCKSTEP_WAIT_FRACTION) as u64 };
+            let arrived = self.wait_for_lockstep_state(k, rel.release_ns + wait_ns)?;
+            if arrived {
+                self.consecutive_stalls = 0;
+            } else {
+                self.consecutive_stalls += 1;
+                if self.consecutive_stalls < self.s.stale_after_periods {
+                    // The emulated plant is late (a host stall): run cycle k at the next
+                    // release rather than on an old state, so the trajectory stays exact.
+                    // From stale_after_periods on it is a fault: hold.
+                    self.counters.lockstep_stalls += 1;
+                    self.clock.as_mut().expect("started").finish(now_ns());
+                    return Ok(());
+                }
+            }
+            lockstep_arrived = Some(arrived);
         }
-        let (row, flags, state) = self.compute(k, &rel);
+        let (row, flags, state) = self.compute(k, &rel, lockstep_arrived);
         let last = k >= self.s.last_k;
         let flags = flags | if last { command_flags::LAST } else { 0 };
         let seq = self.counters.cycles;
@@ -334,7 +358,12 @@ impl ControllerLoop {
     }
 
     /// The control decision of cycle k: a normal ADRC step on a fresh state, or hold.
-    fn compute(&mut self, k: u64, rel: &Release) -> (TrajectoryRow, u32, Option<StateSample>) {
+    fn compute(
+        &mut self,
+        k: u64,
+        rel: &Release,
+        lockstep_arrived: Option<bool>,
+    ) -> (TrajectoryRow, u32, Option<StateSample>) {
         let mut flags = if rel.skipped_before > 0 { command_flags::AFTER_SKIP } else { 0 };
         let state = self.newest;
         let reused = state.is_some() && state.map(|s| s.seq) == self.last_used_seq;
@@ -342,15 +371,11 @@ impl ControllerLoop {
             self.counters.stale_states += 1;
             flags |= command_flags::STALE_STATE;
         }
-        self.consecutive_reused = if reused { self.consecutive_reused + 1 } else { 0 };
-        // Lockstep time is emulated, so staleness is counted in cycles without a new state;
-        // in freerun it is the wall-clock age of the measurement.
-        let fresh = state.filter(|s| {
-            if self.s.lockstep {
-                self.consecutive_reused < self.s.stale_after_periods
-            } else {
-                rel.release_ns.saturating_sub(s.sample_time_ns) <= self.s.stale_after_ns
-            }
+        // Lockstep time is emulated: the state is fresh when the one for cycle k arrived.
+        // In freerun it is the wall-clock age of the measurement.
+        let fresh = state.filter(|s| match lockstep_arrived {
+            Some(arrived) => arrived,
+            None => rel.release_ns.saturating_sub(s.sample_time_ns) <= self.s.stale_after_ns,
         });
         match fresh {
             Some(s) => {

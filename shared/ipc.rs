@@ -326,3 +326,29 @@ impl<T: TopicSample> TopicSubscriber<T> {
         &self.listener
     }
 }
+
+/// After a stack has stopped: cleans up what dead nodes under `prefix` left and, when no node
+/// at all remains, removes iceoryx2's per-prefix management segment too, so that a clean run
+/// leaves nothing in `/dev/shm`. Returns whether the prefix is now entirely gone. Never call
+/// it while a process of that prefix may be starting.
+pub fn remove_unused_domain(prefix: &str) -> Result<bool, IpcError> {
+    init_iceoryx2_logging();
+    let cfg = iceoryx2_config(prefix)?;
+    let mut alive = 0usize;
+    let listed = Node::<ipc::Service>::list(&cfg, |state| {
+        match state {
+            NodeState::Dead(view) => {
+                let _ = view.try_remove_stale_resources();
+            }
+            _ => alive += 1,
+        }
+        CallbackProgression::Continue
+    });
+    listed.map_err(|e| IpcError::Node { node: format!("<list {prefix}>"), detail: format!("{e:?}") })?;
+    if alive > 0 {
+        return Ok(false);
+    }
+    // SAFETY: no node of this prefix exists; the caller guarantees none is being created.
+    let removed = unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&cfg) };
+    Ok(removed.is_ok())
+}

@@ -13,6 +13,7 @@ pub mod cycle;
 pub mod fin_model;
 pub mod ipc;
 pub mod latency;
+pub mod launcher;
 pub mod metrics;
 pub mod plant_emulator;
 pub mod platform;

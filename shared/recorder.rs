@@ -59,7 +59,7 @@ pub struct SourceCounts {
 }
 
 /// What `fin-logger` writes to `logger.json`.
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct LoggerReport {
     /// topic → source_id → counts.
     pub topics: BTreeMap<String, BTreeMap<u32, SourceCounts>>,
@@ -67,6 +67,8 @@ pub struct LoggerReport {
     pub trajectory_rows: u64,
     /// The MCAP file.
     pub recording: String,
+    /// Scheduling obtained (filled in by `fin-logger`).
+    pub rt: Option<crate::rt::RtReport>,
 }
 
 impl LoggerReport {

@@ -21,6 +21,22 @@ enum Command {
         #[arg(long)]
         config: Option<PathBuf>,
     },
+    /// Run the real-time stack (controller, valve driver, plant emulator, logger) as separate
+    /// processes and write a run directory with latency histograms.
+    Run {
+        /// Config file (TOML); the embedded config/default.toml when omitted.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Run directory (default: runs/<name>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Override `[ipc] prefix`.
+        #[arg(long)]
+        ipc_prefix: Option<String>,
+        /// Do not show progress.
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Simulate the closed loop in-process and write a run directory.
     Sim {
         /// Config file (TOML); the embedded config/default.toml when omitted.
@@ -57,6 +73,29 @@ fn main() -> ExitCode {
             })?;
             print!("{}", summary.tracking_text());
             println!("wrote {}", out.display());
+            Ok(())
+        }),
+        Command::Run { config, out, ipc_prefix, quiet } => load(&config).and_then(|mut cfg| {
+            if let Some(p) = ipc_prefix {
+                cfg.ipc.prefix = p;
+                cfg.validate().map_err(|e| {
+                    eprintln!("error: {e}");
+                    ExitCode::from(2)
+                })?;
+            }
+            finstack::rt::install_termination_handler();
+            let exe = std::env::current_exe().unwrap_or_default();
+            let opts = finstack::launcher::RunOptions {
+                out: out.unwrap_or_else(|| PathBuf::from("runs").join(&cfg.name)),
+                bin_dir: exe.parent().map(PathBuf::from).unwrap_or_default(),
+                progress: !quiet,
+            };
+            let summary = finstack::launcher::run_stack(&cfg, &opts).map_err(|e| {
+                eprintln!("error: {e}");
+                ExitCode::FAILURE
+            })?;
+            print!("{}", finstack::launcher::summary_table(&summary));
+            println!("wrote {}", opts.out.display());
             Ok(())
         }),
     };

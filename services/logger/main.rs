@@ -28,7 +28,8 @@ fn run(cli: Cli) -> Result<(), ExitCode> {
     let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
     let recorder = Recorder::new(&ipc, &cli.args.out).map_err(|e| fail(&e))?;
     process::announce_ready(NAME);
-    let report = recorder.run().map_err(|e| fail(&e))?;
+    let mut report = recorder.run().map_err(|e| fail(&e))?;
+    report.rt = Some(rt_report);
     process::write_report(&cli.args.out, "logger.json", &report)
         .map_err(|e| fail(&format!("writing results to {}: {e}", cli.args.out.display())))
 }
