@@ -1,0 +1,302 @@
+//! The real-time stack with real processes (DESIGN.md §2, §3, §6): `finstack run` against
+//! `finstack sim`, the recording, the histograms, the shared memory left behind, and shutdown
+//! by signal. Each test uses its own iceoryx2 prefix and run directory; the tests of this
+//! file run one at a time (they pin real-time processes to the same cores).
+//!
+//! No timing is asserted: latency figures depend on the host and are reported by
+//! `finstack bench`, not judged here.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use finstack::latency::{parse_hgrm, LatencyFigures};
+use finstack::launcher::{DeadlineSection, FaultSection, PlatformSection};
+use finstack::samples::valve_flags;
+use finstack::RunSummary;
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn prefix(tag: &str) -> String {
+    format!("ft{}{tag}_", std::process::id())
+}
+
+fn config(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config").join(name)
+}
+
+fn finstack(args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_finstack"));
+    c.args(args);
+    c
+}
+
+fn run_ok(cmd: &mut Command) -> Output {
+    let out = cmd.output().expect("runs");
+    assert!(
+        out.status.success(),
+        "{:?} failed: {}\n{}",
+        cmd,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// Files iceoryx2 left in /dev/shm (and its root path) for this prefix.
+fn shm_left(prefix: &str) -> Vec<String> {
+    let mut left = Vec::new();
+    for dir in ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
+        if let Ok(rd) = std::fs::read_dir(dir) {
+            for e in rd.flatten() {
+                let name = e.file_name().to_string_lossy().into_owned();
+                if name.starts_with(prefix) {
+                    left.push(format!("{dir}/{name}"));
+                }
+            }
+        }
+    }
+    left
+}
+
+/// Messages per topic in an MCAP file, and the last valve sample.
+fn mcap_contents(path: &Path) -> (BTreeMap<String, u64>, Option<serde_json::Value>) {
+    let bytes = std::fs::read(path).unwrap();
+    let mut counts = BTreeMap::new();
+    let mut last_valve = None;
+    for msg in mcap::MessageStream::new(&bytes).unwrap() {
+        let msg = msg.unwrap();
+        let topic = msg.channel.topic.rsplit('/').next().unwrap().to_string();
+        let schema = msg.channel.schema.as_ref().expect("every channel has a schema");
+        assert_eq!(schema.encoding, "jsonschema");
+        assert_eq!(msg.channel.message_encoding, "json");
+        let value: serde_json::Value = serde_json::from_slice(&msg.data).expect("JSON payload");
+        if topic == "valve" {
+            last_valve = Some(value);
+        }
+        *counts.entry(topic).or_insert(0) += 1;
+    }
+    (counts, last_valve)
+}
+
+fn section<T: serde::de::DeserializeOwned>(s: &RunSummary, key: &str) -> T {
+    serde_json::from_value(s.sections.get(key).unwrap_or_else(|| panic!("summary has {key}")).clone()).unwrap()
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// The whole contract of one lockstep run.
+fn check_lockstep_run(cfg_name: &str, tag: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let (run_dir, sim_dir) = (dir.path().join("run"), dir.path().join("sim"));
+    let pfx = prefix(tag);
+    let cfg = config(cfg_name);
+    let cfg_s = cfg.to_str().unwrap();
+    run_ok(&mut finstack(&[
+        "run",
+        "--quiet",
+        "--config",
+        cfg_s,
+        "--ipc-prefix",
+        &pfx,
+        "--out",
+        run_dir.to_str().unwrap(),
+    ]));
+    run_ok(&mut finstack(&["sim", "--config", cfg_s, "--out", sim_dir.to_str().unwrap()]));
+
+    // Determinism: byte-for-byte the same trajectory.
+    let run_traj = std::fs::read(run_dir.join("trajectory.csv")).unwrap();
+    let sim_traj = std::fs::read(sim_dir.join("trajectory.csv")).unwrap();
+    assert!(run_traj == sim_traj, "{cfg_name}: run and sim trajectories differ");
+
+    let summary = RunSummary::read(&run_dir.join("summary.json")).unwrap();
+    let cycles = summary.cycles;
+    let faults: FaultSection = section(&summary, "faults");
+    assert_eq!(faults.stale_states, 0, "{faults:?}");
+    assert_eq!(faults.held_cycles, 0, "{faults:?}");
+    assert!(faults.lost_samples.values().all(|&n| n == 0), "{faults:?}");
+    let deadline: DeadlineSection = section(&summary, "deadline");
+    assert_eq!(deadline.miss_events.len() as u64, deadline.response_misses, "every miss is named by cycle");
+
+    // Every histogram holds one value per cycle, in summary.json and in its .hgrm file.
+    let latency: BTreeMap<String, LatencyFigures> = section(&summary, "latency_ns");
+    for measure in ["wake", "compute", "response", "state_age", "actuation"] {
+        assert_eq!(latency[measure].count, cycles, "{measure} count");
+        let hgrm = parse_hgrm(&std::fs::read_to_string(run_dir.join(format!("{measure}.hgrm"))).unwrap()).unwrap();
+        assert_eq!(hgrm.total_count, cycles, "{measure}.hgrm total");
+        assert_eq!(hgrm.rows.last().unwrap().total_count, cycles, "{measure}.hgrm last row");
+        assert!((hgrm.max_us - latency[measure].max as f64 / 1000.0).abs() <= 0.001 * hgrm.max_us + 0.001);
+    }
+
+    // The recording holds every sample every producer sent.
+    let controller = json(&run_dir.join("controller.json"));
+    let valve = json(&run_dir.join("valve.json"));
+    let plant = json(&run_dir.join("plant-1.json"));
+    let sent_valve = valve["counters"]["applied"].as_u64().unwrap()
+        + valve["counters"]["watchdog_vent_samples"].as_u64().unwrap()
+        + 1; // the shutdown vent
+    let (counts, last_valve) = mcap_contents(&run_dir.join("recording.mcap"));
+    assert_eq!(controller["counters"]["cycles"].as_u64(), Some(cycles));
+    assert_eq!(counts["telemetry"], cycles);
+    assert_eq!(counts["command"], cycles);
+    assert_eq!(counts["state"], plant["counters"]["states"].as_u64().unwrap());
+    assert_eq!(counts["state"], cycles + 1, "lockstep: k = 0 plus one per command");
+    assert_eq!(counts["valve"], sent_valve);
+    let logger = json(&run_dir.join("logger.json"));
+    for (topic, n) in &counts {
+        assert_eq!(faults.recorded_samples[topic], *n, "logger's own count for {topic}");
+        assert!(logger["topics"][topic].is_object());
+    }
+    let last_valve = last_valve.unwrap();
+    assert_ne!(last_valve["flags"].as_u64().unwrap() & u64::from(valve_flags::SHUTDOWN_VENTED), 0);
+
+    // The loop made no system-allocator call; the platform section says what was obtained.
+    let platform: PlatformSection = section(&summary, "platform");
+    assert_eq!(platform.loop_allocations.expect("RtAllocator installed").rt_system_allocations, 0);
+    for p in ["fin-controller", "fin-valve", "fin-plant", "fin-logger"] {
+        assert!(platform.processes.contains_key(p), "{p} missing from platform");
+    }
+    assert!(!platform.host.kernel_release.is_empty());
+
+    // Nothing of this stack is left in shared memory.
+    assert_eq!(shm_left(&pfx), Vec::<String>::new());
+}
+
+#[test]
+fn lockstep_run_reproduces_sim_and_records_everything_paper_sine() {
+    let _g = serial();
+    check_lockstep_run("paper-sine.toml", "s");
+}
+
+#[test]
+fn lockstep_run_reproduces_sim_and_records_everything_paper_step() {
+    let _g = serial();
+    check_lockstep_run("paper-step.toml", "p");
+}
+
+/// Our processes still running with `needle` in their command line.
+fn processes_with(needle: &str) -> Vec<u32> {
+    let mut found = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
+        if let Ok(cmdline) = std::fs::read(e.path().join("cmdline")) {
+            if String::from_utf8_lossy(&cmdline).contains(needle) && pid != std::process::id() {
+                found.push(pid);
+            }
+        }
+    }
+    found
+}
+
+#[test]
+fn sigterm_stops_the_whole_stack_in_order_with_valves_vented() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let pfx = prefix("t");
+    let cfg_path = dir.path().join("long.toml");
+    std::fs::write(&cfg_path, "name = \"long\"\n[loop]\nduration_s = 120.0\n").unwrap();
+    let mut child = finstack(&["run", "--quiet", "--config"])
+        .arg(&cfg_path)
+        .args(["--ipc-prefix", &pfx, "--out"])
+        .arg(&out)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // wait until the controller is running (its telemetry reaches the logger's trajectory)
+    let start = Instant::now();
+    while std::fs::metadata(out.join("trajectory.csv")).map_or(0, |m| m.len()) < 2000 {
+        assert!(start.elapsed() < Duration::from_secs(30), "stack did not start");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    // SAFETY: plain kill(2) on our child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let end = Instant::now() + Duration::from_secs(20);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(Instant::now() < end, "finstack run did not stop after SIGTERM");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let output = child.wait_with_output().unwrap();
+    assert!(status.success(), "exit {status}: {}", String::from_utf8_lossy(&output.stderr));
+    assert_eq!(processes_with(out.to_str().unwrap()), Vec::<u32>::new(), "children left running");
+    let summary = RunSummary::read(&out.join("summary.json")).expect("summary written on SIGTERM");
+    assert!(summary.cycles > 50 && summary.cycles < 12001, "{} cycles", summary.cycles);
+    let valve = json(&out.join("valve.json"));
+    assert_eq!(valve["vented_on_exit"], serde_json::Value::Bool(true));
+    let (counts, last_valve) = mcap_contents(&out.join("recording.mcap"));
+    let last_valve = last_valve.unwrap();
+    assert_ne!(last_valve["flags"].as_u64().unwrap() & u64::from(valve_flags::SHUTDOWN_VENTED), 0);
+    assert_eq!((last_valve["lower_v"].as_f64(), last_valve["upper_v"].as_f64()), (Some(0.0), Some(0.0)));
+    // the logger stopped last: it recorded every command the controller sent
+    assert_eq!(counts["command"], json(&out.join("controller.json"))["counters"]["cycles"].as_u64().unwrap());
+    assert_eq!(shm_left(&pfx), Vec::<String>::new());
+}
+
+#[test]
+fn a_bad_config_starts_nothing_and_exits_2() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "[loop]\nperiod_s = -1.0\n").unwrap();
+    let out = dir.path().join("run");
+    let pfx = prefix("b");
+    let res =
+        finstack(&["run", "--config"]).arg(&bad).args(["--ipc-prefix", &pfx, "--out"]).arg(&out).output().unwrap();
+    assert_eq!(res.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&res.stderr).contains("loop.period_s = -1: must satisfy period_s > 0"));
+    assert!(!out.exists());
+    assert_eq!(shm_left(&pfx), Vec::<String>::new());
+    let res = finstack(&["run", "--ipc-prefix", "no/slash"]).arg("--out").arg(&out).output().unwrap();
+    assert_eq!(res.status.code(), Some(2), "{}", String::from_utf8_lossy(&res.stderr));
+}
+
+#[test]
+fn processes_started_by_hand_form_the_same_stack() {
+    // The four-terminal lab deployment of the README: same config, started in order.
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let pfx = prefix("h");
+    let cfg_path = dir.path().join("short.toml");
+    std::fs::write(&cfg_path, "name = \"short\"\n[loop]\nduration_s = 2.0\n").unwrap();
+    let bin = |name: &str| PathBuf::from(env!("CARGO_BIN_EXE_finstack")).with_file_name(name);
+    let args = |c: &mut Command| {
+        c.arg("--config").arg(&cfg_path).arg("--out").arg(&out).args(["--ipc-prefix", &pfx]);
+    };
+    let mut spawn = |name: &str| {
+        let mut c = Command::new(bin(name));
+        args(&mut c);
+        let mut child = c.stdout(Stdio::piped()).spawn().unwrap();
+        let mut line = String::new();
+        std::io::BufRead::read_line(&mut std::io::BufReader::new(child.stdout.take().unwrap()), &mut line).unwrap();
+        assert!(line.starts_with("READY"), "{name}: {line:?}");
+        child
+    };
+    let mut others: Vec<_> = ["fin-logger", "fin-plant", "fin-valve"].iter().map(|n| spawn(n)).collect();
+    let mut c = Command::new(bin("fin-controller"));
+    args(&mut c);
+    run_ok(&mut c);
+    for child in others.iter_mut().rev() {
+        // SAFETY: plain kill(2) on our child.
+        unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+        assert!(child.wait().unwrap().success());
+    }
+    let sim = dir.path().join("sim");
+    run_ok(finstack(&["sim", "--config"]).arg(&cfg_path).arg("--out").arg(&sim));
+    assert!(std::fs::read(out.join("trajectory.csv")).unwrap() == std::fs::read(sim.join("trajectory.csv")).unwrap());
+    finstack::ipc::remove_unused_domain(&pfx).unwrap();
+    assert_eq!(shm_left(&pfx), Vec::<String>::new());
+}
