@@ -276,7 +276,7 @@ fn processes_started_by_hand_form_the_same_stack() {
     let args = |c: &mut Command| {
         c.arg("--config").arg(&cfg_path).arg("--out").arg(&out).args(["--ipc-prefix", &pfx]);
     };
-    let mut spawn = |name: &str| {
+    let spawn = |name: &str| {
         let mut c = Command::new(bin(name));
         args(&mut c);
         let mut child = c.stdout(Stdio::piped()).spawn().unwrap();
