@@ -160,8 +160,10 @@ pub struct ControllerConfig {
     pub u_max_v: f64,
     /// `euler` or `zoh`.
     pub discretization: Discretization,
-    /// A state sample older than this many periods is stale.
+    /// A state sample older than this many periods is stale: the controller holds.
     pub stale_after_periods: u32,
+    /// Measurements with |y| above this are physically impossible and rejected, mm.
+    pub max_abs_y_mm: f64,
 }
 
 impl Default for ControllerConfig {
@@ -177,6 +179,7 @@ impl Default for ControllerConfig {
             u_max_v: 10.0,
             discretization: Discretization::Euler,
             stale_after_periods: 3,
+            max_abs_y_mm: 250.0,
         }
     }
 }
@@ -507,6 +510,7 @@ impl Config {
         if v.finite("controller.alpha", c.alpha) && !(c.alpha > 0.0 && c.alpha < 1.0) {
             v.push("controller.alpha", &c.alpha.to_string(), "must satisfy 0 < alpha < 1");
         }
+        v.positive("controller.max_abs_y_mm", c.max_abs_y_mm);
         if c.stale_after_periods == 0 {
             v.push("controller.stale_after_periods", "0", "must be at least 1");
         }

@@ -23,19 +23,32 @@ use crate::adrc::Adrc;
 use crate::config::{Config, PlantMode};
 use crate::cycle::control_cycle;
 use crate::fin_model::sample_time_s;
-use crate::ipc::{Ipc, IpcError, TopicPublisher, TopicSubscriber};
+use crate::ipc::{Ipc, IpcError, PublisherId, TopicPublisher, TopicSubscriber};
 use crate::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
 use crate::reference::Reference;
 use crate::rt::{now_ns, termination_requested, PeriodicClock, Release, RtReport};
-use crate::samples::{command_flags, CommandSample, StateSample, TelemetrySample};
+use crate::samples::{
+    command_flags, control_commands, valve_flags, CommandSample, ControlSample, StateSample, TelemetrySample,
+    ValveSample,
+};
 use crate::trajectory::TrajectoryRow;
 
 /// Outliers (misses, skips) kept by cycle number; more are only counted.
 pub const OUTLIER_CAPACITY: usize = 4096;
+/// State sources (plant emulators, hardware drivers) tracked at once.
+pub const MAX_SOURCES: usize = 8;
+/// A state stamped later than now plus this is "from the future" and rejected, ns.
+pub const FUTURE_TOLERANCE_NS: u64 = 1_000_000;
+
 /// Lockstep: how much of the deadline a cycle may wait for its state.
 pub const LOCKSTEP_WAIT_FRACTION: f64 = 0.9;
 /// `source_id` of the controller's samples.
 pub const CONTROLLER_SOURCE_ID: u32 = 1;
+
+/// The iceoryx2 node name of fin `fin_id`'s controller; at most one may be alive.
+pub fn node_name(fin_id: u32) -> String {
+    format!("fin-controller-{fin_id}")
+}
 
 /// The controller's ports.
 #[derive(Debug)]
@@ -46,17 +59,54 @@ pub struct ControllerPorts {
     pub command: TopicPublisher<CommandSample>,
     /// `fin/<id>/telemetry`.
     pub telemetry: TopicPublisher<TelemetrySample>,
+    /// `fin/<id>/valve`: what the valve driver applied (to notice a silent driver).
+    pub valve: TopicSubscriber<ValveSample>,
+    /// `fin/<id>/control`: operator commands (`finstack swap`).
+    pub control: TopicSubscriber<ControlSample>,
 }
 
 impl ControllerPorts {
-    /// Opens the three ports on `ipc`'s fin.
+    /// Opens the ports on `ipc`'s fin.
     pub fn open(ipc: &Ipc) -> Result<Self, IpcError> {
         Ok(Self {
             state: ipc.subscriber::<StateSample>(16)?,
             command: ipc.publisher::<CommandSample>()?,
             telemetry: ipc.publisher::<TelemetrySample>()?,
+            valve: ipc.subscriber::<ValveSample>(16)?,
+            control: ipc.subscriber::<ControlSample>(4)?,
         })
     }
+}
+
+/// Why a state sample was rejected.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RejectedStates {
+    /// y was NaN or ±inf.
+    pub non_finite: u64,
+    /// |y| exceeded `max_abs_y_mm`.
+    pub out_of_range: u64,
+    /// The sequence number did not increase (same producer).
+    pub sequence_backwards: u64,
+    /// The sample time lay in the future.
+    pub from_future: u64,
+    /// More sources than [`MAX_SOURCES`] at once.
+    pub too_many_sources: u64,
+}
+
+impl RejectedStates {
+    /// All rejections.
+    pub fn total(&self) -> u64 {
+        self.non_finite + self.out_of_range + self.sequence_backwards + self.from_future + self.too_many_sources
+    }
+}
+
+/// The newest accepted state of one source.
+#[derive(Debug, Clone, Copy)]
+struct SourceSlot {
+    source_id: u32,
+    publisher: PublisherId,
+    last_seq: u64,
+    latest: StateSample,
 }
 
 /// The four per-cycle measures of DESIGN.md §3.
@@ -95,6 +145,12 @@ pub struct ControllerCounters {
     pub lockstep_stalls: u64,
     /// Failed publishes (command or telemetry).
     pub publish_errors: u64,
+    /// Rejected state samples by reason.
+    pub rejected_states: RejectedStates,
+    /// Switches to another state source (`finstack swap`).
+    pub source_switches: u64,
+    /// Cycles flagged NO_ACTUATION: no valve output acknowledged the recent commands.
+    pub missing_actuation_cycles: u64,
 }
 
 /// What `fin-controller` writes to `controller.json` after its last cycle.
@@ -131,6 +187,7 @@ struct Settings {
     lockstep: bool,
     stale_after_ns: u64,
     stale_after_periods: u64,
+    max_abs_y_mm: f64,
 }
 
 /// The control loop: owns the controller, the ports, the clock and the histograms.
@@ -146,6 +203,11 @@ pub struct ControllerLoop {
     counters: ControllerCounters,
     clock: Option<PeriodicClock>,
     newest: Option<StateSample>,
+    sources: [Option<SourceSlot>; MAX_SOURCES],
+    followed: Option<u32>,
+    pending_follow: Option<u32>,
+    last_ack_ns: Option<u64>,
+    started_ns: u64,
     last_used_seq: Option<u64>,
     consecutive_stalls: u64,
     holding: bool,
@@ -165,6 +227,7 @@ impl ControllerLoop {
             lockstep: cfg.plant.mode == PlantMode::Lockstep,
             stale_after_ns: u64::from(cfg.controller.stale_after_periods) * period_ns,
             stale_after_periods: u64::from(cfg.controller.stale_after_periods),
+            max_abs_y_mm: cfg.controller.max_abs_y_mm,
         };
         Self {
             s,
@@ -177,6 +240,11 @@ impl ControllerLoop {
             counters: ControllerCounters::default(),
             clock: None,
             newest: None,
+            sources: [None; MAX_SOURCES],
+            followed: None,
+            pending_follow: None,
+            last_ack_ns: None,
+            started_ns: 0,
             last_used_seq: None,
             consecutive_stalls: 0,
             holding: false,
@@ -203,6 +271,7 @@ impl ControllerLoop {
 
     /// Sets the first release t_0.
     pub fn start(&mut self, t0_ns: u64) {
+        self.started_ns = t0_ns;
         self.clock = Some(PeriodicClock::new(t0_ns, self.s.period_ns));
     }
 
@@ -229,18 +298,61 @@ impl ControllerLoop {
         Ok(())
     }
 
+    /// Takes every pending state sample: validates it, keeps the newest per source, and
+    /// makes the followed source's newest the state of this cycle. Never allocates.
     fn drain_states(&mut self) -> Result<(), IpcError> {
-        let mut newest = self.newest;
-        let n = self.ports.state.drain(|s| {
-            // Newest by sample time: a late sample from a slower source never replaces a
-            // newer one.
-            if newest.is_none_or(|cur| s.sample_time_ns >= cur.sample_time_ns) {
-                newest = Some(s);
+        let now = now_ns();
+        let (max_abs_y, sources, rejected) =
+            (self.s.max_abs_y_mm, &mut self.sources, &mut self.counters.rejected_states);
+        let n = self
+            .ports
+            .state
+            .drain_with_origin(|publisher, s| accept_state(sources, rejected, max_abs_y, now, publisher, s))?;
+        self.counters.states_received += n as u64;
+        if self.followed.is_none() {
+            // Follow the first source that delivered a valid sample.
+            self.followed = self.sources.iter().flatten().next().map(|slot| slot.source_id);
+        }
+        if let Some(id) = self.followed {
+            if let Some(slot) = self.sources.iter().flatten().find(|slot| slot.source_id == id) {
+                self.newest = Some(slot.latest);
+            }
+        }
+        Ok(())
+    }
+
+    /// Applies pending operator commands at the cycle boundary; returns whether the followed
+    /// source changed.
+    fn apply_control(&mut self) -> Result<bool, IpcError> {
+        let mut pending = self.pending_follow;
+        self.ports.control.drain(|c| {
+            if c.command == control_commands::FOLLOW_SOURCE {
+                pending = Some(c.source_id);
             }
         })?;
-        self.counters.states_received += n as u64;
-        self.newest = newest;
-        Ok(())
+        self.pending_follow = None;
+        match pending {
+            Some(id) if Some(id) != self.followed => {
+                self.followed = Some(id);
+                self.newest = self.sources.iter().flatten().find(|slot| slot.source_id == id).map(|slot| slot.latest);
+                self.counters.source_switches += 1;
+                Ok(true)
+            }
+            _ => Ok(false),
+        }
+    }
+
+    /// Whether the valve driver acknowledged a command within `stale_after_periods`.
+    fn actuation_missing(&mut self, release_ns: u64) -> Result<bool, IpcError> {
+        let mut ack = self.last_ack_ns;
+        self.ports.valve.drain(|v| {
+            if v.flags & valve_flags::FROM_COMMAND != 0 {
+                ack = Some(v.applied_ns);
+            }
+        })?;
+        self.last_ack_ns = ack;
+        let since = ack.unwrap_or(self.started_ns);
+        Ok(release_ns.saturating_sub(since) > self.s.stale_after_ns + self.s.period_ns)
     }
 
     /// In lockstep, waits for the state of cycle `k` until `limit_ns`; returns whether it
@@ -265,6 +377,10 @@ impl ControllerLoop {
         let rel = self.clock.as_mut().expect("start() before run_cycle()").wait();
         if termination_requested() {
             return Ok(());
+        }
+        let switched = self.apply_control()?;
+        if switched {
+            self.holding = true; // re-seed ẑ1 on the new source's first sample: no kick
         }
         self.drain_states()?;
         // Lockstep emulation: the cycle index is the emulated sample index, one per cycle run.
@@ -292,7 +408,12 @@ impl ControllerLoop {
         }
         let (row, flags, state) = self.compute(k, &rel, lockstep_arrived);
         let last = k >= self.s.last_k;
-        let flags = flags | if last { command_flags::LAST } else { 0 };
+        let no_actuation = self.actuation_missing(rel.release_ns)?;
+        self.counters.missing_actuation_cycles += u64::from(no_actuation);
+        let flags = flags
+            | if last { command_flags::LAST } else { 0 }
+            | if switched { command_flags::SOURCE_SWITCH } else { 0 }
+            | if no_actuation { command_flags::NO_ACTUATION } else { 0 };
         let seq = self.counters.cycles;
         let command = CommandSample {
             seq,
@@ -438,5 +559,41 @@ impl ControllerLoop {
             ("wake_co", self.hist.wake.corrected(p)),
             ("response_co", self.hist.response.corrected(p)),
         ]
+    }
+}
+
+/// Validates one state sample and, when good, stores it as its source's newest.
+fn accept_state(
+    sources: &mut [Option<SourceSlot>; MAX_SOURCES],
+    rejected: &mut RejectedStates,
+    max_abs_y_mm: f64,
+    now_ns: u64,
+    publisher: PublisherId,
+    s: StateSample,
+) {
+    if !s.y_mm.is_finite() {
+        rejected.non_finite += 1;
+        return;
+    }
+    if s.y_mm.abs() > max_abs_y_mm {
+        rejected.out_of_range += 1;
+        return;
+    }
+    if s.sample_time_ns > now_ns + FUTURE_TOLERANCE_NS {
+        rejected.from_future += 1;
+        return;
+    }
+    let fresh = SourceSlot { source_id: s.source_id, publisher, last_seq: s.seq, latest: s };
+    if let Some(slot) = sources.iter_mut().flatten().find(|slot| slot.source_id == s.source_id) {
+        // The same producer must count up; a new producer (a restarted driver) starts afresh.
+        if slot.publisher == publisher && s.seq <= slot.last_seq {
+            rejected.sequence_backwards += 1;
+            return;
+        }
+        *slot = fresh;
+    } else if let Some(free) = sources.iter_mut().find(|slot| slot.is_none()) {
+        *free = Some(fresh);
+    } else {
+        rejected.too_many_sources += 1;
     }
 }

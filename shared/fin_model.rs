@@ -161,6 +161,12 @@ impl FinPlant {
         self.k
     }
 
+    /// Moves the model clock to sample `k` (keeping the input state): a plant joining a
+    /// running controller.
+    pub fn jump_to(&mut self, k: u64) {
+        self.k = k;
+    }
+
     /// Measures the output at the current sample (draws noise when enabled).
     pub fn output(&mut self) -> PlantOutput {
         let t_s = sample_time_s(self.k, self.period_s);

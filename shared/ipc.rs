@@ -25,7 +25,10 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 
-use crate::samples::{CommandSample, StateSample, TelemetrySample, ValveSample};
+use crate::samples::{CommandSample, ControlSample, StateSample, TelemetrySample, ValveSample};
+
+/// Identifies one publisher port (a restarted process gets a new one).
+pub type PublisherId = iceoryx2::identifiers::UniquePublisherId;
 
 /// Samples a late subscriber receives on connecting (the newest one).
 pub const HISTORY_SIZE: usize = 1;
@@ -57,6 +60,9 @@ impl TopicSample for ValveSample {
 }
 impl TopicSample for TelemetrySample {
     const TOPIC: &'static str = "telemetry";
+}
+impl TopicSample for ControlSample {
+    const TOPIC: &'static str = "control";
 }
 
 /// The service name of a topic: `fin/<fin_id>/<topic>`.
@@ -292,6 +298,22 @@ impl<T: TopicSample> TopicSubscriber<T> {
         }
     }
 
+    /// Like [`TopicSubscriber::drain`], also passing the id of the publisher that sent each
+    /// sample (a restarted producer has a new one).
+    pub fn drain_with_origin(&self, mut f: impl FnMut(PublisherId, T)) -> Result<usize, IpcError> {
+        let mut n = 0;
+        loop {
+            match self.subscriber.receive() {
+                Ok(Some(s)) => {
+                    f(s.origin(), *s.payload());
+                    n += 1;
+                }
+                Ok(None) => return Ok(n),
+                Err(_) => return Err(IpcError::Transfer { op: "receive", topic: self.topic }),
+            }
+        }
+    }
+
     /// Calls `f` on every unread sample in order; returns how many there were.
     pub fn drain(&self, mut f: impl FnMut(T)) -> Result<usize, IpcError> {
         let mut n = 0;
@@ -351,4 +373,25 @@ pub fn remove_unused_domain(prefix: &str) -> Result<bool, IpcError> {
     // SAFETY: no node of this prefix exists; the caller guarantees none is being created.
     let removed = unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&cfg) };
     Ok(removed.is_ok())
+}
+
+/// Process ids of the live nodes named `node_name` under `prefix` (other than this process).
+pub fn live_nodes_named(prefix: &str, node_name: &str) -> Result<Vec<u32>, IpcError> {
+    init_iceoryx2_logging();
+    let cfg = iceoryx2_config(prefix)?;
+    let me = std::process::id();
+    let mut pids = Vec::new();
+    Node::<ipc::Service>::list(&cfg, |state| {
+        if let NodeState::Alive(view) = state {
+            if let Some(d) = iceoryx2::node::NodeView::details(&view) {
+                let pid = d.process_id().value() as u32;
+                if d.name().as_str() == node_name && pid != me {
+                    pids.push(pid);
+                }
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| IpcError::Node { node: format!("<list {prefix}>"), detail: format!("{e:?}") })?;
+    Ok(pids)
 }

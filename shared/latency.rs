@@ -262,11 +262,42 @@ impl OutlierLog {
     }
 }
 
-/// Writes `<dir>/<name>.hgrm` for each named histogram.
+/// Writes `<dir>/<name>.hgrm` (percentile text) and `<dir>/<name>.hist` (lossless, for
+/// merging) for each named histogram.
 pub fn write_hgrm_files(dir: &std::path::Path, named: &[(&str, LatencyHistogram)]) -> io::Result<()> {
     std::fs::create_dir_all(dir)?;
     for (name, h) in named {
         h.write_hgrm_file(&dir.join(format!("{name}.hgrm")))?;
+        write_hist_file(h, &dir.join(format!("{name}.hist")))?;
     }
     Ok(())
+}
+
+impl LatencyHistogram {
+    /// Records `count` occurrences of `ns`.
+    pub fn record_n(&mut self, ns: u64, count: u64) {
+        let _ = self.hist.record_n(ns.clamp(LOWEST_NS, HIGHEST_NS), count);
+    }
+}
+
+/// Writes the histogram losslessly (HdrHistogram V2 binary, readable by the Java and C
+/// implementations too) to `path`, conventionally `<measure>.hist`.
+pub fn write_hist_file(h: &LatencyHistogram, path: &std::path::Path) -> io::Result<()> {
+    use hdrhistogram::serialization::Serializer;
+    let mut buf = Vec::new();
+    hdrhistogram::serialization::V2Serializer::new()
+        .serialize(&h.hist, &mut buf)
+        .map_err(|e| io::Error::other(format!("{e:?}")))?;
+    std::fs::write(path, buf)
+}
+
+/// Reads a histogram written by [`write_hist_file`].
+pub fn read_hist_file(path: &std::path::Path) -> io::Result<LatencyHistogram> {
+    let bytes = std::fs::read(path)?;
+    let h: Histogram<u64> = hdrhistogram::serialization::Deserializer::new()
+        .deserialize(&mut bytes.as_slice())
+        .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("{}: {e:?}", path.display())))?;
+    let mut out = LatencyHistogram::new();
+    out.hist.add(&h).map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("{e:?}")))?;
+    Ok(out)
 }

@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
 use crate::controller::ControllerReport;
+use crate::faults::{Fault, FaultAction, FaultEvent};
 use crate::latency::LatencyFigures;
 use crate::metrics::TrackingFigures;
 use crate::plant_emulator::PlantReport;
@@ -106,6 +107,20 @@ pub struct FaultSection {
     pub held_cycles: u64,
     /// Commands the valve driver rejected (non-finite).
     pub rejected_commands: u64,
+    /// State samples the controller rejected, by reason.
+    pub rejected_states: crate::controller::RejectedStates,
+    /// Cycles without valve acknowledgement.
+    pub missing_actuation_cycles: u64,
+    /// Times the valve watchdog vented.
+    pub watchdog_trips: u64,
+    /// Switches of the followed state source.
+    pub source_switches: u64,
+    /// Logger segments (1 + logger restarts).
+    pub logger_segments: u32,
+    /// Where the recording has holes, and how many samples each lost.
+    pub recording_gaps: Vec<RecordingGap>,
+    /// Faults injected by `--fault`, with the reaction observed.
+    pub injected: Vec<crate::faults::FaultReaction>,
     /// Samples missing from the recording, per topic.
     pub lost_samples: BTreeMap<String, u64>,
     /// Samples recorded, per topic.
@@ -126,7 +141,7 @@ pub struct PlatformSection {
 }
 
 /// Where and how to run.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct RunOptions {
     /// The run directory.
     pub out: PathBuf,
@@ -134,11 +149,18 @@ pub struct RunOptions {
     pub bin_dir: PathBuf,
     /// Show progress while running.
     pub progress: bool,
+    /// Faults to inject (kills and restarts at given times).
+    pub faults: Vec<Fault>,
+    /// Keep running when a process other than the controller exits (it is reported, not
+    /// fatal). Without it, any unexpected exit stops the stack and fails the run.
+    pub keep_going: bool,
 }
 
 struct Proc {
     name: &'static str,
     child: Child,
+    /// Killed or stopped by the fault plan: its exit is expected.
+    planned_exit: bool,
 }
 
 fn output_err(path: &Path, e: impl std::fmt::Display) -> RunError {
@@ -174,7 +196,7 @@ fn spawn(
             }
         }
     });
-    Ok((Proc { name, child }, rx))
+    Ok((Proc { name, child, planned_exit: false }, rx))
 }
 
 fn wait_ready(p: &mut Proc, lines: &mpsc::Receiver<String>) -> Result<(), RunError> {
@@ -223,7 +245,7 @@ fn stop(p: &mut Proc) -> Option<ExitStatus> {
 /// Stops the started processes in shutdown order: controller, valve, plant, logger.
 fn stop_all(procs: &mut [Proc]) {
     for name in ["fin-controller", "fin-valve", "fin-plant", "fin-logger"] {
-        if let Some(p) = procs.iter_mut().find(|p| p.name == name) {
+        for p in procs.iter_mut().filter(|p| p.name == name) {
             stop(p);
         }
     }
@@ -235,54 +257,132 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     std::fs::create_dir_all(&opts.out).map_err(|e| output_err(&opts.out, e))?;
     let config_path = opts.out.join("config.toml");
     std::fs::write(&config_path, cfg.to_toml_string()).map_err(|e| output_err(&config_path, e))?;
-    for stale in ["controller.json", "valve.json", "logger.json"] {
-        let _ = std::fs::remove_file(opts.out.join(stale));
-    }
+    remove_previous_results(&opts.out);
     let mut procs: Vec<Proc> = Vec::new();
     let started = start_all(opts, &config_path, &mut procs);
-    let outcome = started.and_then(|()| supervise(cfg, opts, &mut procs));
+    let outcome = started.and_then(|()| supervise(cfg, opts, &config_path, &mut procs));
     stop_all(&mut procs);
     if let Err(e) = crate::ipc::remove_unused_domain(&cfg.ipc.prefix) {
         eprintln!("finstack: warning: iceoryx2 clean-up of prefix {:?}: {e}", cfg.ipc.prefix);
     }
-    outcome?;
-    let summary = merge_results(cfg, &opts.out)?;
+    let events = outcome?;
+    let summary = merge_results(cfg, &opts.out, &events)?;
     summary.write(&opts.out.join("summary.json")).map_err(|e| output_err(&opts.out.join("summary.json"), e))?;
     Ok(summary)
 }
 
+/// Removes what an earlier run left in `dir`, so that nothing stale is merged.
+fn remove_previous_results(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let stale = ["controller", "valve", "plant-", "logger", "recording", "trajectory", "summary"]
+            .iter()
+            .any(|p| name.starts_with(p))
+            || name.ends_with(".hgrm")
+            || name.ends_with(".hist");
+        if stale && e.path().is_file() {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+}
+
+fn start_one(name: &'static str, opts: &RunOptions, config_path: &Path) -> Result<Proc, RunError> {
+    let (mut p, lines) = spawn(name, opts, config_path)?;
+    let ready = wait_ready(&mut p, &lines);
+    // keep draining its stdout so that the child never blocks on a full pipe
+    std::thread::spawn(move || for _ in lines {});
+    match ready {
+        Ok(()) => Ok(p),
+        Err(e) => {
+            let _ = p.child.kill();
+            let _ = p.child.wait();
+            Err(e)
+        }
+    }
+}
+
 fn start_all(opts: &RunOptions, config_path: &Path, procs: &mut Vec<Proc>) -> Result<(), RunError> {
     for name in PROCESSES {
-        let (mut p, lines) = spawn(name, opts, config_path)?;
-        let ready = wait_ready(&mut p, &lines);
-        procs.push(p);
-        ready?;
-        // keep draining its stdout so that the child never blocks on a full pipe
-        std::thread::spawn(move || for _ in lines {});
+        procs.push(start_one(name, opts, config_path)?);
     }
     Ok(())
 }
 
-fn supervise(cfg: &Config, opts: &RunOptions, procs: &mut [Proc]) -> Result<(), RunError> {
+/// Carries out one fault-plan step.
+fn inject(fault: &Fault, opts: &RunOptions, config_path: &Path, procs: &mut Vec<Proc>) -> Result<FaultEvent, RunError> {
+    let at_ns = crate::rt::now_ns();
+    let current = procs.iter_mut().rev().find(|p| p.name == fault.process && !p.planned_exit);
+    let pid = match fault.action {
+        FaultAction::Kill | FaultAction::Term => {
+            if let Some(p) = current {
+                p.planned_exit = true;
+                signal(p, if fault.action == FaultAction::Kill { libc::SIGKILL } else { libc::SIGTERM });
+            }
+            None
+        }
+        FaultAction::Restart => {
+            let p = start_one(fault.process, opts, config_path)?;
+            let pid = p.child.id();
+            procs.push(p);
+            Some(pid)
+        }
+    };
+    eprintln!("finstack: fault {fault} carried out");
+    Ok(FaultEvent { fault: fault.to_string(), at_ns, pid })
+}
+
+fn supervise(
+    cfg: &Config,
+    opts: &RunOptions,
+    config_path: &Path,
+    procs: &mut Vec<Proc>,
+) -> Result<Vec<FaultEvent>, RunError> {
     let start = Instant::now();
     let duration = Duration::from_secs_f64(cfg.loop_.duration_s + cfg.loop_.period_s);
     let tty = std::io::stderr().is_terminal();
     let mut last_print = Instant::now();
+    let mut plan: Vec<Fault> = opts.faults.clone();
+    plan.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
+    let mut plan = plan.into_iter().peekable();
+    let mut events = Vec::new();
     loop {
         if termination_requested() {
             eprintln!("finstack: stop requested; stopping the stack");
-            return Ok(());
+            return Ok(events);
         }
+        while let Some(f) = plan.next_if(|f| start.elapsed().as_secs_f64() >= f.at_s) {
+            events.push(inject(&f, opts, config_path, procs)?);
+        }
+        let mut finished = false;
+        let mut failed = None;
         for p in procs.iter_mut() {
             if let Ok(Some(status)) = p.child.try_wait() {
-                if p.name == "fin-controller" && status.success() {
-                    if opts.progress && tty {
-                        eprintln!();
-                    }
-                    return Ok(());
+                if p.planned_exit {
+                    continue;
                 }
-                return Err(RunError::UnexpectedExit { process: p.name.into(), status: status.to_string() });
+                if p.name == "fin-controller" && status.success() {
+                    finished = true;
+                } else if opts.keep_going && p.name != "fin-controller" {
+                    eprintln!("finstack: {} exited ({status}); keeping the stack running (--keep-going)", p.name);
+                    p.planned_exit = true;
+                } else {
+                    failed = Some(RunError::UnexpectedExit { process: p.name.into(), status: status.to_string() });
+                }
             }
+        }
+        if let Some(e) = failed {
+            return Err(e);
+        }
+        let controller_alive =
+            procs.iter_mut().any(|p| p.name == "fin-controller" && matches!(p.child.try_wait(), Ok(None)));
+        // Done when the controller finished, or when it is gone for good (killed by the plan
+        // with no step left that could bring it back).
+        if !controller_alive && (finished || plan.peek().is_none()) {
+            if opts.progress && tty {
+                eprintln!();
+            }
+            return Ok(events);
         }
         if opts.progress && last_print.elapsed() >= Duration::from_millis(if tty { 200 } else { 5000 }) {
             last_print = Instant::now();
@@ -295,7 +395,7 @@ fn supervise(cfg: &Config, opts: &RunOptions, procs: &mut [Proc]) -> Result<(), 
                 eprintln!("finstack: running, {:.0} % of {:.1} s", frac * 100.0, cfg.loop_.duration_s);
             }
         }
-        std::thread::sleep(Duration::from_millis(10));
+        std::thread::sleep(Duration::from_millis(5));
     }
 }
 
@@ -308,16 +408,109 @@ fn to_value<T: Serialize>(v: &T) -> serde_json::Value {
     serde_json::to_value(v).expect("serialises")
 }
 
-/// Builds `summary.json` from what the processes left in `dir`.
-pub fn merge_results(cfg: &Config, dir: &Path) -> Result<RunSummary, RunError> {
+/// A gap in the recording between two logger segments.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RecordingGap {
+    /// Topic.
+    pub topic: String,
+    /// Producer.
+    pub source_id: u32,
+    /// First missing sequence number.
+    pub from_seq: u64,
+    /// Samples missing.
+    pub lost: u64,
+    /// Last recorded sample before the gap, CLOCK_MONOTONIC ns.
+    pub after_ns: u64,
+    /// First recorded sample after the gap, ns.
+    pub before_ns: u64,
+}
+
+/// The logger segments of a run, merged.
+struct MergedSegments {
+    /// The segments' reports, in order.
+    segments: Vec<LoggerReport>,
+    /// topic → (recorded, lost).
+    per_topic: BTreeMap<String, (u64, u64)>,
+    /// The holes between segments.
+    gaps: Vec<RecordingGap>,
+}
+
+/// Merges the logger segments of a run: recorded and lost samples per topic, and the gaps.
+fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
+    let mut segments = Vec::new();
+    for n in 0.. {
+        let path = dir.join(crate::recorder::segment_file("logger", "json", n));
+        if !path.exists() {
+            break;
+        }
+        segments.push(read_json::<LoggerReport>(&path)?);
+    }
+    if segments.is_empty() {
+        return Err(output_err(&dir.join("logger.json"), "no logger report (the logger never stopped cleanly)"));
+    }
+    let mut per_topic: BTreeMap<String, (u64, u64)> = BTreeMap::new();
+    let mut gaps = Vec::new();
+    for topic in ["state", "command", "valve", "telemetry", "control"] {
+        // One producer instance (publisher) may span several logger segments.
+        let mut by_publisher: BTreeMap<String, Vec<crate::recorder::SourceCounts>> = BTreeMap::new();
+        for seg in &segments {
+            for c in seg.topics.get(topic).into_iter().flatten() {
+                by_publisher.entry(c.publisher.clone()).or_default().push(c.clone());
+            }
+        }
+        let (mut recorded, mut lost) = (0, 0);
+        for (_, mut parts) in by_publisher {
+            parts.sort_by_key(|c| c.first_stamp_ns);
+            for (i, c) in parts.iter().enumerate() {
+                recorded += c.recorded;
+                lost += c.lost;
+                let Some(prev) = i.checked_sub(1).map(|j| &parts[j]) else { continue };
+                if c.first_seq > prev.last_seq + 1 {
+                    let n = c.first_seq - prev.last_seq - 1;
+                    lost += n;
+                    gaps.push(RecordingGap {
+                        topic: topic.into(),
+                        source_id: c.source_id,
+                        from_seq: prev.last_seq + 1,
+                        lost: n,
+                        after_ns: prev.last_stamp_ns,
+                        before_ns: c.first_stamp_ns,
+                    });
+                } else if c.first_seq <= prev.last_seq {
+                    // history re-delivered to the new segment: recorded twice
+                    recorded -= (prev.last_seq - c.first_seq + 1).min(c.recorded);
+                }
+            }
+        }
+        if recorded > 0 || lost > 0 {
+            per_topic.insert(topic.to_string(), (recorded, lost));
+        }
+    }
+    Ok(MergedSegments { segments, per_topic, gaps })
+}
+
+/// The trajectory rows of all logger segments, one per cycle, in k order.
+fn merged_trajectory(dir: &Path, segments: &[LoggerReport]) -> Result<Vec<crate::trajectory::TrajectoryRow>, RunError> {
+    let mut rows = Vec::new();
+    for seg in segments {
+        let path = dir.join(&seg.trajectory);
+        let file = std::fs::File::open(&path).map_err(|e| output_err(&path, e))?;
+        rows.extend(read_trajectory(BufReader::new(file)).map_err(|e| output_err(&path, e))?);
+    }
+    rows.sort_by_key(|r| r.k);
+    rows.dedup_by_key(|r| r.k);
+    Ok(rows)
+}
+
+/// Builds `summary.json` from what the processes left in `dir`; `events` are the faults the
+/// plan injected.
+pub fn merge_results(cfg: &Config, dir: &Path, events: &[FaultEvent]) -> Result<RunSummary, RunError> {
     let controller: ControllerReport = read_json(&dir.join("controller.json"))?;
     let valve: ValveReport = read_json(&dir.join("valve.json"))?;
-    let logger: LoggerReport = read_json(&dir.join("logger.json"))?;
+    let MergedSegments { segments, per_topic, gaps } = merge_logger_segments(dir)?;
     let plant_path = dir.join(format!("plant-{}.json", cfg.plant.source_id));
     let plant: Option<PlantReport> = read_json(&plant_path).ok();
-    let traj_path = dir.join("trajectory.csv");
-    let file = std::fs::File::open(&traj_path).map_err(|e| output_err(&traj_path, e))?;
-    let rows = read_trajectory(BufReader::new(file)).map_err(|e| output_err(&traj_path, e))?;
+    let rows = merged_trajectory(dir, &segments)?;
     let tracking = TrackingFigures::compute(&rows, &Reference::new(&cfg.reference).steps());
 
     let mut latency: BTreeMap<String, LatencyFigures> = controller.latency_ns.clone();
@@ -331,13 +524,20 @@ pub fn merge_results(cfg: &Config, dir: &Path) -> Result<RunSummary, RunError> {
         miss_events: controller.miss_events.clone(),
         skip_events: controller.skip_events.clone(),
     };
-    let topics = ["state", "command", "valve", "telemetry"];
+    let lost_samples: BTreeMap<String, u64> = per_topic.iter().map(|(t, (_, l))| (t.clone(), *l)).collect();
     let faults = FaultSection {
         stale_states: controller.counters.stale_states,
         held_cycles: controller.counters.held_cycles,
         rejected_commands: valve.counters.rejected,
-        lost_samples: topics.iter().map(|t| (t.to_string(), logger.lost(t))).collect(),
-        recorded_samples: topics.iter().map(|t| (t.to_string(), logger.recorded(t))).collect(),
+        rejected_states: controller.counters.rejected_states,
+        missing_actuation_cycles: controller.counters.missing_actuation_cycles,
+        watchdog_trips: valve.counters.watchdog_trips,
+        source_switches: controller.counters.source_switches,
+        recorded_samples: per_topic.iter().map(|(t, (r, _))| (t.clone(), *r)).collect(),
+        injected: crate::faults::analyse(events, dir, &lost_samples),
+        lost_samples,
+        recording_gaps: gaps,
+        logger_segments: segments.len() as u32,
         out_of_step: plant.as_ref().map_or(0, |p| p.counters.out_of_step),
     };
     let mut processes = BTreeMap::new();
@@ -346,7 +546,7 @@ pub fn merge_results(cfg: &Config, dir: &Path) -> Result<RunSummary, RunError> {
     if let Some(p) = &plant {
         processes.insert("fin-plant".to_string(), p.rt.clone());
     }
-    if let Some(rt) = &logger.rt {
+    if let Some(rt) = segments.last().and_then(|l| l.rt.as_ref()) {
         processes.insert("fin-logger".to_string(), rt.clone());
     }
     let platform =

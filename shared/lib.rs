@@ -7,24 +7,34 @@
 //! Every process links this one library, so each concept lives in exactly one module.
 
 pub mod adrc;
+pub mod baseline;
+pub mod bench;
+pub mod cli;
 pub mod config;
+pub mod control;
 pub mod controller;
 pub mod cycle;
+pub mod export;
+pub mod faults;
 pub mod fin_model;
 pub mod ipc;
+pub mod ipc_bench;
 pub mod latency;
 pub mod launcher;
 pub mod metrics;
 pub mod plant_emulator;
 pub mod platform;
+pub mod plot;
 pub mod process;
 pub mod recorder;
 pub mod reference;
+pub mod report;
 pub mod rt;
 pub mod rt_alloc;
 pub mod samples;
 pub mod sim;
 pub mod summary;
+pub mod top;
 pub mod trajectory;
 pub mod valve;
 pub mod valve_driver;

@@ -118,22 +118,29 @@ impl PlantEmulator {
 
     fn run_lockstep(&mut self) -> Result<(), IpcError> {
         while !termination_requested() {
-            if !self.valve.wait(LOCKSTEP_IDLE_POLL)? {
-                // Idle (no controller yet): let late subscribers receive the current state.
-                self.state.update_connections()?;
-            }
+            self.valve.wait(LOCKSTEP_IDLE_POLL)?;
             let mut received = Vec::new();
             self.valve.drain(|v| received.push(v))?;
+            let mut published = false;
             for v in received {
                 self.counters.valve_samples += 1;
                 if v.flags & valve_flags::FROM_COMMAND == 0 {
                     continue; // watchdog/shutdown vent: no new sample time in lockstep
                 }
                 if v.command_k != self.plant.k() {
+                    // A (re)started plant, or one after an outage: join the controller's
+                    // cycle, so that this sample yields the state for command_k + 1.
                     self.counters.out_of_step += 1;
+                    self.plant.jump_to(v.command_k);
                 }
                 let out = self.plant.advance(v.lower_v - v.upper_v);
                 self.publish(out);
+                published = true;
+            }
+            if !published {
+                // Not stepping (no controller yet, or a restarted one): let late subscribers
+                // receive the current state.
+                self.state.update_connections()?;
             }
         }
         Ok(())

@@ -26,6 +26,9 @@ use crate::trajectory::TRAJECTORY_HEADER;
 
 /// Longest time between two drains.
 pub const DRAIN_INTERVAL: Duration = Duration::from_millis(10);
+/// How often the files are flushed and `logger.json` rewritten: a SIGKILLed logger loses at
+/// most this much, and its report still matches exactly what its files hold.
+pub const CHECKPOINT_INTERVAL: Duration = Duration::from_millis(250);
 
 /// Why recording failed.
 #[derive(Debug, thiserror::Error)]
@@ -43,43 +46,56 @@ pub enum RecorderError {
     },
 }
 
-/// What the logger saw of one source on one topic.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+/// What the logger saw of one producer instance (one publisher port: a restarted process is a
+/// new instance) on one topic.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct SourceCounts {
+    /// The sample's `source_id`.
+    pub source_id: u32,
+    /// iceoryx2's unique id of the publisher, hex.
+    pub publisher: String,
     /// Samples recorded.
     pub recorded: u64,
     /// Samples missing between recorded ones (sequence gaps).
     pub lost: u64,
-    /// Times the sequence went backwards (a restarted producer).
-    pub restarts: u64,
-    /// First and last sequence number recorded.
+    /// Samples whose sequence number did not increase.
+    pub out_of_order: u64,
+    /// First sequence number recorded.
     pub first_seq: u64,
     /// Last sequence number recorded.
     pub last_seq: u64,
+    /// Timestamp of the first sample recorded, CLOCK_MONOTONIC ns.
+    pub first_stamp_ns: u64,
+    /// Timestamp of the last sample recorded, ns.
+    pub last_stamp_ns: u64,
 }
 
 /// What `fin-logger` writes to `logger.json`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct LoggerReport {
-    /// topic → source_id → counts.
-    pub topics: BTreeMap<String, BTreeMap<u32, SourceCounts>>,
+    /// topic → one entry per producer instance.
+    pub topics: BTreeMap<String, Vec<SourceCounts>>,
     /// Rows written to `trajectory.csv`.
     pub trajectory_rows: u64,
+    /// Segment number: 0 for the first logger of a run, n for the n-th restart.
+    pub segment: u32,
     /// The MCAP file.
     pub recording: String,
+    /// The trajectory file.
+    pub trajectory: String,
     /// Scheduling obtained (filled in by `fin-logger`).
     pub rt: Option<crate::rt::RtReport>,
 }
 
 impl LoggerReport {
-    /// Samples recorded on a topic, over all sources.
+    /// Samples recorded on a topic, over all producers.
     pub fn recorded(&self, topic: &str) -> u64 {
-        self.topics.get(topic).map_or(0, |m| m.values().map(|c| c.recorded).sum())
+        self.topics.get(topic).map_or(0, |m| m.iter().map(|c| c.recorded).sum())
     }
 
-    /// Samples lost on a topic, over all sources.
+    /// Samples lost on a topic, over all producers.
     pub fn lost(&self, topic: &str) -> u64 {
-        self.topics.get(topic).map_or(0, |m| m.values().map(|c| c.lost).sum())
+        self.topics.get(topic).map_or(0, |m| m.iter().map(|c| c.lost).sum())
     }
 }
 
@@ -170,6 +186,7 @@ pub struct Recorder {
     mcap_path: PathBuf,
     trajectory: BufWriter<File>,
     trajectory_path: PathBuf,
+    report_path: PathBuf,
     epoch_offset_ns: u64,
     report: LoggerReport,
 }
@@ -184,14 +201,33 @@ fn epoch_offset_ns() -> u64 {
     wall.saturating_sub(now_ns())
 }
 
+/// The file name of `stem.ext` in segment `n`: `stem.ext` for 0, `stem.n.ext` after that.
+pub fn segment_file(stem: &str, ext: &str, n: u32) -> String {
+    if n == 0 {
+        format!("{stem}.{ext}")
+    } else {
+        format!("{stem}.{n}.{ext}")
+    }
+}
+
+/// The first segment number whose recording does not exist yet in `dir`.
+pub fn next_segment(dir: &Path) -> u32 {
+    (0..).find(|n| !dir.join(segment_file("recording", "mcap", *n)).exists()).unwrap_or(0)
+}
+
 impl Recorder {
-    /// Opens the four subscriptions and creates `recording.mcap` and `trajectory.csv` in
-    /// `dir`.
-    pub fn new(ipc: &Ipc, dir: &Path) -> Result<Self, RecorderError> {
+    /// Opens the four subscriptions and creates the next segment's files in `dir`:
+    /// `recording.mcap` and `trajectory.csv` for the first logger of a run,
+    /// `recording.<n>.mcap` and `trajectory.<n>.csv` for a restarted one.
+    pub fn new(ipc: &Ipc, dir: &Path, rt: Option<crate::rt::RtReport>) -> Result<Self, RecorderError> {
         std::fs::create_dir_all(dir).map_err(|e| write_err(dir, e))?;
-        let mcap_path = dir.join("recording.mcap");
+        let segment = next_segment(dir);
+        let mcap_path = dir.join(segment_file("recording", "mcap", segment));
         let file = File::create(&mcap_path).map_err(|e| write_err(&mcap_path, e))?;
+        // One chunk per checkpoint (chunk_size None): nothing reaches the file between
+        // checkpoints, so a killed logger's files hold exactly what its report says.
         let mut mcap = mcap::WriteOptions::new()
+            .chunk_size(None)
             .profile("")
             .library("finstack")
             .create(BufWriter::new(file))
@@ -208,7 +244,7 @@ impl Recorder {
         let command_id = open(CommandSample::TOPIC, json_schema::<CommandSample>())?;
         let valve_id = open(ValveSample::TOPIC, json_schema::<ValveSample>())?;
         let tel_id = open(TelemetrySample::TOPIC, json_schema::<TelemetrySample>())?;
-        let trajectory_path = dir.join("trajectory.csv");
+        let trajectory_path = dir.join(segment_file("trajectory", "csv", segment));
         let mut trajectory =
             BufWriter::new(File::create(&trajectory_path).map_err(|e| write_err(&trajectory_path, e))?);
         writeln!(trajectory, "{TRAJECTORY_HEADER}").map_err(|e| write_err(&trajectory_path, e))?;
@@ -222,19 +258,47 @@ impl Recorder {
             mcap_path,
             trajectory,
             trajectory_path,
+            report_path: dir.join(segment_file("logger", "json", segment)),
             epoch_offset_ns: epoch_offset_ns(),
-            report: LoggerReport { recording: "recording.mcap".into(), ..LoggerReport::default() },
+            report: LoggerReport {
+                rt,
+                segment,
+                recording: segment_file("recording", "mcap", segment),
+                trajectory: segment_file("trajectory", "csv", segment),
+                ..LoggerReport::default()
+            },
         })
     }
 
-    /// Records until SIGINT/SIGTERM, then drains once more and closes the files.
+    /// Records until SIGINT/SIGTERM, then drains once more, closes the files and writes the
+    /// segment's `logger.json`.
     pub fn run(mut self) -> Result<LoggerReport, RecorderError> {
+        let mut last_checkpoint = std::time::Instant::now();
+        self.checkpoint()?;
         while !termination_requested() {
             self.telemetry.sub.wait(DRAIN_INTERVAL)?;
             self.drain_all()?;
+            if last_checkpoint.elapsed() >= CHECKPOINT_INTERVAL {
+                self.checkpoint()?;
+                last_checkpoint = std::time::Instant::now();
+            }
         }
         self.drain_all()?;
         self.finish()
+    }
+
+    /// Flushes both files and rewrites the report to match them (atomically).
+    pub fn checkpoint(&mut self) -> Result<(), RecorderError> {
+        self.mcap.flush().map_err(|e| write_err(&self.mcap_path, e))?;
+        self.trajectory.flush().map_err(|e| write_err(&self.trajectory_path, e))?;
+        self.write_report()
+    }
+
+    fn write_report(&self) -> Result<(), RecorderError> {
+        let tmp = self.report_path.with_extension("json.tmp");
+        let text = serde_json::to_string_pretty(&self.report).expect("report serialises") + "\n";
+        std::fs::write(&tmp, text).map_err(|e| write_err(&tmp, e))?;
+        std::fs::rename(&tmp, &self.report_path).map_err(|e| write_err(&self.report_path, e))
     }
 
     /// Drains every topic once.
@@ -253,10 +317,11 @@ impl Recorder {
         Ok(())
     }
 
-    /// Flushes and closes the files; returns the report.
+    /// Flushes and closes the files, writes the report; returns it.
     pub fn finish(mut self) -> Result<LoggerReport, RecorderError> {
         self.mcap.finish().map_err(|e| write_err(&self.mcap_path, e))?;
         self.trajectory.flush().map_err(|e| write_err(&self.trajectory_path, e))?;
+        self.write_report()?;
         Ok(self.report)
     }
 }
@@ -276,21 +341,31 @@ fn drain_channel<T: Recordable>(
     let mut result = Ok(());
     let topic_counts = report.topics.entry(T::TOPIC.to_string()).or_default();
     let mut rows = 0u64;
-    ch.sub.drain(|sample| {
+    ch.sub.drain_with_origin(|publisher, sample| {
         if result.is_err() {
             return;
         }
-        let counts = topic_counts.entry(sample.source_id()).or_default();
+        let publisher = publisher.to_string();
+        let idx = match topic_counts.iter().position(|c| c.publisher == publisher) {
+            Some(i) => i,
+            None => {
+                topic_counts.push(SourceCounts { source_id: sample.source_id(), publisher, ..Default::default() });
+                topic_counts.len() - 1
+            }
+        };
+        let counts = &mut topic_counts[idx];
         let seq = sample.seq();
         if counts.recorded == 0 {
             counts.first_seq = seq;
+            counts.first_stamp_ns = sample.stamp_ns();
         } else if seq > counts.last_seq + 1 {
             counts.lost += seq - counts.last_seq - 1;
         } else if seq <= counts.last_seq {
-            counts.restarts += 1;
+            counts.out_of_order += 1;
         }
         counts.recorded += 1;
         counts.last_seq = seq;
+        counts.last_stamp_ns = sample.stamp_ns();
         let header = mcap::records::MessageHeader {
             channel_id: ch.id,
             sequence: seq as u32,

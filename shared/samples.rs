@@ -26,6 +26,16 @@ pub mod command_flags {
     pub const AFTER_SKIP: u32 = 1 << 3;
     /// The last cycle of the run.
     pub const LAST: u32 = 1 << 4;
+    /// The controller switched to another state source at this cycle.
+    pub const SOURCE_SWITCH: u32 = 1 << 5;
+    /// No valve output acknowledged the recent commands (valve driver silent or dead).
+    pub const NO_ACTUATION: u32 = 1 << 6;
+}
+
+/// Commands of [`ControlSample::command`].
+pub mod control_commands {
+    /// Follow the state source `source_id` from the next cycle on.
+    pub const FOLLOW_SOURCE: u32 = 1;
 }
 
 /// Flag bits of [`ValveSample::flags`].
@@ -179,4 +189,20 @@ impl TelemetrySample {
             r_mm: self.r_mm,
         }
     }
+}
+
+/// `fin/<id>/control`: operator commands to the controller (e.g. `finstack swap`), applied at
+/// the next cycle boundary.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[type_name("finstack.ControlSample.v1")]
+#[repr(C)]
+pub struct ControlSample {
+    /// Per-issuer sequence number.
+    pub seq: u64,
+    /// When it was issued, CLOCK_MONOTONIC ns.
+    pub issued_ns: u64,
+    /// One of [`control_commands`].
+    pub command: u32,
+    /// The argument: the state source to follow.
+    pub source_id: u32,
 }

@@ -7,9 +7,8 @@
 //! `finstack bench`, not judged here.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
-use std::sync::Mutex;
+use std::path::Path;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use finstack::latency::{parse_hgrm, LatencyFigures};
@@ -17,88 +16,29 @@ use finstack::launcher::{DeadlineSection, FaultSection, PlatformSection};
 use finstack::samples::valve_flags;
 use finstack::RunSummary;
 
-static SERIAL: Mutex<()> = Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn prefix(tag: &str) -> String {
-    format!("ft{}{tag}_", std::process::id())
-}
-
-fn config(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config").join(name)
-}
-
-fn finstack(args: &[&str]) -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_finstack"));
-    c.args(args);
-    c
-}
-
-fn run_ok(cmd: &mut Command) -> Output {
-    let out = cmd.output().expect("runs");
-    assert!(
-        out.status.success(),
-        "{:?} failed: {}\n{}",
-        cmd,
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
-
-/// Files iceoryx2 left in /dev/shm (and its root path) for this prefix.
-fn shm_left(prefix: &str) -> Vec<String> {
-    let mut left = Vec::new();
-    for dir in ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
-        if let Ok(rd) = std::fs::read_dir(dir) {
-            for e in rd.flatten() {
-                let name = e.file_name().to_string_lossy().into_owned();
-                if name.starts_with(prefix) {
-                    left.push(format!("{dir}/{name}"));
-                }
-            }
-        }
-    }
-    left
-}
+mod common;
+use common::*;
 
 /// Messages per topic in an MCAP file, and the last valve sample.
 fn mcap_contents(path: &Path) -> (BTreeMap<String, u64>, Option<serde_json::Value>) {
-    let bytes = std::fs::read(path).unwrap();
+    let messages = mcap_messages(path);
     let mut counts = BTreeMap::new();
-    let mut last_valve = None;
-    for msg in mcap::MessageStream::new(&bytes).unwrap() {
-        let msg = msg.unwrap();
-        let topic = msg.channel.topic.rsplit('/').next().unwrap().to_string();
-        let schema = msg.channel.schema.as_ref().expect("every channel has a schema");
-        assert_eq!(schema.encoding, "jsonschema");
-        assert_eq!(msg.channel.message_encoding, "json");
-        let value: serde_json::Value = serde_json::from_slice(&msg.data).expect("JSON payload");
-        if topic == "valve" {
-            last_valve = Some(value);
-        }
-        *counts.entry(topic).or_insert(0) += 1;
+    for (t, _) in &messages {
+        *counts.entry(t.clone()).or_insert(0) += 1;
     }
-    (counts, last_valve)
+    (counts, topic(&messages, "valve").last().cloned())
 }
 
 fn section<T: serde::de::DeserializeOwned>(s: &RunSummary, key: &str) -> T {
     serde_json::from_value(s.sections.get(key).unwrap_or_else(|| panic!("summary has {key}")).clone()).unwrap()
 }
 
-fn json(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
-}
-
 /// The whole contract of one lockstep run.
-fn check_lockstep_run(cfg_name: &str, tag: &str) {
+fn check_lockstep_run(cfg: &Path, tag: &str) {
+    let cfg_name = cfg.display().to_string();
     let dir = tempfile::tempdir().unwrap();
     let (run_dir, sim_dir) = (dir.path().join("run"), dir.path().join("sim"));
     let pfx = prefix(tag);
-    let cfg = config(cfg_name);
     let cfg_s = cfg.to_str().unwrap();
     run_ok(&mut finstack(&[
         "run",
@@ -153,7 +93,7 @@ fn check_lockstep_run(cfg_name: &str, tag: &str) {
     let logger = json(&run_dir.join("logger.json"));
     for (topic, n) in &counts {
         assert_eq!(faults.recorded_samples[topic], *n, "logger's own count for {topic}");
-        assert!(logger["topics"][topic].is_object());
+        assert!(logger["topics"][topic].is_array());
     }
     let last_valve = last_valve.unwrap();
     assert_ne!(last_valve["flags"].as_u64().unwrap() & u64::from(valve_flags::SHUTDOWN_VENTED), 0);
@@ -173,13 +113,23 @@ fn check_lockstep_run(cfg_name: &str, tag: &str) {
 #[test]
 fn lockstep_run_reproduces_sim_and_records_everything_paper_sine() {
     let _g = serial();
-    check_lockstep_run("paper-sine.toml", "s");
+    check_lockstep_run(&config("paper-sine.toml"), "s");
 }
 
 #[test]
 fn lockstep_run_reproduces_sim_and_records_everything_paper_step() {
     let _g = serial();
-    check_lockstep_run("paper-step.toml", "p");
+    check_lockstep_run(&config("paper-step.toml"), "p");
+}
+
+#[test]
+fn lockstep_run_at_1_khz_loses_nothing() {
+    // 1 kHz for 3 s: the logger must keep up with 4 topics at 1000 samples/s each.
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("khz.toml");
+    std::fs::write(&cfg, "name = \"khz\"\n[loop]\nperiod_s = 0.001\nduration_s = 3.0\n").unwrap();
+    check_lockstep_run(&cfg, "k");
 }
 
 /// Our processes still running with `needle` in their command line.
@@ -272,7 +222,6 @@ fn processes_started_by_hand_form_the_same_stack() {
     let pfx = prefix("h");
     let cfg_path = dir.path().join("short.toml");
     std::fs::write(&cfg_path, "name = \"short\"\n[loop]\nduration_s = 2.0\n").unwrap();
-    let bin = |name: &str| PathBuf::from(env!("CARGO_BIN_EXE_finstack")).with_file_name(name);
     let args = |c: &mut Command| {
         c.arg("--config").arg(&cfg_path).arg("--out").arg(&out).args(["--ipc-prefix", &pfx]);
     };

@@ -31,7 +31,14 @@ fn run(cli: Cli) -> Result<(), ExitCode> {
     let request = process::rt_request(&cfg, cfg.rt.controller_core, Some(cfg.rt.controller_priority));
     let (rt_report, _rt_guard) = rt::setup(&request).map_err(|e| fail(&e))?;
     process::warn_rt(NAME, &rt_report);
-    let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
+    // One controller per fin: refuse to start beside a live one.
+    let node_name = finstack::controller::node_name(cfg.fin.id);
+    let owners = finstack::ipc::live_nodes_named(&cfg.ipc.prefix, &node_name).map_err(|e| fail(&e))?;
+    if let Some(pid) = owners.first() {
+        let msg = format!("fin {} is already controlled by {NAME} (pid {pid}); stop it first", cfg.fin.id);
+        return Err(fail(&msg));
+    }
+    let ipc = Ipc::open(&cfg.ipc.prefix, &node_name, cfg.fin.id).map_err(|e| fail(&e))?;
     let mut control = ControllerLoop::new(&cfg, ControllerPorts::open(&ipc).map_err(|e| fail(&e))?);
     process::announce_ready(NAME);
     if !control.wait_for_first_state(Duration::from_secs(10)).map_err(|e| fail(&e))? {

@@ -11,7 +11,8 @@ use finstack::rt;
 const NAME: &str = "fin-logger";
 
 /// The logger: subscribes to state, command, valve and telemetry; writes recording.mcap,
-/// trajectory.csv and logger.json; flushes on SIGINT/SIGTERM. Never blocks the others.
+/// trajectory.csv and logger.json (a restarted logger: recording.<n>.mcap, …); flushes every
+/// 250 ms and on SIGINT/SIGTERM. Never blocks the others.
 #[derive(Parser)]
 #[command(name = NAME, version)]
 struct Cli {
@@ -26,12 +27,9 @@ fn run(cli: Cli) -> Result<(), ExitCode> {
     let (rt_report, _rt_guard) = rt::setup(&process::rt_request(&cfg, cfg.rt.io_core, None)).map_err(|e| fail(&e))?;
     process::warn_rt(NAME, &rt_report);
     let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
-    let recorder = Recorder::new(&ipc, &cli.args.out).map_err(|e| fail(&e))?;
+    let recorder = Recorder::new(&ipc, &cli.args.out, Some(rt_report)).map_err(|e| fail(&e))?;
     process::announce_ready(NAME);
-    let mut report = recorder.run().map_err(|e| fail(&e))?;
-    report.rt = Some(rt_report);
-    process::write_report(&cli.args.out, "logger.json", &report)
-        .map_err(|e| fail(&format!("writing results to {}: {e}", cli.args.out.display())))
+    recorder.run().map(|_| ()).map_err(|e| fail(&e))
 }
 
 fn main() -> ExitCode {

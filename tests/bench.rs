@@ -1,0 +1,109 @@
+//! `finstack bench` produces well-formed evidence (issue: jitter benchmarking). A short run
+//! (2 s phases, one pair) is checked for structure only: every `.hgrm` parses, histogram
+//! counts match rate × duration within 1 %, `bench.json` has every section, stress-ng is gone
+//! afterwards, and a machine without stress-ng/cyclictest gets a clear message instead of a
+//! failure. No latency value is judged here: that is what the bench reports.
+
+use std::path::Path;
+use std::process::Command;
+use std::sync::Mutex;
+
+use finstack::bench::BenchReport;
+use finstack::latency::parse_hgrm;
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn bench(out: &Path, prefix: &str, load: &str, path_env: Option<&str>) -> (BenchReport, String) {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_finstack"));
+    cmd.args(["bench", "--quiet", "--duration", "2", "--pairs", "1", "--ipc-samples", "300", "--load", load])
+        .args(["--ipc-prefix", prefix, "--out"])
+        .arg(out);
+    if let Some(p) = path_env {
+        cmd.env("PATH", p);
+    }
+    let res = cmd.output().unwrap();
+    let stderr = String::from_utf8_lossy(&res.stderr).into_owned();
+    assert!(res.status.success(), "bench failed: {stderr}");
+    let report: BenchReport = serde_json::from_str(&std::fs::read_to_string(out.join("bench.json")).unwrap()).unwrap();
+    (report, stderr)
+}
+
+fn stress_ng_running() -> bool {
+    std::fs::read_dir("/proc")
+        .unwrap()
+        .flatten()
+        .any(|e| std::fs::read_to_string(e.path().join("comm")).is_ok_and(|c| c.trim_end().starts_with("stress-ng")))
+}
+
+/// All `.hgrm` files under `dir`, recursively.
+fn hgrms(dir: &Path, found: &mut Vec<std::path::PathBuf>) {
+    for e in std::fs::read_dir(dir).unwrap().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            hgrms(&p, found);
+        } else if p.extension().is_some_and(|x| x == "hgrm") {
+            found.push(p);
+        }
+    }
+}
+
+#[test]
+fn a_short_bench_under_cpu_load_yields_well_formed_outputs() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bench");
+    let (r, _) = bench(&out, &format!("fb{}a_", std::process::id()), "cpu", None);
+    assert!(!stress_ng_running(), "stress-ng must be stopped after the bench");
+
+    // counts: 100 Hz × 2 s = 200 releases (201 cycles k = 0..=200) within 1 %
+    let expected = r.rate_hz * r.phase_duration_s;
+    for (measure, kinds) in &r.table {
+        for (kind, f) in kinds {
+            if measure == "hop" || kind == "cyclictest" {
+                continue; // hop pairs valve and telemetry samples; cyclictest has its own loop count
+            }
+            let c = f.latency.count as f64;
+            assert!(
+                (c - expected).abs() <= 0.01 * expected + 1.0,
+                "{measure} ({kind}): {c} values, expected ≈ {expected}"
+            );
+        }
+    }
+    for measure in ["wake", "compute", "response", "actuation", "state_age"] {
+        assert!(r.table.contains_key(measure), "table lacks {measure}: {:?}", r.table.keys());
+    }
+    assert!(r.table["wake"].contains_key("baseline") && r.table["wake"].contains_key("stack"));
+    assert_eq!(r.phases.len(), 2);
+    assert_eq!(r.ratios.len(), 1);
+    assert!(r.ratios[0].wake_p50 > 0.0);
+    assert_eq!(r.ipc.len(), 4, "{:?}", r.ipc);
+    for h in &r.ipc {
+        assert_eq!(h.latency_ns.count, 300, "{}", h.transport);
+    }
+    assert!(r.tools.stress_ng.contains("--cpu 2"), "{}", r.tools.stress_ng);
+    assert!(r.scheduling.contains_key("baseline") && r.scheduling.contains_key("fin-controller"));
+    assert!(!r.host.kernel_release.is_empty());
+
+    // every .hgrm parses and agrees with its count
+    let mut files = Vec::new();
+    hgrms(&out, &mut files);
+    assert!(files.len() >= 10, "{files:?}");
+    for f in files {
+        let h = parse_hgrm(&std::fs::read_to_string(&f).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        assert!(h.total_count > 0, "{}", f.display());
+        assert_eq!(h.rows.last().unwrap().total_count, h.total_count, "{}", f.display());
+    }
+}
+
+#[test]
+fn a_machine_without_stress_ng_or_cyclictest_is_told_so() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bench");
+    let (r, stderr) = bench(&out, &format!("fb{}b_", std::process::id()), "mixed", Some("/nonexistent"));
+    assert!(stderr.contains("stress-ng is not installed"), "{stderr}");
+    assert!(stderr.contains("cyclictest is not installed"), "{stderr}");
+    assert!(r.tools.stress_ng.contains("not installed"));
+    assert!(!r.tools.cyclictest_available);
+    assert!(r.table["wake"].contains_key("baseline"));
+}

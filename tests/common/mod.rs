@@ -1,0 +1,135 @@
+//! Helpers shared by the integration tests that start real processes.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::{Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+/// Serialises the real-time tests of one test binary: they pin to the same cores.
+pub fn serial() -> MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A unique iceoryx2 prefix for this test process and tag.
+pub fn prefix(tag: &str) -> String {
+    format!("ft{}{tag}_", std::process::id())
+}
+
+/// A config of the repository's `config/` folder.
+pub fn config(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config").join(name)
+}
+
+/// A `finstack` command.
+pub fn finstack(args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_finstack"));
+    c.args(args);
+    c
+}
+
+/// One of the stack's binaries, beside `finstack`.
+pub fn bin(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_finstack")).with_file_name(name)
+}
+
+/// Runs a command and requires success.
+pub fn run_ok(cmd: &mut Command) -> Output {
+    let out = cmd.output().expect("runs");
+    assert!(
+        out.status.success(),
+        "{:?} failed: {}\n{}",
+        cmd,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// Files iceoryx2 left in /dev/shm (and its root path) for this prefix.
+pub fn shm_left(prefix: &str) -> Vec<String> {
+    let mut left = Vec::new();
+    for dir in ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
+        if let Ok(rd) = std::fs::read_dir(dir) {
+            for e in rd.flatten() {
+                let name = e.file_name().to_string_lossy().into_owned();
+                if name.starts_with(prefix) {
+                    left.push(format!("{dir}/{name}"));
+                }
+            }
+        }
+    }
+    left
+}
+
+/// Every message of an MCAP file as (topic, JSON payload), checking channel metadata.
+pub fn mcap_messages(path: &Path) -> Vec<(String, serde_json::Value)> {
+    let bytes = std::fs::read(path).unwrap();
+    let mut out = Vec::new();
+    for msg in mcap::MessageStream::new(&bytes).unwrap().map_while(Result::ok) {
+        let topic = msg.channel.topic.rsplit('/').next().unwrap().to_string();
+        let schema = msg.channel.schema.as_ref().expect("every channel has a schema");
+        assert_eq!(schema.encoding, "jsonschema");
+        assert_eq!(msg.channel.message_encoding, "json");
+        out.push((topic, serde_json::from_slice(&msg.data).expect("JSON payload")));
+    }
+    out
+}
+
+/// The messages of one topic.
+pub fn topic(messages: &[(String, serde_json::Value)], name: &str) -> Vec<serde_json::Value> {
+    messages.iter().filter(|(t, _)| t == name).map(|(_, v)| v.clone()).collect()
+}
+
+/// A JSON file.
+pub fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
+}
+
+/// A child process killed when dropped (so that a failing test leaves nothing running).
+pub struct Guard(pub Child);
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Starts one of the stack's binaries and waits for its READY line.
+pub fn start_process(name: &str, args: &[&std::ffi::OsStr]) -> Guard {
+    let mut child = Command::new(bin(name)).args(args).stdout(Stdio::piped()).spawn().unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(child.stdout.take().unwrap()), &mut line).unwrap();
+    assert!(line.starts_with("READY"), "{name}: {line:?}");
+    Guard(child)
+}
+
+/// Sends `sig` to a child.
+pub fn signal(child: &Child, sig: i32) {
+    // SAFETY: plain kill(2) on our own child.
+    unsafe { libc::kill(child.id() as i32, sig) };
+}
+
+/// Waits for a child to exit, at most `timeout`.
+pub fn wait_exit(child: &mut Child, timeout: Duration) -> std::process::ExitStatus {
+    let end = Instant::now() + timeout;
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        assert!(Instant::now() < end, "process did not exit within {timeout:?}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Waits until the file at `path` has at least `bytes` bytes.
+pub fn wait_for_file(path: &Path, bytes: u64, timeout: Duration) {
+    let start = Instant::now();
+    while std::fs::metadata(path).map_or(0, |m| m.len()) < bytes {
+        assert!(start.elapsed() < timeout, "{} did not grow to {bytes} bytes", path.display());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}

@@ -1,0 +1,254 @@
+//! `finstack top` (DESIGN.md §2, §7): the model computes the figures a person reads off the
+//! view — cycle count, rate, mode, response percentiles — from telemetry alone, and the view
+//! of a live stack shows what was received.
+//!
+//! Tolerances: percentiles come from hdrhistogram with 3 significant digits, so a reported
+//! value is within 0.1 % of the exact one ([`HDR_RESOLUTION`]). Rates are computed from release
+//! times, so a synthetic 10 ms grid gives exactly 100 Hz up to float rounding ([`RATE_EPS_HZ`]).
+//! The live test asserts no timing: it checks that the frame reports exactly the samples the
+//! test fed into the model.
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use finstack::ipc::{Ipc, MAX_SUBSCRIBER_BUFFER};
+use finstack::samples::{command_flags, TelemetrySample};
+use finstack::top::{render_to_string, sparkline_levels, Mode, TopError, TopState, WINDOW_NS};
+
+/// Relative resolution of a 3-significant-digit hdrhistogram.
+const HDR_RESOLUTION: f64 = 1e-3;
+/// Float rounding allowed on a rate, Hz.
+const RATE_EPS_HZ: f64 = 1e-9;
+/// 10 ms period, ns.
+const PERIOD_NS: u64 = 10_000_000;
+/// Release time of cycle 0 in the synthetic runs, ns.
+const T0_NS: u64 = 5_000_000_000;
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Cycle `k` of a synthetic controller on a 10 ms grid with the given response.
+fn cycle(k: u64, response_ns: u64) -> TelemetrySample {
+    let release_ns = T0_NS + k * PERIOD_NS;
+    TelemetrySample {
+        seq: k,
+        k,
+        release_index: k,
+        release_ns,
+        wake_ns: release_ns + 1_000,
+        publish_ns: release_ns + response_ns,
+        t_s: k as f64 * 0.01,
+        r_mm: (k as f64 * 0.1).sin(),
+        u_v: (k as f64 * 0.1).cos(),
+        source_id: 1,
+        state_source_id: 2,
+        ..Default::default()
+    }
+}
+
+fn assert_close(what: &str, got: u64, want: u64) {
+    let tol = HDR_RESOLUTION * want as f64;
+    assert!((got as f64 - want as f64).abs() <= tol, "{what}: got {got} ns, want {want} ns ± {tol}");
+}
+
+/// 200 slow cycles (5 ms response) followed by one second of cycles with responses
+/// 1, 2, …, 100 µs: the last-second figures see only the fast ones, since-start sees all.
+#[test]
+fn top_state_computes_cycles_rate_mode_and_percentiles() {
+    let mut top = TopState::new(&[3, 7]).unwrap();
+    for k in 0..200 {
+        assert!(top.observe(3, &cycle(k, 5_000_000)));
+    }
+    for k in 200..300 {
+        top.observe(3, &cycle(k, (k - 199) * 1_000));
+    }
+    assert!(!top.observe(4, &cycle(0, 1)), "fin 4 is not shown");
+    let last_release = T0_NS + 299 * PERIOD_NS;
+    top.advance(last_release);
+
+    let fin = top.fin(3).unwrap();
+    assert_eq!((fin.cycles(), fin.received(), fin.lost()), (300, 300, 0));
+    assert_eq!(fin.mode(), Mode::Run);
+    let window = fin.last_second();
+    assert_eq!(window.count, 100, "releases in (now − 1 s, now]");
+    assert!((window.rate_hz - 100.0).abs() < RATE_EPS_HZ, "rate {}", window.rate_hz);
+    assert_eq!(window.response.count, 100);
+    assert_close("last-second p50", window.response.p50, 50_000);
+    assert_close("last-second p99", window.response.p99, 99_000);
+    assert_close("last-second max", window.response.max, 100_000);
+    let all = fin.since_start();
+    assert_eq!(all.count, 300);
+    assert_close("since-start p50", all.p50, 5_000_000);
+    assert_close("since-start min", all.min, 1_000);
+    assert_close("since-start max", all.max, 5_000_000);
+    // One sparkline point per 50 ms of releases (5 cycles), holding the largest |r| of them.
+    assert_eq!(fin.r_history_mm().len(), 300 / 5);
+    let peak = (295..300).map(|k| (k as f64 * 0.1).sin()).fold(0.0f64, |p, r| if r.abs() > p.abs() { r } else { p });
+    assert_eq!(fin.r_history_mm().back(), Some(&peak));
+    assert_eq!(top.fin(7).unwrap().mode(), Mode::Waiting);
+}
+
+#[test]
+fn top_state_tracks_hold_gaps_source_swaps_staleness_and_the_end() {
+    let mut top = TopState::new(&[1]).unwrap();
+    top.observe(1, &cycle(0, 40_000));
+    let mut held = cycle(1, 40_000);
+    held.flags = command_flags::HOLD;
+    top.observe(1, &held);
+    top.advance(held.release_ns);
+    assert_eq!(top.fin(1).unwrap().mode(), Mode::Hold);
+
+    // Cycles 2..=4 never reached top; the state source changes at cycle 5.
+    let mut swapped = cycle(5, 40_000);
+    swapped.state_source_id = 9;
+    top.observe(1, &swapped);
+    top.advance(swapped.release_ns);
+    let fin = top.fin(1).unwrap();
+    assert_eq!((fin.cycles(), fin.received(), fin.lost(), fin.state_source_switches()), (6, 3, 3, 1));
+    assert_eq!(fin.mode(), Mode::Run);
+
+    // More than a second without telemetry: stale, and the window is empty.
+    top.advance(swapped.release_ns + WINDOW_NS + 1);
+    let fin = top.fin(1).unwrap();
+    assert_eq!(fin.mode(), Mode::Stale);
+    assert_eq!((fin.last_second().count, fin.last_second().rate_hz), (0, 0.0));
+
+    let mut last = cycle(6, 40_000);
+    last.flags = command_flags::LAST;
+    top.observe(1, &last);
+    top.advance(last.release_ns + 10 * WINDOW_NS);
+    assert_eq!(top.fin(1).unwrap().mode(), Mode::Ended);
+}
+
+#[test]
+fn top_state_rejects_empty_and_duplicate_fin_lists() {
+    assert!(matches!(TopState::new(&[]), Err(TopError::NoFins)));
+    assert!(matches!(TopState::new(&[1, 2, 1]), Err(TopError::DuplicateFin(1))));
+}
+
+#[test]
+fn sparkline_levels_put_zero_at_mid_height() {
+    assert_eq!(sparkline_levels([-2.0, 0.0, 1.0, 2.0, f64::NAN]), vec![0, 500, 750, 1000, 500]);
+    assert_eq!(sparkline_levels([0.0, 0.0]), vec![500, 500]);
+}
+
+/// The number after `label` in the frame (e.g. `cycles 300`).
+fn number_after(frame: &str, label: &str) -> u64 {
+    let at = frame.find(label).unwrap_or_else(|| panic!("no {label:?} in\n{frame}")) + label.len();
+    let digits: String = frame[at..].chars().take_while(char::is_ascii_digit).collect();
+    digits.parse().unwrap_or_else(|_| panic!("no number after {label:?} in\n{frame}"))
+}
+
+#[test]
+fn render_shows_every_fin_with_its_figures() {
+    let mut top = TopState::new(&[3, 11]).unwrap();
+    for k in 0..300 {
+        top.observe(3, &cycle(k, 40_000));
+    }
+    top.advance(T0_NS + 299 * PERIOD_NS);
+    let frame = render_to_string(&top, 100, 16);
+    assert!(frame.contains("fin 3 run"), "{frame}");
+    assert!(frame.contains("fin 11 waiting"), "{frame}");
+    assert_eq!(number_after(&frame, "cycles "), 300);
+    assert_eq!(number_after(&frame, "recv "), 300);
+    assert!(frame.contains("100.0 Hz"), "{frame}");
+    assert!(frame.contains("p50 40.0 µs"), "{frame}");
+    assert!(frame.contains("state src 2"), "{frame}");
+}
+
+/// `finstack run` for the test; stopped with SIGTERM (then killed) if the test panics.
+struct Stack(Option<Child>);
+
+impl Stack {
+    fn start(dir: &Path, prefix: &str) -> Self {
+        let config = dir.join("short.toml");
+        std::fs::write(&config, "name = \"short\"\n[fin]\nid = 3\n[loop]\nduration_s = 4.0\n").unwrap();
+        let child = Command::new(env!("CARGO_BIN_EXE_finstack"))
+            .args(["run", "--quiet", "--config", config.to_str().unwrap(), "--ipc-prefix", prefix, "--out"])
+            .arg(dir.join("run"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("finstack starts");
+        Self(Some(child))
+    }
+
+    fn wait_success(mut self) {
+        let out = self.0.take().unwrap().wait_with_output().unwrap();
+        assert!(out.status.success(), "finstack run failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+}
+
+impl Drop for Stack {
+    fn drop(&mut self) {
+        let Some(child) = self.0.as_mut() else { return };
+        // SAFETY: kill(2) on our own child.
+        unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+        let end = Instant::now() + Duration::from_secs(5);
+        while Instant::now() < end && child.try_wait().ok().flatten().is_none() {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+}
+
+/// Files iceoryx2 left in /dev/shm for `prefix`.
+fn shm_left(prefix: &str) -> Vec<String> {
+    std::fs::read_dir("/dev/shm")
+        .map(|rd| rd.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect::<Vec<_>>())
+        .unwrap_or_default()
+        .into_iter()
+        .filter(|name| name.starts_with(prefix))
+        .collect()
+}
+
+/// Subscribes to fin 3 of a live stack like `finstack top` does, feeds a second of telemetry
+/// into the model and renders it headless.
+#[test]
+fn live_stack_frame_shows_the_cycles_received() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = format!("tp{}_", std::process::id());
+    let stack = Stack::start(dir.path(), &prefix);
+    let mut top = TopState::new(&[3]).unwrap();
+    let mut fed = 0u64;
+    {
+        let ipc = Ipc::open(&prefix, "top-test", 3).unwrap();
+        let sub = ipc.subscriber::<TelemetrySample>(MAX_SUBSCRIBER_BUFFER).unwrap();
+        let feed = |top: &mut TopState| {
+            sub.wait(Duration::from_millis(50)).unwrap();
+            sub.drain(|s| assert!(top.observe(3, &s))).unwrap() as u64
+        };
+        let start_deadline = Instant::now() + Duration::from_secs(20);
+        while fed == 0 {
+            assert!(Instant::now() < start_deadline, "no telemetry from the stack within 20 s");
+            fed += feed(&mut top);
+        }
+        let collect_until = Instant::now() + Duration::from_secs(1);
+        while Instant::now() < collect_until {
+            fed += feed(&mut top);
+        }
+    } // top's node is gone before the stack stops, so the launcher can clean the prefix
+    top.advance(finstack::rt::now_ns());
+    let frame = render_to_string(&top, 120, 12);
+    let fin = top.fin(3).unwrap();
+
+    assert!(frame.contains("fin 3 "), "{frame}");
+    assert_eq!(number_after(&frame, "recv "), fed, "{frame}");
+    assert_eq!(fin.received(), fed);
+    assert!(fed > 50, "received only {fed} samples in a second at 100 Hz:\n{frame}");
+    assert_eq!(number_after(&frame, "cycles "), fin.cycles(), "{frame}");
+    assert!(fin.cycles() >= fed + fin.lost(), "cycles include those before top subscribed");
+    assert_eq!(fin.since_start().count, fed);
+    assert!(frame.contains(&format!("{:.1} Hz", fin.last_second().rate_hz)), "{frame}");
+
+    stack.wait_success();
+    finstack::ipc::remove_unused_domain(&prefix).unwrap();
+    assert_eq!(shm_left(&prefix), Vec::<String>::new());
+}
