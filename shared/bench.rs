@@ -357,7 +357,7 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
     if load.is_some() {
         std::thread::sleep(Duration::from_secs(1)); // let the load ramp up
     }
-    let request = crate::process::rt_request(&cfg, cfg.rt.controller_core, Some(cfg.rt.controller_priority));
+    let request = crate::process::Role::Controller.rt_request(&cfg);
     let mut phases = Vec::new();
     let mut merged: BTreeMap<(String, String), LatencyHistogram> = BTreeMap::new();
     let mut scheduling = BTreeMap::new();

@@ -166,15 +166,31 @@ fn load(arg: &ConfigArg) -> Result<Config, ExitCode> {
     Ok(cfg)
 }
 
+/// A bad config: one line naming every broken rule (`finstack check` lists them instead).
 fn report_config_error(e: ConfigError) -> ExitCode {
     match &e {
         ConfigError::Invalid(errors) => {
-            eprintln!("error: invalid config ({} problem{}):", errors.len(), if errors.len() == 1 { "" } else { "s" });
-            errors.iter().for_each(|fe| eprintln!("  {fe}"));
+            let all: Vec<String> = errors.iter().map(ToString::to_string).collect();
+            eprintln!("error: invalid config: {}", all.join("; "));
         }
         other => eprintln!("error: {other}"),
     }
     ExitCode::from(2)
+}
+
+fn check(arg: &ConfigArg) -> Result<(), ExitCode> {
+    match Config::load(arg.config.as_deref()) {
+        Ok(_) => {
+            println!("ok");
+            Ok(())
+        }
+        Err(ConfigError::Invalid(errors)) => {
+            eprintln!("invalid config ({} problem{}):", errors.len(), if errors.len() == 1 { "" } else { "s" });
+            errors.iter().for_each(|fe| eprintln!("  {fe}"));
+            Err(ExitCode::from(2))
+        }
+        Err(other) => Err(report_config_error(other)),
+    }
 }
 
 fn usage_error(msg: &str) -> ExitCode {
@@ -204,7 +220,7 @@ fn exe() -> PathBuf {
 /// Parses the command line and runs the command.
 pub fn main() -> ExitCode {
     let result = match Cli::parse().command {
-        Cmd::Check { cfg } => load(&cfg).map(|_| println!("ok")),
+        Cmd::Check { cfg } => check(&cfg),
         Cmd::Sim { cfg, out, no_report } => load(&cfg).and_then(|cfg| {
             let out = default_out(out, &cfg.name);
             let summary = crate::sim::run_sim_to_dir(&cfg, &out, |_, _| {})

@@ -378,6 +378,13 @@ impl ControllerLoop {
         if termination_requested() {
             return Ok(());
         }
+        self.run_released(rel)
+    }
+
+    /// The body of one cycle for a release that has already happened: take the state, one
+    /// ADRC step, publish command and telemetry, record. `run_cycle` is `wait` + this; the
+    /// criterion bench times this alone.
+    pub fn run_released(&mut self, rel: Release) -> Result<(), IpcError> {
         let switched = self.apply_control()?;
         if switched {
             self.holding = true; // re-seed ẑ1 on the new source's first sample: no kick

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::Config;
 use crate::ipc::Ipc;
 use crate::latency::{LatencyFigures, LatencyHistogram};
-use crate::rt::{self, now_ns, PeriodicClock, RtRequest};
+use crate::rt::{self, now_ns, PeriodicClock};
 use crate::samples::CommandSample;
 
 /// The transports compared.
@@ -108,14 +108,7 @@ pub fn receive(
 ) -> Result<(), IpcBenchError> {
     let err = |d: String| IpcBenchError::Receiver { transport: transport.name(), detail: d };
     let prio = (transport != Transport::Iceoryx2Poll).then_some(cfg.rt.valve_priority);
-    let request = RtRequest {
-        core: Some(cfg.rt.io_core),
-        fifo_priority: prio,
-        lock_memory: true,
-        prefault_stack_bytes: 256 * 1024,
-        cpu_dma_latency_zero: true,
-        require: false,
-    };
+    let request = crate::process::rt_request(cfg, cfg.rt.io_core, prio);
     let (_rt, _guard) = rt::setup(&request).map_err(|e| err(e.to_string()))?;
     let mut hist = LatencyHistogram::new();
     let deadline = Instant::now() + Duration::from_secs(60);
@@ -223,14 +216,7 @@ fn compare_one(
     let sent = std::thread::scope(|scope| {
         scope
             .spawn(move || -> Result<u64, String> {
-                let request = RtRequest {
-                    core: Some(sender_cfg.rt.controller_core),
-                    fifo_priority: Some(sender_cfg.rt.controller_priority),
-                    lock_memory: true,
-                    prefault_stack_bytes: 256 * 1024,
-                    cpu_dma_latency_zero: true,
-                    require: false,
-                };
+                let request = crate::process::Role::Controller.rt_request(&sender_cfg);
                 let (_rt, _guard) = rt::setup(&request).map_err(|e| e.to_string())?;
                 let ipc = match transport {
                     Transport::Iceoryx2Event | Transport::Iceoryx2Poll => Some(

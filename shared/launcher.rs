@@ -92,8 +92,10 @@ pub struct DeadlineSection {
     pub actuation_misses: u64,
     /// Releases never run.
     pub skipped_periods: u64,
-    /// Cycles that missed, by cycle number.
+    /// Cycles whose `response` missed, by cycle number.
     pub miss_events: Vec<crate::latency::Outlier>,
+    /// Cycles whose `actuation` missed, by cycle number.
+    pub actuation_miss_events: Vec<crate::latency::Outlier>,
     /// Cycles after which releases were skipped.
     pub skip_events: Vec<crate::latency::Outlier>,
 }
@@ -522,6 +524,7 @@ pub fn merge_results(cfg: &Config, dir: &Path, events: &[FaultEvent]) -> Result<
         actuation_misses: valve.counters.misses,
         skipped_periods: controller.counters.skipped_periods,
         miss_events: controller.miss_events.clone(),
+        actuation_miss_events: valve.miss_events.clone(),
         skip_events: controller.skip_events.clone(),
     };
     let lost_samples: BTreeMap<String, u64> = per_topic.iter().map(|(t, (_, l))| (t.clone(), *l)).collect();
@@ -589,6 +592,13 @@ pub fn summary_table(summary: &RunSummary) -> String {
             d.actuation_misses,
             d.skipped_periods
         );
+        for (what, events) in [("response", &d.miss_events), ("actuation", &d.actuation_miss_events)] {
+            if !events.is_empty() {
+                let listed: Vec<String> =
+                    events.iter().take(10).map(|o| format!("k={} {:.2} ms", o.k, o.value_ns as f64 / 1e6)).collect();
+                s += &format!("  {what} misses: {}{}\n", listed.join(", "), if events.len() > 10 { ", …" } else { "" });
+            }
+        }
     }
     if let Ok(f) = serde_json::from_value::<FaultSection>(get("faults")) {
         let lost: u64 = f.lost_samples.values().sum();

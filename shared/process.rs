@@ -90,3 +90,51 @@ pub fn fail(process: &str, what: impl std::fmt::Display) -> ExitCode {
     eprintln!("{process}: error: {what}");
     ExitCode::FAILURE
 }
+
+/// Which stack process is starting: decides its core and scheduling.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// `fin-controller`: `[rt] controller_core`, SCHED_FIFO `controller_priority`.
+    Controller,
+    /// `fin-valve`: `[rt] io_core`, SCHED_FIFO `valve_priority`.
+    Valve,
+    /// `fin-plant`: `[rt] io_core`, SCHED_FIFO `plant_priority`.
+    Plant,
+    /// `fin-logger`: `[rt] io_core`, SCHED_OTHER.
+    Logger,
+}
+
+impl Role {
+    /// The real-time request of this role under `cfg`.
+    pub fn rt_request(self, cfg: &Config) -> RtRequest {
+        let rt = &cfg.rt;
+        match self {
+            Role::Controller => rt_request(cfg, rt.controller_core, Some(rt.controller_priority)),
+            Role::Valve => rt_request(cfg, rt.io_core, Some(rt.valve_priority)),
+            Role::Plant => rt_request(cfg, rt.io_core, Some(rt.plant_priority)),
+            Role::Logger => rt_request(cfg, rt.io_core, None),
+        }
+    }
+}
+
+/// What a started process holds on to: its config and the real-time set-up it obtained.
+#[derive(Debug)]
+pub struct Started {
+    /// The validated config (with the command-line overrides).
+    pub cfg: Config,
+    /// The scheduling and memory set-up obtained.
+    pub rt: RtReport,
+    /// Keeps `/dev/cpu_dma_latency` held.
+    pub guard: crate::rt::RtGuard,
+}
+
+/// The common start of every stack process: load and validate the config (exit 2 on a bad
+/// one), install the SIGINT/SIGTERM flag, apply the role's real-time set-up and warn loudly
+/// about anything refused (exit 1 when `require_rt` and refused).
+pub fn start(process: &str, args: &ProcessArgs, role: Role) -> Result<Started, ExitCode> {
+    let cfg = args.load_or_exit(process)?;
+    crate::rt::install_termination_handler();
+    let (rt, guard) = crate::rt::setup(&role.rt_request(&cfg)).map_err(|e| fail(process, e))?;
+    warn_rt(process, &rt);
+    Ok(Started { cfg, rt, guard })
+}

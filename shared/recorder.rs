@@ -109,49 +109,28 @@ pub trait Recordable: TopicSample + Serialize {
     fn stamp_ns(&self) -> u64;
 }
 
-impl Recordable for StateSample {
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn source_id(&self) -> u32 {
-        self.source_id
-    }
-    fn stamp_ns(&self) -> u64 {
-        self.sample_time_ns
-    }
+/// Implements [`Recordable`] from the name of a sample's timestamp field.
+macro_rules! recordable {
+    ($($ty:ty => $stamp:ident),* $(,)?) => {$(
+        impl Recordable for $ty {
+            fn seq(&self) -> u64 {
+                self.seq
+            }
+            fn source_id(&self) -> u32 {
+                self.source_id
+            }
+            fn stamp_ns(&self) -> u64 {
+                self.$stamp
+            }
+        }
+    )*};
 }
-impl Recordable for CommandSample {
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn source_id(&self) -> u32 {
-        self.source_id
-    }
-    fn stamp_ns(&self) -> u64 {
-        self.publish_ns
-    }
-}
-impl Recordable for ValveSample {
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn source_id(&self) -> u32 {
-        self.source_id
-    }
-    fn stamp_ns(&self) -> u64 {
-        self.applied_ns
-    }
-}
-impl Recordable for TelemetrySample {
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn source_id(&self) -> u32 {
-        self.source_id
-    }
-    fn stamp_ns(&self) -> u64 {
-        self.publish_ns
-    }
+
+recordable! {
+    StateSample => sample_time_ns,
+    CommandSample => publish_ns,
+    ValveSample => applied_ns,
+    TelemetrySample => publish_ns,
 }
 
 /// A JSON schema for `T`, derived from the fields of its serialised default (integers and

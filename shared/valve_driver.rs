@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
 use crate::ipc::{Ipc, IpcError, TopicPublisher, TopicSubscriber};
-use crate::latency::{LatencyFigures, LatencyHistogram};
+use crate::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
 use crate::rt::{now_ns, termination_requested, RtReport};
 use crate::samples::{valve_flags, CommandSample, ValveSample};
 use crate::valve::{ValveChannels, Watchdog};
@@ -48,6 +48,8 @@ pub struct ValveReport {
     pub latency_ns: std::collections::BTreeMap<String, LatencyFigures>,
     /// Whether both channels were vented when the driver stopped.
     pub vented_on_exit: bool,
+    /// Commands whose `actuation` exceeded the deadline (k, release, actuation).
+    pub miss_events: Vec<Outlier>,
 }
 
 /// The valve driver.
@@ -65,6 +67,7 @@ pub struct ValveDriver {
     last: Option<CommandSample>,
     channels: ValveChannels,
     actuation: LatencyHistogram,
+    miss_events: OutlierLog,
     counters: ValveCounters,
 }
 
@@ -85,6 +88,7 @@ impl ValveDriver {
             last: None,
             channels: ValveChannels::VENTED,
             actuation: LatencyHistogram::new(),
+            miss_events: OutlierLog::with_capacity(4096),
             counters: ValveCounters::default(),
         })
     }
@@ -149,7 +153,10 @@ impl ValveDriver {
         self.publish(c.k, c.release_ns, applied_ns, c.u_v, flags)?;
         let actuation = applied_ns.saturating_sub(c.release_ns);
         self.actuation.record(actuation);
-        self.counters.misses += u64::from(actuation > self.deadline_ns);
+        if actuation > self.deadline_ns {
+            self.counters.misses += 1;
+            self.miss_events.push(Outlier { k: c.k, release_ns: c.release_ns, value_ns: actuation });
+        }
         self.counters.applied += 1;
         Ok(())
     }
@@ -200,6 +207,12 @@ impl ValveDriver {
     pub fn report(&self, rt: RtReport) -> ValveReport {
         let mut latency_ns = std::collections::BTreeMap::new();
         latency_ns.insert("actuation".to_string(), self.actuation.figures());
-        ValveReport { rt, counters: self.counters, latency_ns, vented_on_exit: self.channels == ValveChannels::VENTED }
+        ValveReport {
+            rt,
+            counters: self.counters,
+            latency_ns,
+            vented_on_exit: self.channels == ValveChannels::VENTED,
+            miss_events: self.miss_events.events().to_vec(),
+        }
     }
 }

@@ -84,6 +84,13 @@ fn a_short_bench_under_cpu_load_yields_well_formed_outputs() {
     assert!(r.scheduling.contains_key("baseline") && r.scheduling.contains_key("fin-controller"));
     assert!(!r.host.kernel_release.is_empty());
 
+    // the percentile plot exists as SVG (with its labels as text) and as a decodable PNG
+    let svg = std::fs::read_to_string(out.join("bench-percentiles.svg")).unwrap();
+    assert!(svg.contains("<svg") && svg.contains("</svg>") && svg.contains("deadline"), "SVG lacks labels");
+    let png = std::fs::File::open(out.join("bench-percentiles.png")).unwrap();
+    let info = png::Decoder::new(std::io::BufReader::new(png)).read_info().unwrap().info().clone();
+    assert!(info.width >= 600 && info.height >= 400, "{}×{}", info.width, info.height);
+
     // every .hgrm parses and agrees with its count
     let mut files = Vec::new();
     hgrms(&out, &mut files);

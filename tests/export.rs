@@ -8,15 +8,11 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::Path;
 use std::process::Command;
-use std::sync::Mutex;
 
 use finstack::export::{export_csv, ExportError, TIME_COLUMNS};
 
-static SERIAL: Mutex<()> = Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
+mod common;
+use common::{serial, shm_left};
 
 /// Header and rows of a CSV file.
 fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
@@ -110,16 +106,6 @@ fn mcap_counts(path: &Path) -> BTreeMap<String, usize> {
         *counts.entry(topic).or_insert(0) += 1;
     }
     counts
-}
-
-/// Files iceoryx2 left in /dev/shm for `prefix`.
-fn shm_left(prefix: &str) -> Vec<String> {
-    std::fs::read_dir("/dev/shm")
-        .map(|rd| rd.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect::<Vec<_>>())
-        .unwrap_or_default()
-        .into_iter()
-        .filter(|name| name.starts_with(prefix))
-        .collect()
 }
 
 /// A 2 s run of the real stack, exported: one row per recorded message on each topic,

@@ -8,13 +8,15 @@
 //! no viewer font is needed); every PNG decodes, is at least 600×400 and has dark
 //! (text) pixels in its title band. Whether the plots look right is for a person to judge.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
 
 use finstack::latency::LatencyHistogram;
 use finstack::launcher::DeadlineSection;
 use finstack::report::{write_report, FigureFile, ReportError, ReportFiles};
 use finstack::RunSummary;
+
+mod common;
+use common::{config, finstack, run_ok, shm_left};
 
 /// Smallest figure size a figure must have, px.
 const MIN_SIZE_PX: (u32, u32) = (600, 400);
@@ -22,26 +24,6 @@ const MIN_SIZE_PX: (u32, u32) = (600, 400);
 const TITLE_BAND_PX: u32 = 50;
 /// Dark pixels the title band must hold: a 30 px title of ≥ 20 characters inks thousands.
 const MIN_TITLE_INK_PX: usize = 500;
-
-fn config(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config").join(name)
-}
-
-fn finstack(args: &[&str]) -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_finstack"));
-    c.args(args);
-    c
-}
-
-fn run_ok(cmd: &mut Command) {
-    let out = cmd.output().expect("finstack starts");
-    assert!(
-        out.status.success(),
-        "{cmd:?} failed\nstdout: {}\nstderr: {}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
 
 fn sim(cfg: &Path, out: &Path) {
     run_ok(finstack(&["sim", "--config"]).arg(cfg).arg("--out").arg(out));
@@ -200,18 +182,6 @@ fn a_config_this_version_cannot_load_is_read_field_by_field_with_a_note() {
     assert!(svg_text(&files.figure("command").unwrap().svg).contains("±u_max = 7.5 V"), "the file's own u_max_v");
     let html = check_html(&files);
     assert!(html.contains("does not load in this finstack"), "the page says so");
-}
-
-/// Entries iceoryx2 left in /dev/shm for this prefix.
-fn shm_left(prefix: &str) -> Vec<String> {
-    std::fs::read_dir("/dev/shm")
-        .map(|rd| {
-            rd.flatten()
-                .map(|e| e.file_name().to_string_lossy().into_owned())
-                .filter(|n| n.starts_with(prefix))
-                .collect()
-        })
-        .unwrap_or_default()
 }
 
 #[test]

@@ -65,6 +65,7 @@ fn check_lockstep_run(cfg: &Path, tag: &str) {
     assert!(faults.lost_samples.values().all(|&n| n == 0), "{faults:?}");
     let deadline: DeadlineSection = section(&summary, "deadline");
     assert_eq!(deadline.miss_events.len() as u64, deadline.response_misses, "every miss is named by cycle");
+    assert_eq!(deadline.actuation_miss_events.len() as u64, deadline.actuation_misses);
 
     // Every histogram holds one value per cycle, in summary.json and in its .hgrm file.
     let latency: BTreeMap<String, LatencyFigures> = section(&summary, "latency_ns");

@@ -10,12 +10,14 @@
 
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
-use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use finstack::ipc::{Ipc, MAX_SUBSCRIBER_BUFFER};
 use finstack::samples::{command_flags, TelemetrySample};
 use finstack::top::{render_to_string, sparkline_levels, Mode, TopError, TopState, WINDOW_NS};
+
+mod common;
+use common::{serial, shm_left};
 
 /// Relative resolution of a 3-significant-digit hdrhistogram.
 const HDR_RESOLUTION: f64 = 1e-3;
@@ -25,12 +27,6 @@ const RATE_EPS_HZ: f64 = 1e-9;
 const PERIOD_NS: u64 = 10_000_000;
 /// Release time of cycle 0 in the synthetic runs, ns.
 const T0_NS: u64 = 5_000_000_000;
-
-static SERIAL: Mutex<()> = Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 /// Cycle `k` of a synthetic controller on a 10 ms grid with the given response.
 fn cycle(k: u64, response_ns: u64) -> TelemetrySample {
@@ -196,16 +192,6 @@ impl Drop for Stack {
         let _ = child.kill();
         let _ = child.wait();
     }
-}
-
-/// Files iceoryx2 left in /dev/shm for `prefix`.
-fn shm_left(prefix: &str) -> Vec<String> {
-    std::fs::read_dir("/dev/shm")
-        .map(|rd| rd.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect::<Vec<_>>())
-        .unwrap_or_default()
-        .into_iter()
-        .filter(|name| name.starts_with(prefix))
-        .collect()
 }
 
 /// Subscribes to fin 3 of a live stack like `finstack top` does, feeds a second of telemetry

@@ -6,7 +6,7 @@ use std::time::Duration;
 use clap::Parser;
 use finstack::controller::{ControllerLoop, ControllerPorts};
 use finstack::ipc::Ipc;
-use finstack::process::{self, ProcessArgs};
+use finstack::process::{self, ProcessArgs, Role, Started};
 use finstack::rt_alloc::{self, RtAllocator};
 use finstack::{latency, rt};
 
@@ -26,11 +26,7 @@ struct Cli {
 
 fn run(cli: Cli) -> Result<(), ExitCode> {
     let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
-    let cfg = cli.args.load_or_exit(NAME)?;
-    rt::install_termination_handler();
-    let request = process::rt_request(&cfg, cfg.rt.controller_core, Some(cfg.rt.controller_priority));
-    let (rt_report, _rt_guard) = rt::setup(&request).map_err(|e| fail(&e))?;
-    process::warn_rt(NAME, &rt_report);
+    let Started { cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, &cli.args, Role::Controller)?;
     // One controller per fin: refuse to start beside a live one.
     let node_name = finstack::controller::node_name(cfg.fin.id);
     let owners = finstack::ipc::live_nodes_named(&cfg.ipc.prefix, &node_name).map_err(|e| fail(&e))?;

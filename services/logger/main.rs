@@ -4,9 +4,8 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use finstack::ipc::Ipc;
-use finstack::process::{self, ProcessArgs};
+use finstack::process::{self, ProcessArgs, Role, Started};
 use finstack::recorder::Recorder;
-use finstack::rt;
 
 const NAME: &str = "fin-logger";
 
@@ -22,10 +21,7 @@ struct Cli {
 
 fn run(cli: Cli) -> Result<(), ExitCode> {
     let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
-    let cfg = cli.args.load_or_exit(NAME)?;
-    rt::install_termination_handler();
-    let (rt_report, _rt_guard) = rt::setup(&process::rt_request(&cfg, cfg.rt.io_core, None)).map_err(|e| fail(&e))?;
-    process::warn_rt(NAME, &rt_report);
+    let Started { cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, &cli.args, Role::Logger)?;
     let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
     let recorder = Recorder::new(&ipc, &cli.args.out, Some(rt_report)).map_err(|e| fail(&e))?;
     process::announce_ready(NAME);

@@ -5,8 +5,7 @@ use std::process::ExitCode;
 use clap::Parser;
 use finstack::ipc::Ipc;
 use finstack::plant_emulator::PlantEmulator;
-use finstack::process::{self, ProcessArgs};
-use finstack::rt;
+use finstack::process::{self, ProcessArgs, Role, Started};
 
 const NAME: &str = "fin-plant";
 
@@ -24,12 +23,8 @@ struct Cli {
 
 fn run(cli: Cli) -> Result<(), ExitCode> {
     let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
-    let mut cfg = cli.args.load_or_exit(NAME)?;
+    let Started { mut cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, &cli.args, Role::Plant)?;
     cfg.plant.source_id = cli.source_id.unwrap_or(cfg.plant.source_id);
-    rt::install_termination_handler();
-    let request = process::rt_request(&cfg, cfg.rt.io_core, Some(cfg.rt.plant_priority));
-    let (rt_report, _rt_guard) = rt::setup(&request).map_err(|e| fail(&e))?;
-    process::warn_rt(NAME, &rt_report);
     let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
     let mut plant = PlantEmulator::new(&cfg, &ipc).map_err(|e| fail(&e))?;
     plant.publish_initial();

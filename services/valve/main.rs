@@ -4,9 +4,9 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use finstack::ipc::Ipc;
-use finstack::process::{self, ProcessArgs};
+use finstack::latency;
+use finstack::process::{self, ProcessArgs, Role, Started};
 use finstack::valve_driver::ValveDriver;
-use finstack::{latency, rt};
 
 const NAME: &str = "fin-valve";
 
@@ -21,11 +21,7 @@ struct Cli {
 
 fn run(cli: Cli) -> Result<(), ExitCode> {
     let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
-    let cfg = cli.args.load_or_exit(NAME)?;
-    rt::install_termination_handler();
-    let request = process::rt_request(&cfg, cfg.rt.io_core, Some(cfg.rt.valve_priority));
-    let (rt_report, _rt_guard) = rt::setup(&request).map_err(|e| fail(&e))?;
-    process::warn_rt(NAME, &rt_report);
+    let Started { cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, &cli.args, Role::Valve)?;
     let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
     let mut driver = ValveDriver::new(&cfg, &ipc).map_err(|e| fail(&e))?;
     process::announce_ready(NAME);
