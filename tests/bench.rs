@@ -55,18 +55,17 @@ fn a_short_bench_under_cpu_load_yields_well_formed_outputs() {
     let (r, _) = bench(&out, &format!("fb{}a_", std::process::id()), "cpu", None);
     assert!(!stress_ng_running(), "stress-ng must be stopped after the bench");
 
-    // counts: 100 Hz × 2 s = 200 releases (201 cycles k = 0..=200) within 1 %
+    // counts: 100 Hz × 2 s = 200 releases (201, k = 0..=200) within 1 %: every release is
+    // either measured or counted as skipped (a host stall skips releases, it never hides them)
     let expected = r.rate_hz * r.phase_duration_s;
-    for (measure, kinds) in &r.table {
-        for (kind, f) in kinds {
-            if measure == "hop" || kind == "cyclictest" {
-                continue; // hop pairs valve and telemetry samples; cyclictest has its own loop count
+    for phase in &r.phases {
+        for (measure, f) in &phase.measures {
+            if measure == "hop" || measure.ends_with("_co") {
+                continue; // hop pairs valve and telemetry samples; *_co adds synthetic values
             }
-            let c = f.latency.count as f64;
-            assert!(
-                (c - expected).abs() <= 0.01 * expected + 1.0,
-                "{measure} ({kind}): {c} values, expected ≈ {expected}"
-            );
+            let c = (f.latency.count + phase.skipped_periods) as f64;
+            let what = format!("{} {measure}", phase.kind);
+            assert!((c - expected).abs() <= 0.01 * expected + 1.0, "{what}: {c} values + skips, expected ≈ {expected}");
         }
     }
     for measure in ["wake", "compute", "response", "actuation", "state_age"] {

@@ -89,11 +89,12 @@ fn a_dead_plant_makes_the_controller_hold_and_a_new_one_resumes_without_a_kick()
 fn hot_swap_to_a_lagged_emulator_mid_run_keeps_tracking() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
+    // Lockstep: both emulators step on every valve sample (the second joins the controller's
+    // cycle), so host stalls delay cycles but cannot change what they compute.
     let base = std::fs::read_to_string(config("paper-sine.toml"))
         .unwrap()
         .replace("name = \"paper-sine\"", "")
-        .replace("duration_s = 10.0", "duration_s = 6.0")
-        .replace("L_mm = 35.0", "L_mm = 35.0\nmode = \"freerun\"");
+        .replace("duration_s = 10.0", "duration_s = 6.0");
     let cfg = write_cfg(dir.path(), "swap", &base);
     let lagged = write_cfg(
         dir.path(),
@@ -169,7 +170,12 @@ fn a_dead_valve_driver_is_flagged_the_plant_sees_0_v_and_a_restarted_one_resumes
     let no_act = u64::from(command_flags::NO_ACTUATION);
     let first = tel.iter().position(|t| flags(t) & no_act != 0).expect("missing actuation flagged");
     let back = first + tel[first..].iter().position(|t| flags(t) & no_act == 0).expect("actuation returns");
-    assert!(tel[back..].iter().filter(|t| flags(t) & no_act != 0).count() == 0, "flag clears for good");
+    // The flag clears once the restarted driver acknowledges (a later host stall of more than
+    // stale_after_periods may flag a cycle again, so: nearly all, and the last, are clear).
+    let after = &tel[back..];
+    let flagged = after.iter().filter(|t| flags(t) & no_act != 0).count();
+    assert!(flagged * 20 <= after.len(), "{flagged} of {} cycles still flagged", after.len());
+    assert_eq!(flags(after.last().unwrap()) & no_act, 0);
     // while the driver is gone (from the flag until the restarted driver's first output),
     // the emulator holds u_eff at 0 V
     let t_first = tel[first]["release_ns"].as_u64().unwrap();
