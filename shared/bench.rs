@@ -531,27 +531,15 @@ fn merge(merged: &mut BTreeMap<(String, String), LatencyHistogram>, measure: &st
 /// command published → valve output applied, per cycle, from a run's recording: the IPC
 /// hop plus the valve driver's wake-up.
 fn hop_histogram(run_dir: &Path) -> Option<LatencyHistogram> {
-    let bytes = std::fs::read(run_dir.join("recording.mcap")).ok()?;
     let mut published: BTreeMap<u64, u64> = BTreeMap::new();
     let mut applied: Vec<(u64, u64)> = Vec::new();
-    for msg in mcap::MessageStream::new(&bytes).ok()?.map_while(Result::ok) {
-        let topic = msg.channel.topic.rsplit('/').next().unwrap_or_default().to_string();
-        let v: serde_json::Value = match serde_json::from_slice(&msg.data) {
-            Ok(v) => v,
-            Err(_) => continue,
-        };
-        let field = |name: &str| v.get(name).and_then(serde_json::Value::as_u64);
-        match topic.as_str() {
+    let from_command = u64::from(crate::samples::valve_flags::FROM_COMMAND);
+    for m in crate::recorder::read_recording(&run_dir.join("recording.mcap")) {
+        match m.topic.as_str() {
             "telemetry" => {
-                if let (Some(k), Some(p)) = (field("k"), field("publish_ns")) {
-                    published.insert(k, p);
-                }
+                published.insert(m.u64("k"), m.u64("publish_ns"));
             }
-            "valve" if field("flags").unwrap_or(0) & u64::from(crate::samples::valve_flags::FROM_COMMAND) != 0 => {
-                if let (Some(k), Some(a)) = (field("command_k"), field("applied_ns")) {
-                    applied.push((k, a));
-                }
-            }
+            "valve" if m.u64("flags") & from_command != 0 => applied.push((m.u64("command_k"), m.u64("applied_ns"))),
             _ => {}
         }
     }

@@ -127,16 +127,14 @@ fn read_recordings(dir: &Path) -> Recorded {
     let mut r = Recorded::default();
     for n in 0.. {
         let path = dir.join(crate::recorder::segment_file("recording", "mcap", n));
-        let Ok(bytes) = std::fs::read(&path) else { break };
-        let Ok(stream) = mcap::MessageStream::new(&bytes) else { continue };
-        for msg in stream.map_while(Result::ok) {
-            let topic = msg.channel.topic.rsplit('/').next().unwrap_or_default().to_string();
-            let Ok(v) = serde_json::from_slice::<serde_json::Value>(&msg.data) else { continue };
-            let u = |name: &str| v.get(name).and_then(serde_json::Value::as_u64).unwrap_or(0);
-            match topic.as_str() {
-                "telemetry" => r.telemetry.push((u("release_ns"), u("k"), u("flags") as u32)),
-                "valve" => r.valve.push((u("applied_ns"), u("flags") as u32)),
-                "command" => r.commands.push(u("publish_ns")),
+        if !path.exists() {
+            break;
+        }
+        for m in crate::recorder::read_recording(&path) {
+            match m.topic.as_str() {
+                "telemetry" => r.telemetry.push((m.u64("release_ns"), m.u64("k"), m.u64("flags") as u32)),
+                "valve" => r.valve.push((m.u64("applied_ns"), m.u64("flags") as u32)),
+                "command" => r.commands.push(m.u64("publish_ns")),
                 _ => {}
             }
         }
@@ -158,96 +156,63 @@ pub fn analyse(events: &[FaultEvent], dir: &Path, lost: &BTreeMap<String, u64>) 
     let first_telemetry_after =
         |t: u64, pred: &dyn Fn(u32) -> bool| rec.telemetry.iter().find(|(r, _, f)| *r >= t && pred(*f));
     let k_at = |t: u64| rec.telemetry.iter().rev().find(|(r, _, _)| *r < t).map(|(_, k, _)| *k);
+    let valve_after = |t: u64, flag: u32| rec.valve.iter().find(|(v, f)| *v >= t && f & flag != 0).map(|(v, _)| *v);
     events
         .iter()
         .map(|e| {
             let fault: Fault = e.fault.parse().expect("events come from parsed faults");
-            let cycles_to = |k: u64| k_at(e.at_ns).map(|k0| k.saturating_sub(k0));
-            let none = |what: &str| FaultReaction {
-                fault: e.fault.clone(),
-                reaction: what.into(),
-                latency_ms: None,
-                cycles: None,
+            let t0 = e.at_ns;
+            let telemetry = |pred: &dyn Fn(u32) -> bool| {
+                first_telemetry_after(t0, pred).map(|(r, k, _)| (*r, k_at(t0).map(|k0| k.saturating_sub(k0))))
             };
-            match (fault.action, fault.process) {
-                (FaultAction::Kill | FaultAction::Term, "fin-plant") => {
-                    match first_telemetry_after(e.at_ns, &|f| f & command_flags::HOLD != 0) {
-                        Some((r, k, _)) => FaultReaction {
-                            fault: e.fault.clone(),
-                            reaction: "controller holds (u = 0, observer frozen)".into(),
-                            latency_ms: Some(ms(e.at_ns, *r)),
-                            cycles: cycles_to(*k),
-                        },
-                        None => none("controller did not hold (not recorded)"),
-                    }
-                }
-                (FaultAction::Restart, "fin-plant") => {
-                    match first_telemetry_after(e.at_ns, &|f| f & command_flags::HOLD == 0) {
-                        Some((r, k, _)) => FaultReaction {
-                            fault: e.fault.clone(),
-                            reaction: "control resumes (ẑ1 re-seeded from y)".into(),
-                            latency_ms: Some(ms(e.at_ns, *r)),
-                            cycles: cycles_to(*k),
-                        },
-                        None => none("control did not resume (not recorded)"),
-                    }
-                }
-                (FaultAction::Kill | FaultAction::Term, "fin-valve") => {
-                    match first_telemetry_after(e.at_ns, &|f| f & command_flags::NO_ACTUATION != 0) {
-                        Some((r, k, _)) => FaultReaction {
-                            fault: e.fault.clone(),
-                            reaction: "controller flags missing actuation".into(),
-                            latency_ms: Some(ms(e.at_ns, *r)),
-                            cycles: cycles_to(*k),
-                        },
-                        None => none("missing actuation not flagged (not recorded)"),
-                    }
-                }
-                (FaultAction::Restart, "fin-valve") => {
-                    match rec.valve.iter().find(|(t, f)| *t >= e.at_ns && f & valve_flags::FROM_COMMAND != 0) {
-                        Some((t, _)) => FaultReaction {
-                            fault: e.fault.clone(),
-                            reaction: "valve driver applies commands again".into(),
-                            latency_ms: Some(ms(e.at_ns, *t)),
-                            cycles: None,
-                        },
-                        None => none("no command applied after the restart (not recorded)"),
-                    }
-                }
-                (FaultAction::Kill | FaultAction::Term, "fin-controller") => {
-                    let vent = valve_flags::WATCHDOG_VENTED;
-                    match rec.valve.iter().find(|(t, f)| *t >= e.at_ns && f & vent != 0) {
-                        Some((t, _)) => FaultReaction {
-                            fault: e.fault.clone(),
-                            reaction: "valve watchdog vents both channels".into(),
-                            latency_ms: Some(ms(e.at_ns, *t)),
-                            cycles: None,
-                        },
-                        None => none("no watchdog vent recorded"),
-                    }
-                }
-                (FaultAction::Restart, "fin-controller") => match rec.commands.iter().find(|t| **t >= e.at_ns) {
-                    Some(t) => FaultReaction {
-                        fault: e.fault.clone(),
-                        reaction: "restarted controller commands again".into(),
-                        latency_ms: Some(ms(e.at_ns, *t)),
-                        cycles: None,
-                    },
-                    None => none("no command after the restart (not recorded)"),
-                },
+            let valve = |flag| valve_after(t0, flag).map(|t| (t, None));
+            // (when and after how many cycles it was observed, what it is, what its absence means)
+            let (observed, seen, missing) = match (fault.action, fault.process) {
+                (FaultAction::Kill | FaultAction::Term, "fin-plant") => (
+                    telemetry(&|f| f & command_flags::HOLD != 0),
+                    "controller holds (u = 0, observer frozen)",
+                    "controller did not hold (not recorded)",
+                ),
+                (FaultAction::Restart, "fin-plant") => (
+                    telemetry(&|f| f & command_flags::HOLD == 0),
+                    "control resumes (ẑ1 re-seeded from y)",
+                    "control did not resume (not recorded)",
+                ),
+                (FaultAction::Kill | FaultAction::Term, "fin-valve") => (
+                    telemetry(&|f| f & command_flags::NO_ACTUATION != 0),
+                    "controller flags missing actuation",
+                    "missing actuation not flagged (not recorded)",
+                ),
+                (FaultAction::Restart, "fin-valve") => (
+                    valve(valve_flags::FROM_COMMAND),
+                    "valve driver applies commands again",
+                    "no command applied after the restart (not recorded)",
+                ),
+                (FaultAction::Kill | FaultAction::Term, "fin-controller") => (
+                    valve(valve_flags::WATCHDOG_VENTED),
+                    "valve watchdog vents both channels",
+                    "no watchdog vent recorded",
+                ),
+                (FaultAction::Restart, "fin-controller") => (
+                    rec.commands.iter().find(|t| **t >= t0).map(|t| (*t, None)),
+                    "restarted controller commands again",
+                    "no command after the restart (not recorded)",
+                ),
                 (_, _) => {
                     let total: u64 = lost.values().sum();
                     let per: Vec<String> = lost.iter().map(|(t, n)| format!("{t} {n}")).collect();
-                    FaultReaction {
-                        fault: e.fault.clone(),
-                        reaction: format!(
-                            "recording continues in a new segment; {total} samples not recorded ({})",
-                            per.join(", ")
-                        ),
-                        latency_ms: None,
-                        cycles: None,
-                    }
+                    let reaction = format!(
+                        "recording continues in a new segment; {total} samples not recorded ({})",
+                        per.join(", ")
+                    );
+                    return FaultReaction { fault: e.fault.clone(), reaction, latency_ms: None, cycles: None };
                 }
+            };
+            FaultReaction {
+                fault: e.fault.clone(),
+                reaction: if observed.is_some() { seen } else { missing }.into(),
+                latency_ms: observed.map(|(t, _)| ms(t0, t)),
+                cycles: observed.and_then(|(_, k)| k),
             }
         })
         .collect()

@@ -87,18 +87,6 @@ pub struct LoggerReport {
     pub rt: Option<crate::rt::RtReport>,
 }
 
-impl LoggerReport {
-    /// Samples recorded on a topic, over all producers.
-    pub fn recorded(&self, topic: &str) -> u64 {
-        self.topics.get(topic).map_or(0, |m| m.iter().map(|c| c.recorded).sum())
-    }
-
-    /// Samples lost on a topic, over all producers.
-    pub fn lost(&self, topic: &str) -> u64 {
-        self.topics.get(topic).map_or(0, |m| m.iter().map(|c| c.lost).sum())
-    }
-}
-
 /// How a sample type is recorded.
 pub trait Recordable: TopicSample + Serialize {
     /// Per-source sequence number.
@@ -362,4 +350,36 @@ fn drain_channel<T: Recordable>(
     })?;
     report.trajectory_rows += rows;
     result
+}
+
+/// One recorded message: the topic (last component of the channel, e.g. `telemetry`) and its
+/// JSON payload.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedMessage {
+    /// `state`, `command`, `valve` or `telemetry`.
+    pub topic: String,
+    /// The sample as recorded.
+    pub value: serde_json::Value,
+}
+
+impl RecordedMessage {
+    /// An unsigned integer field (0 when absent).
+    pub fn u64(&self, field: &str) -> u64 {
+        self.value.get(field).and_then(serde_json::Value::as_u64).unwrap_or(0)
+    }
+}
+
+/// Every message of the MCAP file at `path`, in file order. A SIGKILLed logger leaves its last
+/// chunk unfinished: reading stops there. A missing or unreadable file gives nothing.
+pub fn read_recording(path: &Path) -> Vec<RecordedMessage> {
+    let Ok(bytes) = std::fs::read(path) else { return Vec::new() };
+    let Ok(stream) = mcap::MessageStream::new(&bytes) else { return Vec::new() };
+    stream
+        .map_while(Result::ok)
+        .filter_map(|msg| {
+            let topic = msg.channel.topic.rsplit('/').next().unwrap_or_default().to_string();
+            let value = serde_json::from_slice(&msg.data).ok()?;
+            Some(RecordedMessage { topic, value })
+        })
+        .collect()
 }
