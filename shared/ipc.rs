@@ -316,12 +316,7 @@ impl<T: TopicSample> TopicSubscriber<T> {
 
     /// Calls `f` on every unread sample in order; returns how many there were.
     pub fn drain(&self, mut f: impl FnMut(T)) -> Result<usize, IpcError> {
-        let mut n = 0;
-        while let Some(v) = self.try_next()? {
-            f(v);
-            n += 1;
-        }
-        Ok(n)
+        self.drain_with_origin(|_, v| f(v))
     }
 
     /// Blocks until a publisher notifies or `timeout` passes, consuming the pending events.

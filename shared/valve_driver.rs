@@ -104,7 +104,7 @@ impl ValveDriver {
             self.commands.wait(Duration::from_nanos(wait_ns))?;
             self.step()?;
         }
-        self.vent(valve_flags::SHUTDOWN_VENTED)?;
+        self.vent(valve_flags::SHUTDOWN_VENTED);
         Ok(())
     }
 
@@ -120,23 +120,22 @@ impl ValveDriver {
         match newest {
             Some(c) => {
                 self.counters.superseded += n - 1;
-                self.apply(c)
+                self.apply(c);
             }
-            None => {
-                if self.watchdog.expired(now_ns()) {
-                    if !self.tripped {
-                        self.counters.watchdog_trips += 1;
-                        self.tripped = true;
-                    }
-                    self.counters.watchdog_vent_samples += 1;
-                    self.vent(valve_flags::WATCHDOG_VENTED)?;
+            None if self.watchdog.expired(now_ns()) => {
+                if !self.tripped {
+                    self.counters.watchdog_trips += 1;
+                    self.tripped = true;
                 }
-                Ok(())
+                self.counters.watchdog_vent_samples += 1;
+                self.vent(valve_flags::WATCHDOG_VENTED);
             }
+            None => {}
         }
+        Ok(())
     }
 
-    fn apply(&mut self, c: CommandSample) -> Result<(), IpcError> {
+    fn apply(&mut self, c: CommandSample) {
         let mut flags = valve_flags::FROM_COMMAND;
         if !c.u_v.is_finite() {
             flags |= valve_flags::REJECTED_COMMAND;
@@ -150,7 +149,7 @@ impl ValveDriver {
         let applied_ns = now_ns();
         self.watchdog.feed(applied_ns);
         self.last = Some(c);
-        self.publish(c.k, c.release_ns, applied_ns, c.u_v, flags)?;
+        self.publish(c.k, c.release_ns, applied_ns, c.u_v, flags);
         let actuation = applied_ns.saturating_sub(c.release_ns);
         self.actuation.record(actuation);
         if actuation > self.deadline_ns {
@@ -158,23 +157,18 @@ impl ValveDriver {
             self.miss_events.push(Outlier { k: c.k, release_ns: c.release_ns, value_ns: actuation });
         }
         self.counters.applied += 1;
-        Ok(())
     }
 
-    fn vent(&mut self, flag: u32) -> Result<(), IpcError> {
+    /// Both channels to 0 V, published with `flag`.
+    fn vent(&mut self, flag: u32) {
         self.channels = ValveChannels::VENTED;
         let (k, release, u) = self.last.map_or((0, 0, 0.0), |c| (c.k, c.release_ns, c.u_v));
-        self.publish(k, release, now_ns(), u, flag)
+        self.publish(k, release, now_ns(), u, flag);
     }
 
-    fn publish(
-        &mut self,
-        command_k: u64,
-        release_ns: u64,
-        applied_ns: u64,
-        u_cmd_v: f64,
-        flags: u32,
-    ) -> Result<(), IpcError> {
+    /// Publishes the channels as applied; a failed send is counted, not fatal (the next
+    /// command or vent publishes again).
+    fn publish(&mut self, command_k: u64, release_ns: u64, applied_ns: u64, u_cmd_v: f64, flags: u32) {
         let sample = ValveSample {
             seq: self.seq,
             command_k,
@@ -190,7 +184,6 @@ impl ValveDriver {
         if self.output.publish(sample).is_err() {
             self.counters.publish_errors += 1;
         }
-        Ok(())
     }
 
     /// The channels currently applied.
