@@ -402,12 +402,8 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
         let sdir = opts.out.join(format!("pair-{pair}-stack"));
         let mut scfg = cfg.clone();
         scfg.name = format!("{}-bench-{pair}", cfg.name);
-        let run_opts = RunOptions {
-            out: sdir.clone(),
-            bin_dir: opts.finstack_exe.parent().map(PathBuf::from).unwrap_or_default(),
-            progress: false,
-            ..RunOptions::default()
-        };
+        let run_opts =
+            RunOptions { out: sdir.clone(), exe: opts.finstack_exe.clone(), progress: false, ..RunOptions::default() };
         let summary = run_stack(&scfg, &run_opts).map_err(|source| BenchError::Stack { pair, source })?;
         let mut measures = BTreeMap::new();
         for m in ["wake", "compute", "response", "actuation", "state_age", "wake_co", "response_co"] {
@@ -464,7 +460,7 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
         )?;
     }
     drop(load);
-    if let Err(e) = crate::ipc::remove_unused_domain(&cfg.ipc.prefix) {
+    if let Err(e) = crate::ipc::clean_up_domain(&cfg.ipc.prefix) {
         eprintln!("finstack bench: warning: iceoryx2 clean-up of prefix {:?}: {e}", cfg.ipc.prefix);
     }
 

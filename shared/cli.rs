@@ -69,6 +69,8 @@ enum Cmd {
         keep_going: bool,
     },
     /// Make a fin's controller follow another state source (hot swap), at a cycle boundary.
+    /// Refused (exit 1, with the reason) when that source is not delivering valid, fresh
+    /// states: the controller then keeps following its source.
     Swap {
         #[command(flatten)]
         cfg: ConfigArg,
@@ -78,7 +80,7 @@ enum Cmd {
         /// The `source_id` of the plant emulator or hardware driver to follow.
         #[arg(long)]
         to: u32,
-        /// How long to wait for the controller to confirm the switch, ms.
+        /// How long to wait for the controller's answer, ms.
         #[arg(long, default_value_t = 2000)]
         timeout_ms: u64,
     },
@@ -137,6 +139,19 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
     },
+    /// One process of the stack (started by `finstack run`; the `fin-*` binaries run the same
+    /// code): `controller`, `valve`, `plant` or `logger`.
+    #[command(hide = true)]
+    Service {
+        /// Which process.
+        #[arg(value_enum)]
+        role: crate::process::Role,
+        #[command(flatten)]
+        args: crate::process::ProcessArgs,
+        /// Plant only: override `[plant] source_id` (run a second emulator beside the first).
+        #[arg(long)]
+        source_id: Option<u32>,
+    },
     /// Receiver side of the IPC hop comparison (started by `finstack bench`).
     #[command(hide = true)]
     IpcHopReceiver {
@@ -157,13 +172,60 @@ fn parse_fault(s: &str) -> Result<crate::faults::Fault, String> {
     s.parse()
 }
 
-fn load(arg: &ConfigArg) -> Result<Config, ExitCode> {
-    let mut cfg = Config::load(arg.config.as_deref()).map_err(report_config_error)?;
-    if let Some(p) = &arg.ipc_prefix {
-        cfg.ipc.prefix = p.clone();
-        cfg.validate().map_err(report_config_error)?;
+impl ConfigArg {
+    fn load(&self) -> Result<Config, ConfigError> {
+        Config::load_with(self.config.as_deref(), |cfg| {
+            if let Some(p) = &self.ipc_prefix {
+                cfg.ipc.prefix = p.clone();
+            }
+        })
     }
-    Ok(cfg)
+}
+
+fn load(arg: &ConfigArg) -> Result<Config, ExitCode> {
+    arg.load().map_err(report_config_error)
+}
+
+/// Creates the run directory and checks that it takes a file, before anything starts: a bad
+/// `--out` is a usage error (exit 2), not a failure halfway through a run.
+fn prepare_out_dir(out: &std::path::Path) -> Result<(), ExitCode> {
+    let probe = out.join(".finstack-write-test");
+    let result = std::fs::create_dir_all(out)
+        .and_then(|()| std::fs::write(&probe, b""))
+        .and_then(|()| std::fs::remove_file(&probe));
+    result.map_err(|e| usage_error(&format!("--out {}: cannot write the run directory: {e}", out.display())))
+}
+
+/// A fault plan must fit the run: every step within `duration_s`, and a restart only of a
+/// process the plan stopped before.
+fn check_fault_plan(cfg: &Config, faults: &[crate::faults::Fault]) -> Result<(), ExitCode> {
+    use crate::faults::FaultAction;
+    let mut plan = faults.to_vec();
+    plan.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
+    let mut stopped: Vec<&str> = Vec::new();
+    for f in &plan {
+        if f.at_s > cfg.loop_.duration_s {
+            return Err(usage_error(&format!(
+                "--fault {f}: at {} s lies beyond the run (loop.duration_s = {} s)",
+                f.at_s, cfg.loop_.duration_s
+            )));
+        }
+        match f.action {
+            FaultAction::Kill | FaultAction::Term => stopped.push(f.process),
+            FaultAction::Restart => match stopped.iter().position(|p| *p == f.process) {
+                Some(i) => {
+                    stopped.remove(i);
+                }
+                None => {
+                    return Err(usage_error(&format!(
+                        "--fault {f}: restarts {} without an earlier kill or term of it in the plan",
+                        f.process
+                    )))
+                }
+            },
+        }
+    }
+    Ok(())
 }
 
 /// A bad config: one line naming every broken rule (`finstack check` lists them instead).
@@ -179,7 +241,7 @@ fn report_config_error(e: ConfigError) -> ExitCode {
 }
 
 fn check(arg: &ConfigArg) -> Result<(), ExitCode> {
-    match Config::load(arg.config.as_deref()) {
+    match arg.load() {
         Ok(_) => {
             println!("ok");
             Ok(())
@@ -220,9 +282,11 @@ fn exe() -> PathBuf {
 /// Parses the command line and runs the command.
 pub fn main() -> ExitCode {
     let result = match Cli::parse().command {
+        Cmd::Service { role, args, source_id } => return crate::service::run(role, &args, source_id),
         Cmd::Check { cfg } => check(&cfg),
         Cmd::Sim { cfg, out, no_report } => load(&cfg).and_then(|cfg| {
             let out = default_out(out, &cfg.name);
+            prepare_out_dir(&out)?;
             let summary = crate::sim::run_sim_to_dir(&cfg, &out, |_, _| {})
                 .map_err(|e| failure(format!("writing {}: {e}", out.display())))?;
             print!("{}", summary.tracking_text());
@@ -234,16 +298,22 @@ pub fn main() -> ExitCode {
         }),
         Cmd::Report { dir } => report(&dir),
         Cmd::Run { cfg, out, quiet, no_report, faults, keep_going } => load(&cfg).and_then(|cfg| {
+            check_fault_plan(&cfg, &faults)?;
+            let out = default_out(out, &cfg.name);
+            prepare_out_dir(&out)?;
             crate::rt::install_termination_handler();
             let exe = exe();
             let opts = crate::launcher::RunOptions {
-                out: default_out(out, &cfg.name),
-                bin_dir: exe.parent().map(PathBuf::from).unwrap_or_default(),
+                out,
+                exe,
                 progress: !quiet,
                 keep_going: keep_going || !faults.is_empty(),
                 faults,
             };
-            let summary = crate::launcher::run_stack(&cfg, &opts).map_err(failure)?;
+            let summary = crate::launcher::run_stack(&cfg, &opts).map_err(|e| match e {
+                crate::launcher::RunError::RtRequired(_) => usage_error(&e.to_string()),
+                other => failure(other),
+            })?;
             print!("{}", crate::launcher::summary_table(&summary));
             if !no_report {
                 report(&opts.out)?;
@@ -256,8 +326,9 @@ pub fn main() -> ExitCode {
                 if !(duration.is_finite() && duration > 0.0) {
                     return Err(usage_error(&format!("--duration = {duration}: must be > 0 seconds")));
                 }
-                if !(rate.is_finite() && rate > 0.0 && rate <= 100_000.0) {
-                    return Err(usage_error(&format!("--rate = {rate}: must satisfy 0 < rate <= 100000 Hz")));
+                let max_rate = 1.0 / crate::config::MIN_PERIOD_S;
+                if !(rate.is_finite() && rate > 0.0 && rate <= max_rate) {
+                    return Err(usage_error(&format!("--rate = {rate}: must satisfy 0 < rate <= {max_rate} Hz")));
                 }
                 if pairs == 0 {
                     return Err(usage_error("--pairs = 0: must be at least 1"));
@@ -284,9 +355,17 @@ pub fn main() -> ExitCode {
             }),
         Cmd::Swap { cfg, fin, to, timeout_ms } => load(&cfg).and_then(|mut cfg| {
             cfg.fin.id = fin.unwrap_or(cfg.fin.id);
-            let k =
-                crate::control::swap_source(&cfg, to, std::time::Duration::from_millis(timeout_ms)).map_err(failure)?;
-            println!("fin {} now follows source {to} (from cycle k = {k})", cfg.fin.id);
+            use crate::control::SwapOutcome;
+            match crate::control::swap_source(&cfg, to, std::time::Duration::from_millis(timeout_ms))
+                .map_err(failure)?
+            {
+                SwapOutcome::Switched { k } => {
+                    println!("fin {} now follows source {to} (from cycle k = {k})", cfg.fin.id)
+                }
+                SwapOutcome::AlreadyFollowing { k } => {
+                    println!("fin {} already follows source {to} (at cycle k = {k})", cfg.fin.id)
+                }
+            }
             Ok(())
         }),
         Cmd::Top { cfg, fins, refresh_ms } => load(&cfg).and_then(|cfg| {

@@ -25,6 +25,15 @@ pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
 /// Tolerance applied when deciding whether a step reference has taken effect at sample k:
 /// a step at `t_s` is active from the first k with `k·period_s >= t_s − STEP_TIME_EPS_S`.
 pub const STEP_TIME_EPS_S: f64 = 1e-9;
+/// Shortest period the stack serves, s: the valve driver's watchdog wakes at most every
+/// 100 µs, and a faster loop would spend its cycle in wake-ups.
+pub const MIN_PERIOD_S: f64 = 1e-4;
+/// Longest run, s (one day): a run's recording grows with its length, so a typo must not
+/// fill the disk.
+pub const MAX_DURATION_S: f64 = 86_400.0;
+/// Longest `[ipc] prefix`: iceoryx2 builds its file names from the prefix, the service name
+/// and a hash, and a file name has at most 255 bytes.
+pub const MAX_PREFIX_LEN: usize = 32;
 
 /// The whole configuration of one fin's stack.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -445,7 +454,13 @@ impl Config {
     /// Reads, parses and validates a config file, or the embedded default when `path` is
     /// `None`.
     pub fn load(path: Option<&Path>) -> Result<Self, ConfigError> {
-        let cfg = match path {
+        Self::load_with(path, |_| {})
+    }
+
+    /// Like [`Config::load`], applying command-line overrides (`--ipc-prefix`, `--fin`)
+    /// before validating, so that an override breaks a rule as loudly as the file would.
+    pub fn load_with(path: Option<&Path>, overrides: impl FnOnce(&mut Config)) -> Result<Self, ConfigError> {
+        let mut cfg = match path {
             None => Self::embedded_default(),
             Some(p) => {
                 let text =
@@ -453,6 +468,7 @@ impl Config {
                 Self::parse_named(&text, &p.display().to_string())?
             }
         };
+        overrides(&mut cfg);
         cfg.validate()?;
         Ok(cfg)
     }
@@ -478,9 +494,21 @@ impl Config {
             v.push("name", &format!("{:?}", self.name), "must be a non-empty file name without '/'");
         }
         let l = &self.loop_;
-        v.positive("loop.period_s", l.period_s);
+        if v.positive("loop.period_s", l.period_s) && l.period_s < MIN_PERIOD_S {
+            v.push(
+                "loop.period_s",
+                &l.period_s.to_string(),
+                &format!("must be at least {MIN_PERIOD_S} s (10 kHz; the valve driver's shortest wait)"),
+            );
+        }
         if v.finite("loop.duration_s", l.duration_s) && l.period_s.is_finite() && l.duration_s < l.period_s {
             v.push("loop.duration_s", &l.duration_s.to_string(), "must satisfy duration_s >= period_s");
+        } else if l.duration_s > MAX_DURATION_S {
+            v.push(
+                "loop.duration_s",
+                &l.duration_s.to_string(),
+                &format!("must be at most {MAX_DURATION_S} s (one day)"),
+            );
         }
         if let Some(d) = l.deadline_s {
             if v.finite("loop.deadline_s", d) && !(d > 0.0 && d <= l.period_s) {
@@ -543,6 +571,14 @@ impl Config {
             || !prefix.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-' || ch == '.')
         {
             v.push("ipc.prefix", &format!("{prefix:?}"), "must be non-empty ASCII letters, digits, '_', '-' or '.'");
+        } else if prefix.len() > MAX_PREFIX_LEN {
+            v.push(
+                "ipc.prefix",
+                &format!("{prefix:?}"),
+                &format!("must be at most {MAX_PREFIX_LEN} characters (it is {})", prefix.len()),
+            );
+        } else if prefix.starts_with('.') {
+            v.push("ipc.prefix", &format!("{prefix:?}"), "must not start with '.' (no '.', '..' or hidden files)");
         }
         let rt = &self.rt;
         for (name, prio) in [
@@ -613,11 +649,14 @@ impl Validator {
         }
     }
 
-    fn positive(&mut self, field: &str, value: f64) {
+    /// Checks value > 0; returns whether it is (so that further rules are checked only then).
+    fn positive(&mut self, field: &str, value: f64) -> bool {
         if self.finite(field, value) && value <= 0.0 {
             let short = field.rsplit('.').next().unwrap_or(field);
             self.push(field, &value.to_string(), &format!("must satisfy {short} > 0"));
+            return false;
         }
+        value.is_finite()
     }
 
     fn non_negative(&mut self, field: &str, value: f64) {

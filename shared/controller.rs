@@ -28,8 +28,8 @@ use crate::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
 use crate::reference::Reference;
 use crate::rt::{now_ns, termination_requested, PeriodicClock, Release, RtReport};
 use crate::samples::{
-    command_flags, control_commands, valve_flags, CommandSample, ControlSample, StateSample, TelemetrySample,
-    ValveSample,
+    command_flags, control_commands, control_status, valve_flags, CommandSample, ControlReply, ControlSample,
+    StateSample, TelemetrySample, ValveSample,
 };
 use crate::trajectory::TrajectoryRow;
 
@@ -63,6 +63,8 @@ pub struct ControllerPorts {
     pub valve: TopicSubscriber<ValveSample>,
     /// `fin/<id>/control`: operator commands (`finstack swap`).
     pub control: TopicSubscriber<ControlSample>,
+    /// `fin/<id>/control_reply`: what the controller did with each operator command.
+    pub control_reply: TopicPublisher<ControlReply>,
 }
 
 impl ControllerPorts {
@@ -74,6 +76,7 @@ impl ControllerPorts {
             telemetry: ipc.publisher::<TelemetrySample>()?,
             valve: ipc.subscriber::<ValveSample>(16)?,
             control: ipc.subscriber::<ControlSample>(4)?,
+            control_reply: ipc.publisher::<ControlReply>()?,
         })
     }
 }
@@ -151,6 +154,13 @@ pub struct ControllerCounters {
     pub source_switches: u64,
     /// Cycles flagged NO_ACTUATION: no valve output acknowledged the recent commands.
     pub missing_actuation_cycles: u64,
+    /// Receive errors on the `control` or `valve` topic (counted; the loop goes on).
+    pub receive_errors: u64,
+    /// Swap requests refused (unknown or stale source, unknown command).
+    pub refused_controls: u64,
+    /// Cycles this controller instance skipped at its start because it resumed a run that
+    /// an earlier instance began (`run-clock.json`), i.e. the cycle it resumed at.
+    pub resumed_at_k: Option<u64>,
 }
 
 /// What `fin-controller` writes to `controller.json` after its last cycle.
@@ -190,6 +200,71 @@ struct Settings {
     max_abs_y_mm: f64,
 }
 
+/// What the loop does with the next fresh state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Mode {
+    /// Normal ADRC steps.
+    Tracking,
+    /// No fresh state (the source is gone or silent): u = 0, observer frozen. On the next
+    /// fresh state ẑ1 is re-seeded to y (ẑ2 kept), so control resumes without a kick.
+    Holding,
+    /// A new source was switched to, or the run resumed after a controller restart: the next
+    /// fresh state re-seeds ẑ1 to y. Unlike `Holding`, a lockstep cycle still waits for it.
+    Reseed,
+}
+
+/// The run's clock, shared by every controller instance of one run: written to
+/// `run-clock.json` in the run directory by the first instance, read by a restarted one, so
+/// that it resumes with the same reference time, cycle index and end instead of starting
+/// again at t = 0. Removed when the last cycle has run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RunEpoch {
+    /// t_0, CLOCK_MONOTONIC ns.
+    pub t0_ns: u64,
+    /// Period, ns.
+    pub period_ns: u64,
+    /// Index of the last cycle.
+    pub last_k: u64,
+}
+
+/// The file of [`RunEpoch`] in the run directory.
+pub const RUN_CLOCK_FILE: &str = "run-clock.json";
+
+impl RunEpoch {
+    /// The epoch of a run still going on in `dir` with this config's timing, if any: its end
+    /// lies in the future (CLOCK_MONOTONIC is per boot, so a file from before a reboot or of a
+    /// finished run never matches).
+    pub fn resume(dir: &std::path::Path, cfg: &Config) -> Option<RunEpoch> {
+        let text = std::fs::read_to_string(dir.join(RUN_CLOCK_FILE)).ok()?;
+        let e: RunEpoch = serde_json::from_str(&text).ok()?;
+        let same = e.period_ns == cfg.loop_.period_ns() && e.last_k == cfg.loop_.last_k();
+        (same && e.end_ns() > now_ns() + e.period_ns && e.t0_ns <= now_ns()).then_some(e)
+    }
+
+    /// A new run starting at `t0_ns`, written to `dir`.
+    pub fn begin(dir: &std::path::Path, cfg: &Config, t0_ns: u64) -> std::io::Result<RunEpoch> {
+        let e = RunEpoch { t0_ns, period_ns: cfg.loop_.period_ns(), last_k: cfg.loop_.last_k() };
+        std::fs::create_dir_all(dir)?;
+        std::fs::write(dir.join(RUN_CLOCK_FILE), serde_json::to_string(&e).map_err(std::io::Error::other)?)?;
+        Ok(e)
+    }
+
+    /// Removes the file: the run is over.
+    pub fn finish(dir: &std::path::Path) {
+        let _ = std::fs::remove_file(dir.join(RUN_CLOCK_FILE));
+    }
+
+    /// The release time of the last cycle, ns.
+    pub fn end_ns(&self) -> u64 {
+        self.t0_ns + self.last_k * self.period_ns
+    }
+
+    /// The first release index whose time is at least one period after `now_ns`.
+    pub fn next_index_after(&self, now_ns: u64) -> u64 {
+        (now_ns.saturating_sub(self.t0_ns) / self.period_ns) + 2
+    }
+}
+
 /// The control loop: owns the controller, the ports, the clock and the histograms.
 #[derive(Debug)]
 pub struct ControllerLoop {
@@ -205,12 +280,16 @@ pub struct ControllerLoop {
     newest: Option<StateSample>,
     sources: [Option<SourceSlot>; MAX_SOURCES],
     followed: Option<u32>,
-    pending_follow: Option<u32>,
     last_ack_ns: Option<u64>,
     started_ns: u64,
     last_used_seq: Option<u64>,
     consecutive_stalls: u64,
-    holding: bool,
+    mode: Mode,
+    /// A switch happened and its SOURCE_SWITCH flag is still to be published on the next
+    /// cycle's command (a lockstep stall may lie in between).
+    switch_unannounced: bool,
+    command_seq: u64,
+    reply_seq: u64,
     k: u64,
     done: bool,
 }
@@ -242,12 +321,14 @@ impl ControllerLoop {
             newest: None,
             sources: [None; MAX_SOURCES],
             followed: None,
-            pending_follow: None,
             last_ack_ns: None,
             started_ns: 0,
             last_used_seq: None,
             consecutive_stalls: 0,
-            holding: false,
+            mode: Mode::Tracking,
+            switch_unannounced: false,
+            command_seq: 0,
+            reply_seq: 0,
             k: 0,
             done: false,
         }
@@ -273,6 +354,22 @@ impl ControllerLoop {
     pub fn start(&mut self, t0_ns: u64) {
         self.started_ns = t0_ns;
         self.clock = Some(PeriodicClock::new(t0_ns, self.s.period_ns));
+    }
+
+    /// Starts in the run `epoch`: at its first release when it has not begun yet, otherwise
+    /// (a restarted controller) at the next release to come, with the same reference time
+    /// and end. A resumed lockstep loop continues at the cycle of the plant's newest state.
+    pub fn start_in(&mut self, epoch: &RunEpoch) {
+        let now = now_ns();
+        if epoch.t0_ns > now {
+            return self.start(epoch.t0_ns);
+        }
+        let next = epoch.next_index_after(now);
+        self.started_ns = epoch.t0_ns + next * epoch.period_ns;
+        self.clock = Some(PeriodicClock::starting_at(epoch.t0_ns, epoch.period_ns, next));
+        self.k = if self.s.lockstep { self.newest.map_or(next, |s| s.k) } else { next };
+        self.counters.resumed_at_k = Some(self.k);
+        self.mode = Mode::Reseed;
     }
 
     /// Whether the last cycle (k = round(duration/period)) has run.
@@ -321,38 +418,78 @@ impl ControllerLoop {
         Ok(())
     }
 
-    /// Applies pending operator commands at the cycle boundary; returns whether the followed
-    /// source changed.
-    fn apply_control(&mut self) -> Result<bool, IpcError> {
-        let mut pending = self.pending_follow;
-        self.ports.control.drain(|c| {
-            if c.command == control_commands::FOLLOW_SOURCE {
-                pending = Some(c.source_id);
-            }
-        })?;
-        self.pending_follow = None;
-        match pending {
-            Some(id) if Some(id) != self.followed => {
-                self.followed = Some(id);
-                self.newest = self.sources.iter().flatten().find(|slot| slot.source_id == id).map(|slot| slot.latest);
-                self.counters.source_switches += 1;
-                Ok(true)
-            }
-            _ => Ok(false),
+    /// Answers the pending operator commands at the cycle boundary of cycle `k`: a switch to
+    /// a source that is delivering valid, fresh states happens now; any other request is
+    /// refused and the loop keeps following its source. Every request gets a reply. A receive
+    /// error is counted and the loop goes on.
+    fn apply_control(&mut self, k: u64, release_ns: u64) {
+        let mut requests = [ControlSample::default(); 4];
+        let mut n = 0;
+        let drained = self.ports.control.drain(|c| {
+            requests[n % requests.len()] = c;
+            n += 1;
+        });
+        self.counters.receive_errors += u64::from(drained.is_err());
+        for c in requests.iter().take(n.min(requests.len())) {
+            let (status, age_ns) = self.follow_request(c, k, release_ns);
+            self.counters.refused_controls +=
+                u64::from(!matches!(status, control_status::SWITCHED | control_status::ALREADY_FOLLOWING));
+            let reply = ControlReply {
+                seq: self.reply_seq,
+                request_id: c.request_id,
+                k,
+                age_ns,
+                command: c.command,
+                source_id: c.source_id,
+                status,
+                following: self.followed.unwrap_or(0),
+            };
+            self.reply_seq += 1;
+            self.counters.publish_errors += u64::from(self.ports.control_reply.publish(reply).is_err());
         }
     }
 
-    /// Whether the valve driver acknowledged a command within `stale_after_periods`.
-    fn actuation_missing(&mut self, release_ns: u64) -> Result<bool, IpcError> {
+    /// Decides one request: its status and the requested source's state age.
+    fn follow_request(&mut self, c: &ControlSample, k: u64, release_ns: u64) -> (u32, u64) {
+        if c.command != control_commands::FOLLOW_SOURCE {
+            return (control_status::UNKNOWN_COMMAND, u64::MAX);
+        }
+        let Some(slot) = self.sources.iter().flatten().find(|slot| slot.source_id == c.source_id) else {
+            return (control_status::UNKNOWN_SOURCE, u64::MAX);
+        };
+        let latest = slot.latest;
+        let age_ns = release_ns.saturating_sub(latest.sample_time_ns);
+        if Some(c.source_id) == self.followed {
+            return (control_status::ALREADY_FOLLOWING, age_ns);
+        }
+        // Lockstep time is emulated: a source is live when its newest state is for one of
+        // the last stale_after_periods cycles. In freerun it is the measurement's age.
+        let fresh =
+            if self.s.lockstep { latest.k + self.s.stale_after_periods >= k } else { age_ns <= self.s.stale_after_ns };
+        if !fresh {
+            return (control_status::STALE_SOURCE, age_ns);
+        }
+        self.followed = Some(c.source_id);
+        self.newest = Some(latest);
+        self.counters.source_switches += 1;
+        self.mode = Mode::Reseed;
+        self.switch_unannounced = true;
+        (control_status::SWITCHED, age_ns)
+    }
+
+    /// Whether the valve driver acknowledged a command within `stale_after_periods`. A
+    /// receive error is counted and the loop goes on.
+    fn actuation_missing(&mut self, release_ns: u64) -> bool {
         let mut ack = self.last_ack_ns;
-        self.ports.valve.drain(|v| {
+        let drained = self.ports.valve.drain(|v| {
             if v.flags & valve_flags::FROM_COMMAND != 0 {
                 ack = Some(v.applied_ns);
             }
-        })?;
+        });
+        self.counters.receive_errors += u64::from(drained.is_err());
         self.last_ack_ns = ack;
         let since = ack.unwrap_or(self.started_ns);
-        Ok(release_ns.saturating_sub(since) > self.s.stale_after_ns + self.s.period_ns)
+        release_ns.saturating_sub(since) > self.s.stale_after_ns + self.s.period_ns
     }
 
     /// In lockstep, waits for the state of cycle `k` until `limit_ns`; returns whether it
@@ -385,18 +522,19 @@ impl ControllerLoop {
     /// ADRC step, publish command and telemetry, record. `run_cycle` is `wait` + this; the
     /// criterion bench times this alone.
     pub fn run_released(&mut self, rel: Release) -> Result<(), IpcError> {
-        let switched = self.apply_control()?;
-        if switched {
-            self.holding = true; // re-seed ẑ1 on the new source's first sample: no kick
-        }
         self.drain_states()?;
         // Lockstep emulation: the cycle index is the emulated sample index, one per cycle run.
         // Freerun (hardware time): it is the release index, so skips leave gaps.
         let k = if self.s.lockstep { self.k } else { rel.index };
+        self.apply_control(k, rel.release_ns);
         let mut lockstep_arrived = None;
         if self.s.lockstep {
             // While holding, do not wait: the plant is gone until a state shows up by itself.
-            let wait_ns = if self.holding { 0 } else { (self.s.deadline_ns as f64 * LOCKSTEP_WAIT_FRACTION) as u64 };
+            let wait_ns = if self.mode == Mode::Holding {
+                0
+            } else {
+                (self.s.deadline_ns as f64 * LOCKSTEP_WAIT_FRACTION) as u64
+            };
             let arrived = self.wait_for_lockstep_state(k, rel.release_ns + wait_ns)?;
             if arrived {
                 self.consecutive_stalls = 0;
@@ -404,10 +542,12 @@ impl ControllerLoop {
                 self.consecutive_stalls += 1;
                 if self.consecutive_stalls < self.s.stale_after_periods {
                     // The emulated plant is late (a host stall): run cycle k at the next
-                    // release rather than on an old state, so the trajectory stays exact.
-                    // From stale_after_periods on it is a fault: hold.
+                    // release rather than on an old state, so the trajectory stays exact; the
+                    // valves get a hold command meanwhile. From stale_after_periods on it is
+                    // a fault: hold.
                     self.counters.lockstep_stalls += 1;
-                    self.clock.as_mut().expect("started").finish(now_ns());
+                    self.publish_command(k, &rel, 0.0, u64::MAX, command_flags::HOLD | command_flags::LOCKSTEP_STALL);
+                    self.finish_cycle(k, &rel);
                     return Ok(());
                 }
             }
@@ -415,26 +555,16 @@ impl ControllerLoop {
         }
         let (row, flags, state) = self.compute(k, &rel, lockstep_arrived);
         let last = k >= self.s.last_k;
-        let no_actuation = self.actuation_missing(rel.release_ns)?;
+        let no_actuation = self.actuation_missing(rel.release_ns);
         self.counters.missing_actuation_cycles += u64::from(no_actuation);
+        let switched = std::mem::take(&mut self.switch_unannounced);
         let flags = flags
             | if last { command_flags::LAST } else { 0 }
             | if switched { command_flags::SOURCE_SWITCH } else { 0 }
             | if no_actuation { command_flags::NO_ACTUATION } else { 0 };
         let seq = self.counters.cycles;
-        let command = CommandSample {
-            seq,
-            k,
-            release_ns: rel.release_ns,
-            publish_ns: now_ns(),
-            state_seq: state.map_or(u64::MAX, |s| s.seq),
-            u_v: row.u_v,
-            source_id: CONTROLLER_SOURCE_ID,
-            flags,
-        };
-        let sent = self.ports.command.publish(command);
-        let publish_ns = now_ns();
-        self.counters.publish_errors += u64::from(sent.is_err());
+        let state_seq = state.map_or(u64::MAX, |s| s.seq);
+        let publish_ns = self.publish_command(k, &rel, row.u_v, state_seq, flags);
 
         let response = publish_ns - rel.release_ns;
         let missed = response > self.s.deadline_ns;
@@ -455,7 +585,7 @@ impl ControllerLoop {
             release_ns: rel.release_ns,
             wake_ns: rel.wake_ns,
             publish_ns,
-            state_seq: command.state_seq,
+            state_seq,
             state_sample_ns: state.map_or(0, |s| s.sample_time_ns),
             t_s: row.t_s,
             z_d_mm: row.z_d_mm,
@@ -475,14 +605,39 @@ impl ControllerLoop {
         self.counters.cycles += 1;
         self.k = k + 1;
         self.done = last;
+        self.finish_cycle(k, &rel);
+        Ok(())
+    }
 
+    /// Loans, writes, sends and notifies one command; returns when the send returned. A
+    /// failed publish is counted, not fatal.
+    fn publish_command(&mut self, k: u64, rel: &Release, u_v: f64, state_seq: u64, flags: u32) -> u64 {
+        let command = CommandSample {
+            seq: self.command_seq,
+            k,
+            release_ns: rel.release_ns,
+            written_ns: now_ns(),
+            state_seq,
+            u_v,
+            source_id: CONTROLLER_SOURCE_ID,
+            flags,
+        };
+        let sent = self.ports.command.publish(command);
+        let publish_ns = now_ns();
+        self.command_seq += 1;
+        self.counters.publish_errors += u64::from(sent.is_err());
+        publish_ns
+    }
+
+    /// Ends the cycle released at `rel`: the next release is the first still to come; the
+    /// ones in between are skipped, counted and logged.
+    fn finish_cycle(&mut self, k: u64, rel: &Release) {
         let end_ns = now_ns();
         let skipped = self.clock.as_mut().expect("started").finish(end_ns);
         if skipped > 0 {
             self.counters.skipped_periods += skipped;
             self.skip_events.push(Outlier { k, release_ns: rel.release_ns, value_ns: end_ns - rel.release_ns });
         }
-        Ok(())
     }
 
     /// The control decision of cycle k: a normal ADRC step on a fresh state, or hold.
@@ -507,17 +662,17 @@ impl ControllerLoop {
         });
         match fresh {
             Some(s) => {
-                if self.holding {
+                if self.mode != Mode::Tracking {
                     // Resume without a kick: ẑ1 = y, ẑ2 kept from before the outage.
                     let z2 = self.ctl.eso().z2_hat();
                     self.ctl.eso_mut().set_estimates(s.y_mm, z2);
-                    self.holding = false;
+                    self.mode = Mode::Tracking;
                 }
                 self.last_used_seq = Some(s.seq);
                 (control_cycle(&mut self.ctl, &self.reference, k, self.s.period_s, s.y_mm), flags, Some(s))
             }
             None => {
-                self.holding = true;
+                self.mode = Mode::Holding;
                 self.counters.held_cycles += 1;
                 let z_d_mm = self.reference.at_sample(k, self.s.period_s);
                 let y = state.map_or(f64::NAN, |s| s.y_mm);

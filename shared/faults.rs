@@ -119,7 +119,7 @@ struct Recorded {
     telemetry: Vec<(u64, u64, u32)>,
     /// (applied_ns, flags) of each valve sample, by time.
     valve: Vec<(u64, u32)>,
-    /// (publish_ns) of each command.
+    /// (written_ns) of each command.
     commands: Vec<u64>,
 }
 
@@ -134,7 +134,7 @@ fn read_recordings(dir: &Path) -> Recorded {
             match m.topic.as_str() {
                 "telemetry" => r.telemetry.push((m.u64("release_ns"), m.u64("k"), m.u64("flags") as u32)),
                 "valve" => r.valve.push((m.u64("applied_ns"), m.u64("flags") as u32)),
-                "command" => r.commands.push(m.u64("publish_ns")),
+                "command" => r.commands.push(m.u64("written_ns")),
                 _ => {}
             }
         }

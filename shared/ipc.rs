@@ -25,7 +25,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 
-use crate::samples::{CommandSample, ControlSample, StateSample, TelemetrySample, ValveSample};
+use crate::samples::{CommandSample, ControlReply, ControlSample, StateSample, TelemetrySample, ValveSample};
 
 /// Identifies one publisher port (a restarted process gets a new one).
 pub type PublisherId = iceoryx2::identifiers::UniquePublisherId;
@@ -63,6 +63,9 @@ impl TopicSample for TelemetrySample {
 }
 impl TopicSample for ControlSample {
     const TOPIC: &'static str = "control";
+}
+impl TopicSample for ControlReply {
+    const TOPIC: &'static str = "control_reply";
 }
 
 /// The service name of a topic: `fin/<fin_id>/<topic>`.
@@ -126,10 +129,18 @@ pub struct Ipc {
     prefix: String,
 }
 
-/// Quiet iceoryx2's console logger to warnings unless `IOX2_LOG_LEVEL` says otherwise.
+static LOGGING: std::sync::Once = std::sync::Once::new();
+
+/// Quiets iceoryx2's console logger to warnings unless `IOX2_LOG_LEVEL` says otherwise.
 fn init_iceoryx2_logging() {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Warn));
+    LOGGING.call_once(|| iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Warn));
+}
+
+/// For the stack's processes: iceoryx2 logs errors only (unless `IOX2_LOG_LEVEL` says
+/// otherwise). Its warnings are formatted where they happen — `Notifier::notify` inside the
+/// real-time cycle among them — and formatting allocates. Call before the first [`Ipc::open`].
+pub fn quiet_iceoryx2_logging() {
+    LOGGING.call_once(|| iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error));
 }
 
 /// An iceoryx2 config with `global.prefix = prefix` and everything else at its default.
@@ -146,6 +157,9 @@ impl Ipc {
     pub fn open(prefix: &str, node_name: &str, fin_id: u32) -> Result<Self, IpcError> {
         init_iceoryx2_logging();
         let cfg = iceoryx2_config(prefix)?;
+        if !domain_exists(prefix) {
+            mark_domain_created(prefix);
+        }
         let name = NodeName::new(node_name)
             .map_err(|e| IpcError::InvalidName { name: node_name.into(), detail: format!("{e:?}") })?;
         let node = NodeBuilder::new()
@@ -240,7 +254,7 @@ impl Ipc {
             .create()
             .map_err(|e| port_err("subscriber", &e))?;
         let listener = s.event.listener_builder().create().map_err(|e| port_err("listener", &e))?;
-        Ok(TopicSubscriber { subscriber, listener, topic: T::TOPIC })
+        Ok(TopicSubscriber { subscriber, listener, topic: T::TOPIC, pubsub: s.pubsub })
     }
 }
 
@@ -281,14 +295,49 @@ impl<T: TopicSample> TopicPublisher<T> {
 }
 
 /// Receives samples of one topic; blocks on the paired event instead of polling.
-#[derive(Debug)]
 pub struct TopicSubscriber<T: TopicSample> {
     subscriber: Subscriber<ipc::Service, T, ()>,
     listener: Listener<ipc::Service>,
     topic: &'static str,
+    pubsub: iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+}
+
+impl<T: TopicSample> Debug for TopicSubscriber<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TopicSubscriber").field("topic", &self.topic).finish_non_exhaustive()
+    }
 }
 
 impl<T: TopicSample> TopicSubscriber<T> {
+    /// The name of the live node that owns publisher `id` on this topic, or `None` when that
+    /// publisher or its node is gone. Reads iceoryx2's service and node registries (and
+    /// allocates): call it once per new publisher, not per sample.
+    pub fn publisher_node_name(&self, id: &PublisherId) -> Option<String> {
+        use iceoryx2::node::NodeView;
+        use iceoryx2::service::port_factory::PortFactory as _;
+        let mut node_id = None;
+        self.pubsub.dynamic_config().list_publishers(|d| {
+            if d.publisher_id == *id {
+                node_id = Some(d.node_id);
+                CallbackProgression::Stop
+            } else {
+                CallbackProgression::Continue
+            }
+        });
+        let node_id = node_id?;
+        let mut name = None;
+        let _ = self.pubsub.nodes(|state| {
+            if let NodeState::Alive(view) = state {
+                if *view.id() == node_id {
+                    name = view.details().as_ref().map(|d| d.name().as_str().to_string());
+                    return CallbackProgression::Stop;
+                }
+            }
+            CallbackProgression::Continue
+        });
+        name
+    }
+
     /// Takes the next unread sample, if any (non-blocking).
     pub fn try_next(&self) -> Result<Option<T>, IpcError> {
         match self.subscriber.receive() {
@@ -368,6 +417,70 @@ pub fn remove_unused_domain(prefix: &str) -> Result<bool, IpcError> {
     // SAFETY: no node of this prefix exists; the caller guarantees none is being created.
     let removed = unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&cfg) };
     Ok(removed.is_ok())
+}
+
+/// Whether iceoryx2's management segment of `prefix` exists in `/dev/shm` — that is, whether
+/// some process (of this stack or any other iceoryx2 application) has used the prefix since
+/// the host booted or the segment was last removed.
+pub fn domain_exists(prefix: &str) -> bool {
+    std::fs::read_dir("/dev/shm").is_ok_and(|rd| {
+        rd.flatten().any(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            // `<prefix><40 hex digits>_node.<version>.global_mgmt`
+            name.strip_prefix(prefix).is_some_and(|rest| {
+                rest.len() > 40
+                    && rest[..40].bytes().all(|b| b.is_ascii_hexdigit())
+                    && rest[40..].starts_with("_node.")
+                    && rest.ends_with(".global_mgmt")
+            })
+        })
+    })
+}
+
+fn domain_marker(prefix: &str) -> std::path::PathBuf {
+    crate::claim::claim_dir().join(format!("{prefix}.created-by-finstack"))
+}
+
+/// Notes that a finstack process is about to create `prefix`'s management segment.
+fn mark_domain_created(prefix: &str) {
+    let _ = std::fs::create_dir_all(crate::claim::claim_dir());
+    let _ = std::fs::write(domain_marker(prefix), b"");
+}
+
+/// Whether finstack created `prefix`'s management segment (and so may remove it): no other
+/// iceoryx2 application on the host had used the prefix when a finstack process first did.
+pub fn domain_created_by_finstack(prefix: &str) -> bool {
+    domain_marker(prefix).exists()
+}
+
+/// After a stack has stopped: cleans up dead nodes and, when finstack created `prefix`'s
+/// management segment and no node of the prefix is alive, removes the segment too, so that a
+/// clean run leaves nothing in `/dev/shm` — but never a segment another iceoryx2 application
+/// on the host made (the default `iox2_` one of `iox2` tools, for instance).
+pub fn clean_up_domain(prefix: &str) -> Result<(), IpcError> {
+    if !domain_exists(prefix) || !domain_created_by_finstack(prefix) {
+        return remove_dead_nodes(prefix).map(|_| ());
+    }
+    if remove_unused_domain(prefix)? {
+        let _ = std::fs::remove_file(domain_marker(prefix));
+    }
+    Ok(())
+}
+
+/// After a stack has stopped: removes what dead nodes under `prefix` left, and nothing else.
+/// Returns how many dead nodes were cleaned.
+pub fn remove_dead_nodes(prefix: &str) -> Result<u64, IpcError> {
+    init_iceoryx2_logging();
+    let cfg = iceoryx2_config(prefix)?;
+    let mut cleaned = 0;
+    Node::<ipc::Service>::list(&cfg, |state| {
+        if let NodeState::Dead(view) = state {
+            cleaned += u64::from(view.try_remove_stale_resources().is_ok());
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| IpcError::Node { node: format!("<list {prefix}>"), detail: format!("{e:?}") })?;
+    Ok(cleaned)
 }
 
 /// Process ids of the live nodes named `node_name` under `prefix` (other than this process).

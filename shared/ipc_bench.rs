@@ -112,7 +112,7 @@ pub fn receive(
     let (_rt, _guard) = rt::setup(&request).map_err(|e| err(e.to_string()))?;
     let mut hist = LatencyHistogram::new();
     let deadline = Instant::now() + Duration::from_secs(60);
-    let mut record = |s: CommandSample| hist.record(now_ns().saturating_sub(s.publish_ns));
+    let mut record = |s: CommandSample| hist.record(now_ns().saturating_sub(s.written_ns));
     let ready = || {
         println!("READY ipc-hop-receiver {}", std::process::id());
         let _ = std::io::stdout().flush();
@@ -249,7 +249,7 @@ fn compare_one(
                         seq,
                         k: seq,
                         release_ns: r.release_ns,
-                        publish_ns: now_ns(),
+                        written_ns: now_ns(),
                         ..Default::default()
                     };
                     match (&publisher, &uds, &mut pipe) {

@@ -9,6 +9,7 @@
 
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, IsTerminal, Write};
+use std::os::fd::RawFd;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -17,6 +18,7 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
+use crate::claim::FinClaim;
 use crate::config::Config;
 use crate::controller::ControllerReport;
 use crate::faults::{Fault, FaultAction, FaultEvent};
@@ -24,7 +26,7 @@ use crate::latency::LatencyFigures;
 use crate::metrics::TrackingFigures;
 use crate::plant_emulator::PlantReport;
 use crate::platform::HostInfo;
-use crate::process::READY_PREFIX;
+use crate::process::{Role, READY_PREFIX};
 use crate::recorder::LoggerReport;
 use crate::reference::Reference;
 use crate::rt::{termination_requested, RtReport};
@@ -37,12 +39,16 @@ pub const READY_TIMEOUT: Duration = Duration::from_secs(15);
 /// How long a process may take to exit after SIGTERM before it is killed.
 pub const STOP_TIMEOUT: Duration = Duration::from_secs(5);
 
-/// The process binaries, in start order.
-pub const PROCESSES: [&str; 4] = ["fin-logger", "fin-plant", "fin-valve", "fin-controller"];
-
 /// Why a run failed.
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
+    /// Another stack owns the fin (or its claim file is unusable): nothing was started.
+    #[error(transparent)]
+    Claim(#[from] crate::claim::ClaimError),
+    /// `[rt] require_rt = true` and the machine will refuse part of the real-time set-up:
+    /// nothing was started.
+    #[error("rt.require_rt = true, but {0}")]
+    RtRequired(String),
     /// A binary could not be started.
     #[error("cannot start {process} ({path}): {source}")]
     Spawn {
@@ -109,6 +115,13 @@ pub struct FaultSection {
     pub held_cycles: u64,
     /// Commands the valve driver rejected (non-finite).
     pub rejected_commands: u64,
+    /// Commands the valve driver dropped, by reason: `non_finite`, and `foreign_publisher`
+    /// (published on the fin's command topic by anything but its controller).
+    pub rejected_commands_by_reason: BTreeMap<String, u64>,
+    /// `finstack swap` requests the controller refused (unknown or stale source).
+    pub refused_swaps: u64,
+    /// Receive errors the controller counted on `control` and `valve` (the loop went on).
+    pub receive_errors: u64,
     /// State samples the controller rejected, by reason.
     pub rejected_states: crate::controller::RejectedStates,
     /// Cycles without valve acknowledgement.
@@ -147,8 +160,9 @@ pub struct PlatformSection {
 pub struct RunOptions {
     /// The run directory.
     pub out: PathBuf,
-    /// Directory holding the `fin-*` binaries (normally the one of `finstack` itself).
-    pub bin_dir: PathBuf,
+    /// The `finstack` executable whose `service <role>` modes are the stack's processes
+    /// (normally the running one: `std::env::current_exe()`).
+    pub exe: PathBuf,
     /// Show progress while running.
     pub progress: bool,
     /// Faults to inject (kills and restarts at given times).
@@ -170,25 +184,30 @@ fn output_err(path: &Path, e: impl std::fmt::Display) -> RunError {
 }
 
 fn spawn(
-    name: &'static str,
+    role: Role,
     opts: &RunOptions,
     config_path: &Path,
+    claim: RawFd,
 ) -> Result<(Proc, mpsc::Receiver<String>), RunError> {
-    let path = opts.bin_dir.join(name);
-    let mut cmd = Command::new(&path);
+    let name = role.process_name();
+    let mut cmd = Command::new(&opts.exe);
+    cmd.arg("service").arg(role.word());
     cmd.arg("--config").arg(config_path).arg("--out").arg(&opts.out).stdout(Stdio::piped()).stdin(Stdio::null());
-    // SAFETY: prctl is async-signal-safe; the child gets SIGTERM if the launcher dies.
+    cmd.env(crate::claim::CLAIM_FD_ENV, claim.to_string());
+    // SAFETY: prctl, setpgid and fcntl are async-signal-safe.
     unsafe {
-        cmd.pre_exec(|| {
+        cmd.pre_exec(move || {
+            // The child gets SIGTERM if the launcher dies.
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
             // Own process group: a terminal's Ctrl-C reaches only the launcher, which then
             // stops the children in order.
             libc::setpgid(0, 0);
-            Ok(())
+            // The fin's claim lives on in every process of the stack.
+            crate::claim::FinClaim::keep_open_in_child(claim)
         });
     }
-    let mut child =
-        cmd.spawn().map_err(|source| RunError::Spawn { process: name.into(), path: path.clone(), source })?;
+    let path = opts.exe.clone();
+    let mut child = cmd.spawn().map_err(|source| RunError::Spawn { process: name.into(), path, source })?;
     let stdout = child.stdout.take().expect("piped");
     let (tx, rx) = mpsc::channel();
     std::thread::spawn(move || {
@@ -256,17 +275,30 @@ fn stop_all(procs: &mut [Proc]) {
 /// Runs the stack for `cfg` (already validated) and writes the run directory. Returns the
 /// summary.
 pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
+    // Claim the fin before anything touches its topics or the run directory: a second stack
+    // on the same prefix and fin stops here.
+    let claim = FinClaim::acquire(&cfg.ipc.prefix, cfg.fin.id, "finstack run")?;
+    let refused = crate::rt::preflight(cfg.rt.controller_priority, &[cfg.rt.controller_core, cfg.rt.io_core]);
+    if cfg.rt.require_rt && !refused.is_empty() {
+        return Err(RunError::RtRequired(refused.join("; ")));
+    }
+    for w in &refused {
+        eprintln!("finstack: WARNING: {w} — the stack runs, but its latency figures are not real-time figures");
+    }
     std::fs::create_dir_all(&opts.out).map_err(|e| output_err(&opts.out, e))?;
     let config_path = opts.out.join("config.toml");
     std::fs::write(&config_path, cfg.to_toml_string()).map_err(|e| output_err(&config_path, e))?;
     remove_previous_results(&opts.out);
     let mut procs: Vec<Proc> = Vec::new();
-    let started = start_all(opts, &config_path, &mut procs);
-    let outcome = started.and_then(|()| supervise(cfg, opts, &config_path, &mut procs));
+    let started = start_all(opts, &config_path, claim.raw_fd(), &mut procs);
+    let outcome = started.and_then(|()| supervise(cfg, opts, &config_path, claim.raw_fd(), &mut procs));
     stop_all(&mut procs);
-    if let Err(e) = crate::ipc::remove_unused_domain(&cfg.ipc.prefix) {
+    // iceoryx2's per-prefix management segment goes only if finstack created it: with the
+    // default prefix it may be shared with every other iceoryx2 application on the host.
+    if let Err(e) = crate::ipc::clean_up_domain(&cfg.ipc.prefix) {
         eprintln!("finstack: warning: iceoryx2 clean-up of prefix {:?}: {e}", cfg.ipc.prefix);
     }
+    drop(claim);
     let events = outcome?;
     let summary = merge_results(cfg, &opts.out, &events)?;
     summary.write(&opts.out.join("summary.json")).map_err(|e| output_err(&opts.out.join("summary.json"), e))?;
@@ -278,7 +310,7 @@ fn remove_previous_results(dir: &Path) {
     let Ok(entries) = std::fs::read_dir(dir) else { return };
     for e in entries.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        let stale = ["controller", "valve", "plant-", "logger", "recording", "trajectory", "summary"]
+        let stale = ["controller", "valve", "plant-", "logger", "recording", "trajectory", "summary", "run-clock"]
             .iter()
             .any(|p| name.starts_with(p))
             || name.ends_with(".hgrm")
@@ -289,8 +321,8 @@ fn remove_previous_results(dir: &Path) {
     }
 }
 
-fn start_one(name: &'static str, opts: &RunOptions, config_path: &Path) -> Result<Proc, RunError> {
-    let (mut p, lines) = spawn(name, opts, config_path)?;
+fn start_one(role: Role, opts: &RunOptions, config_path: &Path, claim: RawFd) -> Result<Proc, RunError> {
+    let (mut p, lines) = spawn(role, opts, config_path, claim)?;
     let ready = wait_ready(&mut p, &lines);
     // keep draining its stdout so that the child never blocks on a full pipe
     std::thread::spawn(move || for _ in lines {});
@@ -304,15 +336,21 @@ fn start_one(name: &'static str, opts: &RunOptions, config_path: &Path) -> Resul
     }
 }
 
-fn start_all(opts: &RunOptions, config_path: &Path, procs: &mut Vec<Proc>) -> Result<(), RunError> {
-    for name in PROCESSES {
-        procs.push(start_one(name, opts, config_path)?);
+fn start_all(opts: &RunOptions, config_path: &Path, claim: RawFd, procs: &mut Vec<Proc>) -> Result<(), RunError> {
+    for role in Role::START_ORDER {
+        procs.push(start_one(role, opts, config_path, claim)?);
     }
     Ok(())
 }
 
 /// Carries out one fault-plan step.
-fn inject(fault: &Fault, opts: &RunOptions, config_path: &Path, procs: &mut Vec<Proc>) -> Result<FaultEvent, RunError> {
+fn inject(
+    fault: &Fault,
+    opts: &RunOptions,
+    config_path: &Path,
+    claim: RawFd,
+    procs: &mut Vec<Proc>,
+) -> Result<FaultEvent, RunError> {
     let at_ns = crate::rt::now_ns();
     let current = procs.iter_mut().rev().find(|p| p.name == fault.process && !p.planned_exit);
     let pid = match fault.action {
@@ -324,7 +362,8 @@ fn inject(fault: &Fault, opts: &RunOptions, config_path: &Path, procs: &mut Vec<
             None
         }
         FaultAction::Restart => {
-            let p = start_one(fault.process, opts, config_path)?;
+            let role = Role::from_process_name(fault.process).expect("fault plans name stack processes");
+            let p = start_one(role, opts, config_path, claim)?;
             let pid = p.child.id();
             procs.push(p);
             Some(pid)
@@ -338,6 +377,7 @@ fn supervise(
     cfg: &Config,
     opts: &RunOptions,
     config_path: &Path,
+    claim: RawFd,
     procs: &mut Vec<Proc>,
 ) -> Result<Vec<FaultEvent>, RunError> {
     let start = Instant::now();
@@ -354,7 +394,7 @@ fn supervise(
             return Ok(events);
         }
         while let Some(f) = plan.next_if(|f| start.elapsed().as_secs_f64() >= f.at_s) {
-            events.push(inject(&f, opts, config_path, procs)?);
+            events.push(inject(&f, opts, config_path, claim, procs)?);
         }
         let mut finished = false;
         let mut failed = None;
@@ -532,6 +572,12 @@ pub fn merge_results(cfg: &Config, dir: &Path, events: &[FaultEvent]) -> Result<
         stale_states: controller.counters.stale_states,
         held_cycles: controller.counters.held_cycles,
         rejected_commands: valve.counters.rejected,
+        rejected_commands_by_reason: BTreeMap::from([
+            ("non_finite".to_string(), valve.counters.rejected),
+            ("foreign_publisher".to_string(), valve.counters.foreign_publisher),
+        ]),
+        refused_swaps: controller.counters.refused_controls,
+        receive_errors: controller.counters.receive_errors,
         rejected_states: controller.counters.rejected_states,
         missing_actuation_cycles: controller.counters.missing_actuation_cycles,
         watchdog_trips: valve.counters.watchdog_trips,

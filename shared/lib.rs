@@ -9,6 +9,7 @@
 pub mod adrc;
 pub mod baseline;
 pub mod bench;
+pub mod claim;
 pub mod cli;
 pub mod config;
 pub mod control;
@@ -32,6 +33,7 @@ pub mod report;
 pub mod rt;
 pub mod rt_alloc;
 pub mod samples;
+pub mod service;
 pub mod sim;
 pub mod summary;
 pub mod top;

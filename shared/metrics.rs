@@ -46,12 +46,22 @@ pub struct TrackingFigures {
     /// Per-step figures (step references only).
     #[serde(skip_serializing_if = "Vec::is_empty", default)]
     pub steps: Vec<StepFigures>,
+    /// Cycles over t ≥ 1 s that had a measurement (a finite r), which the figures above are
+    /// taken over; a held cycle with no state at all has none.
+    #[serde(default)]
+    pub measured_cycles_after_1s: u64,
+    /// Cycles over t ≥ 1 s.
+    #[serde(default)]
+    pub cycles_after_1s: u64,
 }
 
 impl TrackingFigures {
     /// Computes the figures of `rows` (in k order) for the given steps (empty for a sine).
     pub fn compute(rows: &[TrajectoryRow], steps: &[Step]) -> Self {
-        let late: Vec<&TrajectoryRow> = rows.iter().filter(|r| r.t_s >= SETTLE_TIME_S - STEP_TIME_EPS_S).collect();
+        let window = rows.iter().filter(|r| r.t_s >= SETTLE_TIME_S - STEP_TIME_EPS_S);
+        let cycles_after_1s = window.clone().count() as u64;
+        // Held cycles without any state carry NaN: they had no measurement to judge.
+        let late: Vec<&TrajectoryRow> = window.filter(|r| r.r_mm.is_finite() && r.z_mm.is_finite()).collect();
         let max_abs = late.iter().map(|r| r.r_mm.abs()).fold(0.0, f64::max);
         let rms = if late.is_empty() {
             0.0
@@ -76,6 +86,8 @@ impl TrackingFigures {
             rms_error_after_1s_mm: rms,
             max_abs_observer_error_after_1s_mm: obs,
             steps,
+            measured_cycles_after_1s: late.len() as u64,
+            cycles_after_1s,
         }
     }
 }

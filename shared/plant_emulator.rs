@@ -117,15 +117,19 @@ impl PlantEmulator {
     }
 
     fn run_lockstep(&mut self) -> Result<(), IpcError> {
+        // Reused across wakes: the loop allocates only if a wake brings more than 64 samples.
+        let mut received: Vec<ValveSample> = Vec::with_capacity(64);
         while !termination_requested() {
             self.valve.wait(LOCKSTEP_IDLE_POLL)?;
-            let mut received = Vec::new();
+            received.clear();
             self.valve.drain(|v| received.push(v))?;
             let mut published = false;
-            for v in received {
+            for &v in &received {
                 self.counters.valve_samples += 1;
-                if v.flags & valve_flags::FROM_COMMAND == 0 {
-                    continue; // watchdog/shutdown vent: no new sample time in lockstep
+                if v.flags & valve_flags::FROM_COMMAND == 0 || v.flags & valve_flags::LOCKSTEP_STALL != 0 {
+                    // A watchdog/shutdown vent, or the hold the controller sends while the
+                    // state of its cycle is late: no new sample time in lockstep.
+                    continue;
                 }
                 if v.command_k != self.plant.k() {
                     // A (re)started plant, or one after an outage: join the controller's

@@ -32,15 +32,14 @@ pub struct ProcessArgs {
 impl ProcessArgs {
     /// Loads the config, applies the overrides and validates the result.
     pub fn load(&self) -> Result<Config, ConfigError> {
-        let mut cfg = Config::load(self.config.as_deref())?;
-        if let Some(p) = &self.ipc_prefix {
-            cfg.ipc.prefix = p.clone();
-        }
-        if let Some(f) = self.fin {
-            cfg.fin.id = f;
-        }
-        cfg.validate()?;
-        Ok(cfg)
+        Config::load_with(self.config.as_deref(), |cfg| {
+            if let Some(p) = &self.ipc_prefix {
+                cfg.ipc.prefix = p.clone();
+            }
+            if let Some(f) = self.fin {
+                cfg.fin.id = f;
+            }
+        })
     }
 
     /// Like [`ProcessArgs::load`], printing the error and returning exit code 2 on failure.
@@ -92,7 +91,7 @@ pub fn fail(process: &str, what: impl std::fmt::Display) -> ExitCode {
 }
 
 /// Which stack process is starting: decides its core and scheduling.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Role {
     /// `fin-controller`: `[rt] controller_core`, SCHED_FIFO `controller_priority`.
     Controller,
@@ -105,6 +104,34 @@ pub enum Role {
 }
 
 impl Role {
+    /// Every role, in start order (the controller last, once every port it needs exists).
+    pub const START_ORDER: [Role; 4] = [Role::Logger, Role::Plant, Role::Valve, Role::Controller];
+
+    /// The name the process runs under (`ps`, reports, fault plans).
+    pub fn process_name(self) -> &'static str {
+        match self {
+            Role::Controller => "fin-controller",
+            Role::Valve => "fin-valve",
+            Role::Plant => "fin-plant",
+            Role::Logger => "fin-logger",
+        }
+    }
+
+    /// The word of `finstack service <role>`.
+    pub fn word(self) -> &'static str {
+        match self {
+            Role::Controller => "controller",
+            Role::Valve => "valve",
+            Role::Plant => "plant",
+            Role::Logger => "logger",
+        }
+    }
+
+    /// The role of a process name (`fin-plant` → `Plant`).
+    pub fn from_process_name(name: &str) -> Option<Role> {
+        Self::START_ORDER.into_iter().find(|r| r.process_name() == name)
+    }
+
     /// The real-time request of this role under `cfg`.
     pub fn rt_request(self, cfg: &Config) -> RtRequest {
         let rt = &cfg.rt;
@@ -130,11 +157,16 @@ pub struct Started {
 
 /// The common start of every stack process: load and validate the config (exit 2 on a bad
 /// one), install the SIGINT/SIGTERM flag, apply the role's real-time set-up and warn loudly
-/// about anything refused (exit 1 when `require_rt` and refused).
+/// about anything refused (exit 2 when `require_rt` and refused: the deployment does not
+/// meet the config).
 pub fn start(process: &str, args: &ProcessArgs, role: Role) -> Result<Started, ExitCode> {
     let cfg = args.load_or_exit(process)?;
+    crate::ipc::quiet_iceoryx2_logging();
     crate::rt::install_termination_handler();
-    let (rt, guard) = crate::rt::setup(&role.rt_request(&cfg)).map_err(|e| fail(process, e))?;
+    let (rt, guard) = crate::rt::setup(&role.rt_request(&cfg)).map_err(|e| {
+        eprintln!("{process}: error: {e} (the config sets rt.require_rt = true)");
+        ExitCode::from(2)
+    })?;
     warn_rt(process, &rt);
     Ok(Started { cfg, rt, guard })
 }

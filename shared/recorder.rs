@@ -116,7 +116,7 @@ macro_rules! recordable {
 
 recordable! {
     StateSample => sample_time_ns,
-    CommandSample => publish_ns,
+    CommandSample => written_ns,
     ValveSample => applied_ns,
     TelemetrySample => publish_ns,
 }

@@ -72,6 +72,11 @@ impl PeriodicClock {
         Self { t0_ns, period_ns, next: 0, skipped_pending: 0, skipped_total: 0 }
     }
 
+    /// Releases at `t0_ns + n·period_ns` from n = `next` on (a loop that resumes a run).
+    pub fn starting_at(t0_ns: u64, period_ns: u64, next: u64) -> Self {
+        Self { t0_ns, period_ns, next, skipped_pending: 0, skipped_total: 0 }
+    }
+
     /// t_n in ns.
     pub fn release_ns(&self, n: u64) -> u64 {
         self.t0_ns + n * self.period_ns
@@ -194,10 +199,33 @@ pub fn setup(req: &RtRequest) -> Result<(RtReport, RtGuard), RtSetupError> {
             warnings.push(format!("pinning to core {c} refused"));
         }
     }
+    let mut locked = false;
     if req.lock_memory {
-        // SAFETY: plain syscall.
-        if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
-            warnings.push(format!("mlockall refused: {}", std::io::Error::last_os_error()));
+        match memlock_limit() {
+            // A finite limit without CAP_IPC_LOCK: MCL_FUTURE would succeed and then make every
+            // later mmap past the limit fail (iceoryx2's segments among them). Lock only what
+            // is mapped now, if it fits, and say so.
+            Some(limit) if !has_capability(CAP_IPC_LOCK) => {
+                // SAFETY: plain syscall.
+                let current = unsafe { libc::mlockall(libc::MCL_CURRENT) } == 0;
+                warnings.push(format!(
+                    "memory lock limit (RLIMIT_MEMLOCK) is {} KiB: {}; raise it for a fully locked process (ulimit -l unlimited, systemd LimitMEMLOCK=infinity)",
+                    limit / 1024,
+                    if current {
+                        "locked the memory mapped now only, not later mappings (mlockall MCL_CURRENT)"
+                    } else {
+                        "the memory mapped now does not fit, nothing locked"
+                    }
+                ));
+            }
+            _ => {
+                // SAFETY: plain syscall.
+                if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
+                    warnings.push(format!("mlockall refused: {}", std::io::Error::last_os_error()));
+                } else {
+                    locked = true;
+                }
+            }
         }
     }
     if let Some(prio) = req.fifo_priority {
@@ -232,7 +260,7 @@ pub fn setup(req: &RtRequest) -> Result<(RtReport, RtGuard), RtSetupError> {
         core,
         policy,
         priority,
-        mlockall: req.lock_memory && !warnings.iter().any(|w| w.starts_with("mlockall")),
+        mlockall: locked,
         cpu_dma_latency_held: dma.is_some(),
         warnings: warnings.clone(),
     };
@@ -240,6 +268,60 @@ pub fn setup(req: &RtRequest) -> Result<(RtReport, RtGuard), RtSetupError> {
         return Err(RtSetupError(warnings));
     }
     Ok((report, RtGuard { _dma: dma }))
+}
+
+/// `CAP_SYS_NICE`: SCHED_FIFO at any priority.
+pub const CAP_SYS_NICE: u32 = 23;
+/// `CAP_IPC_LOCK`: lock memory beyond `RLIMIT_MEMLOCK`.
+pub const CAP_IPC_LOCK: u32 = 14;
+
+/// Whether the process holds capability `cap` in its effective set (`/proc/self/status`).
+pub fn has_capability(cap: u32) -> bool {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("CapEff:"))
+        .and_then(|hex| u64::from_str_radix(hex.trim(), 16).ok())
+        .is_some_and(|bits| bits & (1 << cap) != 0)
+}
+
+fn rlimit(resource: libc::__rlimit_resource_t) -> Option<u64> {
+    let mut lim = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+    // SAFETY: getrlimit into a valid struct.
+    if unsafe { libc::getrlimit(resource, &mut lim) } != 0 || lim.rlim_cur == libc::RLIM_INFINITY {
+        return None;
+    }
+    Some(lim.rlim_cur)
+}
+
+/// The soft `RLIMIT_MEMLOCK` in bytes, or `None` when unlimited.
+pub fn memlock_limit() -> Option<u64> {
+    rlimit(libc::RLIMIT_MEMLOCK)
+}
+
+/// What the stack's processes will be refused, found before any of them starts: SCHED_FIFO up
+/// to `max_priority`, memory locking, and the cores. Empty when everything will be granted.
+pub fn preflight(max_priority: i32, cores: &[usize]) -> Vec<String> {
+    let mut refused = Vec::new();
+    if !has_capability(CAP_SYS_NICE) {
+        let rtprio = rlimit(libc::RLIMIT_RTPRIO).unwrap_or(u64::MAX);
+        if rtprio < max_priority as u64 {
+            refused.push(format!(
+                "SCHED_FIFO {max_priority} needs CAP_SYS_NICE or RLIMIT_RTPRIO >= {max_priority} (it is {rtprio})"
+            ));
+        }
+    }
+    if let Some(limit) = memlock_limit().filter(|_| !has_capability(CAP_IPC_LOCK)) {
+        refused
+            .push(format!("mlockall needs CAP_IPC_LOCK or an unlimited RLIMIT_MEMLOCK (it is {} KiB)", limit / 1024));
+    }
+    let n = core_affinity::get_core_ids().map_or(0, |ids| ids.len());
+    for &c in cores {
+        if c >= n {
+            refused.push(format!("core {c} does not exist here ({n} cores)"));
+        }
+    }
+    refused
 }
 
 /// The calling thread's scheduling policy and priority, read back from the kernel.

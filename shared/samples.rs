@@ -30,12 +30,31 @@ pub mod command_flags {
     pub const SOURCE_SWITCH: u32 = 1 << 5;
     /// No valve output acknowledged the recent commands (valve driver silent or dead).
     pub const NO_ACTUATION: u32 = 1 << 6;
+    /// Lockstep: the state of cycle k was late (a host stall of the emulator). This hold
+    /// command (u = 0, with [`HOLD`]) stands in until cycle k runs at the next release; a
+    /// lockstep plant does not step on it.
+    pub const LOCKSTEP_STALL: u32 = 1 << 7;
 }
 
 /// Commands of [`ControlSample::command`].
 pub mod control_commands {
     /// Follow the state source `source_id` from the next cycle on.
     pub const FOLLOW_SOURCE: u32 = 1;
+}
+
+/// Outcomes of [`ControlReply::status`].
+pub mod control_status {
+    /// Done: the controller follows the requested source from cycle `k` on.
+    pub const SWITCHED: u32 = 1;
+    /// Nothing to do: the controller already follows that source.
+    pub const ALREADY_FOLLOWING: u32 = 2;
+    /// Refused: no valid state sample of that source has reached the controller.
+    pub const UNKNOWN_SOURCE: u32 = 3;
+    /// Refused: the source's newest valid state is older than `stale_after_periods`
+    /// (`age_ns` says how old).
+    pub const STALE_SOURCE: u32 = 4;
+    /// Refused: the command is not one of [`super::control_commands`].
+    pub const UNKNOWN_COMMAND: u32 = 5;
 }
 
 /// Flag bits of [`ValveSample::flags`].
@@ -50,6 +69,9 @@ pub mod valve_flags {
     pub const CLAMPED: u32 = 1 << 3;
     /// The command was not finite and was replaced by venting.
     pub const REJECTED_COMMAND: u32 = 1 << 4;
+    /// The command stood in for a lockstep stall ([`super::command_flags::LOCKSTEP_STALL`]):
+    /// a lockstep plant does not advance on it.
+    pub const LOCKSTEP_STALL: u32 = 1 << 5;
 }
 
 /// `fin/<id>/state`: one measurement of the fin, from the plant emulator or a hardware driver.
@@ -79,17 +101,19 @@ pub struct StateSample {
 
 /// `fin/<id>/command`: the controller's output for cycle k.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
-#[type_name("finstack.CommandSample.v1")]
+#[type_name("finstack.CommandSample.v2")]
 #[repr(C)]
 pub struct CommandSample {
-    /// Cycles run before this one, from 0 (contiguous: a gap is a lost sample).
+    /// Commands sent before this one by this controller, from 0 (contiguous: a gap is a lost
+    /// sample).
     pub seq: u64,
-    /// Cycle index k (lockstep: = seq; freerun: the release index, so skips leave gaps).
+    /// Cycle index k (lockstep: cycles run; freerun: the release index, so skips leave gaps).
     pub k: u64,
     /// Release time t_k, CLOCK_MONOTONIC ns.
     pub release_ns: u64,
-    /// When the command was handed to iceoryx2, CLOCK_MONOTONIC ns.
-    pub publish_ns: u64,
+    /// When the controller wrote this sample, just before loan → send, CLOCK_MONOTONIC ns.
+    /// (The cycle's `response` ends after the send returned: telemetry's `publish_ns`.)
+    pub written_ns: u64,
     /// `seq` of the state sample used.
     pub state_seq: u64,
     /// Command u_k, V.
@@ -141,7 +165,7 @@ pub struct TelemetrySample {
     pub release_ns: u64,
     /// Actual wake-up, CLOCK_MONOTONIC ns.
     pub wake_ns: u64,
-    /// Command published, CLOCK_MONOTONIC ns.
+    /// When sending the command returned, CLOCK_MONOTONIC ns: the end of `response`.
     pub publish_ns: u64,
     /// `seq` of the state used.
     pub state_seq: u64,
@@ -194,15 +218,42 @@ impl TelemetrySample {
 /// `fin/<id>/control`: operator commands to the controller (e.g. `finstack swap`), applied at
 /// the next cycle boundary.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
-#[type_name("finstack.ControlSample.v1")]
+#[type_name("finstack.ControlSample.v2")]
 #[repr(C)]
 pub struct ControlSample {
     /// Per-issuer sequence number.
     pub seq: u64,
+    /// Chosen by the issuer, unique per request; the controller's [`ControlReply`] carries
+    /// it back. A request sent again with the same id gets the same answer.
+    pub request_id: u64,
     /// When it was issued, CLOCK_MONOTONIC ns.
     pub issued_ns: u64,
     /// One of [`control_commands`].
     pub command: u32,
     /// The argument: the state source to follow.
     pub source_id: u32,
+}
+
+/// `fin/<id>/control_reply`: the controller's answer to a [`ControlSample`] — what it did, at
+/// which cycle, or why it refused.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[type_name("finstack.ControlReply.v1")]
+#[repr(C)]
+pub struct ControlReply {
+    /// Per-controller sequence number.
+    pub seq: u64,
+    /// The request answered.
+    pub request_id: u64,
+    /// Cycle at which the answer took effect.
+    pub k: u64,
+    /// Age of the requested source's newest valid state at that cycle, ns (`u64::MAX`: none).
+    pub age_ns: u64,
+    /// The command answered.
+    pub command: u32,
+    /// The source requested.
+    pub source_id: u32,
+    /// One of [`control_status`].
+    pub status: u32,
+    /// The source followed after the answer.
+    pub following: u32,
 }

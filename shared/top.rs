@@ -612,7 +612,7 @@ fn event_loop(
 /// running yet show "waiting" and appear when it starts. The terminal is restored on every
 /// way out, errors and panics included. All iceoryx2 ports stay on the calling thread. On
 /// the way out, when no other node uses `prefix` any more, its iceoryx2 management segment is
-/// removed too ([`crate::ipc::remove_unused_domain`]), so that `top` leaves nothing behind.
+/// removed too ([`crate::ipc::clean_up_domain`]), so that `top` leaves nothing behind.
 pub fn run_top(prefix: &str, fins: &[u32], refresh: Duration) -> Result<(), TopError> {
     if !(MIN_REFRESH..=MAX_REFRESH).contains(&refresh) {
         return Err(TopError::InvalidRefresh(refresh));
@@ -623,7 +623,7 @@ pub fn run_top(prefix: &str, fins: &[u32], refresh: Duration) -> Result<(), TopE
     }
     let result = watch(prefix, fins, refresh, &mut state);
     // Best effort: a failed clean-up only leaves the segment for the next user of the prefix.
-    let _ = crate::ipc::remove_unused_domain(prefix);
+    let _ = crate::ipc::clean_up_domain(prefix);
     result
 }
 

@@ -8,7 +8,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
-use crate::ipc::{Ipc, IpcError, TopicPublisher, TopicSubscriber};
+use crate::ipc::{Ipc, IpcError, PublisherId, TopicPublisher, TopicSubscriber};
 use crate::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
 use crate::rt::{now_ns, termination_requested, RtReport};
 use crate::samples::{valve_flags, CommandSample, ValveSample};
@@ -31,6 +31,9 @@ pub struct ValveCounters {
     pub watchdog_vent_samples: u64,
     /// Non-finite commands rejected.
     pub rejected: u64,
+    /// Commands from a publisher that is not this fin's controller (`finstack`'s node
+    /// `fin-controller-<id>`): counted, never applied, and they do not feed the watchdog.
+    pub foreign_publisher: u64,
     /// Commands clamped to the valve range.
     pub clamped: u64,
     /// Failed publishes.
@@ -52,10 +55,42 @@ pub struct ValveReport {
     pub miss_events: Vec<Outlier>,
 }
 
+/// Command publishers whose owner was looked up (a new publisher is looked up once).
+pub const KNOWN_PUBLISHERS: usize = 8;
+
+/// The publishers of `fin/<id>/command` seen so far and whether each is the fin's controller.
+#[derive(Debug)]
+struct Publishers {
+    controller_node: String,
+    known: [Option<(PublisherId, bool)>; KNOWN_PUBLISHERS],
+    next: usize,
+}
+
+impl Publishers {
+    /// Whether publisher `id` belongs to the fin's controller. A publisher seen for the first
+    /// time is looked up in iceoryx2's registry (a peer change, like a restart or a stranger
+    /// joining — not a per-cycle cost); the answer is remembered.
+    fn is_controller(&mut self, id: PublisherId, commands: &TopicSubscriber<CommandSample>) -> bool {
+        if let Some((_, ok)) = self.known.iter().flatten().find(|(p, _)| *p == id) {
+            return *ok;
+        }
+        match commands.publisher_node_name(&id) {
+            Some(name) => {
+                let ok = name == self.controller_node;
+                self.known[self.next % KNOWN_PUBLISHERS] = Some((id, ok));
+                self.next += 1;
+                ok
+            }
+            None => false, // already gone: nothing to remember
+        }
+    }
+}
+
 /// The valve driver.
 #[derive(Debug)]
 pub struct ValveDriver {
     commands: TopicSubscriber<CommandSample>,
+    publishers: Publishers,
     output: TopicPublisher<ValveSample>,
     max_v: f64,
     period_ns: u64,
@@ -77,6 +112,11 @@ impl ValveDriver {
         let period_ns = cfg.loop_.period_ns();
         Ok(Self {
             commands: ipc.subscriber::<CommandSample>(64)?,
+            publishers: Publishers {
+                controller_node: crate::controller::node_name(ipc.fin_id()),
+                known: [None; KNOWN_PUBLISHERS],
+                next: 0,
+            },
             output: ipc.publisher::<ValveSample>()?,
             max_v: cfg.valve.max_v,
             period_ns,
@@ -108,15 +148,22 @@ impl ValveDriver {
         Ok(())
     }
 
-    /// Applies the newest pending command, or runs the watchdog when there is none.
+    /// Applies the newest pending command of the fin's controller, or runs the watchdog when
+    /// there is none. Commands of any other publisher are counted and dropped.
     pub fn step(&mut self) -> Result<(), IpcError> {
         let mut newest: Option<CommandSample> = None;
-        let mut n = 0u64;
-        self.commands.drain(|c| {
-            n += 1;
-            newest = Some(c);
+        let (mut n, mut foreign) = (0u64, 0u64);
+        let (publishers, commands) = (&mut self.publishers, &self.commands);
+        commands.drain_with_origin(|origin, c| {
+            if publishers.is_controller(origin, commands) {
+                n += 1;
+                newest = Some(c);
+            } else {
+                foreign += 1;
+            }
         })?;
         self.counters.commands += n;
+        self.counters.foreign_publisher += foreign;
         match newest {
             Some(c) => {
                 self.counters.superseded += n - 1;
@@ -137,6 +184,9 @@ impl ValveDriver {
 
     fn apply(&mut self, c: CommandSample) {
         let mut flags = valve_flags::FROM_COMMAND;
+        if c.flags & crate::samples::command_flags::LOCKSTEP_STALL != 0 {
+            flags |= valve_flags::LOCKSTEP_STALL;
+        }
         if !c.u_v.is_finite() {
             flags |= valve_flags::REJECTED_COMMAND;
             self.counters.rejected += 1;

@@ -131,3 +131,56 @@ fn deadline_defaults_to_the_period() {
     assert_eq!(cfg.loop_.deadline_s(), 0.002);
     assert_eq!(cfg.loop_.cycles(), 501);
 }
+
+#[test]
+fn periods_durations_and_prefixes_the_stack_cannot_serve_are_refused() {
+    let e = errors_of("[loop]\nperiod_s = 0.00002\n");
+    assert!(e.iter().any(|m| m.starts_with("loop.period_s = 0.00002: must be at least 0.0001 s")), "{e:?}");
+    let e = errors_of("[loop]\nduration_s = 1000000.0\n");
+    assert!(e.iter().any(|m| m.starts_with("loop.duration_s = 1000000: must be at most 86400 s")), "{e:?}");
+    let long = "p".repeat(finstack::config::MAX_PREFIX_LEN + 1);
+    let e = errors_of(&format!("[ipc]\nprefix = \"{long}\"\n"));
+    assert!(e.iter().any(|m| m.starts_with("ipc.prefix") && m.contains("at most 32 characters")), "{e:?}");
+    for dots in [".", "..", ".hidden"] {
+        let e = errors_of(&format!("[ipc]\nprefix = \"{dots}\"\n"));
+        assert!(
+            e.iter().any(|m| m.starts_with("ipc.prefix") && m.contains("must not start with '.'")),
+            "{dots}: {e:?}"
+        );
+    }
+    // the fastest period allowed still validates
+    assert!(errors_of(&format!("[loop]\nperiod_s = {}\nduration_s = 1.0\n", finstack::config::MIN_PERIOD_S)).is_empty());
+}
+
+fn finstack(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_finstack")).args(args).output().unwrap()
+}
+
+/// Exit 2 and one line on stderr containing every `needle`.
+fn assert_usage_error(out: &std::process::Output, needles: &[&str]) {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
+    for n in needles {
+        assert!(stderr.contains(n), "{n:?} not in {stderr}");
+    }
+}
+
+#[test]
+fn command_line_inputs_are_checked_before_anything_starts() {
+    let long = "x".repeat(200);
+    let out = finstack(&["check", "--ipc-prefix", &long]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("ipc.prefix"));
+    assert_usage_error(&finstack(&["run", "--ipc-prefix", ".."]), &["ipc.prefix", "\"..\""]);
+    let duration = Config::default().loop_.duration_s;
+    let beyond = format!("kill:plant@{}", duration + 1.0);
+    assert_usage_error(&finstack(&["run", "--fault", &beyond]), &["--fault", "beyond the run", "loop.duration_s"]);
+    assert_usage_error(
+        &finstack(&["run", "--fault", "restart:plant@1"]),
+        &["restart:plant@1", "without an earlier kill"],
+    );
+    assert_usage_error(&finstack(&["run", "--out", "/proc/finstack-run"]), &["--out /proc/finstack-run"]);
+    assert_usage_error(&finstack(&["sim", "--out", "/proc/finstack-sim"]), &["--out /proc/finstack-sim"]);
+    assert_usage_error(&finstack(&["bench", "--rate", "50000"]), &["--rate = 50000"]);
+}

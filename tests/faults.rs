@@ -234,7 +234,7 @@ fn a_dead_controller_vents_the_valves_and_a_second_controller_is_refused() {
         .unwrap();
     assert!(!res.status.success());
     let stderr = String::from_utf8_lossy(&res.stderr);
-    assert!(stderr.contains("already controlled"), "{stderr}");
+    assert!(stderr.contains("is owned by another stack"), "{stderr}");
     assert!(wait_exit(&mut stack.0, Duration::from_secs(30)).success());
     assert_eq!(shm_left(&pfx), Vec::<String>::new());
 

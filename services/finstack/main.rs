@@ -1,5 +1,11 @@
 //! `finstack`: the one command a lab user runs — check a config, simulate, run the stack,
-//! benchmark it, report. The command line lives in `finstack::cli`.
+//! benchmark it, report — and, as `finstack service <role>`, each process of the stack.
+//! The command line lives in `finstack::cli`.
+
+// The controller role runs in this executable too: its real-time thread's allocations are
+// served from the fixed pool and counted (see `finstack::rt_alloc`).
+#[global_allocator]
+static ALLOC: finstack::rt_alloc::RtAllocator = finstack::rt_alloc::RtAllocator;
 
 fn main() -> std::process::ExitCode {
     finstack::cli::main()

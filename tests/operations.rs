@@ -1,0 +1,325 @@
+//! Operations that must not hurt a running fin: the launcher starts its services from its own
+//! executable, one stack per fin, only the fin's controller drives its valves, a swap to a
+//! source that is not delivering is refused, a restarted controller resumes the run, and an
+//! unprivileged run warns and works. Real processes throughout; wherever a lockstep run
+//! allows, the fin's safety is shown as `finstack run` ≡ `finstack sim`, byte for byte.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::*;
+use finstack::config::Config;
+use finstack::ipc::Ipc;
+use finstack::samples::CommandSample;
+
+/// A config: the embedded default (the paper's sine, lockstep plant) named `name`, plus `text`.
+fn write_cfg(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let path = dir.join(format!("{name}.toml"));
+    std::fs::write(&path, format!("name = \"{name}\"\n{text}")).unwrap();
+    path
+}
+
+fn sim_trajectory(cfg: &Path, dir: &Path) -> Vec<u8> {
+    let out = dir.join("sim");
+    run_ok(finstack(&["sim", "--no-report", "--config"]).arg(cfg).arg("--out").arg(&out));
+    std::fs::read(out.join("trajectory.csv")).unwrap()
+}
+
+fn run_cmd(cfg: &Path, out: &Path, pfx: &str) -> Command {
+    let mut c = finstack(&["run", "--quiet", "--no-report", "--ipc-prefix", pfx, "--config"]);
+    c.arg(cfg).arg("--out").arg(out);
+    c
+}
+
+/// Pids of the processes whose name (`/proc/<pid>/comm`) is `comm`.
+fn pids_named(comm: &str) -> Vec<u32> {
+    let mut pids = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
+        if std::fs::read_to_string(e.path().join("comm")).is_ok_and(|c| c.trim() == comm) {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+fn wait_until(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
+    let end = Instant::now() + timeout;
+    while !ok() {
+        assert!(Instant::now() < end, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn the_launcher_runs_every_service_from_its_own_executable_alone() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    // `finstack` alone in a folder: no fin-* binary beside it to start (or to start stale).
+    let lone = dir.path().join("bin").join("finstack");
+    std::fs::create_dir_all(lone.parent().unwrap()).unwrap();
+    std::fs::copy(env!("CARGO_BIN_EXE_finstack"), &lone).unwrap();
+    let cfg = write_cfg(dir.path(), "lone", "[loop]\nduration_s = 2.0\n");
+    let pfx = prefix("lo");
+    let out = dir.path().join("run");
+    let mut child = Guard(
+        Command::new(&lone)
+            .args(["run", "--quiet", "--no-report", "--ipc-prefix", &pfx, "--config"])
+            .arg(&cfg)
+            .arg("--out")
+            .arg(&out)
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    // Each service names itself, and each is the copied executable.
+    for name in ["fin-controller", "fin-valve", "fin-plant", "fin-logger"] {
+        wait_until(name, Duration::from_secs(30), || {
+            pids_named(name).iter().any(|pid| std::fs::read_link(format!("/proc/{pid}/exe")).is_ok_and(|e| e == lone))
+        });
+    }
+    assert!(wait_exit(&mut child.0, Duration::from_secs(60)).success());
+    assert_eq!(std::fs::read(out.join("trajectory.csv")).unwrap(), sim_trajectory(&cfg, dir.path()));
+    assert_eq!(shm_left(&pfx), Vec::<String>::new());
+}
+
+#[test]
+fn a_second_stack_on_the_same_fin_is_refused_before_anything_joins() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = write_cfg(dir.path(), "owner", "[loop]\nduration_s = 4.0\n");
+    let pfx = prefix("2s");
+    let first_out = dir.path().join("first");
+    let mut first = Guard(run_cmd(&cfg, &first_out, &pfx).stdout(Stdio::null()).spawn().unwrap());
+    wait_for_file(&first_out.join("trajectory.csv"), 2000, Duration::from_secs(30));
+
+    let second_out = dir.path().join("second");
+    let second = run_cmd(&cfg, &second_out, &pfx).output().unwrap();
+    let stderr = String::from_utf8_lossy(&second.stderr);
+    assert_eq!(second.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("fin 0") && stderr.contains("owned by another stack"), "{stderr}");
+    assert!(stderr.contains("finstack run"), "the refusal says who holds the fin: {stderr}");
+    assert!(!second_out.exists(), "the refused stack wrote nothing and started nothing");
+
+    // The same fin on another prefix is another stack's business: no claim conflict.
+    let other =
+        run_cmd(&write_cfg(dir.path(), "other", "[loop]\nduration_s = 0.5\n"), &dir.path().join("o"), &prefix("2t"))
+            .output()
+            .unwrap();
+    assert!(other.status.success(), "{}", String::from_utf8_lossy(&other.stderr));
+
+    assert!(wait_exit(&mut first.0, Duration::from_secs(60)).success());
+    assert_eq!(
+        std::fs::read(first_out.join("trajectory.csv")).unwrap(),
+        sim_trajectory(&cfg, dir.path()),
+        "the running fin was not touched"
+    );
+    // The claim died with the stack: the fin can be run again at once.
+    run_ok(&mut run_cmd(
+        &write_cfg(dir.path(), "again", "[loop]\nduration_s = 0.5\n"),
+        &dir.path().join("again"),
+        &pfx,
+    ));
+}
+
+#[test]
+fn commands_of_a_foreign_publisher_never_reach_the_valves() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg_path = write_cfg(dir.path(), "foreign", "[loop]\nduration_s = 3.0\n");
+    let pfx = prefix("fp");
+    let out = dir.path().join("run");
+    let mut stack = Guard(run_cmd(&cfg_path, &out, &pfx).stdout(Stdio::null()).spawn().unwrap());
+    wait_for_file(&out.join("trajectory.csv"), 2000, Duration::from_secs(30));
+
+    // A stranger on the fin's command topic: full-scale commands at 1 kHz for 0.3 s.
+    let stranger = Ipc::open(&pfx, "stranger", 0).unwrap();
+    let publisher = stranger.publisher::<CommandSample>().unwrap();
+    let sent = 300u64;
+    for i in 0..sent {
+        let c = CommandSample { seq: i, k: i, u_v: 10.0, source_id: 1, ..Default::default() };
+        publisher.publish(c).unwrap();
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    drop(publisher);
+    drop(stranger);
+    assert!(wait_exit(&mut stack.0, Duration::from_secs(60)).success());
+
+    let summary = json(&out.join("summary.json"));
+    let foreign = summary["faults"]["rejected_commands_by_reason"]["foreign_publisher"].as_u64().unwrap();
+    assert!(foreign > 0 && foreign <= sent, "foreign commands counted by reason: {foreign} of {sent}");
+    assert_eq!(summary["faults"]["watchdog_trips"].as_u64(), Some(0));
+    assert_eq!(
+        std::fs::read(out.join("trajectory.csv")).unwrap(),
+        sim_trajectory(&cfg_path, dir.path()),
+        "no foreign command reached the valves"
+    );
+}
+
+#[test]
+fn a_swap_to_a_source_that_is_not_delivering_is_refused_and_the_fin_stays_controlled() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg_path = write_cfg(dir.path(), "badswap", "[loop]\nduration_s = 4.0\n");
+    let cfg = Config::load(Some(&cfg_path)).unwrap();
+    let pfx = prefix("bs");
+    let out = dir.path().join("run");
+    let mut stack = Guard(run_cmd(&cfg_path, &out, &pfx).stdout(Stdio::null()).spawn().unwrap());
+    wait_for_file(&out.join("trajectory.csv"), 2000, Duration::from_secs(30));
+
+    let swap = |to: &str| finstack(&["swap", "--ipc-prefix", &pfx, "--to", to]).output().unwrap();
+    // No such source at all.
+    let res = swap("7");
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert_eq!(res.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("refused") && stderr.contains("no valid state sample from source 7"), "{stderr}");
+    assert!(stderr.contains("keeps following source 1"), "{stderr}");
+
+    // A source that delivered, then died: stale.
+    let second = dir.path().join("second");
+    let args = [
+        std::ffi::OsStr::new("--config"),
+        cfg_path.as_os_str(),
+        std::ffi::OsStr::new("--out"),
+        second.as_os_str(),
+        std::ffi::OsStr::new("--ipc-prefix"),
+        std::ffi::OsStr::new(&pfx),
+        std::ffi::OsStr::new("--source-id"),
+        std::ffi::OsStr::new("2"),
+    ];
+    let mut plant2 = start_process("fin-plant", &args);
+    std::thread::sleep(Duration::from_millis(200));
+    signal(&plant2.0, libc::SIGKILL);
+    let _ = plant2.0.wait();
+    let stale_after = Duration::from_secs_f64(f64::from(cfg.controller.stale_after_periods) * cfg.loop_.period_s);
+    std::thread::sleep(stale_after * 3);
+    let res = swap("2");
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert_eq!(res.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("source 2's newest valid state is") && stderr.contains("old"), "{stderr}");
+
+    // The source it already follows.
+    let res = swap("1");
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    assert!(String::from_utf8_lossy(&res.stdout).contains("already follows source 1"));
+
+    assert!(wait_exit(&mut stack.0, Duration::from_secs(60)).success());
+    let summary = json(&out.join("summary.json"));
+    assert_eq!(summary["faults"]["source_switches"].as_u64(), Some(0));
+    assert_eq!(summary["faults"]["refused_swaps"].as_u64(), Some(2));
+    assert!(summary["tracking"]["rms_error_after_1s_mm"].is_f64(), "figures stay numbers: {}", summary["tracking"]);
+    assert_eq!(
+        std::fs::read(out.join("trajectory.csv")).unwrap(),
+        sim_trajectory(&cfg_path, dir.path()),
+        "the refused swaps never touched the fin"
+    );
+}
+
+#[test]
+fn a_restarted_controller_resumes_the_run_instead_of_starting_again() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg_path = write_cfg(dir.path(), "resume", "[loop]\nduration_s = 4.0\n");
+    let cfg = Config::load(Some(&cfg_path)).unwrap();
+    let pfx = prefix("rs");
+    let out = dir.path().join("run");
+    let res = run_cmd(&cfg_path, &out, &pfx)
+        .args(["--fault", "kill:controller@1.5", "--fault", "restart:controller@2"])
+        .output()
+        .unwrap();
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let controller = json(&out.join("controller.json"));
+    let resumed_at = controller["counters"]["resumed_at_k"].as_u64().expect("the second controller resumed");
+    let last_k = cfg.loop_.last_k();
+    assert!(resumed_at > 0 && resumed_at < last_k, "resumed mid-run at k = {resumed_at} of {last_k}");
+    // The second instance ran only the rest of the run: from resumed_at to the same last k.
+    let cycles = controller["counters"]["cycles"].as_u64().unwrap();
+    assert!(cycles <= last_k - resumed_at + 1, "{cycles} cycles after resuming at {resumed_at}");
+    let rows =
+        finstack::read_trajectory(std::io::BufReader::new(std::fs::File::open(out.join("trajectory.csv")).unwrap()))
+            .unwrap();
+    assert_eq!(rows.last().unwrap().k, last_k, "the run ends at its own end");
+    let reference = finstack::Reference::new(&cfg.reference);
+    for r in &rows {
+        assert_eq!(
+            r.z_d_mm,
+            reference.at_sample(r.k, cfg.loop_.period_s),
+            "z_d follows the run's clock at k = {}",
+            r.k
+        );
+    }
+    assert!(!out.join(finstack::controller::RUN_CLOCK_FILE).exists(), "the finished run removed its clock");
+    let summary = json(&out.join("summary.json"));
+    assert!(summary["tracking"]["rms_error_after_1s_mm"].is_f64(), "{}", summary["tracking"]);
+}
+
+#[test]
+fn without_privileges_the_stack_warns_and_runs_and_require_rt_refuses_with_exit_2() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let pfx = prefix("np");
+    // Root without CAP_SYS_NICE and CAP_IPC_LOCK, with the ordinary 8 MiB memlock limit and no
+    // real-time priority: what an unprivileged user gets.
+    let unprivileged = |args: &[&std::ffi::OsStr]| {
+        let mut c = Command::new("prlimit");
+        c.args([
+            "--memlock=8388608",
+            "--rtprio=0",
+            "--",
+            "setpriv",
+            "--bounding-set=-sys_nice,-ipc_lock",
+            "--inh-caps=-all",
+        ])
+        .arg(env!("CARGO_BIN_EXE_finstack"))
+        .args(args);
+        c
+    };
+    let cfg = write_cfg(dir.path(), "plain", "[loop]\nduration_s = 1.0\n");
+    let out = dir.path().join("plain");
+    let res = unprivileged(&[
+        "run".as_ref(),
+        "--quiet".as_ref(),
+        "--no-report".as_ref(),
+        "--ipc-prefix".as_ref(),
+        pfx.as_ref(),
+        "--config".as_ref(),
+        cfg.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ])
+    .output()
+    .unwrap();
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(res.status.success(), "{stderr}");
+    assert!(stderr.contains("WARNING") && stderr.contains("SCHED_FIFO"), "{stderr}");
+    assert!(stderr.contains("RLIMIT_MEMLOCK"), "{stderr}");
+    let summary = json(&out.join("summary.json"));
+    let controller = &summary["platform"]["processes"]["fin-controller"];
+    assert_eq!(controller["policy"], "SCHED_OTHER");
+    assert_eq!(controller["mlockall"], false, "not claimed as fully locked");
+    assert_eq!(std::fs::read(out.join("trajectory.csv")).unwrap(), sim_trajectory(&cfg, dir.path()));
+
+    let strict = write_cfg(dir.path(), "strict", "[loop]\nduration_s = 1.0\n[rt]\nrequire_rt = true\n");
+    let strict_out = dir.path().join("strict");
+    let res = unprivileged(&[
+        "run".as_ref(),
+        "--quiet".as_ref(),
+        "--ipc-prefix".as_ref(),
+        pfx.as_ref(),
+        "--config".as_ref(),
+        strict.as_os_str(),
+        "--out".as_ref(),
+        strict_out.as_os_str(),
+    ])
+    .output()
+    .unwrap();
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert_eq!(res.status.code(), Some(2), "{stderr}");
+    assert_eq!(stderr.trim().lines().count(), 1, "one clear line: {stderr}");
+    assert!(stderr.contains("require_rt") && stderr.contains("CAP_SYS_NICE"), "{stderr}");
+    assert!(!strict_out.join("controller.json").exists(), "nothing started");
+    assert_eq!(shm_left(&pfx), Vec::<String>::new());
+}
