@@ -46,6 +46,17 @@ fn pids_named(comm: &str) -> Vec<u32> {
     pids
 }
 
+/// Pids of the stack processes named `comm` that write to the run directory `out`.
+fn stack_pids(comm: &str, out: &Path) -> Vec<u32> {
+    let out = out.to_string_lossy().into_owned();
+    pids_named(comm)
+        .into_iter()
+        .filter(|pid| {
+            std::fs::read(format!("/proc/{pid}/cmdline")).is_ok_and(|c| String::from_utf8_lossy(&c).contains(&out))
+        })
+        .collect()
+}
+
 fn wait_until(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
     let end = Instant::now() + timeout;
     while !ok() {
@@ -102,7 +113,9 @@ fn a_second_stack_on_the_same_fin_is_refused_before_anything_joins() {
     assert_eq!(second.status.code(), Some(1), "{stderr}");
     assert!(stderr.contains("fin 0") && stderr.contains("owned by another stack"), "{stderr}");
     assert!(stderr.contains("finstack run"), "the refusal says who holds the fin: {stderr}");
-    assert!(!second_out.exists(), "the refused stack wrote nothing and started nothing");
+    let written: Vec<_> =
+        std::fs::read_dir(&second_out).map(|rd| rd.flatten().map(|e| e.file_name()).collect()).unwrap_or_default();
+    assert!(written.is_empty(), "the refused stack wrote nothing and started nothing: {written:?}");
 
     // The same fin on another prefix is another stack's business: no claim conflict.
     let other =
@@ -322,4 +335,107 @@ fn without_privileges_the_stack_warns_and_runs_and_require_rt_refuses_with_exit_
     assert!(stderr.contains("require_rt") && stderr.contains("CAP_SYS_NICE"), "{stderr}");
     assert!(!strict_out.join("controller.json").exists(), "nothing started");
     assert_eq!(shm_left(&pfx), Vec::<String>::new());
+}
+
+#[test]
+fn a_swap_after_a_controller_restart_works_the_new_controller_drives_the_valves() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg_path = write_cfg(dir.path(), "reswap", "[loop]\nduration_s = 5.0\n");
+    let pfx = prefix("rw");
+    let out = dir.path().join("run");
+    let mut stack = Guard(
+        run_cmd(&cfg_path, &out, &pfx)
+            .args(["--fault", "kill:controller@1", "--fault", "restart:controller@1.5"])
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    // wait for the restarted controller, then bring a second emulator
+    wait_until("the first controller", Duration::from_secs(30), || stack_pids("fin-controller", &out).len() == 1);
+    let first = stack_pids("fin-controller", &out)[0];
+    wait_until("the restarted controller", Duration::from_secs(30), || {
+        stack_pids("fin-controller", &out).iter().any(|&p| p != first)
+    });
+    std::thread::sleep(Duration::from_millis(500));
+    let args = [
+        std::ffi::OsStr::new("--config"),
+        cfg_path.as_os_str(),
+        std::ffi::OsStr::new("--out"),
+        out.as_os_str(),
+        std::ffi::OsStr::new("--ipc-prefix"),
+        std::ffi::OsStr::new(&pfx),
+        std::ffi::OsStr::new("--source-id"),
+        std::ffi::OsStr::new("2"),
+    ];
+    let _plant2 = start_process("fin-plant", &args);
+    std::thread::sleep(Duration::from_millis(200));
+    let res = finstack(&["swap", "--ipc-prefix", &pfx, "--to", "2"]).output().unwrap();
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    assert!(wait_exit(&mut stack.0, Duration::from_secs(60)).success());
+    let summary = json(&out.join("summary.json"));
+    assert_eq!(summary["faults"]["source_switches"].as_u64(), Some(1));
+    assert_eq!(summary["faults"]["rejected_commands_by_reason"]["foreign_publisher"].as_u64(), Some(0));
+    // the valve driver applied the restarted controller's commands up to the end
+    let valve = json(&out.join("valve.json"));
+    let controller = json(&out.join("controller.json"));
+    let cycles = controller["counters"]["cycles"].as_u64().unwrap();
+    assert!(valve["counters"]["applied"].as_u64().unwrap() >= cycles, "{valve}");
+    let last = topic(&mcap_messages(&out.join("recording.mcap")), "telemetry").last().cloned().unwrap();
+    assert_eq!(last["state_source_id"].as_u64(), Some(2), "the run ended on the swapped-to source");
+}
+
+#[test]
+fn a_lockstep_stall_holds_the_valves_and_keeps_run_equal_to_sim() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    // stale_after_periods is wide, so that a stopped plant is a stall, never a hold
+    let cfg_path = write_cfg(dir.path(), "stall", "[loop]\nduration_s = 3.0\n[controller]\nstale_after_periods = 50\n");
+    let pfx = prefix("st");
+    let out = dir.path().join("run");
+    let mut stack = Guard(run_cmd(&cfg_path, &out, &pfx).stdout(Stdio::null()).spawn().unwrap());
+    wait_for_file(&out.join("trajectory.csv"), 2000, Duration::from_secs(30));
+    let plant = stack_pids("fin-plant", &out);
+    assert_eq!(plant.len(), 1, "{plant:?}");
+    for _ in 0..3 {
+        // SAFETY: plain kill(2) on the stack's plant.
+        unsafe { libc::kill(plant[0] as i32, libc::SIGSTOP) };
+        std::thread::sleep(Duration::from_millis(60));
+        unsafe { libc::kill(plant[0] as i32, libc::SIGCONT) };
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    assert!(wait_exit(&mut stack.0, Duration::from_secs(60)).success());
+    let controller = json(&out.join("controller.json"));
+    let stalls = controller["counters"]["lockstep_stalls"].as_u64().unwrap();
+    assert!(stalls >= 3, "the stopped plant stalled the loop ({stalls} stalls)");
+    let messages = mcap_messages(&out.join("recording.mcap"));
+    let stall = u64::from(finstack::samples::command_flags::LOCKSTEP_STALL);
+    let hold = u64::from(finstack::samples::command_flags::HOLD);
+    let stall_commands: Vec<_> =
+        topic(&messages, "command").into_iter().filter(|c| c["flags"].as_u64().unwrap() & stall != 0).collect();
+    assert_eq!(stall_commands.len() as u64, stalls, "one hold command per stalled release");
+    assert!(stall_commands.iter().all(|c| c["u_v"].as_f64() == Some(0.0) && c["flags"].as_u64().unwrap() & hold != 0));
+    assert_eq!(
+        std::fs::read(out.join("trajectory.csv")).unwrap(),
+        sim_trajectory(&cfg_path, dir.path()),
+        "stalls never step the lockstep plant"
+    );
+}
+
+#[test]
+fn a_management_segment_another_iceoryx2_application_made_is_left_alone() {
+    use iceoryx2::prelude::*;
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let pfx = prefix("fo");
+    // Another application (not finstack) creates the prefix's management segment first.
+    let cfg = finstack::ipc::iceoryx2_config(&pfx).unwrap();
+    let node = NodeBuilder::new().config(&cfg).create::<ipc::Service>().unwrap();
+    drop(node);
+    assert!(finstack::ipc::domain_exists(&pfx));
+    run_ok(&mut run_cmd(&write_cfg(dir.path(), "guest", "[loop]\nduration_s = 0.5\n"), &dir.path().join("r"), &pfx));
+    assert!(finstack::ipc::domain_exists(&pfx), "finstack left the other application's segment in place");
+    // ... and on a prefix of its own, a run leaves nothing (the other tests check that too).
+    finstack::ipc::remove_unused_domain(&pfx).unwrap();
+    assert!(!finstack::ipc::domain_exists(&pfx));
 }

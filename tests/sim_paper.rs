@@ -84,3 +84,22 @@ fn an_invalid_config_exits_2_and_writes_nothing() {
     let check = Command::new(env!("CARGO_BIN_EXE_finstack")).args(["check", "--config"]).arg(&bad).output().unwrap();
     assert_eq!(check.status.code(), Some(2));
 }
+
+#[test]
+fn cycles_without_a_measurement_never_make_the_tracking_figures_nan() {
+    let cfg = finstack::Config::default();
+    let mut rows = finstack::simulate(&cfg, |_, _| {});
+    let after_1s = rows.iter().filter(|r| r.t_s >= 1.0).count() as u64;
+    let clean = finstack::TrackingFigures::compute(&rows, &[]);
+    // a held stretch with no state at all: y and r are NaN there
+    let held: Vec<usize> = (0..rows.len()).filter(|&i| rows[i].t_s >= 2.0 && rows[i].t_s < 2.5).collect();
+    for &i in &held {
+        rows[i].z_mm = f64::NAN;
+        rows[i].r_mm = f64::NAN;
+    }
+    let f = finstack::TrackingFigures::compute(&rows, &[]);
+    assert!(f.rms_error_after_1s_mm.is_finite() && f.max_abs_error_after_1s_mm.is_finite(), "{f:?}");
+    assert!(f.max_abs_error_after_1s_mm <= clean.max_abs_error_after_1s_mm);
+    assert_eq!(f.cycles_after_1s, after_1s);
+    assert_eq!(f.measured_cycles_after_1s, after_1s - held.len() as u64);
+}
