@@ -544,6 +544,25 @@ fn merged_trajectory(dir: &Path, segments: &[LoggerReport]) -> Result<Vec<crate:
     Ok(rows)
 }
 
+/// The cycles the controller held (HOLD flag in its telemetry), from every recording
+/// segment: they had no fresh measurement.
+fn held_cycles(dir: &Path) -> std::collections::BTreeSet<u64> {
+    let hold = u64::from(crate::samples::command_flags::HOLD);
+    let mut held = std::collections::BTreeSet::new();
+    for n in 0.. {
+        let path = dir.join(crate::recorder::segment_file("recording", "mcap", n));
+        if !path.exists() {
+            break;
+        }
+        for m in crate::recorder::read_recording(&path) {
+            if m.topic == "telemetry" && m.u64("flags") & hold != 0 {
+                held.insert(m.u64("k"));
+            }
+        }
+    }
+    held
+}
+
 /// Builds `summary.json` from what the processes left in `dir`; `events` are the faults the
 /// plan injected.
 pub fn merge_results(cfg: &Config, dir: &Path, events: &[FaultEvent]) -> Result<RunSummary, RunError> {
@@ -553,7 +572,9 @@ pub fn merge_results(cfg: &Config, dir: &Path, events: &[FaultEvent]) -> Result<
     let plant_path = dir.join(format!("plant-{}.json", cfg.plant.source_id));
     let plant: Option<PlantReport> = read_json(&plant_path).ok();
     let rows = merged_trajectory(dir, &segments)?;
-    let tracking = TrackingFigures::compute(&rows, &Reference::new(&cfg.reference).steps());
+    let held = held_cycles(dir);
+    let tracking =
+        TrackingFigures::compute_measured(&rows, &Reference::new(&cfg.reference).steps(), |r| !held.contains(&r.k));
 
     let mut latency: BTreeMap<String, LatencyFigures> = controller.latency_ns.clone();
     latency.extend(valve.latency_ns.clone());

@@ -58,10 +58,18 @@ pub struct TrackingFigures {
 impl TrackingFigures {
     /// Computes the figures of `rows` (in k order) for the given steps (empty for a sine).
     pub fn compute(rows: &[TrajectoryRow], steps: &[Step]) -> Self {
+        Self::compute_measured(rows, steps, |_| true)
+    }
+
+    /// Like [`TrackingFigures::compute`], with the sine figures taken only over the cycles
+    /// that had a measurement: `measured(row)` (for a run: not held, see the controller's
+    /// HOLD flag) and a finite r. A held cycle repeats its last, stale y, so its r says how
+    /// far the reference moved while nobody measured, not how well the fin tracked.
+    pub fn compute_measured(rows: &[TrajectoryRow], steps: &[Step], measured: impl Fn(&TrajectoryRow) -> bool) -> Self {
         let window = rows.iter().filter(|r| r.t_s >= SETTLE_TIME_S - STEP_TIME_EPS_S);
         let cycles_after_1s = window.clone().count() as u64;
-        // Held cycles without any state carry NaN: they had no measurement to judge.
-        let late: Vec<&TrajectoryRow> = window.filter(|r| r.r_mm.is_finite() && r.z_mm.is_finite()).collect();
+        let late: Vec<&TrajectoryRow> =
+            window.filter(|r| measured(r) && r.r_mm.is_finite() && r.z_mm.is_finite()).collect();
         let max_abs = late.iter().map(|r| r.r_mm.abs()).fold(0.0, f64::max);
         let rms = if late.is_empty() {
             0.0
