@@ -88,10 +88,21 @@ fn controller(args: &ProcessArgs) -> Result<(), ExitCode> {
         RunEpoch::finish(&args.out);
     }
     let report = control.report(rt_report, rt_alloc::stats());
-    latency::write_hgrm_files(&args.out, &control.named_histograms())
-        .and_then(|()| process::write_report(&args.out, "controller.json", &report))
-        .map_err(|e| fail(&format!("writing results to {}: {e}", args.out.display())))?;
-    result.map_err(|e| fail(&e))
+    let written = latency::write_hgrm_files(&args.out, &control.named_histograms())
+        .and_then(|()| process::write_report(&args.out, "controller.json", &report));
+    finish(NAME, args, written, result)
+}
+
+/// The end of a process: its results must have been written, then the loop's own outcome
+/// decides the exit code.
+fn finish(
+    name: &str,
+    args: &ProcessArgs,
+    written: std::io::Result<()>,
+    result: Result<(), crate::ipc::IpcError>,
+) -> Result<(), ExitCode> {
+    written.map_err(|e| process::fail(name, format!("writing results to {}: {e}", args.out.display())))?;
+    result.map_err(|e| process::fail(name, e))
 }
 
 fn valve(args: &ProcessArgs) -> Result<(), ExitCode> {
@@ -102,10 +113,9 @@ fn valve(args: &ProcessArgs) -> Result<(), ExitCode> {
     let mut driver = ValveDriver::new(&cfg, &ipc).map_err(|e| fail(&e))?;
     process::announce_ready(NAME);
     let result = driver.run();
-    latency::write_hgrm_files(&args.out, &[("actuation", driver.actuation().clone())])
-        .and_then(|()| process::write_report(&args.out, "valve.json", &driver.report(rt_report)))
-        .map_err(|e| fail(&format!("writing results to {}: {e}", args.out.display())))?;
-    result.map_err(|e| fail(&e))
+    let written = latency::write_hgrm_files(&args.out, &[("actuation", driver.actuation().clone())])
+        .and_then(|()| process::write_report(&args.out, "valve.json", &driver.report(rt_report)));
+    finish(NAME, args, written, result)
 }
 
 fn plant(args: &ProcessArgs, source_id: Option<u32>) -> Result<(), ExitCode> {
@@ -119,9 +129,7 @@ fn plant(args: &ProcessArgs, source_id: Option<u32>) -> Result<(), ExitCode> {
     process::announce_ready(NAME);
     let result = plant.run();
     let name = format!("plant-{}.json", cfg.plant.source_id);
-    process::write_report(&args.out, &name, &plant.report(rt_report))
-        .map_err(|e| fail(&format!("writing results to {}: {e}", args.out.display())))?;
-    result.map_err(|e| fail(&e))
+    finish(NAME, args, process::write_report(&args.out, &name, &plant.report(rt_report)), result)
 }
 
 fn logger(args: &ProcessArgs) -> Result<(), ExitCode> {

@@ -31,12 +31,6 @@ fn faults_of(dir: &Path) -> FaultSection {
     serde_json::from_value(s.sections["faults"].clone()).unwrap()
 }
 
-fn write_cfg(dir: &Path, name: &str, text: &str) -> std::path::PathBuf {
-    let p = dir.join(format!("{name}.toml"));
-    std::fs::write(&p, format!("name = \"{name}\"\n{text}")).unwrap();
-    p
-}
-
 /// `finstack run` with faults; returns the run directory.
 fn run_with_faults(dir: &Path, cfg: &Path, pfx: &str, faults: &[&str]) -> std::path::PathBuf {
     let out = dir.join("run");

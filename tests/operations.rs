@@ -6,7 +6,7 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -14,13 +14,6 @@ use common::*;
 use finstack::config::Config;
 use finstack::ipc::Ipc;
 use finstack::samples::CommandSample;
-
-/// A config: the embedded default (the paper's sine, lockstep plant) named `name`, plus `text`.
-fn write_cfg(dir: &Path, name: &str, text: &str) -> PathBuf {
-    let path = dir.join(format!("{name}.toml"));
-    std::fs::write(&path, format!("name = \"{name}\"\n{text}")).unwrap();
-    path
-}
 
 fn sim_trajectory(cfg: &Path, dir: &Path) -> Vec<u8> {
     let out = dir.join("sim");
@@ -55,6 +48,15 @@ fn stack_pids(comm: &str, out: &Path) -> Vec<u32> {
             std::fs::read(format!("/proc/{pid}/cmdline")).is_ok_and(|c| String::from_utf8_lossy(&c).contains(&out))
         })
         .collect()
+}
+
+/// A second plant emulator (`source_id` 2) beside the stack's, started by hand.
+fn second_emulator(cfg: &Path, out: &Path, pfx: &str) -> Guard {
+    let args = ["--config".as_ref(), cfg.as_os_str(), "--out".as_ref(), out.as_os_str()];
+    start_process(
+        "fin-plant",
+        &[&args[..], &["--ipc-prefix".as_ref(), pfx.as_ref(), "--source-id".as_ref(), "2".as_ref()]].concat(),
+    )
 }
 
 fn wait_until(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
@@ -193,17 +195,7 @@ fn a_swap_to_a_source_that_is_not_delivering_is_refused_and_the_fin_stays_contro
 
     // A source that delivered, then died: stale.
     let second = dir.path().join("second");
-    let args = [
-        std::ffi::OsStr::new("--config"),
-        cfg_path.as_os_str(),
-        std::ffi::OsStr::new("--out"),
-        second.as_os_str(),
-        std::ffi::OsStr::new("--ipc-prefix"),
-        std::ffi::OsStr::new(&pfx),
-        std::ffi::OsStr::new("--source-id"),
-        std::ffi::OsStr::new("2"),
-    ];
-    let mut plant2 = start_process("fin-plant", &args);
+    let mut plant2 = second_emulator(&cfg_path, &second, &pfx);
     std::thread::sleep(Duration::from_millis(200));
     signal(&plant2.0, libc::SIGKILL);
     let _ = plant2.0.wait();
@@ -358,17 +350,7 @@ fn a_swap_after_a_controller_restart_works_the_new_controller_drives_the_valves(
         stack_pids("fin-controller", &out).iter().any(|&p| p != first)
     });
     std::thread::sleep(Duration::from_millis(500));
-    let args = [
-        std::ffi::OsStr::new("--config"),
-        cfg_path.as_os_str(),
-        std::ffi::OsStr::new("--out"),
-        out.as_os_str(),
-        std::ffi::OsStr::new("--ipc-prefix"),
-        std::ffi::OsStr::new(&pfx),
-        std::ffi::OsStr::new("--source-id"),
-        std::ffi::OsStr::new("2"),
-    ];
-    let _plant2 = start_process("fin-plant", &args);
+    let _plant2 = second_emulator(&cfg_path, &out, &pfx);
     std::thread::sleep(Duration::from_millis(200));
     let res = finstack(&["swap", "--ipc-prefix", &pfx, "--to", "2"]).output().unwrap();
     assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));

@@ -23,6 +23,14 @@ pub fn config(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config").join(name)
 }
 
+/// A config in `dir`: the embedded default (the paper's sine, lockstep plant) named `name`,
+/// plus `text` (whole TOML tables, e.g. `"[loop]\nduration_s = 2.0\n"`).
+pub fn write_cfg(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(format!("{name}.toml"));
+    std::fs::write(&p, format!("name = \"{name}\"\n{text}")).unwrap();
+    p
+}
+
 /// A `finstack` command.
 pub fn finstack(args: &[&str]) -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_finstack"));
