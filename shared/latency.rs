@@ -262,8 +262,8 @@ impl OutlierLog {
     }
 }
 
-/// Writes `<dir>/<name>.hgrm` (percentile text) and `<dir>/<name>.hist` (lossless, for
-/// merging) for each named histogram.
+/// Writes `<dir>/<name>.hgrm` (percentile text) and `<dir>/<name>.hist` (lossless, compressed
+/// base64: see [`write_hist_file`]) for each named histogram.
 pub fn write_hgrm_files(dir: &std::path::Path, named: &[(&str, LatencyHistogram)]) -> io::Result<()> {
     std::fs::create_dir_all(dir)?;
     for (name, h) in named {
@@ -280,24 +280,108 @@ impl LatencyHistogram {
     }
 }
 
-/// Writes the histogram losslessly (HdrHistogram V2 binary, readable by the Java and C
-/// implementations too) to `path`, conventionally `<measure>.hist`.
-pub fn write_hist_file(h: &LatencyHistogram, path: &std::path::Path) -> io::Result<()> {
+/// The `.hist` encoding: HdrHistogram's compressed V2 serialization (cookie 0x1c849314, the
+/// counts deflated) in standard base64, one line: what `HistogramLogWriter` puts in an
+/// interval log and what `HdrHistogram.decode` (Python), `decodeFromCompressedBase64`
+/// (JavaScript) and `Histogram.fromString` (Java) read.
+pub fn encode_compressed_base64(h: &LatencyHistogram) -> io::Result<String> {
+    use base64::Engine as _;
     use hdrhistogram::serialization::Serializer;
     let mut buf = Vec::new();
-    hdrhistogram::serialization::V2Serializer::new()
+    hdrhistogram::serialization::V2DeflateSerializer::new()
         .serialize(&h.hist, &mut buf)
         .map_err(|e| io::Error::other(format!("{e:?}")))?;
-    std::fs::write(path, buf)
+    Ok(base64::engine::general_purpose::STANDARD.encode(buf))
+}
+
+/// Decodes [`encode_compressed_base64`]'s text (surrounding whitespace ignored). Raw V2
+/// binary, compressed or not, is accepted too (the `.hist` files of older runs).
+pub fn decode_hist(bytes: &[u8]) -> Result<LatencyHistogram, String> {
+    use base64::Engine as _;
+    let text = std::str::from_utf8(bytes).ok().map(str::trim);
+    let binary = match text.map(|t| base64::engine::general_purpose::STANDARD.decode(t)) {
+        Some(Ok(b)) => b,
+        _ => bytes.to_vec(),
+    };
+    let h: Histogram<u64> = hdrhistogram::serialization::Deserializer::new()
+        .deserialize(&mut binary.as_slice())
+        .map_err(|e| format!("{e:?}"))?;
+    let mut out = LatencyHistogram::new();
+    out.hist.add(&h).map_err(|e| format!("{e:?}"))?;
+    Ok(out)
+}
+
+/// Writes the histogram losslessly to `path`, conventionally `<measure>.hist`, in the
+/// standard compressed-base64 form of [`encode_compressed_base64`] (one line, newline at the
+/// end).
+pub fn write_hist_file(h: &LatencyHistogram, path: &std::path::Path) -> io::Result<()> {
+    std::fs::write(path, encode_compressed_base64(h)? + "\n")
 }
 
 /// Reads a histogram written by [`write_hist_file`].
 pub fn read_hist_file(path: &std::path::Path) -> io::Result<LatencyHistogram> {
     let bytes = std::fs::read(path)?;
-    let h: Histogram<u64> = hdrhistogram::serialization::Deserializer::new()
-        .deserialize(&mut bytes.as_slice())
-        .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("{}: {e:?}", path.display())))?;
-    let mut out = LatencyHistogram::new();
-    out.hist.add(&h).map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("{e:?}")))?;
-    Ok(out)
+    decode_hist(&bytes).map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("{}: {e}", path.display())))
+}
+
+/// Interval length of the `.hlog` files, ns.
+pub const HLOG_INTERVAL_NS: u64 = 1_000_000_000;
+
+/// Writes an HdrHistogram interval log (`.hlog`, Java `HistogramLogWriter`'s format, via the
+/// hdrhistogram crate's `interval_log`) to `path`: `#[StartTime: …]` and `#[BaseTime: …]`
+/// (the first value's wall time), the `"StartTimestamp","Interval_Length","Interval_Max",
+/// "Interval_Compressed_Histogram"` legend, then one compressed-base64 histogram per
+/// [`HLOG_INTERVAL_NS`] of `(stamp_ns, value_ns)` samples (CLOCK_MONOTONIC stamps, sorted or
+/// not). Interval_Max is in ms (the Java default ratio 1e6 for ns values). An interval with
+/// no sample is written empty, so a stall shows as a hole at its time. `epoch_offset_ns` is
+/// UNIX time − CLOCK_MONOTONIC.
+pub fn write_interval_log(
+    path: &std::path::Path,
+    samples: &[(u64, u64)],
+    epoch_offset_ns: u64,
+    comment: &str,
+) -> io::Result<()> {
+    use hdrhistogram::serialization::interval_log::IntervalLogWriterBuilder;
+    let Some(first) = samples.iter().map(|s| s.0).min() else {
+        return Err(io::Error::new(io::ErrorKind::InvalidInput, "no samples for the interval log"));
+    };
+    let last = samples.iter().map(|s| s.0).max().unwrap_or(first);
+    let n = ((last - first) / HLOG_INTERVAL_NS + 1) as usize;
+    let mut intervals = vec![LatencyHistogram::new(); n];
+    for &(stamp, v) in samples {
+        intervals[((stamp - first) / HLOG_INTERVAL_NS) as usize].record(v);
+    }
+    let base = std::time::UNIX_EPOCH + std::time::Duration::from_nanos(first + epoch_offset_ns);
+    let mut serializer = hdrhistogram::serialization::V2DeflateSerializer::new();
+    let io_err = |e| io::Error::other(format!("{e}"));
+    // Java's order: comments, StartTime, BaseTime, (divisor), the legend, the intervals. The
+    // crate writes no legend and repeats the divisor line in every builder's header, so the
+    // body's own header line is dropped.
+    let mut out = Vec::new();
+    IntervalLogWriterBuilder::new()
+        .add_comment(comment)
+        .with_start_time(base)
+        .with_base_time(base)
+        .with_max_value_divisor(1e6)
+        .begin_log_with(&mut out, &mut serializer)?;
+    out.extend_from_slice(
+        b"\"StartTimestamp\",\"Interval_Length\",\"Interval_Max\",\"Interval_Compressed_Histogram\"\n",
+    );
+    let mut body = Vec::new();
+    {
+        let mut w =
+            IntervalLogWriterBuilder::new().with_max_value_divisor(1e6).begin_log_with(&mut body, &mut serializer)?;
+        let len = std::time::Duration::from_nanos(HLOG_INTERVAL_NS);
+        for (i, h) in intervals.iter().enumerate() {
+            let start = std::time::Duration::from_nanos(i as u64 * HLOG_INTERVAL_NS);
+            w.write_histogram(&h.hist, start, len, None).map_err(io_err)?;
+        }
+    }
+    let skip = if body.starts_with(b"#[MaxValueDivisor") {
+        body.iter().position(|&b| b == b'\n').map_or(0, |i| i + 1)
+    } else {
+        0
+    };
+    out.extend_from_slice(&body[skip..]);
+    std::fs::write(path, out)
 }
