@@ -19,6 +19,9 @@ pub struct BaselineResult {
     pub miss_events: Vec<Outlier>,
     /// Scheduling obtained by the measuring thread.
     pub rt: RtReport,
+    /// Every wake-up as (release time, lateness), ns, in loop order: for the interval log
+    /// written after the loop (the buffer is allocated before it, `cycles` entries).
+    pub samples: Vec<(u64, u64)>,
 }
 
 /// Runs `cycles` releases of a bare timer loop with period `period_ns` on a new thread set up
@@ -36,6 +39,7 @@ pub fn run_timer_baseline(
                 let (rt_report, _guard) = rt::setup(&request)?;
                 let mut wake = LatencyHistogram::new();
                 let mut events = OutlierLog::with_capacity(4096);
+                let mut samples = Vec::with_capacity(usize::try_from(cycles).unwrap_or(usize::MAX));
                 let mut misses = 0;
                 let mut clock = PeriodicClock::new(now_ns() + period_ns, period_ns);
                 for k in 0..cycles {
@@ -45,6 +49,9 @@ pub fn run_timer_baseline(
                     }
                     let late = r.wake_ns - r.release_ns;
                     wake.record(late);
+                    if samples.len() < samples.capacity() {
+                        samples.push((r.release_ns, late));
+                    }
                     if late > deadline_ns {
                         misses += 1;
                         events.push(Outlier { k, release_ns: r.release_ns, value_ns: late });
@@ -57,6 +64,7 @@ pub fn run_timer_baseline(
                     skipped_periods: clock.skipped_total(),
                     miss_events: events.events().to_vec(),
                     rt: rt_report,
+                    samples,
                 })
             })
             .join()

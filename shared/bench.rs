@@ -39,6 +39,17 @@ pub enum Load {
     Mixed,
 }
 
+impl std::fmt::Display for Load {
+    /// The name as on the command line and in `bench.json`: `none`, `cpu`, `mixed`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Load::None => "none",
+            Load::Cpu => "cpu",
+            Load::Mixed => "mixed",
+        })
+    }
+}
+
 impl Load {
     /// The stress-ng arguments of this profile (without `--timeout`).
     pub fn stress_args(self) -> &'static [&'static str] {
@@ -379,6 +390,12 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
             named.push(("cyclictest", h.clone()));
         }
         write_hgrm_files(&bdir, &named).map_err(|e| out_err(&bdir, e))?;
+        let hlog = bdir.join("wake.hlog");
+        let comment = format!("finstack bench pair {pair}: platform baseline wake (ns), 1 s intervals");
+        if !base.samples.is_empty() {
+            crate::latency::write_interval_log(&hlog, &base.samples, crate::recorder::epoch_offset_ns(), &comment)
+                .map_err(|e| out_err(&hlog, e))?;
+        }
         scheduling.insert("baseline".to_string(), base.rt.clone());
         let mut measures = BTreeMap::new();
         measures.insert("wake".to_string(), MeasureFigures::of(&base.wake, deadline_ns, "wake"));
@@ -416,6 +433,7 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
             measures.insert(m.to_string(), MeasureFigures::of(&h, deadline_ns, m));
             merge(&mut merged, m, "stack", &h);
         }
+        write_stack_interval_logs(&sdir, pair)?;
         let hop = hop_histogram(&sdir);
         if let Some(h) = &hop {
             measures.insert("hop".to_string(), MeasureFigures::of(h, deadline_ns, "hop"));
@@ -516,7 +534,7 @@ fn write_percentile_plot(dir: &Path, r: &BenchReport) -> Result<(), BenchError> 
     }
     let curves: Vec<(&str, &crate::latency::Hgrm)> = parsed.iter().map(|(l, h)| (*l, h)).collect();
     let title = format!(
-        "{} at {} Hz, load {:?}: baseline vs stack ({} × {:.0} s)",
+        "{} at {} Hz, load {}: baseline vs stack ({} × {:.0} s)",
         r.config, r.rate_hz, r.tools.load, r.pairs, r.phase_duration_s
     );
     let (svg, png) = (dir.join("bench-percentiles.svg"), dir.join("bench-percentiles.png"));
@@ -528,13 +546,47 @@ fn merge(merged: &mut BTreeMap<(String, String), LatencyHistogram>, measure: &st
     merged.entry((measure.to_string(), kind.to_string())).or_default().add(h);
 }
 
+/// One `<measure>.hlog` (1 s interval histograms) per stack measure of a bench phase, built
+/// after the run from the per-cycle stamps of its recording (telemetry: release, wake,
+/// publish, state time; valve: applied), so nothing is added to the real-time loops.
+fn write_stack_interval_logs(run_dir: &Path, pair: u32) -> Result<(), BenchError> {
+    let mut series: BTreeMap<&str, Vec<(u64, u64)>> = BTreeMap::new();
+    let from_command = u64::from(crate::samples::valve_flags::FROM_COMMAND);
+    for m in crate::recorder::read_run_recording(run_dir) {
+        match m.topic.as_str() {
+            "telemetry" => {
+                let (release, wake, publish) = (m.u64("release_ns"), m.u64("wake_ns"), m.u64("publish_ns"));
+                series.entry("wake").or_default().push((release, wake.saturating_sub(release)));
+                series.entry("compute").or_default().push((release, publish.saturating_sub(wake)));
+                series.entry("response").or_default().push((release, publish.saturating_sub(release)));
+                let state = m.u64("state_sample_ns");
+                if state > 0 {
+                    series.entry("state_age").or_default().push((release, release.saturating_sub(state)));
+                }
+            }
+            "valve" if m.u64("flags") & from_command != 0 => {
+                let release = m.u64("release_ns");
+                series.entry("actuation").or_default().push((release, m.u64("applied_ns").saturating_sub(release)));
+            }
+            _ => {}
+        }
+    }
+    let offset = crate::recorder::epoch_offset_ns();
+    for (measure, samples) in &series {
+        let path = run_dir.join(format!("{measure}.hlog"));
+        let comment = format!("finstack bench pair {pair}: stack {measure} (ns), 1 s intervals, from the recording");
+        crate::latency::write_interval_log(&path, samples, offset, &comment).map_err(|e| out_err(&path, e))?;
+    }
+    Ok(())
+}
+
 /// command published → valve output applied, per cycle, from a run's recording: the IPC
 /// hop plus the valve driver's wake-up.
 fn hop_histogram(run_dir: &Path) -> Option<LatencyHistogram> {
     let mut published: BTreeMap<u64, u64> = BTreeMap::new();
     let mut applied: Vec<(u64, u64)> = Vec::new();
     let from_command = u64::from(crate::samples::valve_flags::FROM_COMMAND);
-    for m in crate::recorder::read_recording(&run_dir.join("recording.mcap")) {
+    for m in crate::recorder::read_run_recording(run_dir) {
         match m.topic.as_str() {
             "telemetry" => {
                 published.insert(m.u64("k"), m.u64("publish_ns"));
@@ -556,7 +608,7 @@ fn hop_histogram(run_dir: &Path) -> Option<LatencyHistogram> {
 pub fn bench_table(r: &BenchReport) -> String {
     let us = |v: u64| v as f64 / 1000.0;
     let mut s = format!(
-        "finstack bench: {} at {} Hz, {} pair(s) × {:.0} s per phase, load {:?} ({}), deadline {:.3} ms\nhost: {}\n",
+        "finstack bench: {} at {} Hz, {} pair(s) × {:.0} s per phase, load {} ({}), deadline {:.3} ms\nhost: {}\n",
         r.config,
         r.rate_hz,
         r.pairs,
