@@ -263,16 +263,32 @@ fn schema_columns(channel: &mcap::Channel) -> Result<Vec<String>, ExportError> {
     Ok(object_members(&properties).map_err(err)?.0.into_iter().map(|(k, _)| k).collect())
 }
 
-/// Reads `run_dir/recording.mcap` and writes one CSV per channel into `run_dir`
-/// (`state.csv`, `command.csv`, `valve.csv`, `telemetry.csv` for a finstack recording; see the
-/// module doc for the format). A channel without messages gets a header-only file. Returns the
+/// Reads the run's recording — `run_dir/recording.mcap` and the segments of restarted
+/// loggers after it (`recording.1.mcap`, …), in order — and writes one CSV per channel into
+/// `run_dir` (`state.csv`, `command.csv`, `valve.csv`, `telemetry.csv` for a finstack
+/// recording; see the module doc for the format). Rows follow the segments' order; a sample
+/// that two segments both hold (a restarted logger is handed each topic's last sample again)
+/// is exported from both. A channel without messages gets a header-only file. Returns the
 /// files written, sorted. Existing files of those names are replaced.
 pub fn export_csv(run_dir: &Path) -> Result<Vec<PathBuf>, ExportError> {
-    let path = run_dir.join(RECORDING_FILE);
-    let bytes = std::fs::read(&path).map_err(|source| ExportError::Read { path: path.clone(), source })?;
-    let mcap_err = |source| ExportError::Mcap { path: path.clone(), source };
     let mut outputs = Outputs { dir: run_dir, by_channel: BTreeMap::new(), file_owner: BTreeMap::new() };
-    // A SIGKILLed logger leaves its last chunk unfinished: export everything up to it.
+    let mut files = crate::recorder::recording_segments(run_dir);
+    if files.is_empty() {
+        files.push(run_dir.join(RECORDING_FILE)); // reported as missing below
+    }
+    for path in files {
+        export_segment(&path, &mut outputs)?;
+    }
+    let mut written = outputs.by_channel.into_values().map(TopicCsv::finish).collect::<Result<Vec<_>, _>>()?;
+    written.sort();
+    Ok(written)
+}
+
+fn export_segment(path: &Path, outputs: &mut Outputs<'_>) -> Result<(), ExportError> {
+    let bytes = std::fs::read(path).map_err(|source| ExportError::Read { path: path.to_path_buf(), source })?;
+    let mcap_err = |source| ExportError::Mcap { path: path.to_path_buf(), source };
+    // A file cut short (a logger killed in the middle of a write, before the next logger
+    // repaired it): export everything up to the last complete record.
     for message in mcap::MessageStream::new(&bytes).map_err(mcap_err)?.map_while(Result::ok) {
         let channel = &message.channel;
         if channel.message_encoding != "json" {
@@ -286,7 +302,7 @@ pub fn export_csv(run_dir: &Path) -> Result<Vec<PathBuf>, ExportError> {
         let csv = outputs.get_or_create(channel, || fields.0.iter().map(|(k, _)| k.clone()).collect())?;
         csv.write_row(message.log_time, message.publish_time, &fields)?;
     }
-    // (no summary section either in such a file)
+    // (a segment finished at a checkpoint has no summary section)
     if let Some(summary) = mcap::Summary::read(&bytes).ok().flatten() {
         let mut silent: Vec<_> =
             summary.channels.values().filter(|c| !outputs.by_channel.contains_key(&c.id)).collect();
@@ -296,7 +312,5 @@ pub fn export_csv(run_dir: &Path) -> Result<Vec<PathBuf>, ExportError> {
             outputs.get_or_create(channel, || columns)?;
         }
     }
-    let mut written = outputs.by_channel.into_values().map(TopicCsv::finish).collect::<Result<Vec<_>, _>>()?;
-    written.sort();
-    Ok(written)
+    Ok(())
 }

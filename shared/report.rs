@@ -272,14 +272,38 @@ impl RunData {
             notes.extend(note);
             facts
         });
-        let trajectory = optional(dir, "trajectory.csv", |p| {
-            let file = std::fs::File::open(p).map_err(|source| ReportError::Read { path: p.to_path_buf(), source })?;
-            read_trajectory(BufReader::new(file)).map_err(|e| parse_err(p, e))
-        })?;
+        // trajectory.csv plus the segments of restarted loggers (trajectory.1.csv, …), one row
+        // per cycle
+        let mut trajectory: Option<Vec<TrajectoryRow>> = None;
+        for n in 0.. {
+            let name = crate::recorder::segment_file("trajectory", "csv", n);
+            let Some(rows) = optional(dir, &name, |p| {
+                let file =
+                    std::fs::File::open(p).map_err(|source| ReportError::Read { path: p.to_path_buf(), source })?;
+                read_trajectory(BufReader::new(file)).map_err(|e| parse_err(p, e))
+            })?
+            else {
+                break;
+            };
+            trajectory.get_or_insert_with(Vec::new).extend(rows);
+        }
+        if let Some(rows) = &mut trajectory {
+            rows.sort_by_key(|r| r.k);
+            rows.dedup_by_key(|r| r.k);
+        }
         let summary = optional(dir, "summary.json", |p| RunSummary::read(p).map_err(|e| parse_err(p, e)))?;
         let bench: Option<serde_json::Value> =
             optional(dir, "bench.json", |p| serde_json::from_str(&read_text(p)?).map_err(|e| parse_err(p, e)))?;
-        let telemetry = optional(dir, "recording.mcap", read_telemetry)?.unwrap_or_default();
+        let mut telemetry: BTreeMap<String, Vec<CycleResponse>> = BTreeMap::new();
+        for path in crate::recorder::recording_segments(dir) {
+            for (topic, cycles) in read_telemetry(&path)? {
+                telemetry.entry(topic).or_default().extend(cycles);
+            }
+        }
+        for cycles in telemetry.values_mut() {
+            cycles.sort_by_key(|c| c.k);
+            cycles.dedup_by_key(|c| c.k);
+        }
         let hgrms = read_hgrms(dir)?;
         if trajectory.is_none() && hgrms.is_empty() {
             return Err(ReportError::NothingToReport { dir: dir.to_path_buf() });
@@ -357,7 +381,7 @@ fn read_hgrms(dir: &Path) -> Result<Vec<(String, Hgrm)>, ReportError> {
 fn read_telemetry(path: &Path) -> Result<BTreeMap<String, Vec<CycleResponse>>, ReportError> {
     let bytes = std::fs::read(path).map_err(|source| ReportError::Read { path: path.to_path_buf(), source })?;
     let mut out: BTreeMap<String, Vec<CycleResponse>> = BTreeMap::new();
-    // A SIGKILLed logger leaves its last chunk unfinished: read up to it.
+    // A file cut short in the middle of a write: read up to the last complete record.
     for msg in mcap::MessageStream::new(&bytes).map_err(|e| parse_err(path, e))?.map_while(Result::ok) {
         if !msg.channel.topic.ends_with("/telemetry") || msg.channel.message_encoding != "json" {
             continue;
