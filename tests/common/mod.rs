@@ -133,3 +133,83 @@ pub fn wait_for_file(path: &Path, bytes: u64, timeout: Duration) {
         std::thread::sleep(Duration::from_millis(20));
     }
 }
+
+/// The Python interpreter that has the standard readers (PyPI `mcap`, `hdrhistogram`):
+/// `$FINSTACK_PYTHON` (`.ci/run` sets it to its venv), else `python3`.
+pub fn python() -> String {
+    std::env::var("FINSTACK_PYTHON").unwrap_or_else(|_| "python3".to_string())
+}
+
+/// Runs `script` with [`python`] and `args`; its stdout must be one JSON value. A missing
+/// module is a test failure naming what to install, never a skip.
+pub fn run_python(script: &str, args: &[&Path]) -> serde_json::Value {
+    let out = Command::new(python())
+        .arg("-c")
+        .arg(script)
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {} (set FINSTACK_PYTHON): {e}", python()));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !stderr.contains("ModuleNotFoundError"),
+        "{} lacks a standard reader: {stderr}\nInstall them: python3 -m venv .ci/venv && .ci/venv/bin/pip install \
+         hdrhistogram mcap, then FINSTACK_PYTHON=.ci/venv/bin/python (bash .ci/run does this)",
+        python()
+    );
+    assert!(out.status.success(), "python failed: {stderr}");
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("python printed no JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
+}
+
+/// Reads MCAP files with PyPI `mcap` (`make_reader(f).iter_messages()`, as a user would):
+/// per file, `{"summary": bool, "messages": {topic: [[source_id, seq], …]}}` (topic = last
+/// path component).
+pub const PY_MCAP: &str = r#"
+import json, sys
+from mcap.reader import make_reader
+out = {}
+for path in sys.argv[1:]:
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        msgs = {}
+        for _schema, channel, message in reader.iter_messages(log_time_order=False):
+            v = json.loads(message.data)
+            msgs.setdefault(channel.topic.rsplit("/", 1)[-1], []).append([v["source_id"], v["seq"]])
+        out[path] = {"summary": reader.get_summary() is not None, "messages": msgs}
+print(json.dumps(out))
+"#;
+
+/// Decodes `.hist` files with PyPI `hdrhistogram` (`HdrHistogram.decode` of the file's
+/// base64 text): per file, `{"count": n, "max": ns}`.
+pub const PY_HIST: &str = r#"
+import json, sys
+from hdrh.histogram import HdrHistogram
+out = {}
+for path in sys.argv[1:]:
+    with open(path) as f:
+        h = HdrHistogram.decode(f.read().strip())
+    out[path] = {"count": h.get_total_count(), "max": h.get_max_value()}
+print(json.dumps(out))
+"#;
+
+/// Reads `.hlog` interval logs with PyPI `hdrhistogram`'s `HistogramLogReader`: per file,
+/// `{"intervals": n, "count": total values, "max": ns, "start_time": s}`.
+pub const PY_HLOG: &str = r#"
+import json, sys
+from hdrh.histogram import HdrHistogram
+from hdrh.log import HistogramLogReader
+out = {}
+for path in sys.argv[1:]:
+    ref = HdrHistogram(1, 60 * 10**9, 3)
+    reader = HistogramLogReader(path, ref)
+    n, count, mx = 0, 0, 0
+    while True:
+        h = reader.get_next_interval_histogram()
+        if h is None:
+            break
+        n += 1
+        count += h.get_total_count()
+        mx = max(mx, h.get_max_value())
+    out[path] = {"intervals": n, "count": count, "max": mx, "start_time": reader.get_start_time_sec()}
+print(json.dumps(out))
+"#;

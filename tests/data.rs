@@ -1,0 +1,274 @@
+//! Data that survives faults, read back with independent standard tools: the PyPI `mcap`
+//! reader for every recording segment (after the logger was SIGKILLed, restarted, or ran out
+//! of disk) and the PyPI `hdrhistogram` decoder for every `.hist` file. Expected counts come
+//! from the config (cycles) and the producers' own reports, never from literals.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::ffi::OsStr;
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::Duration;
+
+use finstack::config::Config;
+use finstack::launcher::FaultSection;
+use finstack::RunSummary;
+
+mod common;
+use common::*;
+
+fn faults_of(dir: &Path) -> FaultSection {
+    let s = RunSummary::read(&dir.join("summary.json")).unwrap();
+    serde_json::from_value(s.sections["faults"].clone()).unwrap()
+}
+
+/// paper-sine shortened to `duration_s`; returns the file and the loaded config.
+fn sine_cfg(dir: &Path, name: &str, duration_s: f64) -> (PathBuf, Config) {
+    let text = std::fs::read_to_string(config("paper-sine.toml"))
+        .unwrap()
+        .replace("name = \"paper-sine\"", &format!("name = \"{name}\""))
+        .replace("duration_s = 10.0", &format!("duration_s = {duration_s:?}"));
+    let p = dir.join(format!("{name}.toml"));
+    std::fs::write(&p, text).unwrap();
+    let cfg = Config::load(Some(&p)).unwrap();
+    assert_eq!(cfg.loop_.duration_s, duration_s, "the test's config edit took");
+    (p, cfg)
+}
+
+fn os(v: &[std::ffi::OsString]) -> Vec<&OsStr> {
+    v.iter().map(|s| s.as_os_str()).collect()
+}
+
+fn run_stack(cfg: &Path, out: &Path, pfx: &str, faults: &[&str]) {
+    let mut cmd = finstack(&["run", "--quiet", "--no-report", "--ipc-prefix", pfx, "--config"]);
+    cmd.arg(cfg).arg("--out").arg(out);
+    for f in faults {
+        cmd.args(["--fault", f]);
+    }
+    run_ok(&mut cmd);
+}
+
+fn segments(dir: &Path) -> Vec<PathBuf> {
+    let s = finstack::recorder::recording_segments(dir);
+    assert!(!s.is_empty(), "no recording in {}", dir.display());
+    s
+}
+
+/// Per segment file: topic → (source_id, seq) as PyPI `mcap` reads them.
+fn read_with_pypi_mcap(files: &[PathBuf]) -> BTreeMap<PathBuf, BTreeMap<String, Vec<(u64, u64)>>> {
+    let paths: Vec<&Path> = files.iter().map(PathBuf::as_path).collect();
+    let v = run_python(PY_MCAP, &paths);
+    files
+        .iter()
+        .map(|f| {
+            let entry = &v[f.to_str().unwrap()];
+            let msgs = entry["messages"].as_object().unwrap_or_else(|| panic!("{}: {entry}", f.display()));
+            let topics = msgs
+                .iter()
+                .map(|(t, list)| {
+                    let pairs = list
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .map(|p| (p[0].as_u64().unwrap(), p[1].as_u64().unwrap()))
+                        .collect();
+                    (t.clone(), pairs)
+                })
+                .collect();
+            (f.clone(), topics)
+        })
+        .collect()
+}
+
+/// The samples each producer sent, from the config and the producers' reports: one command
+/// and one telemetry per cycle, a state for k = 0 plus one per valve sample (lockstep), and
+/// the valve driver's applied, watchdog and shutdown-vent samples.
+fn sent(cfg: &Config, out: &Path) -> BTreeMap<&'static str, u64> {
+    let cycles = cfg.loop_.cycles();
+    assert_eq!(json(&out.join("controller.json"))["counters"]["cycles"].as_u64(), Some(cycles), "every cycle ran");
+    let valve = json(&out.join("valve.json"));
+    let vsent = valve["counters"]["applied"].as_u64().unwrap()
+        + valve["counters"]["watchdog_vent_samples"].as_u64().unwrap()
+        + 1;
+    BTreeMap::from([("command", cycles), ("telemetry", cycles), ("state", cycles + 1), ("valve", vsent)])
+}
+
+/// Recorded per topic in one segment's `logger.json`.
+fn report_recorded(report: &serde_json::Value) -> BTreeMap<String, u64> {
+    report["topics"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .map(|(t, v)| (t.clone(), v.as_array().unwrap().iter().map(|c| c["recorded"].as_u64().unwrap()).sum()))
+        .collect()
+}
+
+fn count(topics: &BTreeMap<String, Vec<(u64, u64)>>) -> BTreeMap<String, u64> {
+    topics.iter().map(|(t, v)| (t.clone(), v.len() as u64)).collect()
+}
+
+#[test]
+fn hist_files_decode_with_pypi_hdrhistogram_and_match_the_summary() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let (cfg, _) = sine_cfg(dir.path(), "hist", 1.5);
+    let out = dir.path().join("run");
+    run_stack(&cfg, &out, &prefix("hi"), &[]);
+    let summary = RunSummary::read(&out.join("summary.json")).unwrap();
+    let latency = &summary.sections["latency_ns"];
+    let measures = ["wake", "compute", "response", "actuation", "state_age"];
+    let files: Vec<PathBuf> = measures.iter().map(|m| out.join(format!("{m}.hist"))).collect();
+    let decoded = run_python(PY_HIST, &files.iter().map(PathBuf::as_path).collect::<Vec<_>>());
+    for (m, f) in measures.iter().zip(&files) {
+        let d = &decoded[f.to_str().unwrap()];
+        assert_eq!(d["count"], latency[m]["count"], "{m}: count");
+        assert_eq!(d["max"], latency[m]["max"], "{m}: max");
+        assert!(latency[m]["count"].as_u64().unwrap() > 0, "{m}: something was measured");
+        // our own reader agrees with the independent one
+        let ours = finstack::latency::read_hist_file(f).unwrap().figures();
+        assert_eq!((ours.count, ours.max), (d["count"].as_u64().unwrap(), d["max"].as_u64().unwrap()));
+    }
+}
+
+#[test]
+fn every_segment_opens_with_pypi_mcap_after_a_sigkill_and_restart_and_recorded_plus_lost_is_sent() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let (cfg_path, cfg) = sine_cfg(dir.path(), "killrestart", 4.0);
+    let out = dir.path().join("run");
+    run_stack(&cfg_path, &out, &prefix("kr"), &["kill:logger@1.3", "restart:logger@2.1"]);
+    let files = segments(&out);
+    assert_eq!(files.len(), 2, "the kill and the restart make two segments");
+    let read = read_with_pypi_mcap(&files);
+    // each segment holds exactly what its logger reported
+    for (n, f) in files.iter().enumerate() {
+        let report = json(&out.join(finstack::recorder::segment_file("logger", "json", n as u32)));
+        assert_eq!(count(&read[f]), report_recorded(&report), "{}: file vs its logger report", f.display());
+    }
+    // distinct samples over all segments (a restarted logger is handed each topic's last
+    // sample again) plus the counted loss is what was sent
+    let faults = faults_of(&out);
+    for (topic, sent) in sent(&cfg, &out) {
+        let distinct: BTreeSet<(u64, u64)> =
+            read.values().flat_map(|t| t.get(topic).into_iter().flatten().copied()).collect();
+        let lost = faults.lost_samples.get(topic).copied().unwrap_or(0);
+        assert_eq!(distinct.len() as u64 + lost, sent, "{topic}: recorded {} + lost {lost} = sent", distinct.len());
+        assert_eq!(faults.recorded_samples[topic], distinct.len() as u64, "{topic}: the summary counts the files");
+        assert!(lost > 0, "{topic}: the kill lost samples (else this test proves nothing)");
+    }
+    // finstack report and export read every segment
+    run_ok(finstack(&["export"]).arg(&out).arg("--csv"));
+    let rows = std::fs::read_to_string(out.join("telemetry.csv")).unwrap().lines().count() as u64 - 1;
+    let all_tel: u64 = read.values().map(|t| t["telemetry"].len() as u64).sum();
+    assert_eq!(rows, all_tel, "export holds the telemetry of both segments");
+}
+
+#[test]
+fn a_sigkilled_logger_without_restart_leaves_a_segment_pypi_mcap_opens() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let (cfg_path, _) = sine_cfg(dir.path(), "killonly", 2.5);
+    let out = dir.path().join("run");
+    run_stack(&cfg_path, &out, &prefix("ko"), &["kill:logger@1.4"]);
+    let files = segments(&out);
+    assert_eq!(files.len(), 1);
+    let bytes = std::fs::read(&files[0]).unwrap();
+    let read = read_with_pypi_mcap(&files);
+    let report = json(&out.join("logger.json"));
+    let recorded = report_recorded(&report);
+    assert_eq!(count(&read[&files[0]]), recorded, "the killed segment holds what its report says");
+    // ~1.4 s of 100 Hz: the segment is not empty, and it lost at most what came after the
+    // last checkpoint
+    let before_kill = (1.4 / 0.01) as u64;
+    let ckpt = (finstack::recorder::CHECKPOINT_INTERVAL.as_secs_f64() / 0.01).ceil() as u64;
+    assert!(recorded["telemetry"] + ckpt + 20 >= before_kill, "{recorded:?}");
+    assert!(finstack::recorder::is_finished_mcap(&bytes), "ends in a footer");
+}
+
+/// A tmpfs mounted for the test, unmounted when dropped.
+struct Tmpfs(PathBuf);
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn a_full_disk_never_stops_the_stack_and_what_was_written_stays_readable() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let mnt = dir.path().join("small");
+    std::fs::create_dir(&mnt).unwrap();
+    let ok = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=300k", "tmpfs"])
+        .arg(&mnt)
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(ok, "mount -t tmpfs failed (the test needs root)");
+    let _mounted = Tmpfs(mnt.clone());
+    // ~60 KiB/s of recording at 100 Hz: 300 KiB is full after a few seconds
+    let (cfg_path, cfg) = sine_cfg(dir.path(), "diskfull", 8.0);
+    let pfx = prefix("df");
+    let rest = dir.path().join("rest");
+    let args = |out: &Path| -> Vec<std::ffi::OsString> {
+        [
+            "--config".into(),
+            cfg_path.clone().into_os_string(),
+            "--out".into(),
+            out.as_os_str().to_owned(),
+            "--ipc-prefix".into(),
+            pfx.clone().into(),
+        ]
+        .to_vec()
+    };
+    let largs = args(&mnt);
+    let rargs = args(&rest);
+    let mut logger = std::process::Command::new(bin("fin-logger"))
+        .args(os(&largs))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(logger.stdout.take().unwrap()), &mut line).unwrap();
+    assert!(line.starts_with("READY"), "{line:?}");
+    let logger = Guard(logger);
+    let plant = start_process("fin-plant", &os(&rargs));
+    let valve = start_process("fin-valve", &os(&rargs));
+    let mut controller =
+        std::process::Command::new(bin("fin-controller")).args(os(&rargs)).stdout(Stdio::null()).spawn().unwrap();
+    assert!(wait_exit(&mut controller, Duration::from_secs(60)).success(), "the controller ran to the end");
+    for (name, mut p) in [("fin-valve", valve), ("fin-plant", plant), ("fin-logger", logger)] {
+        signal(&p.0, libc::SIGTERM);
+        let status = wait_exit(&mut p.0, Duration::from_secs(20));
+        let mut err = String::new();
+        if let Some(e) = p.0.stderr.as_mut() {
+            std::io::Read::read_to_string(e, &mut err).unwrap();
+        }
+        assert!(status.success(), "{name} exits cleanly: {status:?} {err}");
+        if name == "fin-logger" {
+            let lines: Vec<&str> = err.lines().filter(|l| l.contains("recording.mcap")).collect();
+            assert_eq!(lines.len(), 1, "one line about the recording: {err}");
+            assert!(lines[0].contains("No space left") && lines[0].contains(mnt.to_str().unwrap()), "{err}");
+        }
+    }
+    let _ = finstack::ipc::remove_unused_domain(&pfx);
+    let report = json(&mnt.join("logger.json"));
+    let unwritten: u64 =
+        report["unwritten"].as_object().expect("unwritten counted").values().map(|v| v.as_u64().unwrap()).sum();
+    assert!(unwritten > 0, "{report}");
+    let files = segments(&mnt);
+    let read = read_with_pypi_mcap(&files);
+    let in_file = count(&read[&files[0]]);
+    assert_eq!(in_file, report_recorded(&report), "the file holds what the report says");
+    let cycles = cfg.loop_.cycles();
+    for topic in ["command", "telemetry"] {
+        let lost: u64 = report["topics"][topic].as_array().unwrap().iter().map(|c| c["lost"].as_u64().unwrap()).sum();
+        let u = report["unwritten"][topic].as_u64().unwrap_or(0);
+        assert_eq!(in_file[topic] + lost + u, cycles, "{topic}: recorded + lost + unwritten = sent");
+    }
+    // the trajectory file ends in whole rows
+    let traj = std::fs::read_to_string(mnt.join("trajectory.csv")).unwrap();
+    assert!(traj.ends_with('\n'));
+    assert_eq!(traj.lines().count() as u64 - 1, report["trajectory_rows"].as_u64().unwrap());
+}
