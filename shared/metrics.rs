@@ -46,6 +46,17 @@ pub struct TrackingFigures {
     /// Per-step figures (step references only).
     #[serde(skip_serializing_if = "Vec::is_empty", default)]
     pub steps: Vec<StepFigures>,
+    /// Cycles at t ≥ 1 s that the three figures above are taken over; 0 means a run shorter
+    /// than 1 s, whose figures are not data (absent in summaries of older versions).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub cycles_after_1s: Option<u64>,
+}
+
+impl TrackingFigures {
+    /// Whether the figures after 1 s rest on no cycle at all (a run shorter than 1 s).
+    pub fn no_data_after_1s(&self) -> bool {
+        self.cycles_after_1s == Some(0)
+    }
 }
 
 impl TrackingFigures {
@@ -76,6 +87,7 @@ impl TrackingFigures {
             rms_error_after_1s_mm: rms,
             max_abs_observer_error_after_1s_mm: obs,
             steps,
+            cycles_after_1s: Some(late.len() as u64),
         }
     }
 }

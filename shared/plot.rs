@@ -238,36 +238,73 @@ pub fn percentile_plot(
     svg: &Path,
     png: &Path,
 ) -> Result<(), PlotError> {
-    let mut out: Vec<Curve> = Vec::with_capacity(curves.len());
-    let mut solid = 0;
-    for (label, h) in curves {
-        let points = percentile_points(h);
-        if points.is_empty() {
-            continue;
-        }
-        let base = label.strip_suffix(CO_SUFFIX).and_then(|b| out.iter().find(|c| c.label == b && !c.dashed));
-        match base {
-            Some(b) => out.push(Curve { label: label.to_string(), points, color: b.color, dashed: true }),
-            None => {
-                out.push(Curve::solid(label, points, solid));
-                solid += 1;
+    percentile_panels_plot(
+        title,
+        &[PercentilePanel { y_label: "latency (µs, log)", curves: curves.to_vec(), deadline_us }],
+        svg,
+        png,
+    )
+}
+
+/// One panel of [`percentile_panels_plot`]: its curves and, if any, its deadline line.
+#[derive(Debug, Clone)]
+pub struct PercentilePanel<'a> {
+    /// The y axis label.
+    pub y_label: &'a str,
+    /// (label, distribution) per curve.
+    pub curves: Vec<(&'a str, &'a Hgrm)>,
+    /// The dashed deadline line, µs; `None` for a measure that no deadline applies to.
+    pub deadline_us: Option<f64>,
+}
+
+/// Percentile distributions in stacked panels over one percentile axis, each panel with its
+/// own latency axis (log) and deadline line: measures of different kinds (a latency against
+/// the deadline, a state's age that is one period by design) are not drawn on one axis. A
+/// panel whose histograms are all empty is left out.
+pub fn percentile_panels_plot(
+    title: &str,
+    panels: &[PercentilePanel<'_>],
+    svg: &Path,
+    png: &Path,
+) -> Result<(), PlotError> {
+    let mut specs = Vec::new();
+    let mut x_max: f64 = 100.0;
+    for p in panels {
+        let mut out: Vec<Curve> = Vec::with_capacity(p.curves.len());
+        let mut solid = 0;
+        for (label, h) in &p.curves {
+            let points = percentile_points(h);
+            if points.is_empty() {
+                continue;
+            }
+            let base = label.strip_suffix(CO_SUFFIX).and_then(|b| out.iter().find(|c| c.label == b && !c.dashed));
+            match base {
+                Some(b) => out.push(Curve { label: label.to_string(), points, color: b.color, dashed: true }),
+                None => {
+                    out.push(Curve::solid(label, points, solid));
+                    solid += 1;
+                }
             }
         }
+        if out.is_empty() {
+            continue;
+        }
+        x_max = out.iter().flat_map(|c| c.points.iter().map(|p| p.0)).fold(x_max, f64::max);
+        let refs = p.deadline_us.map(|d| (format!("deadline {}", format_us(d)), d, ALERT)).into_iter().collect();
+        specs.push(PanelSpec { y_label: p.y_label.into(), curves: out, marks: None, refs, log_y: true });
     }
-    if out.is_empty() {
+    if specs.is_empty() {
         return Err(PlotError::NoData { title: title.into(), what: "every histogram is empty".into() });
     }
-    let x_max = out.iter().flat_map(|c| c.points.iter().map(|p| p.0)).fold(100.0, f64::max);
     let x_max = 10f64.powf(x_max.log10().ceil().max(2.0));
-    let refs = deadline_us.map(|d| (format!("deadline {}", format_us(d)), d, ALERT)).into_iter().collect();
-    let panel = PanelSpec { y_label: "latency (µs, log)".into(), curves: out, marks: None, refs, log_y: true };
+    let height = PANEL_FIGURE_HEIGHT_PX + EXTRA_PANEL_HEIGHT_PX * (specs.len() as u32 - 1);
     let spec = XySpec {
         title: title.to_string(),
         x_label: "percentile (x = 1/(1 − p), log)".into(),
         x_axis: XAxis::Percentile { max: x_max },
-        panels: vec![panel],
+        panels: specs,
     };
-    render(&spec, PANEL_FIGURE_HEIGHT_PX, svg, png)
+    render(&spec, height, svg, png)
 }
 
 /// Writes `plot` to `svg` and `png`.

@@ -24,8 +24,8 @@ use crate::config::Config;
 use crate::latency::{parse_hgrm, Hgrm, LatencyFigures, Outlier};
 use crate::launcher::{DeadlineSection, FaultSection, PlatformSection};
 use crate::plot::{
-    format_us, percentile_plot, time_series_plot, timeline_plot, xml_escape, Panel, PlotError, RefLine, Series,
-    TimeSeriesPlot, TimelinePlot, TimelineSeries,
+    format_us, percentile_panels_plot, time_series_plot, timeline_plot, xml_escape, Panel, PercentilePanel, PlotError,
+    RefLine, Series, TimeSeriesPlot, TimelinePlot, TimelineSeries,
 };
 use crate::samples::command_flags;
 use crate::summary::RunSummary;
@@ -496,11 +496,28 @@ fn command_figure(run: &RunData, rows: &[TrajectoryRow], dir: &Path) -> Result<F
     Ok(fig)
 }
 
-/// The percentile distribution of every `.hgrm` file, with the deadline.
+/// Measures that no deadline applies to, drawn in a panel of their own: `state_age` is about
+/// one period by design (lockstep: the state for t_k is computed right after command k−1),
+/// which on the deadline's axis would read as a near-miss.
+pub const NO_DEADLINE_MEASURES: [&str; 1] = ["state_age"];
+
+/// A labelled percentile distribution.
+type Curve<'a> = (&'a str, &'a Hgrm);
+
+/// The percentile distribution of every `.hgrm` file: the latencies with the deadline in one
+/// panel, `state_age` on its own axis below.
 fn latency_figure(run: &RunData, dir: &Path) -> Result<FigureFile, ReportError> {
     let fig = figure_file(dir, "latency", format!("{}: latency percentile distribution", run.name));
-    let curves: Vec<(&str, &Hgrm)> = run.hgrms.iter().map(|(n, h)| (n.as_str(), h)).collect();
-    percentile_plot(&fig.title, &curves, run.deadline_us(), &fig.svg, &fig.png)?;
+    let (ages, latencies): (Vec<Curve<'_>>, Vec<Curve<'_>>) = run
+        .hgrms
+        .iter()
+        .map(|(n, h)| (n.as_str(), h))
+        .partition(|(n, _)| NO_DEADLINE_MEASURES.iter().any(|m| n.strip_suffix("_co").unwrap_or(n) == *m));
+    let panels = [
+        PercentilePanel { y_label: "latency (µs, log)", curves: latencies, deadline_us: run.deadline_us() },
+        PercentilePanel { y_label: "state age (µs, log)", curves: ages, deadline_us: None },
+    ];
+    percentile_panels_plot(&fig.title, &panels, &fig.svg, &fig.png)?;
     Ok(fig)
 }
 
@@ -636,18 +653,20 @@ fn header_html(run: &RunData) -> String {
 
 fn tracking_html(s: &RunSummary, run: &RunData) -> String {
     let t = &s.tracking;
+    let figure = |v: f64| if t.no_data_after_1s() { "no data (run shorter than 1 s)".to_string() } else { mm(v) };
     let mut rows = vec![
-        ("max |r| after 1 s", mm(t.max_abs_error_after_1s_mm)),
-        ("RMS r after 1 s", mm(t.rms_error_after_1s_mm)),
-        ("max |ẑ1 − z| after 1 s", mm(t.max_abs_observer_error_after_1s_mm)),
+        ("max |r| after 1 s", figure(t.max_abs_error_after_1s_mm)),
+        ("RMS r after 1 s", figure(t.rms_error_after_1s_mm)),
+        ("max |ẑ1 − z| after 1 s", figure(t.max_abs_observer_error_after_1s_mm)),
     ];
     if let (Some(cfg), Some(traj)) = (&run.config, &run.trajectory) {
         let m = cfg.u_max_v;
         let sat = traj.iter().filter(|r| r.u_v.abs() >= m - 1e-9).count();
         rows.push(("cycles with u at ±u_max", format!("{sat} of {}", traj.len())));
     }
-    let mut html = format!("<h2>Tracking</h2>\n{}", kv_table(&rows));
+    let mut html = "<h2>Tracking</h2>\n".to_string();
     if !t.steps.is_empty() {
+        // A step reference is judged by its steps; max |r| there is mostly the step size.
         let steps: Vec<Vec<String>> = t
             .steps
             .iter()
@@ -666,7 +685,10 @@ fn tracking_html(s: &RunSummary, run: &RunData) -> String {
             &["step at (s)", "target (mm)", "response time (s)", "overshoot (mm)", "steady-state error (mm)"],
             &steps,
         );
+        html += "<h3>Whole run</h3>\n<p class=\"meta\">r jumps by the step size at every step, so max |r| is \
+                 mostly the largest step.</p>\n";
     }
+    html += &kv_table(&rows);
     html
 }
 

@@ -37,13 +37,23 @@ impl RunSummary {
         serde_json::from_str(&text).map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, e))
     }
 
-    /// A short human-readable tracking table.
+    /// A short human-readable tracking table. For a step reference it leads with the steps
+    /// (max |r| after 1 s there is mostly the size of a step: r jumps by it at each step); a
+    /// run shorter than 1 s says that it has no figures after 1 s instead of printing zeros.
     pub fn tracking_text(&self) -> String {
         let t = &self.tracking;
-        let mut s = format!(
-            "tracking ({} cycles): max |r| after 1 s = {:.4} mm, rms = {:.4} mm, max |ẑ1 − y| after 1 s = {:.4} mm\n",
-            self.cycles, t.max_abs_error_after_1s_mm, t.rms_error_after_1s_mm, t.max_abs_observer_error_after_1s_mm
-        );
+        let after_1s = if t.no_data_after_1s() {
+            "no data after 1 s (the run is shorter than 1 s)".to_string()
+        } else {
+            format!(
+                "max |r| after 1 s = {:.4} mm, rms = {:.4} mm, max |ẑ1 − y| after 1 s = {:.4} mm",
+                t.max_abs_error_after_1s_mm, t.rms_error_after_1s_mm, t.max_abs_observer_error_after_1s_mm
+            )
+        };
+        if t.steps.is_empty() {
+            return format!("tracking ({} cycles): {after_1s}\n", self.cycles);
+        }
+        let mut s = format!("tracking ({} cycles), {} steps:\n", self.cycles, t.steps.len());
         for st in &t.steps {
             let rt = st.response_time_s.map_or("not settled".to_string(), |v| format!("{v:.3} s"));
             s += &format!(
@@ -51,6 +61,7 @@ impl RunSummary {
                 st.t_s, st.target_mm, st.overshoot_mm, st.steady_state_error_mm
             );
         }
+        s += &format!("  whole run ({after_1s}; r includes each step's jump)\n");
         s
     }
 }

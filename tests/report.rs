@@ -129,6 +129,44 @@ fn sim_step_report_draws_paper_figs_11_and_12_and_the_step_table() {
 }
 
 #[test]
+fn a_step_report_leads_with_the_step_table_not_max_r() {
+    let dir = tempfile::tempdir().unwrap();
+    sim(&config("paper-step.toml"), dir.path());
+    let summary = RunSummary::read(&dir.path().join("summary.json")).unwrap();
+    let text = summary.tracking_text();
+    let first_step = text.find("step at").expect("the steps are printed");
+    let max_r = text.find("max |r|").expect("max |r| still there, after the steps");
+    assert!(first_step < max_r, "the steps lead:\n{text}");
+    let html = check_html(&write_report(dir.path()).unwrap());
+    assert!(html.find("<h3>Steps</h3>").unwrap() < html.find("max |r| after 1 s").unwrap(), "steps first in the page");
+}
+
+#[test]
+fn a_run_shorter_than_1_s_says_there_is_no_data_after_1_s() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg =
+        finstack::Config::from_toml_str(&std::fs::read_to_string(config("paper-sine.toml")).unwrap()).unwrap();
+    cfg.loop_.duration_s = 0.5;
+    let cfg_path = dir.path().join("short.toml");
+    std::fs::write(&cfg_path, cfg.to_toml_string()).unwrap();
+    let out = dir.path().join("sim");
+    let printed = run_ok(finstack(&["sim", "--config"]).arg(&cfg_path).arg("--out").arg(&out));
+    let summary = RunSummary::read(&out.join("summary.json")).unwrap();
+    assert_eq!(summary.tracking.cycles_after_1s, Some(0));
+    for text in [summary.tracking_text(), String::from_utf8_lossy(&printed.stdout).into_owned()] {
+        assert!(text.contains("no data after 1 s"), "{text}");
+        assert!(!text.contains("max |r| after 1 s = 0.0000"), "{text}");
+    }
+    let html = check_html(&write_report(&out).unwrap());
+    assert!(html.contains("no data (run shorter than 1 s)"), "the page says so too");
+    // a full-length run still prints its figures
+    let full = dir.path().join("full");
+    sim(&config("paper-sine.toml"), &full);
+    let t = RunSummary::read(&full.join("summary.json")).unwrap().tracking_text();
+    assert!(t.contains("max |r| after 1 s = ") && !t.contains("no data"), "{t}");
+}
+
+#[test]
 fn bench_dir_with_only_hgrm_files_gets_the_percentile_plot() {
     let dir = tempfile::tempdir().unwrap();
     let mut wake = LatencyHistogram::new();
@@ -206,6 +244,12 @@ fn run_report_adds_latency_percentiles_and_the_response_timeline() {
     for curve in ["wake", "compute", "response", "actuation", "state_age", "deadline 10 ms"] {
         assert!(latency.lines().any(|l| l == curve), "latency plot lacks {curve:?}");
     }
+    // state_age (one period by design) is not drawn on the deadline's axis: it has its own
+    // panel, after the latencies' panel and its one deadline line
+    let at = |what: &str| latency.lines().position(|l| l == what).unwrap_or_else(|| panic!("no {what:?}"));
+    assert_eq!(latency.lines().filter(|l| l.starts_with("deadline")).count(), 1, "one deadline line");
+    assert!(at("deadline 10 ms") < at("state age (µs, log)") && at("state age (µs, log)") < at("state_age"));
+    assert!(at("actuation") < at("state age (µs, log)"), "the latencies stay in the deadline's panel");
     let timeline = svg_text(&files.figure("response_timeline").unwrap().svg);
     let misses = format!("deadline miss ({})", deadline.response_misses);
     assert!(
