@@ -382,6 +382,13 @@ impl TopState {
     }
 }
 
+/// The sparkline's bars: ratatui's nine levels, except that the lowest level (the most
+/// negative value shown, e.g. u = −u_max) draws the lowest bar `▁` instead of a blank, so that
+/// a value at the bottom of the scale is never mistaken for missing data. Columns without
+/// data stay blank.
+pub const SPARK_BARS: ratatui::symbols::bar::Set =
+    ratatui::symbols::bar::Set { empty: ratatui::symbols::bar::ONE_EIGHTH, ..ratatui::symbols::bar::NINE_LEVELS };
+
 /// Maps `values` onto sparkline levels 0..=1000 with 0 at mid-height (500): the scale is
 /// symmetric, ±max|v|, so a bar above the middle is a positive value. Non-finite values map to
 /// the middle; all-zero input gives all 500.
@@ -398,15 +405,38 @@ pub fn sparkline_levels(values: impl IntoIterator<Item = f64> + Clone) -> Vec<u6
 /// height requires).
 pub fn render(frame: &mut Frame, state: &TopState) {
     let [header, body] = Layout::vertical([Constraint::Length(1), Constraint::Min(0)]).areas(frame.area());
-    let n = state.fins.len();
-    let header_text = format!(
-        "{}  ·  {n} fin{}  ·  response = publish − release  ·  q or Ctrl-C quits",
-        state.title,
-        if n == 1 { "" } else { "s" }
-    );
+    let header_text = header_line(state, usize::from(header.width));
     frame.render_widget(Paragraph::new(header_text).style(Style::new().add_modifier(Modifier::BOLD)), header);
-    for (fin, area) in state.fins.iter().zip(panel_areas(body, n)) {
+    for (fin, area) in state.fins.iter().zip(panel_areas(body, state.fins.len())) {
         render_fin(frame, area, fin);
+    }
+}
+
+/// The quit hint, which the header always shows in full.
+pub const QUIT_HINT: &str = "q or Ctrl-C quits";
+
+/// The header for a terminal `width` columns wide: title, fin count, what "response" is and
+/// the quit hint, dropping the least needed parts first (the response note, then the fin
+/// count, then the end of the title) so that [`QUIT_HINT`] is never cut off.
+pub fn header_line(state: &TopState, width: usize) -> String {
+    let n = state.fins.len();
+    let fins = format!("{n} fin{}", if n == 1 { "" } else { "s" });
+    let sep = "  ·  ";
+    let candidates = [
+        [state.title.as_str(), &fins, "response = publish − release", QUIT_HINT].join(sep),
+        [state.title.as_str(), &fins, QUIT_HINT].join(sep),
+        [state.title.as_str(), QUIT_HINT].join(sep),
+    ];
+    if let Some(c) = candidates.iter().find(|c| c.chars().count() <= width) {
+        return c.clone();
+    }
+    // a title too long for the line: cut it, keep the hint
+    let room = width.saturating_sub(QUIT_HINT.chars().count() + 3);
+    let title: String = state.title.chars().take(room.saturating_sub(1)).collect();
+    if room == 0 {
+        QUIT_HINT.to_string()
+    } else {
+        format!("{title}…  {QUIT_HINT}")
     }
 }
 
@@ -472,7 +502,8 @@ fn render_history(frame: &mut Frame, area: Rect, label: String, history: &VecDeq
     frame.render_widget(Paragraph::new(format!("{label} ±{bound:<7.2}")), label_area);
     let shown = history.len().min(usize::from(spark_area.width));
     let levels = sparkline_levels(history.iter().skip(history.len() - shown).copied());
-    frame.render_widget(Sparkline::default().data(&levels).max(SPARK_SCALE).style(Style::new().fg(color)), spark_area);
+    let spark = Sparkline::default().data(&levels).max(SPARK_SCALE).bar_set(SPARK_BARS).style(Style::new().fg(color));
+    frame.render_widget(spark, spark_area);
 }
 
 /// Renders `state` into a `width` × `height` character grid (ratatui's `TestBackend`) and

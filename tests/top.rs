@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use finstack::ipc::{Ipc, MAX_SUBSCRIBER_BUFFER};
 use finstack::samples::{command_flags, TelemetrySample};
-use finstack::top::{render_to_string, sparkline_levels, Mode, TopError, TopState, WINDOW_NS};
+use finstack::top::{render_to_string, sparkline_levels, Mode, TopError, TopState, QUIT_HINT, WINDOW_NS};
 
 mod common;
 use common::{serial, shm_left};
@@ -155,6 +155,39 @@ fn render_shows_every_fin_with_its_figures() {
     assert!(frame.contains("100.0 Hz"), "{frame}");
     assert!(frame.contains("p50 40.0 µs"), "{frame}");
     assert!(frame.contains("state src 2"), "{frame}");
+}
+
+/// At 80 columns (and narrower) the header still ends in the whole quit hint, with the title
+/// `finstack top` really uses.
+#[test]
+fn the_quit_hint_survives_an_80_column_terminal() {
+    let top = TopState::new(&[0]).unwrap().with_title("finstack top  ·  prefix finstack_lab_bench_a_");
+    for width in [200u16, 100, 80, 60, 40] {
+        let frame = render_to_string(&top, width, 10);
+        let header = frame.lines().next().unwrap();
+        assert!(header.contains(QUIT_HINT), "{width} columns: {header:?}");
+        assert!(header.chars().count() <= usize::from(width));
+    }
+    let wide = render_to_string(&top, 200, 10);
+    assert!(wide.lines().next().unwrap().contains("response = publish − release"), "the full header when it fits");
+}
+
+/// A command held at the bottom of the scale (u = −u_max every cycle) draws the lowest bar,
+/// not blanks that read as missing data.
+#[test]
+fn a_sparkline_at_the_bottom_of_its_scale_is_drawn_not_blank() {
+    let mut top = TopState::new(&[0]).unwrap();
+    for k in 0..200 {
+        top.observe(0, &TelemetrySample { u_v: -10.0, ..cycle(k, 40_000) });
+    }
+    top.advance(T0_NS + 199 * PERIOD_NS);
+    let points = top.fins()[0].u_history_v().len();
+    assert!(points > 10, "{points} history points");
+    let frame = render_to_string(&top, 120, 10);
+    let u_row =
+        frame.lines().find(|l| l.contains("u ") && l.contains("-10.000 V")).unwrap_or_else(|| panic!("{frame}"));
+    let bars = u_row.chars().filter(|c| ('▁'..='█').contains(c)).count();
+    assert_eq!(bars, points, "one visible bar per point:\n{u_row}");
 }
 
 /// `finstack run` for the test; stopped with SIGTERM (then killed) if the test panics.
