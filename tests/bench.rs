@@ -8,12 +8,14 @@ use std::path::Path;
 use std::process::Command;
 use std::sync::Mutex;
 
-use finstack::bench::BenchReport;
+use finstack::bench::{BenchReport, Load};
 use finstack::latency::parse_hgrm;
+
+mod common;
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
-fn bench(out: &Path, prefix: &str, load: &str, path_env: Option<&str>) -> (BenchReport, String) {
+fn bench(out: &Path, prefix: &str, load: &str, path_env: Option<&str>) -> (BenchReport, String, String) {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_finstack"));
     cmd.args(["bench", "--quiet", "--duration", "2", "--pairs", "1", "--ipc-samples", "300", "--load", load])
         .args(["--ipc-prefix", prefix, "--out"])
@@ -25,7 +27,7 @@ fn bench(out: &Path, prefix: &str, load: &str, path_env: Option<&str>) -> (Bench
     let stderr = String::from_utf8_lossy(&res.stderr).into_owned();
     assert!(res.status.success(), "bench failed: {stderr}");
     let report: BenchReport = serde_json::from_str(&std::fs::read_to_string(out.join("bench.json")).unwrap()).unwrap();
-    (report, stderr)
+    (report, stderr, String::from_utf8_lossy(&res.stdout).into_owned())
 }
 
 fn stress_ng_running() -> bool {
@@ -52,7 +54,7 @@ fn a_short_bench_under_cpu_load_yields_well_formed_outputs() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("bench");
-    let (r, _) = bench(&out, &format!("fb{}a_", std::process::id()), "cpu", None);
+    let (r, _, stdout) = bench(&out, &format!("fb{}a_", std::process::id()), "cpu", None);
     assert!(!stress_ng_running(), "stress-ng must be stopped after the bench");
 
     // counts: 100 Hz × 2 s = 200 releases (201, k = 0..=200) within 1 %: every release is
@@ -86,9 +88,48 @@ fn a_short_bench_under_cpu_load_yields_well_formed_outputs() {
     // the percentile plot exists as SVG (with its labels as text) and as a decodable PNG
     let svg = std::fs::read_to_string(out.join("bench-percentiles.svg")).unwrap();
     assert!(svg.contains("<svg") && svg.contains("</svg>") && svg.contains("deadline"), "SVG lacks labels");
+    // the load is named as on the command line, in the plot title and the printed table
+    assert!(svg.contains("load cpu:"), "plot title names the load as `cpu`");
+    assert!(stdout.contains("load cpu ("), "{stdout}");
+    for (load, name) in [(Load::None, "none"), (Load::Cpu, "cpu"), (Load::Mixed, "mixed")] {
+        assert_eq!(load.to_string(), name);
+    }
     let png = std::fs::File::open(out.join("bench-percentiles.png")).unwrap();
     let info = png::Decoder::new(std::io::BufReader::new(png)).read_info().unwrap().info().clone();
     assert!(info.width >= 600 && info.height >= 400, "{}×{}", info.width, info.height);
+
+    // one interval log (1 s intervals) per measure and phase, read by PyPI hdrhistogram's
+    // HistogramLogReader: it holds every value of the phase (the stack's, less what the
+    // recording lost), in about one interval per second
+    let base = r.phases.iter().find(|p| p.kind == "baseline").unwrap();
+    let stack = r.phases.iter().find(|p| p.kind == "stack").unwrap();
+    let sdir = Path::new(&stack.dir);
+    let mut logs = vec![Path::new(&base.dir).join("wake.hlog")];
+    let measures = ["wake", "compute", "response", "actuation", "state_age"];
+    logs.extend(measures.iter().map(|m| sdir.join(format!("{m}.hlog"))));
+    let read = common::run_python(common::PY_HLOG, &logs.iter().map(|p| p.as_path()).collect::<Vec<_>>());
+    let lost = |topic: &str| -> u64 {
+        let s = finstack::RunSummary::read(&sdir.join("summary.json")).unwrap();
+        s.sections["faults"]["lost_samples"][topic].as_u64().unwrap_or(0)
+    };
+    let max_intervals = r.phase_duration_s.ceil() as u64 + 2;
+    for (i, log) in logs.iter().enumerate() {
+        let got = &read[log.to_str().unwrap()];
+        let (phase, measure, lost) = if i == 0 {
+            (base, "wake", 0)
+        } else {
+            (stack, measures[i - 1], lost(if i == 4 { "valve" } else { "telemetry" }))
+        };
+        let want = &phase.measures[measure].latency;
+        let what = format!("{}: {got}", log.display());
+        assert_eq!(got["count"].as_u64().unwrap() + lost, want.count, "{what}");
+        let n = got["intervals"].as_u64().unwrap();
+        assert!(n >= r.phase_duration_s as u64 && n <= max_intervals, "{what}");
+        assert!(got["start_time"].as_f64().unwrap() > 1.6e9, "StartTime is a UNIX time: {what}");
+        if i == 0 {
+            assert_eq!(got["max"].as_u64().unwrap(), want.max, "{what}");
+        }
+    }
 
     // every .hgrm parses and agrees with its count
     let mut files = Vec::new();
@@ -106,7 +147,7 @@ fn a_machine_without_stress_ng_or_cyclictest_is_told_so() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("bench");
-    let (r, stderr) = bench(&out, &format!("fb{}b_", std::process::id()), "mixed", Some("/nonexistent"));
+    let (r, stderr, _) = bench(&out, &format!("fb{}b_", std::process::id()), "mixed", Some("/nonexistent"));
     assert!(stderr.contains("stress-ng is not installed"), "{stderr}");
     assert!(stderr.contains("cyclictest is not installed"), "{stderr}");
     assert!(r.tools.stress_ng.contains("not installed"));
