@@ -272,3 +272,43 @@ fn a_full_disk_never_stops_the_stack_and_what_was_written_stays_readable() {
     assert!(traj.ends_with('\n'));
     assert_eq!(traj.lines().count() as u64 - 1, report["trajectory_rows"].as_u64().unwrap());
 }
+
+/// A segment cut short inside a chunk (a logger killed in the middle of a checkpoint's
+/// write, or a file of an older version that ends in an open chunk) is not a finished MCAP;
+/// `repair_segment` (run by the next logger) makes it one that PyPI `mcap` opens, keeping every
+/// message of the complete chunks.
+#[test]
+fn a_segment_cut_inside_a_chunk_is_repaired_into_one_pypi_mcap_opens() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("recording.mcap");
+    let total = 600u32;
+    {
+        let file = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+        let mut w = mcap::WriteOptions::new().chunk_size(Some(2048)).create(file).unwrap();
+        let schema = w.add_schema("finstack.command", "jsonschema", b"{}").unwrap();
+        let ch = w.add_channel(schema, "/fin/0/command", "json", &BTreeMap::new()).unwrap();
+        for seq in 0..total {
+            let header = mcap::records::MessageHeader {
+                channel_id: ch,
+                sequence: seq,
+                log_time: u64::from(seq),
+                publish_time: 0,
+            };
+            let data = serde_json::json!({ "seq": seq, "source_id": 1, "u_v": 0.5 }).to_string();
+            w.write_to_known_channel(&header, data.as_bytes()).unwrap();
+        }
+        w.finish().unwrap();
+    }
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = &bytes[..bytes.len() * 2 / 3];
+    std::fs::write(&path, cut).unwrap();
+    assert!(!finstack::recorder::is_finished_mcap(cut));
+    let complete = finstack::recorder::read_recording(&path).len() as u64;
+    assert!(complete > 0 && complete < u64::from(total), "{complete} messages in complete chunks");
+    assert_eq!(finstack::recorder::repair_segment(&path).unwrap(), Some(complete));
+    assert!(finstack::recorder::is_finished_mcap(&std::fs::read(&path).unwrap()));
+    assert_eq!(finstack::recorder::repair_segment(&path).unwrap(), None, "a finished file is left alone");
+    let read = read_with_pypi_mcap(std::slice::from_ref(&path));
+    let seqs: Vec<u64> = read[&path]["command"].iter().map(|p| p.1).collect();
+    assert_eq!(seqs, (0..complete).collect::<Vec<_>>(), "the first {complete} messages, in order");
+}
