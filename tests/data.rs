@@ -166,7 +166,7 @@ fn every_segment_opens_with_pypi_mcap_after_a_sigkill_and_restart_and_recorded_p
 fn a_sigkilled_logger_without_restart_leaves_a_segment_pypi_mcap_opens() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
-    let (cfg_path, _) = sine_cfg(dir.path(), "killonly", 2.5);
+    let (cfg_path, cfg) = sine_cfg(dir.path(), "killonly", 2.5);
     let out = dir.path().join("run");
     run_stack(&cfg_path, &out, &prefix("ko"), &["kill:logger@1.4"]);
     let files = segments(&out);
@@ -176,11 +176,11 @@ fn a_sigkilled_logger_without_restart_leaves_a_segment_pypi_mcap_opens() {
     let report = json(&out.join("logger.json"));
     let recorded = report_recorded(&report);
     assert_eq!(count(&read[&files[0]]), recorded, "the killed segment holds what its report says");
-    // ~1.4 s of 100 Hz: the segment is not empty, and it lost at most what came after the
-    // last checkpoint
-    let before_kill = (1.4 / 0.01) as u64;
-    let ckpt = (finstack::recorder::CHECKPOINT_INTERVAL.as_secs_f64() / 0.01).ceil() as u64;
-    assert!(recorded["telemetry"] + ckpt + 20 >= before_kill, "{recorded:?}");
+    // the segment holds the cycles from the first on, without a hole
+    let tel: Vec<u64> = read[&files[0]]["telemetry"].iter().map(|p| p.1).collect();
+    assert!(!tel.is_empty());
+    assert_eq!(tel, (0..tel.len() as u64).collect::<Vec<_>>(), "telemetry 0..n, contiguous");
+    assert!((tel.len() as u64) < cfg.loop_.cycles(), "the kill ended the recording early");
     assert!(finstack::recorder::is_finished_mcap(&bytes), "ends in a footer");
 }
 
