@@ -315,6 +315,21 @@ pub fn main() -> ExitCode {
                 other => failure(other),
             })?;
             print!("{}", crate::launcher::summary_table(&summary));
+            let errors: Vec<String> = summary
+                .sections
+                .get("faults")
+                .and_then(|f| f.get("recording_errors"))
+                .and_then(|v| serde_json::from_value(v.clone()).ok())
+                .unwrap_or_default();
+            if let Some(first) = errors.first() {
+                // Not all of the run reached the disk: the whole summary goes to stdout, and
+                // the run fails with the one line that names the file and the disk.
+                if !opts.out.join("summary.json").exists() {
+                    println!("{}", serde_json::to_string_pretty(&summary).expect("summary serialises"));
+                }
+                let more = if errors.len() > 1 { format!(" (and {} more)", errors.len() - 1) } else { String::new() };
+                return Err(failure(format!("the run directory is incomplete: {first}{more}")));
+            }
             if !no_report {
                 report(&opts.out)?;
             }

@@ -142,6 +142,14 @@ pub struct FaultSection {
     pub recorded_samples: BTreeMap<String, u64>,
     /// Lockstep: valve samples that did not match the plant's step.
     pub out_of_step: u64,
+    /// Samples the last logger received but could not write (e.g. a full disk), per topic;
+    /// included in `lost_samples`.
+    #[serde(default)]
+    pub unwritten_samples: BTreeMap<String, u64>,
+    /// Why the recording or the run directory is incomplete (a full disk, say), one line per
+    /// file; empty when everything was written.
+    #[serde(default)]
+    pub recording_errors: Vec<String>,
 }
 
 /// The `platform` section of `summary.json`.
@@ -300,8 +308,18 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     }
     drop(claim);
     let events = outcome?;
-    let summary = merge_results(cfg, &opts.out, &events)?;
-    summary.write(&opts.out.join("summary.json")).map_err(|e| output_err(&opts.out.join("summary.json"), e))?;
+    let mut summary = merge_results(cfg, &opts.out, &events)?;
+    let path = opts.out.join("summary.json");
+    if let Err(e) = summary.write(&path) {
+        // The disk is full, say: the summary still reaches the caller (and stdout), and says
+        // that it is not in the run directory.
+        let _ = std::fs::remove_file(&path);
+        if let Some(errors) = summary.sections.get_mut("faults").and_then(|f| f.get_mut("recording_errors")) {
+            if let Some(list) = errors.as_array_mut() {
+                list.push(serde_json::Value::String(format!("{}: {e}", path.display())));
+            }
+        }
+    }
     Ok(summary)
 }
 
@@ -314,7 +332,8 @@ fn remove_previous_results(dir: &Path) {
             .iter()
             .any(|p| name.starts_with(p))
             || name.ends_with(".hgrm")
-            || name.ends_with(".hist");
+            || name.ends_with(".hist")
+            || name.ends_with(".hlog");
         if stale && e.path().is_file() {
             let _ = std::fs::remove_file(e.path());
         }
@@ -405,6 +424,11 @@ fn supervise(
                 }
                 if p.name == "fin-controller" && status.success() {
                     finished = true;
+                } else if p.name == "fin-logger" {
+                    // The recording failed (its own stderr line says why); the fin stays
+                    // controlled to the end of the run. The summary lists the loss.
+                    eprintln!("finstack: fin-logger exited ({status}); the stack runs on without a recording");
+                    p.planned_exit = true;
                 } else if opts.keep_going && p.name != "fin-controller" {
                     eprintln!("finstack: {} exited ({status}); keeping the stack running (--keep-going)", p.name);
                     p.planned_exit = true;
@@ -479,6 +503,13 @@ struct MergedSegments {
 
 /// Merges the logger segments of a run: recorded and lost samples per topic, and the gaps.
 fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
+    // A logger killed in the middle of a checkpoint leaves a segment cut short, and no
+    // restarted logger may have come to repair it: repair every one before reading.
+    for path in crate::recorder::recording_segments(dir) {
+        if let Err(e) = crate::recorder::repair_segment(&path) {
+            eprintln!("finstack: warning: cannot repair {}: {e}", path.display());
+        }
+    }
     let mut segments = Vec::new();
     for n in 0.. {
         let path = dir.join(crate::recorder::segment_file("logger", "json", n));
@@ -524,6 +555,9 @@ fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
                 }
             }
         }
+        // What the last logger received but could not write (a full disk) is lost too. An
+        // earlier segment's unwritten samples already lie in the gap to the next segment.
+        lost += segments.last().and_then(|seg| seg.unwritten.get(topic)).copied().unwrap_or(0);
         if recorded > 0 || lost > 0 {
             per_topic.insert(topic.to_string(), (recorded, lost));
         }
@@ -608,6 +642,8 @@ pub fn merge_results(cfg: &Config, dir: &Path, events: &[FaultEvent]) -> Result<
         lost_samples,
         recording_gaps: gaps,
         logger_segments: segments.len() as u32,
+        unwritten_samples: segments.last().map(|seg| seg.unwritten.clone()).unwrap_or_default(),
+        recording_errors: segments.iter().flat_map(|seg| seg.write_errors.iter().cloned()).collect(),
         out_of_step: plant.as_ref().map_or(0, |p| p.counters.out_of_step),
     };
     let mut processes = BTreeMap::new();

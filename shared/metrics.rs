@@ -46,16 +46,23 @@ pub struct TrackingFigures {
     /// Per-step figures (step references only).
     #[serde(skip_serializing_if = "Vec::is_empty", default)]
     pub steps: Vec<StepFigures>,
-    /// Cycles over t ≥ 1 s that had a measurement (a finite r), which the figures above are
-    /// taken over; a held cycle with no state at all has none.
+    /// Cycles over t ≥ 1 s that had a measurement (not held, a finite r): the three figures
+    /// above are taken over these.
     #[serde(default)]
     pub measured_cycles_after_1s: u64,
-    /// Cycles over t ≥ 1 s.
-    #[serde(default)]
-    pub cycles_after_1s: u64,
+    /// Cycles over t ≥ 1 s; 0 means a run shorter than 1 s (absent in summaries of older
+    /// versions).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub cycles_after_1s: Option<u64>,
 }
 
 impl TrackingFigures {
+    /// Whether the figures after 1 s rest on no measured cycle at all (a run shorter than
+    /// 1 s, or one held throughout).
+    pub fn no_data_after_1s(&self) -> bool {
+        self.cycles_after_1s.is_some() && self.measured_cycles_after_1s == 0
+    }
+
     /// Computes the figures of `rows` (in k order) for the given steps (empty for a sine).
     pub fn compute(rows: &[TrajectoryRow], steps: &[Step]) -> Self {
         Self::compute_measured(rows, steps, |_| true)
@@ -95,7 +102,7 @@ impl TrackingFigures {
             max_abs_observer_error_after_1s_mm: obs,
             steps,
             measured_cycles_after_1s: late.len() as u64,
-            cycles_after_1s,
+            cycles_after_1s: Some(cycles_after_1s),
         }
     }
 }

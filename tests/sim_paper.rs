@@ -100,6 +100,6 @@ fn cycles_without_a_measurement_never_make_the_tracking_figures_nan() {
     let f = finstack::TrackingFigures::compute(&rows, &[]);
     assert!(f.rms_error_after_1s_mm.is_finite() && f.max_abs_error_after_1s_mm.is_finite(), "{f:?}");
     assert!(f.max_abs_error_after_1s_mm <= clean.max_abs_error_after_1s_mm);
-    assert_eq!(f.cycles_after_1s, after_1s);
+    assert_eq!(f.cycles_after_1s, Some(after_1s));
     assert_eq!(f.measured_cycles_after_1s, after_1s - held.len() as u64);
 }
