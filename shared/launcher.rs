@@ -26,7 +26,7 @@ use crate::latency::LatencyFigures;
 use crate::metrics::TrackingFigures;
 use crate::plant_emulator::PlantReport;
 use crate::platform::HostInfo;
-use crate::process::{Role, READY_PREFIX};
+use crate::process::{Role, READY_PREFIX, REPORT_PREFIX};
 use crate::recorder::LoggerReport;
 use crate::reference::Reference;
 use crate::rt::{termination_requested, RtReport};
@@ -283,6 +283,7 @@ fn stop_all(procs: &mut [Proc]) {
 /// Runs the stack for `cfg` (already validated) and writes the run directory. Returns the
 /// summary.
 pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
+    PRINTED_REPORTS.lock().unwrap_or_else(|e| e.into_inner()).clear();
     // Claim the fin before anything touches its topics or the run directory: a second stack
     // on the same prefix and fin stops here.
     let claim = FinClaim::acquire(&cfg.ipc.prefix, cfg.fin.id, "finstack run")?;
@@ -340,11 +341,39 @@ fn remove_previous_results(dir: &Path) {
     }
 }
 
+/// Reports the processes printed instead of writing them (`REPORT <name> <json>`: the run
+/// directory was full), by file name.
+static PRINTED_REPORTS: std::sync::Mutex<BTreeMap<String, String>> = std::sync::Mutex::new(BTreeMap::new());
+
+fn printed_report(name: &str) -> Option<String> {
+    PRINTED_REPORTS.lock().unwrap_or_else(|e| e.into_inner()).get(name).cloned()
+}
+
+/// Whether a process that just exited printed its report `name` (its stdout is read by
+/// another thread, which may still be at it: allow it a moment).
+fn await_printed_report(name: &str) -> bool {
+    let end = Instant::now() + Duration::from_millis(500);
+    while printed_report(name).is_none() {
+        if Instant::now() > end {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    true
+}
+
 fn start_one(role: Role, opts: &RunOptions, config_path: &Path, claim: RawFd) -> Result<Proc, RunError> {
     let (mut p, lines) = spawn(role, opts, config_path, claim)?;
     let ready = wait_ready(&mut p, &lines);
-    // keep draining its stdout so that the child never blocks on a full pipe
-    std::thread::spawn(move || for _ in lines {});
+    // keep draining its stdout so that the child never blocks on a full pipe, and keep a
+    // report it prints because the run directory would not take it
+    std::thread::spawn(move || {
+        for line in lines {
+            if let Some((name, json)) = line.strip_prefix(REPORT_PREFIX).and_then(|r| r.trim_start().split_once(' ')) {
+                PRINTED_REPORTS.lock().unwrap_or_else(|e| e.into_inner()).insert(name.to_string(), json.to_string());
+            }
+        }
+    });
     match ready {
         Ok(()) => Ok(p),
         Err(e) => {
@@ -422,7 +451,13 @@ fn supervise(
                 if p.planned_exit {
                     continue;
                 }
-                if p.name == "fin-controller" && status.success() {
+                // A controller that ran to the end but could not write its results printed
+                // its report instead: the run is over, its summary says what is missing.
+                if p.name == "fin-controller"
+                    && (status.success()
+                        || opts.out.join("controller.json").is_file()
+                        || await_printed_report("controller.json"))
+                {
                     finished = true;
                 } else if p.name == "fin-logger" {
                     // The recording failed (its own stderr line says why); the fin stays
@@ -468,6 +503,26 @@ fn supervise(
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, RunError> {
     let text = std::fs::read_to_string(path).map_err(|e| output_err(path, e))?;
     serde_json::from_str(&text).map_err(|e| output_err(path, e))
+}
+
+/// A process's report: its file in `dir`, or else the copy it printed because the file could
+/// not be written (noted in `missing`).
+fn read_report<T: serde::de::DeserializeOwned>(
+    dir: &Path,
+    name: &str,
+    missing: &mut Vec<String>,
+) -> Result<T, RunError> {
+    let path = dir.join(name);
+    match read_json(&path) {
+        Ok(v) => Ok(v),
+        Err(e) => match printed_report(name) {
+            Some(text) => {
+                missing.push(format!("{}: not written (the process printed it on stdout instead)", path.display()));
+                serde_json::from_str(&text).map_err(|e| output_err(&path, e))
+            }
+            None => Err(e),
+        },
+    }
 }
 
 fn to_value<T: Serialize>(v: &T) -> serde_json::Value {
@@ -600,8 +655,9 @@ fn held_cycles(dir: &Path) -> std::collections::BTreeSet<u64> {
 /// Builds `summary.json` from what the processes left in `dir`; `events` are the faults the
 /// plan injected.
 pub fn merge_results(cfg: &Config, dir: &Path, events: &[FaultEvent]) -> Result<RunSummary, RunError> {
-    let controller: ControllerReport = read_json(&dir.join("controller.json"))?;
-    let valve: ValveReport = read_json(&dir.join("valve.json"))?;
+    let mut missing = Vec::new();
+    let controller: ControllerReport = read_report(dir, "controller.json", &mut missing)?;
+    let valve: ValveReport = read_report(dir, "valve.json", &mut missing)?;
     let MergedSegments { segments, per_topic, gaps } = merge_logger_segments(dir)?;
     let plant_path = dir.join(format!("plant-{}.json", cfg.plant.source_id));
     let plant: Option<PlantReport> = read_json(&plant_path).ok();
@@ -643,7 +699,11 @@ pub fn merge_results(cfg: &Config, dir: &Path, events: &[FaultEvent]) -> Result<
         recording_gaps: gaps,
         logger_segments: segments.len() as u32,
         unwritten_samples: segments.last().map(|seg| seg.unwritten.clone()).unwrap_or_default(),
-        recording_errors: segments.iter().flat_map(|seg| seg.write_errors.iter().cloned()).collect(),
+        recording_errors: segments
+            .iter()
+            .flat_map(|seg| seg.write_errors.iter().map(|e| dir.join(e).display().to_string()))
+            .chain(missing)
+            .collect(),
         out_of_step: plant.as_ref().map_or(0, |p| p.counters.out_of_step),
     };
     let mut processes = BTreeMap::new();

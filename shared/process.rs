@@ -77,11 +77,24 @@ pub fn rt_request(cfg: &Config, core: usize, fifo_priority: Option<i32>) -> RtRe
     }
 }
 
-/// Writes `value` as pretty JSON to `dir/name`.
+/// The line a process prints on stdout when its report cannot be written to the run
+/// directory (a full disk): `REPORT <file name> <compact JSON>`; the launcher keeps it.
+pub const REPORT_PREFIX: &str = "REPORT";
+
+/// Writes `value` as pretty JSON to `dir/name`. When that fails (a full disk, say), the report
+/// goes to stdout as a [`REPORT_PREFIX`] line, so that the launcher still has it, and the
+/// error is returned.
 pub fn write_report<T: serde::Serialize>(dir: &Path, name: &str, value: &T) -> std::io::Result<()> {
-    std::fs::create_dir_all(dir)?;
     let text = serde_json::to_string_pretty(value).map_err(std::io::Error::other)?;
-    std::fs::write(dir.join(name), text + "\n")
+    let written = std::fs::create_dir_all(dir).and_then(|()| std::fs::write(dir.join(name), text + "\n"));
+    if written.is_err() {
+        let _ = std::fs::remove_file(dir.join(name));
+        let compact = serde_json::to_string(value).map_err(std::io::Error::other)?;
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "{REPORT_PREFIX} {name} {compact}");
+        let _ = out.flush();
+    }
+    written
 }
 
 /// Prints a runtime error and returns exit code 1.

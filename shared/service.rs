@@ -76,9 +76,17 @@ fn controller(args: &ProcessArgs) -> Result<(), ExitCode> {
             );
             e
         }
-        None => RunEpoch::begin(&args.out, &cfg, rt::now_ns() + cfg.loop_.period_ns()).map_err(|e| {
-            fail(&format!("writing {} in {}: {e}", crate::controller::RUN_CLOCK_FILE, args.out.display()))
-        })?,
+        None => {
+            let t0 = rt::now_ns() + cfg.loop_.period_ns();
+            RunEpoch::begin(&args.out, &cfg, t0).unwrap_or_else(|e| {
+                eprintln!(
+                    "{NAME}: WARNING: writing {} in {}: {e} — a restarted controller could not resume this run",
+                    crate::controller::RUN_CLOCK_FILE,
+                    args.out.display()
+                );
+                RunEpoch { t0_ns: t0, period_ns: cfg.loop_.period_ns(), last_k: cfg.loop_.last_k() }
+            })
+        }
     };
     control.start_in(&epoch);
     rt_alloc::enter_rt();
@@ -88,8 +96,9 @@ fn controller(args: &ProcessArgs) -> Result<(), ExitCode> {
         RunEpoch::finish(&args.out);
     }
     let report = control.report(rt_report, rt_alloc::stats());
-    let written = latency::write_hgrm_files(&args.out, &control.named_histograms())
-        .and_then(|()| process::write_report(&args.out, "controller.json", &report));
+    // The report first: on a full disk it still reaches the launcher (printed on stdout).
+    let written = process::write_report(&args.out, "controller.json", &report)
+        .and(latency::write_hgrm_files(&args.out, &control.named_histograms()));
     finish(NAME, args, written, result)
 }
 
@@ -113,8 +122,8 @@ fn valve(args: &ProcessArgs) -> Result<(), ExitCode> {
     let mut driver = ValveDriver::new(&cfg, &ipc).map_err(|e| fail(&e))?;
     process::announce_ready(NAME);
     let result = driver.run();
-    let written = latency::write_hgrm_files(&args.out, &[("actuation", driver.actuation().clone())])
-        .and_then(|()| process::write_report(&args.out, "valve.json", &driver.report(rt_report)));
+    let written = process::write_report(&args.out, "valve.json", &driver.report(rt_report))
+        .and(latency::write_hgrm_files(&args.out, &[("actuation", driver.actuation().clone())]));
     finish(NAME, args, written, result)
 }
 

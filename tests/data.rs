@@ -312,3 +312,45 @@ fn a_segment_cut_inside_a_chunk_is_repaired_into_one_pypi_mcap_opens() {
     let seqs: Vec<u64> = read[&path]["command"].iter().map(|p| p.1).collect();
     assert_eq!(seqs, (0..complete).collect::<Vec<_>>(), "the first {complete} messages, in order");
 }
+
+/// The whole stack on a full disk: `finstack run --out` on a 300 KiB tmpfs. The loop runs to
+/// its end, the run fails with one line naming the file and the disk, the summary (which the
+/// directory no longer takes) goes to stdout, and what was written stays readable.
+#[test]
+fn a_full_run_directory_fails_the_run_with_one_line_and_the_summary_on_stdout() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let mnt = dir.path().join("small");
+    std::fs::create_dir(&mnt).unwrap();
+    let ok = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=300k", "tmpfs"])
+        .arg(&mnt)
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(ok, "mount -t tmpfs failed (the test needs root)");
+    let _mounted = Tmpfs(mnt.clone());
+    let (cfg_path, cfg) = sine_cfg(dir.path(), "fullrun", 8.0);
+    let pfx = prefix("fr");
+    let out = finstack(&["run", "--quiet", "--ipc-prefix", &pfx, "--config"])
+        .arg(&cfg_path)
+        .arg("--out")
+        .arg(&mnt)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    let last = stderr.trim().lines().last().unwrap();
+    assert!(last.starts_with("error: the run directory is incomplete:"), "{stderr}");
+    assert!(last.contains(mnt.to_str().unwrap()) && last.contains("No space left"), "{last}");
+    // the summary on stdout: the loop ran every cycle
+    let start = stdout.find("\n{").expect("the summary JSON on stdout") + 1;
+    let summary: serde_json::Value = serde_json::from_str(stdout[start..].trim()).unwrap();
+    assert_eq!(summary["latency_ns"]["response"]["count"].as_u64(), Some(cfg.loop_.cycles()), "every cycle ran");
+    assert!(!summary["faults"]["recording_errors"].as_array().unwrap().is_empty());
+    assert_eq!(shm_left(&pfx), Vec::<String>::new());
+    // what reached the disk opens with the standard reader
+    let files = segments(&mnt);
+    assert!(!files.is_empty());
+    read_with_pypi_mcap(&files);
+}
