@@ -350,7 +350,7 @@ fn a_swap_after_a_controller_restart_works_the_new_controller_drives_the_valves(
         stack_pids("fin-controller", &out).iter().any(|&p| p != first)
     });
     std::thread::sleep(Duration::from_millis(500));
-    let _plant2 = second_emulator(&cfg_path, &out, &pfx);
+    let mut plant2 = second_emulator(&cfg_path, &out, &pfx);
     std::thread::sleep(Duration::from_millis(200));
     let res = finstack(&["swap", "--ipc-prefix", &pfx, "--to", "2"]).output().unwrap();
     assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
@@ -365,6 +365,10 @@ fn a_swap_after_a_controller_restart_works_the_new_controller_drives_the_valves(
     assert!(valve["counters"]["applied"].as_u64().unwrap() >= cycles, "{valve}");
     let last = topic(&mcap_messages(&out.join("recording.mcap")), "telemetry").last().cloned().unwrap();
     assert_eq!(last["state_source_id"].as_u64(), Some(2), "the run ended on the swapped-to source");
+    signal(&plant2.0, libc::SIGTERM);
+    assert!(wait_exit(&mut plant2.0, Duration::from_secs(10)).success());
+    finstack::ipc::clean_up_domain(&pfx).unwrap();
+    assert_eq!(shm_left(&pfx), Vec::<String>::new());
 }
 
 #[test]
