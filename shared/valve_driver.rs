@@ -151,17 +151,25 @@ impl ValveDriver {
     /// Applies the newest pending command of the fin's controller, or runs the watchdog when
     /// there is none. Commands of any other publisher are counted and dropped.
     pub fn step(&mut self) -> Result<(), IpcError> {
-        let mut newest: Option<CommandSample> = None;
+        // The newest command wins, except that a lockstep-stall hold never supersedes a real
+        // command of the same wake-up: it only stands in while no cycle could run, and the
+        // lockstep plant steps on the real one.
+        let (mut newest, mut newest_stall): (Option<CommandSample>, Option<CommandSample>) = (None, None);
         let (mut n, mut foreign) = (0u64, 0u64);
         let (publishers, commands) = (&mut self.publishers, &self.commands);
         commands.drain_with_origin(|origin, c| {
-            if publishers.is_controller(origin, commands) {
-                n += 1;
-                newest = Some(c);
-            } else {
+            if !publishers.is_controller(origin, commands) {
                 foreign += 1;
+            } else {
+                n += 1;
+                if c.flags & crate::samples::command_flags::LOCKSTEP_STALL != 0 {
+                    newest_stall = Some(c);
+                } else {
+                    newest = Some(c);
+                }
             }
         })?;
+        let newest = newest.or(newest_stall);
         self.counters.commands += n;
         self.counters.foreign_publisher += foreign;
         match newest {
@@ -200,13 +208,17 @@ impl ValveDriver {
         self.watchdog.feed(applied_ns);
         self.last = Some(c);
         self.publish(c.k, c.release_ns, applied_ns, c.u_v, flags);
+        self.counters.applied += 1;
+        if flags & valve_flags::LOCKSTEP_STALL != 0 {
+            // A stand-in for a cycle that could not run yet: `actuation` is measured per cycle.
+            return;
+        }
         let actuation = applied_ns.saturating_sub(c.release_ns);
         self.actuation.record(actuation);
         if actuation > self.deadline_ns {
             self.counters.misses += 1;
             self.miss_events.push(Outlier { k: c.k, release_ns: c.release_ns, value_ns: actuation });
         }
-        self.counters.applied += 1;
     }
 
     /// Both channels to 0 V, published with `flag`.

@@ -84,12 +84,15 @@ fn read_with_pypi_mcap(files: &[PathBuf]) -> BTreeMap<PathBuf, BTreeMap<String, 
 /// the valve driver's applied, watchdog and shutdown-vent samples.
 fn sent(cfg: &Config, out: &Path) -> BTreeMap<&'static str, u64> {
     let cycles = cfg.loop_.cycles();
-    assert_eq!(json(&out.join("controller.json"))["counters"]["cycles"].as_u64(), Some(cycles), "every cycle ran");
+    let controller = json(&out.join("controller.json"));
+    assert_eq!(controller["counters"]["cycles"].as_u64(), Some(cycles), "every cycle ran");
+    // each lockstep stall sends one hold command besides the cycles' commands
+    let commands = cycles + controller["counters"]["lockstep_stalls"].as_u64().unwrap();
     let valve = json(&out.join("valve.json"));
     let vsent = valve["counters"]["applied"].as_u64().unwrap()
         + valve["counters"]["watchdog_vent_samples"].as_u64().unwrap()
         + 1;
-    BTreeMap::from([("command", cycles), ("telemetry", cycles), ("state", cycles + 1), ("valve", vsent)])
+    BTreeMap::from([("command", commands), ("telemetry", cycles), ("state", cycles + 1), ("valve", vsent)])
 }
 
 /// Recorded per topic in one segment's `logger.json`.
@@ -262,10 +265,11 @@ fn a_full_disk_never_stops_the_stack_and_what_was_written_stays_readable() {
     let in_file = count(&read[&files[0]]);
     assert_eq!(in_file, report_recorded(&report), "the file holds what the report says");
     let cycles = cfg.loop_.cycles();
-    for topic in ["command", "telemetry"] {
+    let stalls = json(&rest.join("controller.json"))["counters"]["lockstep_stalls"].as_u64().unwrap();
+    for (topic, sent) in [("command", cycles + stalls), ("telemetry", cycles)] {
         let lost: u64 = report["topics"][topic].as_array().unwrap().iter().map(|c| c["lost"].as_u64().unwrap()).sum();
         let u = report["unwritten"][topic].as_u64().unwrap_or(0);
-        assert_eq!(in_file[topic] + lost + u, cycles, "{topic}: recorded + lost + unwritten = sent");
+        assert_eq!(in_file[topic] + lost + u, sent, "{topic}: recorded + lost + unwritten = sent");
     }
     // the trajectory file ends in whole rows
     let traj = std::fs::read_to_string(mnt.join("trajectory.csv")).unwrap();

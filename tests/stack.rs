@@ -55,7 +55,13 @@ fn check_lockstep_run(cfg: &Path, tag: &str) {
     // Determinism: byte-for-byte the same trajectory.
     let run_traj = std::fs::read(run_dir.join("trajectory.csv")).unwrap();
     let sim_traj = std::fs::read(sim_dir.join("trajectory.csv")).unwrap();
-    assert!(run_traj == sim_traj, "{cfg_name}: run and sim trajectories differ");
+    if run_traj != sim_traj {
+        let (r, s) = (String::from_utf8_lossy(&run_traj), String::from_utf8_lossy(&sim_traj));
+        let first = r.lines().zip(s.lines()).find(|(a, b)| a != b);
+        let counters = std::fs::read_to_string(run_dir.join("controller.json")).unwrap_or_default();
+        let counters = counters.split("\"counters\"").nth(1).unwrap_or("").chars().take(600).collect::<String>();
+        panic!("{cfg_name}: run and sim trajectories differ; first difference (run, sim): {first:?}; controller counters: {counters}");
+    }
 
     let summary = RunSummary::read(&run_dir.join("summary.json")).unwrap();
     let cycles = summary.cycles;
@@ -87,7 +93,9 @@ fn check_lockstep_run(cfg: &Path, tag: &str) {
     let (counts, last_valve) = mcap_contents(&run_dir.join("recording.mcap"));
     assert_eq!(controller["counters"]["cycles"].as_u64(), Some(cycles));
     assert_eq!(counts["telemetry"], cycles);
-    assert_eq!(counts["command"], cycles);
+    // one command per cycle, plus the hold command of each lockstep stall
+    let stalls = controller["counters"]["lockstep_stalls"].as_u64().unwrap();
+    assert_eq!(counts["command"], cycles + stalls);
     assert_eq!(counts["state"], plant["counters"]["states"].as_u64().unwrap());
     assert_eq!(counts["state"], cycles + 1, "lockstep: k = 0 plus one per command");
     assert_eq!(counts["valve"], sent_valve);
@@ -192,7 +200,9 @@ fn sigterm_stops_the_whole_stack_in_order_with_valves_vented() {
     assert_ne!(last_valve["flags"].as_u64().unwrap() & u64::from(valve_flags::SHUTDOWN_VENTED), 0);
     assert_eq!((last_valve["lower_v"].as_f64(), last_valve["upper_v"].as_f64()), (Some(0.0), Some(0.0)));
     // the logger stopped last: it recorded every command the controller sent
-    assert_eq!(counts["command"], json(&out.join("controller.json"))["counters"]["cycles"].as_u64().unwrap());
+    let counters = &json(&out.join("controller.json"))["counters"];
+    let commands = counters["cycles"].as_u64().unwrap() + counters["lockstep_stalls"].as_u64().unwrap();
+    assert_eq!(counts["command"], commands);
     assert_eq!(shm_left(&pfx), Vec::<String>::new());
 }
 
