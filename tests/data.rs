@@ -190,6 +190,19 @@ fn a_sigkilled_logger_without_restart_leaves_a_segment_pypi_mcap_opens() {
 /// A tmpfs mounted for the test, unmounted when dropped.
 struct Tmpfs(PathBuf);
 
+/// A 300 KiB tmpfs at `dir/small` (the test needs root): a disk that fills within seconds.
+fn small_tmpfs(dir: &Path) -> (PathBuf, Tmpfs) {
+    let mnt = dir.join("small");
+    std::fs::create_dir(&mnt).unwrap();
+    let ok = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=300k", "tmpfs"])
+        .arg(&mnt)
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(ok, "mount -t tmpfs failed (the test needs root)");
+    (mnt.clone(), Tmpfs(mnt))
+}
+
 impl Drop for Tmpfs {
     fn drop(&mut self) {
         let _ = std::process::Command::new("umount").arg(&self.0).status();
@@ -200,15 +213,7 @@ impl Drop for Tmpfs {
 fn a_full_disk_never_stops_the_stack_and_what_was_written_stays_readable() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
-    let mnt = dir.path().join("small");
-    std::fs::create_dir(&mnt).unwrap();
-    let ok = std::process::Command::new("mount")
-        .args(["-t", "tmpfs", "-o", "size=300k", "tmpfs"])
-        .arg(&mnt)
-        .status()
-        .is_ok_and(|s| s.success());
-    assert!(ok, "mount -t tmpfs failed (the test needs root)");
-    let _mounted = Tmpfs(mnt.clone());
+    let (mnt, _mounted) = small_tmpfs(dir.path());
     // ~60 KiB/s of recording at 100 Hz: 300 KiB is full after a few seconds
     let (cfg_path, cfg) = sine_cfg(dir.path(), "diskfull", 8.0);
     let pfx = prefix("df");
@@ -324,15 +329,7 @@ fn a_segment_cut_inside_a_chunk_is_repaired_into_one_pypi_mcap_opens() {
 fn a_full_run_directory_fails_the_run_with_one_line_and_the_summary_on_stdout() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
-    let mnt = dir.path().join("small");
-    std::fs::create_dir(&mnt).unwrap();
-    let ok = std::process::Command::new("mount")
-        .args(["-t", "tmpfs", "-o", "size=300k", "tmpfs"])
-        .arg(&mnt)
-        .status()
-        .is_ok_and(|s| s.success());
-    assert!(ok, "mount -t tmpfs failed (the test needs root)");
-    let _mounted = Tmpfs(mnt.clone());
+    let (mnt, _mounted) = small_tmpfs(dir.path());
     let (cfg_path, cfg) = sine_cfg(dir.path(), "fullrun", 8.0);
     let pfx = prefix("fr");
     let out = finstack(&["run", "--quiet", "--ipc-prefix", &pfx, "--config"])
