@@ -637,19 +637,11 @@ fn merged_trajectory(dir: &Path, segments: &[LoggerReport]) -> Result<Vec<crate:
 /// segment: they had no fresh measurement.
 fn held_cycles(dir: &Path) -> std::collections::BTreeSet<u64> {
     let hold = u64::from(crate::samples::command_flags::HOLD);
-    let mut held = std::collections::BTreeSet::new();
-    for n in 0.. {
-        let path = dir.join(crate::recorder::segment_file("recording", "mcap", n));
-        if !path.exists() {
-            break;
-        }
-        for m in crate::recorder::read_recording(&path) {
-            if m.topic == "telemetry" && m.u64("flags") & hold != 0 {
-                held.insert(m.u64("k"));
-            }
-        }
-    }
-    held
+    crate::recorder::read_run_recording(dir)
+        .into_iter()
+        .filter(|m| m.topic == "telemetry" && m.u64("flags") & hold != 0)
+        .map(|m| m.u64("k"))
+        .collect()
 }
 
 /// Builds `summary.json` from what the processes left in `dir`; `events` are the faults the

@@ -74,15 +74,12 @@ impl Publishers {
         if let Some((_, ok)) = self.known.iter().flatten().find(|(p, _)| *p == id) {
             return *ok;
         }
-        match commands.publisher_node_name(&id) {
-            Some(name) => {
-                let ok = name == self.controller_node;
-                self.known[self.next % KNOWN_PUBLISHERS] = Some((id, ok));
-                self.next += 1;
-                ok
-            }
-            None => false, // already gone: nothing to remember
-        }
+        // A publisher already gone is remembered as foreign too: its queued samples must not
+        // cost one registry look-up each.
+        let ok = commands.publisher_node_name(&id).is_some_and(|name| name == self.controller_node);
+        self.known[self.next % KNOWN_PUBLISHERS] = Some((id, ok));
+        self.next += 1;
+        ok
     }
 }
 
