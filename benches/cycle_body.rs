@@ -7,10 +7,10 @@
 use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use finstack::controller::{ControllerLoop, ControllerPorts};
-use finstack::ipc::Ipc;
 use finstack::rt::{now_ns, Release};
-use finstack::samples::{CommandSample, StateSample, TelemetrySample};
+use finstack::stack::controller::{ControllerLoop, ControllerPorts};
+use finstack::wire::ipc::Ipc;
+use finstack::wire::samples::{CommandSample, StateSample, TelemetrySample};
 use finstack::{Config, PlantMode};
 
 fn cycle_body(c: &mut Criterion) {
@@ -25,7 +25,7 @@ fn cycle_body(c: &mut Criterion) {
         let logger = ipc.subscriber::<TelemetrySample>(64).expect("telemetry subscriber");
         let mut control = ControllerLoop::new(&cfg, ControllerPorts::open(&ipc).expect("ports"));
         let mut seq = 0u64;
-        let mut publish = |plant: &finstack::ipc::TopicPublisher<StateSample>| {
+        let mut publish = |plant: &finstack::wire::ipc::TopicPublisher<StateSample>| {
             let s =
                 StateSample { seq, k: seq, sample_time_ns: now_ns(), y_mm: 10.0, source_id: 1, ..Default::default() };
             plant.publish(s).expect("publish state");
@@ -53,7 +53,7 @@ fn cycle_body(c: &mut Criterion) {
             })
         });
     }
-    let _ = finstack::ipc::remove_unused_domain(&prefix);
+    let _ = finstack::wire::ipc::remove_unused_domain(&prefix);
 }
 
 criterion_group!(benches, cycle_body);

@@ -6,9 +6,9 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-use crate::bench::{BenchOptions, Load};
 use crate::config::{Config, ConfigError};
-use crate::ipc_bench::Transport;
+use crate::ops::bench::{BenchOptions, Load};
+use crate::ops::ipc_bench::Transport;
 
 #[derive(Parser)]
 #[command(name = "finstack", version, about = "ESO + NLEF real-time control stack for a pneumatic soft bionic fin")]
@@ -62,7 +62,7 @@ enum Cmd {
         /// Inject a fault: `<kill|term|restart>:<plant|valve|controller|logger>@<seconds>`
         /// after start, e.g. `--fault kill:plant@3 --fault restart:plant@4`. Repeatable.
         #[arg(long = "fault", value_parser = parse_fault)]
-        faults: Vec<crate::faults::Fault>,
+        faults: Vec<crate::ops::faults::Fault>,
         /// Keep running when a process other than the controller exits (reported in the
         /// summary); implied by --fault.
         #[arg(long)]
@@ -145,9 +145,9 @@ enum Cmd {
     Service {
         /// Which process.
         #[arg(value_enum)]
-        role: crate::process::Role,
+        role: crate::stack::process::Role,
         #[command(flatten)]
-        args: crate::process::ProcessArgs,
+        args: crate::stack::process::ProcessArgs,
         /// Plant only: override `[plant] source_id` (run a second emulator beside the first).
         #[arg(long)]
         source_id: Option<u32>,
@@ -168,7 +168,7 @@ enum Cmd {
     },
 }
 
-fn parse_fault(s: &str) -> Result<crate::faults::Fault, String> {
+fn parse_fault(s: &str) -> Result<crate::ops::faults::Fault, String> {
     s.parse()
 }
 
@@ -198,8 +198,8 @@ fn prepare_out_dir(out: &std::path::Path) -> Result<(), ExitCode> {
 
 /// A fault plan must fit the run: every step within `duration_s`, and a restart only of a
 /// process the plan stopped before.
-fn check_fault_plan(cfg: &Config, faults: &[crate::faults::Fault]) -> Result<(), ExitCode> {
-    use crate::faults::FaultAction;
+fn check_fault_plan(cfg: &Config, faults: &[crate::ops::faults::Fault]) -> Result<(), ExitCode> {
+    use crate::ops::faults::FaultAction;
     let mut plan = faults.to_vec();
     plan.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
     let mut stopped: Vec<&str> = Vec::new();
@@ -266,7 +266,7 @@ fn failure(e: impl std::fmt::Display) -> ExitCode {
 }
 
 fn report(dir: &std::path::Path) -> Result<(), ExitCode> {
-    let files = crate::report::write_report(dir).map_err(failure)?;
+    let files = crate::view::report::write_report(dir).map_err(failure)?;
     println!("report: {} ({} figures)", files.html.display(), files.figures.len());
     Ok(())
 }
@@ -282,12 +282,12 @@ fn exe() -> PathBuf {
 /// Parses the command line and runs the command.
 pub fn main() -> ExitCode {
     let result = match Cli::parse().command {
-        Cmd::Service { role, args, source_id } => return crate::service::run(role, &args, source_id),
+        Cmd::Service { role, args, source_id } => return crate::stack::service::run(role, &args, source_id),
         Cmd::Check { cfg } => check(&cfg),
         Cmd::Sim { cfg, out, no_report } => load(&cfg).and_then(|cfg| {
             let out = default_out(out, &cfg.name);
             prepare_out_dir(&out)?;
-            let summary = crate::sim::run_sim_to_dir(&cfg, &out, |_, _| {})
+            let summary = crate::model::sim::run_sim_to_dir(&cfg, &out, |_, _| {})
                 .map_err(|e| failure(format!("writing {}: {e}", out.display())))?;
             print!("{}", summary.tracking_text());
             if !no_report {
@@ -303,18 +303,18 @@ pub fn main() -> ExitCode {
             prepare_out_dir(&out)?;
             crate::rt::install_termination_handler();
             let exe = exe();
-            let opts = crate::launcher::RunOptions {
+            let opts = crate::ops::launcher::RunOptions {
                 out,
                 exe,
                 progress: !quiet,
                 keep_going: keep_going || !faults.is_empty(),
                 faults,
             };
-            let summary = crate::launcher::run_stack(&cfg, &opts).map_err(|e| match e {
-                crate::launcher::RunError::RtRequired(_) => usage_error(&e.to_string()),
+            let summary = crate::ops::launcher::run_stack(&cfg, &opts).map_err(|e| match e {
+                crate::ops::launcher::RunError::RtRequired(_) => usage_error(&e.to_string()),
                 other => failure(other),
             })?;
-            print!("{}", crate::launcher::summary_table(&summary));
+            print!("{}", crate::ops::launcher::summary_table(&summary));
             let errors: Vec<String> = summary
                 .sections
                 .get("faults")
@@ -363,15 +363,15 @@ pub fn main() -> ExitCode {
                     finstack_exe: exe(),
                     progress: !quiet,
                 };
-                let report = crate::bench::run_bench(&cfg, &opts).map_err(failure)?;
-                print!("{}", crate::bench::bench_table(&report));
+                let report = crate::ops::bench::run_bench(&cfg, &opts).map_err(failure)?;
+                print!("{}", crate::ops::bench::bench_table(&report));
                 println!("wrote {}", opts.out.display());
                 Ok(())
             }),
         Cmd::Swap { cfg, fin, to, timeout_ms } => load(&cfg).and_then(|mut cfg| {
             cfg.fin.id = fin.unwrap_or(cfg.fin.id);
-            use crate::control::SwapOutcome;
-            match crate::control::swap_source(&cfg, to, std::time::Duration::from_millis(timeout_ms))
+            use crate::ops::swap::SwapOutcome;
+            match crate::ops::swap::swap_source(&cfg, to, std::time::Duration::from_millis(timeout_ms))
                 .map_err(failure)?
             {
                 SwapOutcome::Switched { k } => {
@@ -385,27 +385,29 @@ pub fn main() -> ExitCode {
         }),
         Cmd::Top { cfg, fins, refresh_ms } => load(&cfg).and_then(|cfg| {
             let fins = if fins.is_empty() { vec![cfg.fin.id] } else { fins };
-            crate::top::run_top(&cfg.ipc.prefix, &fins, std::time::Duration::from_millis(refresh_ms)).map_err(|e| {
-                use crate::top::TopError;
-                match e {
-                    TopError::NoFins | TopError::DuplicateFin(_) | TopError::InvalidRefresh(_) => {
-                        usage_error(&e.to_string())
+            crate::view::top::run_top(&cfg.ipc.prefix, &fins, std::time::Duration::from_millis(refresh_ms)).map_err(
+                |e| {
+                    use crate::view::top::TopError;
+                    match e {
+                        TopError::NoFins | TopError::DuplicateFin(_) | TopError::InvalidRefresh(_) => {
+                            usage_error(&e.to_string())
+                        }
+                        other => failure(other),
                     }
-                    other => failure(other),
-                }
-            })
+                },
+            )
         }),
         Cmd::Export { dir, csv } => {
             if !csv {
                 Err(usage_error("finstack export: choose a format (--csv)"))
             } else {
-                crate::export::export_csv(&dir).map_err(failure).map(|files| {
+                crate::view::export::export_csv(&dir).map_err(failure).map(|files| {
                     files.iter().for_each(|f| println!("wrote {}", f.display()));
                 })
             }
         }
         Cmd::IpcHopReceiver { cfg, transport, samples, socket, out } => load(&cfg)
-            .and_then(|cfg| crate::ipc_bench::receive(&cfg, transport, samples, &socket, &out).map_err(failure)),
+            .and_then(|cfg| crate::ops::ipc_bench::receive(&cfg, transport, samples, &socket, &out).map_err(failure)),
     };
     result.err().unwrap_or(ExitCode::SUCCESS)
 }

@@ -1,7 +1,7 @@
 //! The controller of DESIGN.md §5: Han's `fal` (paper eq. 21), the ESO discretisations
 //! (eq. 9) and the control law (eq. 20).
 
-use finstack::adrc::zoh_matrices;
+use finstack::model::adrc::zoh_matrices;
 use finstack::{fal, Adrc, ControllerConfig, Discretization, Eso};
 use nalgebra::Matrix2;
 

@@ -8,8 +8,8 @@ use std::path::Path;
 use std::process::Command;
 use std::sync::Mutex;
 
-use finstack::bench::{BenchReport, Load};
-use finstack::latency::parse_hgrm;
+use finstack::ops::bench::{BenchReport, Load};
+use finstack::rt::latency::parse_hgrm;
 
 mod common;
 

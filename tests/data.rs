@@ -10,7 +10,7 @@ use std::process::Stdio;
 use std::time::Duration;
 
 use finstack::config::Config;
-use finstack::launcher::FaultSection;
+use finstack::ops::launcher::FaultSection;
 use finstack::RunSummary;
 
 mod common;
@@ -48,7 +48,7 @@ fn run_stack(cfg: &Path, out: &Path, pfx: &str, faults: &[&str]) {
 }
 
 fn segments(dir: &Path) -> Vec<PathBuf> {
-    let s = finstack::recorder::recording_segments(dir);
+    let s = finstack::stack::logger::recording_segments(dir);
     assert!(!s.is_empty(), "no recording in {}", dir.display());
     s
 }
@@ -127,7 +127,7 @@ fn hist_files_decode_with_pypi_hdrhistogram_and_match_the_summary() {
         assert_eq!(d["max"], latency[m]["max"], "{m}: max");
         assert!(latency[m]["count"].as_u64().unwrap() > 0, "{m}: something was measured");
         // our own reader agrees with the independent one
-        let ours = finstack::latency::read_hist_file(f).unwrap().figures();
+        let ours = finstack::rt::latency::read_hist_file(f).unwrap().figures();
         assert_eq!((ours.count, ours.max), (d["count"].as_u64().unwrap(), d["max"].as_u64().unwrap()));
     }
 }
@@ -144,7 +144,7 @@ fn every_segment_opens_with_pypi_mcap_after_a_sigkill_and_restart_and_recorded_p
     let read = read_with_pypi_mcap(&files);
     // each segment holds exactly what its logger reported
     for (n, f) in files.iter().enumerate() {
-        let report = json(&out.join(finstack::recorder::segment_file("logger", "json", n as u32)));
+        let report = json(&out.join(finstack::stack::logger::segment_file("logger", "json", n as u32)));
         assert_eq!(count(&read[f]), report_recorded(&report), "{}: file vs its logger report", f.display());
     }
     // distinct samples over all segments (a restarted logger is handed each topic's last
@@ -184,7 +184,7 @@ fn a_sigkilled_logger_without_restart_leaves_a_segment_pypi_mcap_opens() {
     assert!(!tel.is_empty());
     assert_eq!(tel, (0..tel.len() as u64).collect::<Vec<_>>(), "telemetry 0..n, contiguous");
     assert!((tel.len() as u64) < cfg.loop_.cycles(), "the kill ended the recording early");
-    assert!(finstack::recorder::is_finished_mcap(&bytes), "ends in a footer");
+    assert!(finstack::stack::logger::is_finished_mcap(&bytes), "ends in a footer");
 }
 
 /// A tmpfs mounted for the test, unmounted when dropped.
@@ -260,7 +260,7 @@ fn a_full_disk_never_stops_the_stack_and_what_was_written_stays_readable() {
             assert!(lines[0].contains("No space left") && lines[0].contains(mnt.to_str().unwrap()), "{err}");
         }
     }
-    let _ = finstack::ipc::remove_unused_domain(&pfx);
+    let _ = finstack::wire::ipc::remove_unused_domain(&pfx);
     let report = json(&mnt.join("logger.json"));
     let unwritten: u64 =
         report["unwritten"].as_object().expect("unwritten counted").values().map(|v| v.as_u64().unwrap()).sum();
@@ -311,12 +311,12 @@ fn a_segment_cut_inside_a_chunk_is_repaired_into_one_pypi_mcap_opens() {
     let bytes = std::fs::read(&path).unwrap();
     let cut = &bytes[..bytes.len() * 2 / 3];
     std::fs::write(&path, cut).unwrap();
-    assert!(!finstack::recorder::is_finished_mcap(cut));
-    let complete = finstack::recorder::read_recording(&path).len() as u64;
+    assert!(!finstack::stack::logger::is_finished_mcap(cut));
+    let complete = finstack::stack::logger::read_recording(&path).len() as u64;
     assert!(complete > 0 && complete < u64::from(total), "{complete} messages in complete chunks");
-    assert_eq!(finstack::recorder::repair_segment(&path).unwrap(), Some(complete));
-    assert!(finstack::recorder::is_finished_mcap(&std::fs::read(&path).unwrap()));
-    assert_eq!(finstack::recorder::repair_segment(&path).unwrap(), None, "a finished file is left alone");
+    assert_eq!(finstack::stack::logger::repair_segment(&path).unwrap(), Some(complete));
+    assert!(finstack::stack::logger::is_finished_mcap(&std::fs::read(&path).unwrap()));
+    assert_eq!(finstack::stack::logger::repair_segment(&path).unwrap(), None, "a finished file is left alone");
     let read = read_with_pypi_mcap(std::slice::from_ref(&path));
     let seqs: Vec<u64> = read[&path]["command"].iter().map(|p| p.1).collect();
     assert_eq!(seqs, (0..complete).collect::<Vec<_>>(), "the first {complete} messages, in order");

@@ -9,7 +9,7 @@ use std::io::BufWriter;
 use std::path::Path;
 use std::process::Command;
 
-use finstack::export::{export_csv, ExportError, TIME_COLUMNS};
+use finstack::view::export::{export_csv, ExportError, TIME_COLUMNS};
 
 mod common;
 use common::{serial, shm_left};

@@ -11,10 +11,10 @@ use std::path::Path;
 use std::process::Stdio;
 use std::time::Duration;
 
-use finstack::ipc::Ipc;
-use finstack::launcher::FaultSection;
+use finstack::ops::launcher::FaultSection;
 use finstack::rt::now_ns;
-use finstack::samples::{command_flags, valve_flags, CommandSample, StateSample};
+use finstack::wire::ipc::Ipc;
+use finstack::wire::samples::{command_flags, valve_flags, CommandSample, StateSample};
 use finstack::RunSummary;
 
 mod common;
@@ -124,7 +124,7 @@ fn hot_swap_to_a_lagged_emulator_mid_run_keeps_tracking() {
     let mut second = second;
     signal(&second.0, libc::SIGTERM);
     assert!(wait_exit(&mut second.0, Duration::from_secs(10)).success());
-    let _ = finstack::ipc::remove_unused_domain(&pfx);
+    let _ = finstack::wire::ipc::remove_unused_domain(&pfx);
 
     let messages = mcap_messages(&out.join("recording.mcap"));
     let tel = topic(&messages, "telemetry");
@@ -325,7 +325,7 @@ fn bad_state_samples_are_rejected_and_never_reach_the_valves() {
     assert!(wait_exit(&mut valve.0, Duration::from_secs(10)).success());
     commands.drain(|c| us.push(c.u_v)).unwrap();
     drop((states, commands, ipc));
-    let _ = finstack::ipc::remove_unused_domain(&pfx);
+    let _ = finstack::wire::ipc::remove_unused_domain(&pfx);
 
     let rejected = &json(&out.join("controller.json"))["counters"]["rejected_states"];
     for reason in ["non_finite", "out_of_range", "sequence_backwards", "from_future"] {

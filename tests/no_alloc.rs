@@ -12,11 +12,11 @@
 
 use std::hint::black_box;
 
-use finstack::controller::{ControllerLoop, ControllerPorts};
-use finstack::ipc::Ipc;
+use finstack::rt::alloc::{self as rt_alloc, RtAllocator};
 use finstack::rt::now_ns;
-use finstack::rt_alloc::{self, RtAllocator};
-use finstack::samples::{CommandSample, StateSample, TelemetrySample};
+use finstack::stack::controller::{ControllerLoop, ControllerPorts};
+use finstack::wire::ipc::Ipc;
+use finstack::wire::samples::{CommandSample, StateSample, TelemetrySample};
 use finstack::{Config, PlantMode};
 
 #[global_allocator]
@@ -95,5 +95,5 @@ fn controller_cycles_make_no_system_allocation() {
         assert!(per_cycle <= 2.0, "pool blocks per cycle: {per_cycle}");
         assert_eq!(pool.pool_exhausted, 0);
     }
-    let _ = finstack::ipc::remove_unused_domain(&prefix);
+    let _ = finstack::wire::ipc::remove_unused_domain(&prefix);
 }

@@ -12,8 +12,8 @@ use std::time::{Duration, Instant};
 
 use common::*;
 use finstack::config::Config;
-use finstack::ipc::Ipc;
-use finstack::samples::CommandSample;
+use finstack::wire::ipc::Ipc;
+use finstack::wire::samples::CommandSample;
 
 fn sim_trajectory(cfg: &Path, dir: &Path) -> Vec<u8> {
     let out = dir.join("sim");
@@ -256,7 +256,7 @@ fn a_restarted_controller_resumes_the_run_instead_of_starting_again() {
             r.k
         );
     }
-    assert!(!out.join(finstack::controller::RUN_CLOCK_FILE).exists(), "the finished run removed its clock");
+    assert!(!out.join(finstack::stack::controller::RUN_CLOCK_FILE).exists(), "the finished run removed its clock");
     let summary = json(&out.join("summary.json"));
     assert!(summary["tracking"]["rms_error_after_1s_mm"].is_f64(), "{}", summary["tracking"]);
 }
@@ -367,7 +367,7 @@ fn a_swap_after_a_controller_restart_works_the_new_controller_drives_the_valves(
     assert_eq!(last["state_source_id"].as_u64(), Some(2), "the run ended on the swapped-to source");
     signal(&plant2.0, libc::SIGTERM);
     assert!(wait_exit(&mut plant2.0, Duration::from_secs(10)).success());
-    finstack::ipc::clean_up_domain(&pfx).unwrap();
+    finstack::wire::ipc::clean_up_domain(&pfx).unwrap();
     assert_eq!(shm_left(&pfx), Vec::<String>::new());
 }
 
@@ -395,8 +395,8 @@ fn a_lockstep_stall_holds_the_valves_and_keeps_run_equal_to_sim() {
     let stalls = controller["counters"]["lockstep_stalls"].as_u64().unwrap();
     assert!(stalls >= 3, "the stopped plant stalled the loop ({stalls} stalls)");
     let messages = mcap_messages(&out.join("recording.mcap"));
-    let stall = u64::from(finstack::samples::command_flags::LOCKSTEP_STALL);
-    let hold = u64::from(finstack::samples::command_flags::HOLD);
+    let stall = u64::from(finstack::wire::samples::command_flags::LOCKSTEP_STALL);
+    let hold = u64::from(finstack::wire::samples::command_flags::HOLD);
     let stall_commands: Vec<_> =
         topic(&messages, "command").into_iter().filter(|c| c["flags"].as_u64().unwrap() & stall != 0).collect();
     assert_eq!(stall_commands.len() as u64, stalls, "one hold command per stalled release");
@@ -415,13 +415,13 @@ fn a_management_segment_another_iceoryx2_application_made_is_left_alone() {
     let dir = tempfile::tempdir().unwrap();
     let pfx = prefix("fo");
     // Another application (not finstack) creates the prefix's management segment first.
-    let cfg = finstack::ipc::iceoryx2_config(&pfx).unwrap();
+    let cfg = finstack::wire::ipc::iceoryx2_config(&pfx).unwrap();
     let node = NodeBuilder::new().config(&cfg).create::<ipc::Service>().unwrap();
     drop(node);
-    assert!(finstack::ipc::domain_exists(&pfx));
+    assert!(finstack::wire::ipc::domain_exists(&pfx));
     run_ok(&mut run_cmd(&write_cfg(dir.path(), "guest", "[loop]\nduration_s = 0.5\n"), &dir.path().join("r"), &pfx));
-    assert!(finstack::ipc::domain_exists(&pfx), "finstack left the other application's segment in place");
+    assert!(finstack::wire::ipc::domain_exists(&pfx), "finstack left the other application's segment in place");
     // ... and on a prefix of its own, a run leaves nothing (the other tests check that too).
-    finstack::ipc::remove_unused_domain(&pfx).unwrap();
-    assert!(!finstack::ipc::domain_exists(&pfx));
+    finstack::wire::ipc::remove_unused_domain(&pfx).unwrap();
+    assert!(!finstack::wire::ipc::domain_exists(&pfx));
 }

@@ -10,9 +10,9 @@
 
 use std::path::Path;
 
-use finstack::latency::LatencyHistogram;
-use finstack::launcher::DeadlineSection;
-use finstack::report::{write_report, FigureFile, ReportError, ReportFiles};
+use finstack::ops::launcher::DeadlineSection;
+use finstack::rt::latency::LatencyHistogram;
+use finstack::view::report::{write_report, FigureFile, ReportError, ReportFiles};
 use finstack::RunSummary;
 
 mod common;

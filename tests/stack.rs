@@ -11,9 +11,9 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use finstack::latency::{parse_hgrm, LatencyFigures};
-use finstack::launcher::{DeadlineSection, FaultSection, PlatformSection};
-use finstack::samples::valve_flags;
+use finstack::ops::launcher::{DeadlineSection, FaultSection, PlatformSection};
+use finstack::rt::latency::{parse_hgrm, LatencyFigures};
+use finstack::wire::samples::valve_flags;
 use finstack::RunSummary;
 
 mod common;
@@ -257,6 +257,6 @@ fn processes_started_by_hand_form_the_same_stack() {
     let sim = dir.path().join("sim");
     run_ok(finstack(&["sim", "--config"]).arg(&cfg_path).arg("--out").arg(&sim));
     assert!(std::fs::read(out.join("trajectory.csv")).unwrap() == std::fs::read(sim.join("trajectory.csv")).unwrap());
-    finstack::ipc::remove_unused_domain(&pfx).unwrap();
+    finstack::wire::ipc::remove_unused_domain(&pfx).unwrap();
     assert_eq!(shm_left(&pfx), Vec::<String>::new());
 }

@@ -12,9 +12,9 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use finstack::ipc::{Ipc, MAX_SUBSCRIBER_BUFFER};
-use finstack::samples::{command_flags, TelemetrySample};
-use finstack::top::{render_to_string, sparkline_levels, Mode, TopError, TopState, QUIT_HINT, WINDOW_NS};
+use finstack::view::top::{render_to_string, sparkline_levels, Mode, TopError, TopState, QUIT_HINT, WINDOW_NS};
+use finstack::wire::ipc::{Ipc, MAX_SUBSCRIBER_BUFFER};
+use finstack::wire::samples::{command_flags, TelemetrySample};
 
 mod common;
 use common::{serial, shm_left};
@@ -268,6 +268,6 @@ fn live_stack_frame_shows_the_cycles_received() {
     assert!(frame.contains(&format!("{:.1} Hz", fin.last_second().rate_hz)), "{frame}");
 
     stack.wait_success();
-    finstack::ipc::remove_unused_domain(&prefix).unwrap();
+    finstack::wire::ipc::remove_unused_domain(&prefix).unwrap();
     assert_eq!(shm_left(&prefix), Vec::<String>::new());
 }

@@ -4,10 +4,10 @@
 use std::process::ExitCode;
 
 use clap::Parser;
-use finstack::process::{ProcessArgs, Role};
+use finstack::stack::process::{ProcessArgs, Role};
 
 #[global_allocator]
-static ALLOC: finstack::rt_alloc::RtAllocator = finstack::rt_alloc::RtAllocator;
+static ALLOC: finstack::rt::alloc::RtAllocator = finstack::rt::alloc::RtAllocator;
 
 /// The real-time control loop: pinned, SCHED_FIFO, mlockall'd; absolute-time releases every
 /// period; publishes command and telemetry over iceoryx2.
@@ -20,5 +20,5 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    finstack::service::run(Role::Controller, &cli.args, None)
+    finstack::stack::service::run(Role::Controller, &cli.args, None)
 }

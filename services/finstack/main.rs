@@ -3,9 +3,9 @@
 //! The command line lives in `finstack::cli`.
 
 // The controller role runs in this executable too: its real-time thread's allocations are
-// served from the fixed pool and counted (see `finstack::rt_alloc`).
+// served from the fixed pool and counted (see `finstack::rt::alloc`).
 #[global_allocator]
-static ALLOC: finstack::rt_alloc::RtAllocator = finstack::rt_alloc::RtAllocator;
+static ALLOC: finstack::rt::alloc::RtAllocator = finstack::rt::alloc::RtAllocator;
 
 fn main() -> std::process::ExitCode {
     finstack::cli::main()

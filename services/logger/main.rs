@@ -4,10 +4,10 @@
 use std::process::ExitCode;
 
 use clap::Parser;
-use finstack::process::{ProcessArgs, Role};
+use finstack::stack::process::{ProcessArgs, Role};
 
 /// The logger: subscribes to state, command, valve and telemetry; writes recording.mcap,
-/// trajectory.csv and logger.json (a restarted logger: recording.<n>.mcap, …); flushes every
+/// trajectory.csv and logger.json (a restarted logger: `recording.<n>.mcap`, …); flushes every
 /// 250 ms and on SIGINT/SIGTERM. Never blocks the others.
 #[derive(Parser)]
 #[command(name = "fin-logger", version)]
@@ -18,5 +18,5 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    finstack::service::run(Role::Logger, &cli.args, None)
+    finstack::stack::service::run(Role::Logger, &cli.args, None)
 }

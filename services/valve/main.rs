@@ -4,7 +4,7 @@
 use std::process::ExitCode;
 
 use clap::Parser;
-use finstack::process::{ProcessArgs, Role};
+use finstack::stack::process::{ProcessArgs, Role};
 
 /// The valve driver: wakes on each command, maps u to the lower/upper channels, clamps,
 /// publishes what it applied; vents both channels when commands stop or on shutdown.
@@ -17,5 +17,5 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    finstack::service::run(Role::Valve, &cli.args, None)
+    finstack::stack::service::run(Role::Valve, &cli.args, None)
 }

@@ -1,0 +1,24 @@
+//! The body of one control cycle, shared by `finstack sim` and the real-time controller:
+//! reference at t_k, one ADRC step on the measurement, and the trajectory row that records
+//! it. Keeping it in one place is what makes `sim` and `run` agree bit for bit.
+
+use crate::data::trajectory::TrajectoryRow;
+use crate::model::adrc::Adrc;
+use crate::model::fin_model::sample_time_s;
+use crate::model::reference::Reference;
+
+/// Runs cycle `k` on measurement `y_mm`; returns the row (whose `u_v` is the command).
+pub fn control_cycle(ctl: &mut Adrc, reference: &Reference, k: u64, period_s: f64, y_mm: f64) -> TrajectoryRow {
+    let z_d_mm = reference.at_sample(k, period_s);
+    let step = ctl.step(y_mm, z_d_mm);
+    TrajectoryRow {
+        k,
+        t_s: sample_time_s(k, period_s),
+        z_d_mm,
+        z_mm: y_mm,
+        z1_hat_mm: step.z1_hat_mm,
+        z2_hat: step.z2_hat,
+        u_v: step.u_v,
+        r_mm: step.r_mm,
+    }
+}

@@ -1,0 +1,73 @@
+//! The platform baseline: a bare absolute-time timer loop with the controller's policy and
+//! core (cyclictest's method — `clock_nanosleep(TIMER_ABSTIME)` on CLOCK_MONOTONIC, SCHED_FIFO,
+//! `mlockall`, one latency sample per wake-up, missed periods skipped and counted). Whatever
+//! latency it shows is the machine's own floor; the stack cannot do better.
+
+use crate::rt::latency::{LatencyHistogram, Outlier, OutlierLog};
+use crate::rt::{self, now_ns, termination_requested, PeriodicClock, RtReport, RtRequest, RtSetupError};
+
+/// What one baseline phase measured.
+#[derive(Debug, Clone)]
+pub struct BaselineResult {
+    /// Wake latency = actual wake − release, ns.
+    pub wake: LatencyHistogram,
+    /// Wake-ups later than the deadline.
+    pub misses: u64,
+    /// Releases skipped because a wake-up came after the next release.
+    pub skipped_periods: u64,
+    /// The late wake-ups by cycle number.
+    pub miss_events: Vec<Outlier>,
+    /// Scheduling obtained by the measuring thread.
+    pub rt: RtReport,
+    /// Every wake-up as (release time, lateness), ns, in loop order: for the interval log
+    /// written after the loop (the buffer is allocated before it, `cycles` entries).
+    pub samples: Vec<(u64, u64)>,
+}
+
+/// Runs `cycles` releases of a bare timer loop with period `period_ns` on a new thread set up
+/// by `request` (core, SCHED_FIFO priority, mlockall). Stops early on SIGINT/SIGTERM.
+pub fn run_timer_baseline(
+    request: &RtRequest,
+    period_ns: u64,
+    deadline_ns: u64,
+    cycles: u64,
+) -> Result<BaselineResult, RtSetupError> {
+    let request = request.clone();
+    std::thread::scope(|scope| {
+        scope
+            .spawn(move || {
+                let (rt_report, _guard) = rt::setup(&request)?;
+                let mut wake = LatencyHistogram::new();
+                let mut events = OutlierLog::with_capacity(4096);
+                let mut samples = Vec::with_capacity(usize::try_from(cycles).unwrap_or(usize::MAX));
+                let mut misses = 0;
+                let mut clock = PeriodicClock::new(now_ns() + period_ns, period_ns);
+                for k in 0..cycles {
+                    let r = clock.wait();
+                    if termination_requested() {
+                        break;
+                    }
+                    let late = r.wake_ns - r.release_ns;
+                    wake.record(late);
+                    if samples.len() < samples.capacity() {
+                        samples.push((r.release_ns, late));
+                    }
+                    if late > deadline_ns {
+                        misses += 1;
+                        events.push(Outlier { k, release_ns: r.release_ns, value_ns: late });
+                    }
+                    clock.finish(now_ns());
+                }
+                Ok(BaselineResult {
+                    wake,
+                    misses,
+                    skipped_periods: clock.skipped_total(),
+                    miss_events: events.events().to_vec(),
+                    rt: rt_report,
+                    samples,
+                })
+            })
+            .join()
+            .expect("baseline thread does not panic")
+    })
+}

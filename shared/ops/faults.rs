@@ -1,0 +1,219 @@
+//! Fault rehearsal for `finstack run --fault …`: a plan of process kills and restarts at given
+//! times, and, after the run, the reaction each one caused, measured from the recording.
+//!
+//! ```
+//! use finstack::ops::faults::{Fault, FaultAction};
+//! let f: Fault = "kill:plant@2.5".parse().unwrap();
+//! assert_eq!((f.action, f.process, f.at_s), (FaultAction::Kill, "fin-plant", 2.5));
+//! ```
+//!
+//! Reactions (DESIGN.md §2, the fault-tolerance issue):
+//! - plant killed → the controller holds: time and cycles from the kill to the first HOLD cycle;
+//! - plant restarted → control resumes: time to the first cycle without HOLD;
+//! - valve driver killed → the controller flags NO_ACTUATION: time to the first flagged cycle;
+//! - valve driver restarted → time to its first applied command;
+//! - controller killed → the valve driver vents: time to its first WATCHDOG_VENTED sample;
+//! - controller restarted → time to its first command;
+//! - logger killed/restarted → the samples missing between the recording's segments.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+use crate::wire::samples::{command_flags, valve_flags};
+
+/// What happens to the process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FaultAction {
+    /// SIGKILL: a crash.
+    Kill,
+    /// SIGTERM: an orderly stop.
+    Term,
+    /// Start the process again (after a kill or stop).
+    Restart,
+}
+
+/// One step of a fault plan: `<kill|term|restart>:<plant|valve|controller|logger>@<seconds>`,
+/// seconds after the stack became ready.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Fault {
+    /// Seconds after the first release.
+    pub at_s: f64,
+    /// What to do.
+    pub action: FaultAction,
+    /// Which process (`fin-plant`, `fin-valve`, `fin-controller`, `fin-logger`).
+    pub process: &'static str,
+}
+
+impl FromStr for Fault {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let rule = "must look like kill:plant@2.5 (actions kill, term, restart; processes plant, valve, controller, logger; seconds >= 0)";
+        let bad = || format!("--fault {s:?}: {rule}");
+        let (action, rest) = s.split_once(':').ok_or_else(bad)?;
+        let (process, at) = rest.split_once('@').ok_or_else(bad)?;
+        let action = match action {
+            "kill" => FaultAction::Kill,
+            "term" => FaultAction::Term,
+            "restart" => FaultAction::Restart,
+            _ => return Err(bad()),
+        };
+        let process = match process {
+            "plant" => "fin-plant",
+            "valve" => "fin-valve",
+            "controller" => "fin-controller",
+            "logger" => "fin-logger",
+            _ => return Err(bad()),
+        };
+        let at_s: f64 = at.parse().map_err(|_| bad())?;
+        if !(at_s.is_finite() && at_s >= 0.0) {
+            return Err(bad());
+        }
+        Ok(Self { at_s, action, process })
+    }
+}
+
+impl std::fmt::Display for Fault {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let a = match self.action {
+            FaultAction::Kill => "kill",
+            FaultAction::Term => "term",
+            FaultAction::Restart => "restart",
+        };
+        write!(f, "{a}:{}@{}", self.process.trim_start_matches("fin-"), self.at_s)
+    }
+}
+
+/// A fault as it was carried out.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FaultEvent {
+    /// The plan step.
+    pub fault: String,
+    /// When it was carried out, CLOCK_MONOTONIC ns.
+    pub at_ns: u64,
+    /// The process's pid after the step (a restart's new pid), if running.
+    pub pid: Option<u32>,
+}
+
+/// The reaction a fault caused, in `summary.json` (`faults.injected`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FaultReaction {
+    /// The plan step.
+    pub fault: String,
+    /// What the stack did, in words.
+    pub reaction: String,
+    /// Time from the fault to the reaction, ms (`None`: not observed).
+    pub latency_ms: Option<f64>,
+    /// Controller cycles from the fault to the reaction, where that applies.
+    pub cycles: Option<u64>,
+}
+
+/// The samples of one run the analysis needs, from every recording segment.
+#[derive(Debug, Default)]
+struct Recorded {
+    /// (release_ns, k, flags) of each telemetry sample, by release time.
+    telemetry: Vec<(u64, u64, u32)>,
+    /// (applied_ns, flags) of each valve sample, by time.
+    valve: Vec<(u64, u32)>,
+    /// (written_ns) of each command.
+    commands: Vec<u64>,
+}
+
+fn read_recordings(dir: &Path) -> Recorded {
+    let mut r = Recorded::default();
+    for n in 0.. {
+        let path = dir.join(crate::stack::logger::segment_file("recording", "mcap", n));
+        if !path.exists() {
+            break;
+        }
+        for m in crate::stack::logger::read_recording(&path) {
+            match m.topic.as_str() {
+                "telemetry" => r.telemetry.push((m.u64("release_ns"), m.u64("k"), m.u64("flags") as u32)),
+                "valve" => r.valve.push((m.u64("applied_ns"), m.u64("flags") as u32)),
+                "command" => r.commands.push(m.u64("written_ns")),
+                _ => {}
+            }
+        }
+    }
+    r.telemetry.sort_unstable();
+    r.valve.sort_unstable();
+    r.commands.sort_unstable();
+    r
+}
+
+fn ms(from_ns: u64, to_ns: u64) -> f64 {
+    to_ns.saturating_sub(from_ns) as f64 / 1e6
+}
+
+/// Measures the reaction to each carried-out fault from the run directory's recordings.
+/// `lost` is the logger gap list of the merged summary (topic → lost samples).
+pub fn analyse(events: &[FaultEvent], dir: &Path, lost: &BTreeMap<String, u64>) -> Vec<FaultReaction> {
+    let rec = read_recordings(dir);
+    let first_telemetry_after =
+        |t: u64, pred: &dyn Fn(u32) -> bool| rec.telemetry.iter().find(|(r, _, f)| *r >= t && pred(*f));
+    let k_at = |t: u64| rec.telemetry.iter().rev().find(|(r, _, _)| *r < t).map(|(_, k, _)| *k);
+    let valve_after = |t: u64, flag: u32| rec.valve.iter().find(|(v, f)| *v >= t && f & flag != 0).map(|(v, _)| *v);
+    events
+        .iter()
+        .map(|e| {
+            let fault: Fault = e.fault.parse().expect("events come from parsed faults");
+            let t0 = e.at_ns;
+            let telemetry = |pred: &dyn Fn(u32) -> bool| {
+                first_telemetry_after(t0, pred).map(|(r, k, _)| (*r, k_at(t0).map(|k0| k.saturating_sub(k0))))
+            };
+            let valve = |flag| valve_after(t0, flag).map(|t| (t, None));
+            // (when and after how many cycles it was observed, what it is, what its absence means)
+            let (observed, seen, missing) = match (fault.action, fault.process) {
+                (FaultAction::Kill | FaultAction::Term, "fin-plant") => (
+                    telemetry(&|f| f & command_flags::HOLD != 0),
+                    "controller holds (u = 0, observer frozen)",
+                    "controller did not hold (not recorded)",
+                ),
+                (FaultAction::Restart, "fin-plant") => (
+                    telemetry(&|f| f & command_flags::HOLD == 0),
+                    "control resumes (ẑ1 re-seeded from y)",
+                    "control did not resume (not recorded)",
+                ),
+                (FaultAction::Kill | FaultAction::Term, "fin-valve") => (
+                    telemetry(&|f| f & command_flags::NO_ACTUATION != 0),
+                    "controller flags missing actuation",
+                    "missing actuation not flagged (not recorded)",
+                ),
+                (FaultAction::Restart, "fin-valve") => (
+                    valve(valve_flags::FROM_COMMAND),
+                    "valve driver applies commands again",
+                    "no command applied after the restart (not recorded)",
+                ),
+                (FaultAction::Kill | FaultAction::Term, "fin-controller") => (
+                    valve(valve_flags::WATCHDOG_VENTED),
+                    "valve watchdog vents both channels",
+                    "no watchdog vent recorded",
+                ),
+                (FaultAction::Restart, "fin-controller") => (
+                    rec.commands.iter().find(|t| **t >= t0).map(|t| (*t, None)),
+                    "restarted controller commands again",
+                    "no command after the restart (not recorded)",
+                ),
+                (_, _) => {
+                    let total: u64 = lost.values().sum();
+                    let per: Vec<String> = lost.iter().map(|(t, n)| format!("{t} {n}")).collect();
+                    let reaction = format!(
+                        "recording continues in a new segment; {total} samples not recorded ({})",
+                        per.join(", ")
+                    );
+                    return FaultReaction { fault: e.fault.clone(), reaction, latency_ms: None, cycles: None };
+                }
+            };
+            FaultReaction {
+                fault: e.fault.clone(),
+                reaction: if observed.is_some() { seen } else { missing }.into(),
+                latency_ms: observed.map(|(t, _)| ms(t0, t)),
+                cycles: observed.and_then(|(_, k)| k),
+            }
+        })
+        .collect()
+}

@@ -1,0 +1,9 @@
+//! Operating a stack: start and supervise it (`run`), inject faults, swap its state source,
+//! and measure it against the platform (`bench`).
+
+pub mod baseline;
+pub mod bench;
+pub mod faults;
+pub mod ipc_bench;
+pub mod launcher;
+pub mod swap;

@@ -1,0 +1,369 @@
+//! Real-time plumbing for the loop processes: CLOCK_MONOTONIC time, absolute-time periodic
+//! releases (cyclictest's method), and the process set-up — core pinning, SCHED_FIFO,
+//! `mlockall`, a prefaulted stack and `/dev/cpu_dma_latency` held at 0.
+//!
+//! ```no_run
+//! use finstack::rt::{now_ns, PeriodicClock};
+//! let mut clock = PeriodicClock::new(now_ns() + 10_000_000, 10_000_000); // 10 ms period
+//! for _ in 0..3 {
+//!     let release = clock.wait(); // sleeps with clock_nanosleep(TIMER_ABSTIME) until t_k
+//!     // ... the cycle ...
+//!     clock.finish(now_ns()); // skips (and counts) releases that already passed
+//!     # let _ = release;
+//! }
+//! ```
+
+pub mod alloc;
+pub mod latency;
+pub mod platform;
+
+use std::io::Write;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use serde::{Deserialize, Serialize};
+
+/// CLOCK_MONOTONIC now, in nanoseconds. Comparable across processes on one host.
+pub fn now_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: valid pointer to a timespec; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Sleeps until CLOCK_MONOTONIC reaches `t_ns` (absolute, `TIMER_ABSTIME`). Returns early
+/// only when a termination signal was received (see [`termination_requested`]); other
+/// interruptions resume the same absolute sleep.
+pub fn sleep_until_ns(t_ns: u64) {
+    let ts = libc::timespec { tv_sec: (t_ns / 1_000_000_000) as libc::time_t, tv_nsec: (t_ns % 1_000_000_000) as _ };
+    loop {
+        // SAFETY: valid timespec; a null remainder is allowed with TIMER_ABSTIME.
+        let rc =
+            unsafe { libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut()) };
+        if rc != libc::EINTR || termination_requested() {
+            return;
+        }
+    }
+}
+
+/// One release of a [`PeriodicClock`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Release {
+    /// Release index n: t_n = t_0 + n·period.
+    pub index: u64,
+    /// t_n, CLOCK_MONOTONIC ns.
+    pub release_ns: u64,
+    /// When the sleep actually returned, ns.
+    pub wake_ns: u64,
+    /// Releases skipped just before this one (the previous cycle overran them).
+    pub skipped_before: u64,
+}
+
+/// Absolute-time periodic releases t_n = t_0 + n·period that never drift. A release that has
+/// already passed when the previous cycle finishes is skipped and counted, never replayed:
+/// the clock resynchronises to the next period boundary without a catch-up burst.
+#[derive(Debug, Clone)]
+pub struct PeriodicClock {
+    t0_ns: u64,
+    period_ns: u64,
+    next: u64,
+    skipped_pending: u64,
+    skipped_total: u64,
+}
+
+impl PeriodicClock {
+    /// Releases at `t0_ns + n·period_ns`, n = 0, 1, …
+    pub fn new(t0_ns: u64, period_ns: u64) -> Self {
+        Self { t0_ns, period_ns, next: 0, skipped_pending: 0, skipped_total: 0 }
+    }
+
+    /// Releases at `t0_ns + n·period_ns` from n = `next` on (a loop that resumes a run).
+    pub fn starting_at(t0_ns: u64, period_ns: u64, next: u64) -> Self {
+        Self { t0_ns, period_ns, next, skipped_pending: 0, skipped_total: 0 }
+    }
+
+    /// t_n in ns.
+    pub fn release_ns(&self, n: u64) -> u64 {
+        self.t0_ns + n * self.period_ns
+    }
+
+    /// The period in ns.
+    pub fn period_ns(&self) -> u64 {
+        self.period_ns
+    }
+
+    /// Sleeps until the next release and returns it.
+    pub fn wait(&mut self) -> Release {
+        let release_ns = self.release_ns(self.next);
+        sleep_until_ns(release_ns);
+        let wake_ns = now_ns();
+        let r = Release { index: self.next, release_ns, wake_ns, skipped_before: self.skipped_pending };
+        self.skipped_pending = 0;
+        r
+    }
+
+    /// Ends the current cycle at `done_ns`: the next release is the first one still in the
+    /// future; the ones in between are skipped. Returns how many were skipped.
+    pub fn finish(&mut self, done_ns: u64) -> u64 {
+        let mut n = self.next + 1;
+        while self.release_ns(n) <= done_ns {
+            n += 1;
+        }
+        let skipped = n - self.next - 1;
+        self.next = n;
+        self.skipped_pending += skipped;
+        self.skipped_total += skipped;
+        skipped
+    }
+
+    /// Releases skipped since the start.
+    pub fn skipped_total(&self) -> u64 {
+        self.skipped_total
+    }
+}
+
+static TERMINATION: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_termination(_sig: libc::c_int) {
+    TERMINATION.store(true, Ordering::SeqCst);
+}
+
+/// Installs SIGINT/SIGTERM handlers that only set a flag (no `SA_RESTART`, so blocking calls
+/// return and the loop can look at [`termination_requested`]).
+pub fn install_termination_handler() {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        let mut action: libc::sigaction = std::mem::zeroed();
+        action.sa_sigaction = on_termination as *const () as usize;
+        libc::sigemptyset(&mut action.sa_mask);
+        action.sa_flags = 0;
+        libc::sigaction(libc::SIGINT, &action, std::ptr::null_mut());
+        libc::sigaction(libc::SIGTERM, &action, std::ptr::null_mut());
+    }
+}
+
+/// Whether SIGINT or SIGTERM arrived since [`install_termination_handler`].
+pub fn termination_requested() -> bool {
+    TERMINATION.load(Ordering::Relaxed)
+}
+
+/// What a process asks of the scheduler and memory manager.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RtRequest {
+    /// Pin the calling thread (and its children) to this core.
+    pub core: Option<usize>,
+    /// SCHED_FIFO at this priority; `None` stays SCHED_OTHER.
+    pub fifo_priority: Option<i32>,
+    /// `mlockall(MCL_CURRENT | MCL_FUTURE)`.
+    pub lock_memory: bool,
+    /// Touch this many bytes of stack so that the loop never faults it in.
+    pub prefault_stack_bytes: usize,
+    /// Hold `/dev/cpu_dma_latency` at 0 µs (keeps cores out of deep C-states).
+    pub cpu_dma_latency_zero: bool,
+    /// Fail instead of warning when any of the above is refused.
+    pub require: bool,
+}
+
+/// What the process actually got — reported in every run's `platform` section.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub struct RtReport {
+    /// Core the thread is pinned to, if pinning succeeded.
+    pub core: Option<usize>,
+    /// Scheduling policy read back with `sched_getscheduler`: `SCHED_FIFO`, `SCHED_OTHER`, …
+    pub policy: String,
+    /// Priority read back with `sched_getparam`.
+    pub priority: i32,
+    /// Whether `mlockall` succeeded.
+    pub mlockall: bool,
+    /// Whether `/dev/cpu_dma_latency` is held at 0.
+    pub cpu_dma_latency_held: bool,
+    /// Everything that was refused, in words.
+    pub warnings: Vec<String>,
+}
+
+/// Why the real-time set-up failed with `require = true`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("real-time set-up refused: {}", .0.join("; "))]
+pub struct RtSetupError(pub Vec<String>);
+
+/// Keeps `/dev/cpu_dma_latency` open for as long as it lives.
+#[derive(Debug)]
+pub struct RtGuard {
+    _dma: Option<std::fs::File>,
+}
+
+/// Applies `req` to the calling thread and process. Each refusal is a warning in the report
+/// (printed loudly by the caller) or, with `req.require`, an error.
+pub fn setup(req: &RtRequest) -> Result<(RtReport, RtGuard), RtSetupError> {
+    let mut warnings = Vec::new();
+    let mut core = None;
+    if let Some(c) = req.core {
+        if core_affinity::set_for_current(core_affinity::CoreId { id: c }) {
+            core = Some(c);
+        } else {
+            warnings.push(format!("pinning to core {c} refused"));
+        }
+    }
+    let mut locked = false;
+    if req.lock_memory {
+        match memlock_limit() {
+            // A finite limit without CAP_IPC_LOCK: MCL_FUTURE would succeed and then make every
+            // later mmap past the limit fail (iceoryx2's segments among them). Lock only what
+            // is mapped now, if it fits, and say so.
+            Some(limit) if !has_capability(CAP_IPC_LOCK) => {
+                // SAFETY: plain syscall.
+                let current = unsafe { libc::mlockall(libc::MCL_CURRENT) } == 0;
+                warnings.push(format!(
+                    "memory lock limit (RLIMIT_MEMLOCK) is {} KiB: {}; raise it for a fully locked process (ulimit -l unlimited, systemd LimitMEMLOCK=infinity)",
+                    limit / 1024,
+                    if current {
+                        "locked the memory mapped now only, not later mappings (mlockall MCL_CURRENT)"
+                    } else {
+                        "the memory mapped now does not fit, nothing locked"
+                    }
+                ));
+            }
+            _ => {
+                // SAFETY: plain syscall.
+                if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
+                    warnings.push(format!("mlockall refused: {}", std::io::Error::last_os_error()));
+                } else {
+                    locked = true;
+                }
+            }
+        }
+    }
+    if let Some(prio) = req.fifo_priority {
+        let param = libc::sched_param { sched_priority: prio };
+        // SAFETY: valid sched_param for the calling thread.
+        if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+            warnings.push(format!("SCHED_FIFO {prio} refused: {}", std::io::Error::last_os_error()));
+        }
+    }
+    if req.prefault_stack_bytes > 0 {
+        prefault_stack(req.prefault_stack_bytes);
+    }
+    let dma = if req.cpu_dma_latency_zero {
+        match std::fs::OpenOptions::new().write(true).open("/dev/cpu_dma_latency") {
+            Ok(mut f) => match f.write_all(&0i32.to_ne_bytes()) {
+                Ok(()) => Some(f),
+                Err(e) => {
+                    warnings.push(format!("/dev/cpu_dma_latency write refused: {e}"));
+                    None
+                }
+            },
+            Err(e) => {
+                warnings.push(format!("/dev/cpu_dma_latency not available: {e}"));
+                None
+            }
+        }
+    } else {
+        None
+    };
+    let (policy, priority) = current_policy();
+    let report = RtReport {
+        core,
+        policy,
+        priority,
+        mlockall: locked,
+        cpu_dma_latency_held: dma.is_some(),
+        warnings: warnings.clone(),
+    };
+    if req.require && !warnings.is_empty() {
+        return Err(RtSetupError(warnings));
+    }
+    Ok((report, RtGuard { _dma: dma }))
+}
+
+/// `CAP_SYS_NICE`: SCHED_FIFO at any priority.
+pub const CAP_SYS_NICE: u32 = 23;
+/// `CAP_IPC_LOCK`: lock memory beyond `RLIMIT_MEMLOCK`.
+pub const CAP_IPC_LOCK: u32 = 14;
+
+/// Whether the process holds capability `cap` in its effective set (`/proc/self/status`).
+pub fn has_capability(cap: u32) -> bool {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("CapEff:"))
+        .and_then(|hex| u64::from_str_radix(hex.trim(), 16).ok())
+        .is_some_and(|bits| bits & (1 << cap) != 0)
+}
+
+fn rlimit(resource: libc::__rlimit_resource_t) -> Option<u64> {
+    let mut lim = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+    // SAFETY: getrlimit into a valid struct.
+    if unsafe { libc::getrlimit(resource, &mut lim) } != 0 || lim.rlim_cur == libc::RLIM_INFINITY {
+        return None;
+    }
+    Some(lim.rlim_cur)
+}
+
+/// The soft `RLIMIT_MEMLOCK` in bytes, or `None` when unlimited.
+pub fn memlock_limit() -> Option<u64> {
+    rlimit(libc::RLIMIT_MEMLOCK)
+}
+
+/// What the stack's processes will be refused, found before any of them starts: SCHED_FIFO up
+/// to `max_priority`, memory locking, and the cores. Empty when everything will be granted.
+pub fn preflight(max_priority: i32, cores: &[usize]) -> Vec<String> {
+    let mut refused = Vec::new();
+    if !has_capability(CAP_SYS_NICE) {
+        let rtprio = rlimit(libc::RLIMIT_RTPRIO).unwrap_or(u64::MAX);
+        if rtprio < max_priority as u64 {
+            refused.push(format!(
+                "SCHED_FIFO {max_priority} needs CAP_SYS_NICE or RLIMIT_RTPRIO >= {max_priority} (it is {rtprio})"
+            ));
+        }
+    }
+    if let Some(limit) = memlock_limit().filter(|_| !has_capability(CAP_IPC_LOCK)) {
+        refused
+            .push(format!("mlockall needs CAP_IPC_LOCK or an unlimited RLIMIT_MEMLOCK (it is {} KiB)", limit / 1024));
+    }
+    let n = core_affinity::get_core_ids().map_or(0, |ids| ids.len());
+    for &c in cores {
+        if c >= n {
+            refused.push(format!("core {c} does not exist here ({n} cores)"));
+        }
+    }
+    refused
+}
+
+/// The calling thread's scheduling policy and priority, read back from the kernel.
+pub fn current_policy() -> (String, i32) {
+    // SAFETY: plain syscalls on the calling thread.
+    let (policy, prio) = unsafe {
+        let mut param = libc::sched_param { sched_priority: 0 };
+        libc::sched_getparam(0, &mut param);
+        (libc::sched_getscheduler(0), param.sched_priority)
+    };
+    let name = match policy {
+        libc::SCHED_FIFO => "SCHED_FIFO",
+        libc::SCHED_RR => "SCHED_RR",
+        libc::SCHED_OTHER => "SCHED_OTHER",
+        libc::SCHED_BATCH => "SCHED_BATCH",
+        libc::SCHED_IDLE => "SCHED_IDLE",
+        _ => "unknown",
+    };
+    (name.to_string(), prio)
+}
+
+/// Touches `bytes` of stack below the caller so that those pages are resident (and, after
+/// `mlockall(MCL_FUTURE)`, stay so).
+#[inline(never)]
+pub fn prefault_stack(bytes: usize) {
+    const CHUNK: usize = 64 * 1024;
+    fn touch(remaining: usize) {
+        let mut buf = [0u8; CHUNK];
+        // SAFETY: writing to a local buffer; volatile so the touch is not optimised away.
+        unsafe { std::ptr::write_volatile(buf.as_mut_ptr(), 1) };
+        for i in (0..CHUNK).step_by(4096) {
+            // SAFETY: in bounds.
+            unsafe { std::ptr::write_volatile(buf.as_mut_ptr().add(i), 1) };
+        }
+        if remaining > CHUNK {
+            touch(remaining - CHUNK);
+        }
+        std::hint::black_box(&buf);
+    }
+    touch(bytes);
+}

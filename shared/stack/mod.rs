@@ -1,0 +1,10 @@
+//! The processes of one fin's stack — controller, valve driver, plant emulator, logger — and
+//! what they share: the command line, the readiness line, the fin's claim.
+
+pub mod claim;
+pub mod controller;
+pub mod logger;
+pub mod plant;
+pub mod process;
+pub mod service;
+pub mod valve_driver;

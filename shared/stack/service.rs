@@ -1,0 +1,152 @@
+//! The four stack processes as roles of one executable: `finstack service <role>` (hidden
+//! from the top-level help) is what `finstack run` starts, and the `fin-*` binaries are thin
+//! wrappers that run the same code for a hand-started lab set-up. One build, one version:
+//! the launcher never picks up a stale binary from an older build.
+//!
+//! Each role names its process (`prctl(PR_SET_NAME)`), so `ps`, `top` and the iceoryx2 CLI's
+//! node list show `fin-controller`, `fin-valve`, `fin-plant` and `fin-logger`.
+
+use std::process::ExitCode;
+use std::time::Duration;
+
+use crate::rt::{self, alloc as rt_alloc, latency};
+use crate::stack::claim::FinClaim;
+use crate::stack::controller::{ControllerLoop, ControllerPorts, RunEpoch};
+use crate::stack::logger::Recorder;
+use crate::stack::plant::PlantEmulator;
+use crate::stack::process::{self, ProcessArgs, Role, Started};
+use crate::stack::valve_driver::ValveDriver;
+use crate::wire::ipc::Ipc;
+
+/// How long a controller waits for the first state sample.
+pub const FIRST_STATE_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// Sets the calling thread's name (the process name `ps` shows for the main thread); at most
+/// 15 bytes are kept.
+pub fn set_process_name(name: &str) {
+    let mut buf = [0u8; 16];
+    let n = name.len().min(15);
+    buf[..n].copy_from_slice(&name.as_bytes()[..n]);
+    // SAFETY: PR_SET_NAME reads a NUL-terminated string of at most 16 bytes.
+    unsafe { libc::prctl(libc::PR_SET_NAME, buf.as_ptr() as libc::c_ulong, 0, 0, 0) };
+}
+
+/// Runs `role` with `args` (and, for the plant, an optional `source_id` override) as this
+/// process, returning its exit code.
+pub fn run(role: Role, args: &ProcessArgs, source_id: Option<u32>) -> ExitCode {
+    let name = role.process_name();
+    set_process_name(name);
+    let result = match role {
+        Role::Controller => controller(args),
+        Role::Valve => valve(args),
+        Role::Plant => plant(args, source_id),
+        Role::Logger => logger(args),
+    };
+    result.err().unwrap_or(ExitCode::SUCCESS)
+}
+
+fn controller(args: &ProcessArgs) -> Result<(), ExitCode> {
+    const NAME: &str = "fin-controller";
+    let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
+    let Started { cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, args, Role::Controller)?;
+    // One stack per fin: a launched controller holds its stack's claim (inherited), a
+    // hand-started one takes it; either way a fin owned by another stack is refused here.
+    let _claim = FinClaim::for_process(&cfg.ipc.prefix, cfg.fin.id, NAME).map_err(|e| fail(&e))?;
+    // One controller per fin: refuse to start beside a live one.
+    let node_name = crate::stack::controller::node_name(cfg.fin.id);
+    let owners = crate::wire::ipc::live_nodes_named(&cfg.ipc.prefix, &node_name).map_err(|e| fail(&e))?;
+    if let Some(pid) = owners.first() {
+        let msg = format!("fin {} is already controlled by {NAME} (pid {pid}); stop it first", cfg.fin.id);
+        return Err(fail(&msg));
+    }
+    let ipc = Ipc::open(&cfg.ipc.prefix, &node_name, cfg.fin.id).map_err(|e| fail(&e))?;
+    let mut control = ControllerLoop::new(&cfg, ControllerPorts::open(&ipc).map_err(|e| fail(&e))?);
+    process::announce_ready(NAME);
+    if !control.wait_for_first_state(FIRST_STATE_TIMEOUT).map_err(|e| fail(&e))? {
+        return Err(fail(&"no state sample from a plant or driver within 10 s"));
+    }
+    // A restarted controller resumes the run an earlier instance began in this run directory.
+    let epoch = match RunEpoch::resume(&args.out, &cfg) {
+        Some(e) => {
+            eprintln!(
+                "{NAME}: resuming the run that began {:.3} s ago ({} in {}; delete it to start afresh)",
+                rt::now_ns().saturating_sub(e.t0_ns) as f64 / 1e9,
+                crate::stack::controller::RUN_CLOCK_FILE,
+                args.out.display()
+            );
+            e
+        }
+        None => {
+            let t0 = rt::now_ns() + cfg.loop_.period_ns();
+            RunEpoch::begin(&args.out, &cfg, t0).unwrap_or_else(|e| {
+                eprintln!(
+                    "{NAME}: WARNING: writing {} in {}: {e} — a restarted controller could not resume this run",
+                    crate::stack::controller::RUN_CLOCK_FILE,
+                    args.out.display()
+                );
+                RunEpoch { t0_ns: t0, period_ns: cfg.loop_.period_ns(), last_k: cfg.loop_.last_k() }
+            })
+        }
+    };
+    control.start_in(&epoch);
+    rt_alloc::enter_rt();
+    let result = control.run();
+    rt_alloc::leave_rt();
+    if control.is_done() {
+        RunEpoch::finish(&args.out);
+    }
+    let report = control.report(rt_report, rt_alloc::stats());
+    // The report first: on a full disk it still reaches the launcher (printed on stdout).
+    let written = process::write_report(&args.out, "controller.json", &report)
+        .and(latency::write_hgrm_files(&args.out, &control.named_histograms()));
+    finish(NAME, args, written, result)
+}
+
+/// The end of a process: its results must have been written, then the loop's own outcome
+/// decides the exit code.
+fn finish(
+    name: &str,
+    args: &ProcessArgs,
+    written: std::io::Result<()>,
+    result: Result<(), crate::wire::ipc::IpcError>,
+) -> Result<(), ExitCode> {
+    written.map_err(|e| process::fail(name, format!("writing results to {}: {e}", args.out.display())))?;
+    result.map_err(|e| process::fail(name, e))
+}
+
+fn valve(args: &ProcessArgs) -> Result<(), ExitCode> {
+    const NAME: &str = "fin-valve";
+    let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
+    let Started { cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, args, Role::Valve)?;
+    let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
+    let mut driver = ValveDriver::new(&cfg, &ipc).map_err(|e| fail(&e))?;
+    process::announce_ready(NAME);
+    let result = driver.run();
+    let written = process::write_report(&args.out, "valve.json", &driver.report(rt_report))
+        .and(latency::write_hgrm_files(&args.out, &[("actuation", driver.actuation().clone())]));
+    finish(NAME, args, written, result)
+}
+
+fn plant(args: &ProcessArgs, source_id: Option<u32>) -> Result<(), ExitCode> {
+    const NAME: &str = "fin-plant";
+    let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
+    let Started { mut cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, args, Role::Plant)?;
+    cfg.plant.source_id = source_id.unwrap_or(cfg.plant.source_id);
+    let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
+    let mut plant = PlantEmulator::new(&cfg, &ipc).map_err(|e| fail(&e))?;
+    plant.publish_initial();
+    process::announce_ready(NAME);
+    let result = plant.run();
+    let name = format!("plant-{}.json", cfg.plant.source_id);
+    finish(NAME, args, process::write_report(&args.out, &name, &plant.report(rt_report)), result)
+}
+
+fn logger(args: &ProcessArgs) -> Result<(), ExitCode> {
+    const NAME: &str = "fin-logger";
+    let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
+    let Started { cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, args, Role::Logger)?;
+    let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
+    let recorder = Recorder::new(&ipc, &args.out, Some(rt_report)).map_err(|e| fail(&e))?;
+    process::announce_ready(NAME);
+    recorder.run().map(|_| ()).map_err(|e| fail(&e))
+}

@@ -1,0 +1,316 @@
+//! `finstack export DIR --csv`: the logger's recording as one CSV per topic (DESIGN.md §6, §7),
+//! for spreadsheets, pandas and PlotJuggler's CSV loader.
+//!
+//! `recording.mcap` holds one JSON-encoded channel per topic, `/fin/<id>/<topic>`
+//! ([`crate::stack::logger`]). Each channel becomes `<topic>.csv` in the run directory:
+//!
+//! - header: `log_time_ns,publish_time_ns`, then the sample's fields in the order of the first
+//!   message's JSON keys — the order of the struct's fields in [`crate::wire::samples`] (a channel
+//!   without messages takes the order of its JSON schema's `properties`);
+//! - one row per message, in recording order; `log_time_ns` and `publish_time_ns` are the
+//!   MCAP record's times (UNIX-epoch ns);
+//! - numbers exactly as the recording spells them (the logger's serde_json text: integers in
+//!   full, floats as the shortest text that reads back to the same f64) — never parsed and
+//!   reprinted; strings unescaped; JSON `null` (a NaN or infinite float in the sample) as an
+//!   empty field; nested objects and arrays as their JSON text.
+//!
+//! ```no_run
+//! let files = finstack::view::export::export_csv(std::path::Path::new("runs/default"))?;
+//! for f in &files { println!("wrote {}", f.display()); }
+//! # Ok::<(), finstack::view::export::ExportError>(())
+//! ```
+
+use std::borrow::Cow;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde_json::Value;
+
+/// The recording read from a run directory.
+pub const RECORDING_FILE: &str = "recording.mcap";
+/// The columns every CSV starts with: the MCAP log time and publish time, UNIX-epoch ns.
+pub const TIME_COLUMNS: [&str; 2] = ["log_time_ns", "publish_time_ns"];
+
+/// Why an export failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ExportError {
+    /// The recording could not be read (missing run directory or `recording.mcap`).
+    #[error("reading {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The file is not valid MCAP (e.g. truncated because the logger was killed).
+    #[error("{path} is not a readable MCAP file: {source}")]
+    Mcap {
+        /// The file.
+        path: PathBuf,
+        /// The parser's reason.
+        source: mcap::McapError,
+    },
+    /// A channel's messages are not JSON.
+    #[error("channel {topic}: message encoding {encoding:?} is not supported (only \"json\")")]
+    Encoding {
+        /// Channel topic.
+        topic: String,
+        /// Its message encoding.
+        encoding: String,
+    },
+    /// A message (or a schema) is not a JSON object.
+    #[error("channel {topic}, message {index}: {detail}")]
+    Payload {
+        /// Channel topic.
+        topic: String,
+        /// Message index within the channel, from 0.
+        index: u64,
+        /// The JSON parser's reason.
+        detail: String,
+    },
+    /// A message has a field the channel's first message did not have (no column for it).
+    #[error("channel {topic}, message {index}: field {field:?} is not among the columns of the first message")]
+    UnexpectedField {
+        /// Channel topic.
+        topic: String,
+        /// Message index within the channel, from 0.
+        index: u64,
+        /// The field.
+        field: String,
+    },
+    /// Two channels would write the same CSV file (e.g. the same topic for two fins).
+    #[error("channels {topic} and {other} would both write {file}")]
+    FileClash {
+        /// The second channel's topic.
+        topic: String,
+        /// The first channel's topic.
+        other: String,
+        /// The file name.
+        file: String,
+    },
+    /// Writing a CSV file failed.
+    #[error("writing {path}: {detail}")]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        detail: String,
+    },
+}
+
+/// A JSON object's members in text order: each key with its CSV cell.
+#[derive(Debug, Default)]
+struct Fields<'a>(Vec<(String, Cow<'a, str>)>);
+
+fn skip_ws(s: &str) -> &str {
+    s.trim_start_matches([' ', '\t', '\n', '\r'])
+}
+
+/// The JSON value at the start of `s` (after optional whitespace), parsed by serde_json, and
+/// the text after it.
+fn next_token<T: serde::de::DeserializeOwned>(s: &str) -> Result<(T, &str), String> {
+    let mut stream = serde_json::Deserializer::from_str(s).into_iter::<T>();
+    let value = stream.next().ok_or("unexpected end of the JSON text")?.map_err(|e| e.to_string())?;
+    Ok((value, &s[stream.byte_offset()..]))
+}
+
+fn expect_end<'a>(rest: &str, fields: Vec<(String, Cow<'a, str>)>) -> Result<Fields<'a>, String> {
+    match skip_ws(rest) {
+        "" => Ok(Fields(fields)),
+        trailing => Err(format!("trailing characters after the object: {trailing:?}")),
+    }
+}
+
+/// Parses a JSON object into its members, in text order, each value as its CSV cell: a string
+/// unescaped, `null` empty, anything else (numbers above all) exactly as written. Number text
+/// is never turned into an f64 and back, because serde_json's default float parsing is not
+/// always correctly rounded (`0.41000000000000003` would read back as `0.41`). serde_json
+/// does all the lexing (one `StreamDeserializer` per key and value); this only steps over the
+/// object's `{`, `:`, `,` and `}`.
+fn object_members(text: &str) -> Result<Fields<'_>, String> {
+    let mut rest = skip_ws(skip_ws(text).strip_prefix('{').ok_or("not a JSON object")?);
+    let mut fields = Vec::new();
+    if let Some(after) = rest.strip_prefix('}') {
+        return expect_end(after, fields);
+    }
+    loop {
+        let (key, after_key) = next_token::<String>(rest)?;
+        let value_text = skip_ws(skip_ws(after_key).strip_prefix(':').ok_or("expected ':' after a key")?);
+        let (value, after_value) = next_token::<Value>(value_text)?;
+        let raw = &value_text[..value_text.len() - after_value.len()];
+        let cell = match value {
+            Value::Null => Cow::Borrowed(""),
+            Value::String(s) => Cow::Owned(s),
+            _ => Cow::Borrowed(raw),
+        };
+        fields.push((key, cell));
+        rest = skip_ws(after_value);
+        if let Some(after) = rest.strip_prefix(',') {
+            rest = skip_ws(after);
+        } else if let Some(after) = rest.strip_prefix('}') {
+            return expect_end(after, fields);
+        } else {
+            return Err("expected ',' or '}' after a value".into());
+        }
+    }
+}
+
+/// `<last topic component>.csv`, with characters other than letters, digits, `_`, `-` and `.`
+/// replaced by `_`: `/fin/3/telemetry` → `telemetry.csv`.
+pub fn csv_file_name(topic: &str) -> String {
+    let last = topic.rsplit('/').find(|part| !part.is_empty()).unwrap_or("channel");
+    let stem: String =
+        last.chars().map(|c| if c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.') { c } else { '_' }).collect();
+    format!("{stem}.csv")
+}
+
+/// The CSV of one channel, being written.
+struct TopicCsv {
+    topic: String,
+    path: PathBuf,
+    columns: Vec<String>,
+    writer: csv::Writer<std::fs::File>,
+    rows: u64,
+}
+
+impl TopicCsv {
+    /// Creates the file and writes the header: [`TIME_COLUMNS`], then `columns`.
+    fn create(path: PathBuf, topic: &str, columns: Vec<String>) -> Result<Self, ExportError> {
+        let err = |e: csv::Error| ExportError::Write { path: path.clone(), detail: e.to_string() };
+        let mut writer = csv::Writer::from_path(&path).map_err(err)?;
+        writer.write_record(TIME_COLUMNS.iter().copied().chain(columns.iter().map(String::as_str))).map_err(err)?;
+        Ok(Self { topic: topic.into(), path, columns, writer, rows: 0 })
+    }
+
+    /// Writes one message as a row; a field missing from it leaves its cell empty.
+    fn write_row(&mut self, log_time_ns: u64, publish_time_ns: u64, fields: &Fields) -> Result<(), ExportError> {
+        let same_order =
+            fields.0.len() == self.columns.len() && fields.0.iter().zip(&self.columns).all(|((k, _), c)| k == c);
+        let cells: Vec<&str> =
+            if same_order { fields.0.iter().map(|(_, cell)| cell.as_ref()).collect() } else { self.reordered(fields)? };
+        let (log, publish) = (log_time_ns.to_string(), publish_time_ns.to_string());
+        let record = [log.as_str(), publish.as_str()].into_iter().chain(cells);
+        self.writer
+            .write_record(record)
+            .map_err(|e| ExportError::Write { path: self.path.clone(), detail: e.to_string() })?;
+        self.rows += 1;
+        Ok(())
+    }
+
+    /// The cells of a message whose keys differ in order or set from the columns.
+    fn reordered<'f>(&self, fields: &'f Fields) -> Result<Vec<&'f str>, ExportError> {
+        if let Some((field, _)) = fields.0.iter().find(|(k, _)| !self.columns.contains(k)) {
+            return Err(ExportError::UnexpectedField {
+                topic: self.topic.clone(),
+                index: self.rows,
+                field: field.clone(),
+            });
+        }
+        let lookup = |c: &String| fields.0.iter().find(|(k, _)| k == c).map_or("", |(_, cell)| cell.as_ref());
+        Ok(self.columns.iter().map(lookup).collect())
+    }
+
+    /// Flushes and closes the file; returns its path.
+    fn finish(mut self) -> Result<PathBuf, ExportError> {
+        self.writer.flush().map_err(|e| ExportError::Write { path: self.path.clone(), detail: e.to_string() })?;
+        Ok(self.path)
+    }
+}
+
+/// The CSVs being written, by channel id, and which topic claimed which file name.
+struct Outputs<'a> {
+    dir: &'a Path,
+    by_channel: BTreeMap<u16, TopicCsv>,
+    file_owner: BTreeMap<String, String>,
+}
+
+impl Outputs<'_> {
+    /// The CSV of `channel`, created with `columns` on first use.
+    fn get_or_create(
+        &mut self,
+        channel: &mcap::Channel,
+        columns: impl FnOnce() -> Vec<String>,
+    ) -> Result<&mut TopicCsv, ExportError> {
+        if !self.by_channel.contains_key(&channel.id) {
+            let file = csv_file_name(&channel.topic);
+            if let Some(other) = self.file_owner.insert(file.clone(), channel.topic.clone()) {
+                return Err(ExportError::FileClash { topic: channel.topic.clone(), other, file });
+            }
+            let csv = TopicCsv::create(self.dir.join(&file), &channel.topic, columns())?;
+            self.by_channel.insert(channel.id, csv);
+        }
+        Ok(self.by_channel.get_mut(&channel.id).expect("just inserted"))
+    }
+}
+
+fn parse_fields<'a>(topic: &str, index: u64, data: &'a [u8]) -> Result<Fields<'a>, ExportError> {
+    let err = |detail: String| ExportError::Payload { topic: topic.into(), index, detail };
+    object_members(std::str::from_utf8(data).map_err(|e| err(e.to_string()))?).map_err(err)
+}
+
+/// The column names a channel's JSON schema lists, in its order (none without a schema).
+fn schema_columns(channel: &mcap::Channel) -> Result<Vec<String>, ExportError> {
+    let Some(schema) = &channel.schema else { return Ok(Vec::new()) };
+    let err = |e: String| ExportError::Payload {
+        topic: channel.topic.clone(),
+        index: 0,
+        detail: format!("schema {:?}: {e}", schema.name),
+    };
+    let text = std::str::from_utf8(&schema.data).map_err(|e| err(e.to_string()))?;
+    let properties = object_members(text).map_err(err)?.0.into_iter().find(|(k, _)| k == "properties");
+    let Some((_, properties)) = properties else { return Ok(Vec::new()) };
+    Ok(object_members(&properties).map_err(err)?.0.into_iter().map(|(k, _)| k).collect())
+}
+
+/// Reads the run's recording — `run_dir/recording.mcap` and the segments of restarted
+/// loggers after it (`recording.1.mcap`, …), in order — and writes one CSV per channel into
+/// `run_dir` (`state.csv`, `command.csv`, `valve.csv`, `telemetry.csv` for a finstack
+/// recording; see the module doc for the format). Rows follow the segments' order; a sample
+/// that two segments both hold (a restarted logger is handed each topic's last sample again)
+/// is exported from both. A channel without messages gets a header-only file. Returns the
+/// files written, sorted. Existing files of those names are replaced.
+pub fn export_csv(run_dir: &Path) -> Result<Vec<PathBuf>, ExportError> {
+    let mut outputs = Outputs { dir: run_dir, by_channel: BTreeMap::new(), file_owner: BTreeMap::new() };
+    let mut files = crate::stack::logger::recording_segments(run_dir);
+    if files.is_empty() {
+        files.push(run_dir.join(RECORDING_FILE)); // reported as missing below
+    }
+    for path in files {
+        export_segment(&path, &mut outputs)?;
+    }
+    let mut written = outputs.by_channel.into_values().map(TopicCsv::finish).collect::<Result<Vec<_>, _>>()?;
+    written.sort();
+    Ok(written)
+}
+
+fn export_segment(path: &Path, outputs: &mut Outputs<'_>) -> Result<(), ExportError> {
+    let bytes = std::fs::read(path).map_err(|source| ExportError::Read { path: path.to_path_buf(), source })?;
+    let mcap_err = |source| ExportError::Mcap { path: path.to_path_buf(), source };
+    // A file cut short (a logger killed in the middle of a write, before the next logger
+    // repaired it): export everything up to the last complete record.
+    for message in mcap::MessageStream::new(&bytes).map_err(mcap_err)?.map_while(Result::ok) {
+        let channel = &message.channel;
+        if channel.message_encoding != "json" {
+            return Err(ExportError::Encoding {
+                topic: channel.topic.clone(),
+                encoding: channel.message_encoding.clone(),
+            });
+        }
+        let index = outputs.by_channel.get(&channel.id).map_or(0, |c| c.rows);
+        let fields = parse_fields(&channel.topic, index, &message.data)?;
+        let csv = outputs.get_or_create(channel, || fields.0.iter().map(|(k, _)| k.clone()).collect())?;
+        csv.write_row(message.log_time, message.publish_time, &fields)?;
+    }
+    // (a segment finished at a checkpoint has no summary section)
+    if let Some(summary) = mcap::Summary::read(&bytes).ok().flatten() {
+        let mut silent: Vec<_> =
+            summary.channels.values().filter(|c| !outputs.by_channel.contains_key(&c.id)).collect();
+        silent.sort_by_key(|c| c.id);
+        for channel in silent {
+            let columns = schema_columns(channel)?;
+            outputs.get_or_create(channel, || columns)?;
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,505 @@
+//! The one place where services are opened: every process gets its ports from here, so all
+//! of them agree on names, QoS and payload types (DESIGN.md §2).
+//!
+//! Each topic `fin/<id>/<topic>` is a publish-subscribe service plus an event service of the
+//! same name: a publisher sends, then notifies; a receiver blocks on its listener and drains
+//! the subscriber (events are coalesced, so it always drains to empty). The iceoryx2 prefix
+//! (`[ipc] prefix`) isolates whole stacks from each other — and parallel tests.
+//!
+//! ```no_run
+//! use finstack::wire::ipc::Ipc;
+//! use finstack::wire::samples::StateSample;
+//! let ipc = Ipc::open("iox2_", "example", 0)?;
+//! let state = ipc.publisher::<StateSample>()?;
+//! state.publish(StateSample { seq: 0, y_mm: 4.0, ..Default::default() })?;
+//! # Ok::<(), finstack::wire::ipc::IpcError>(())
+//! ```
+
+use std::fmt::Debug;
+use std::time::Duration;
+
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+
+use crate::wire::samples::{CommandSample, ControlReply, ControlSample, StateSample, TelemetrySample, ValveSample};
+
+/// Identifies one publisher port (a restarted process gets a new one).
+pub type PublisherId = iceoryx2::identifiers::UniquePublisherId;
+
+/// Samples a late subscriber receives on connecting (the newest one).
+pub const HISTORY_SIZE: usize = 1;
+/// Largest subscriber buffer the services allow; the logger uses all of it.
+pub const MAX_SUBSCRIBER_BUFFER: usize = 1024;
+/// Publishers per topic: 2, so that a replacement driver can start before the old one stops.
+pub const MAX_PUBLISHERS: usize = 2;
+/// Subscribers per topic (controller, valve, plant, logger, `finstack top`, tools).
+pub const MAX_SUBSCRIBERS: usize = 8;
+/// Nodes per service.
+pub const MAX_NODES: usize = 20;
+/// Event id sent to listeners when a dead notifier of the topic is cleaned up.
+pub const NOTIFIER_DEAD_EVENT: usize = 254;
+
+/// A sample type and the topic it travels on.
+pub trait TopicSample: Debug + Copy + Default + ZeroCopySend + 'static {
+    /// The last component of the service name, `fin/<id>/<TOPIC>`.
+    const TOPIC: &'static str;
+}
+
+impl TopicSample for StateSample {
+    const TOPIC: &'static str = "state";
+}
+impl TopicSample for CommandSample {
+    const TOPIC: &'static str = "command";
+}
+impl TopicSample for ValveSample {
+    const TOPIC: &'static str = "valve";
+}
+impl TopicSample for TelemetrySample {
+    const TOPIC: &'static str = "telemetry";
+}
+impl TopicSample for ControlSample {
+    const TOPIC: &'static str = "control";
+}
+impl TopicSample for ControlReply {
+    const TOPIC: &'static str = "control_reply";
+}
+
+/// The service name of a topic: `fin/<fin_id>/<topic>`.
+pub fn service_name(fin_id: u32, topic: &str) -> String {
+    format!("fin/{fin_id}/{topic}")
+}
+
+/// Why an IPC operation failed. iceoryx2's own error is kept as text.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum IpcError {
+    /// The prefix or node name is not a valid iceoryx2 name.
+    #[error("invalid iceoryx2 name {name:?}: {detail}")]
+    InvalidName {
+        /// The name.
+        name: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
+    /// The node could not be created.
+    #[error("cannot create iceoryx2 node {node:?}: {detail}")]
+    Node {
+        /// Node name.
+        node: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
+    /// A service could not be opened or created (e.g. an incompatible sample layout).
+    #[error("cannot open service {service}: {detail}")]
+    Service {
+        /// Service name.
+        service: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
+    /// A port could not be created (e.g. the service's publisher slots are taken).
+    #[error("cannot create a {port} on {service}: {detail}")]
+    Port {
+        /// `publisher`, `subscriber`, `notifier` or `listener`.
+        port: &'static str,
+        /// Service name.
+        service: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
+    /// Sending, receiving or waiting failed. Carries no text, so that building it never
+    /// allocates inside the real-time loop.
+    #[error("{op} on the {topic} topic failed")]
+    Transfer {
+        /// `loan`, `send`, `notify`, `receive` or `wait`.
+        op: &'static str,
+        /// The topic.
+        topic: &'static str,
+    },
+}
+
+/// A process's iceoryx2 node for one fin, with the stack's prefix.
+#[derive(Debug)]
+pub struct Ipc {
+    node: Node<ipc::Service>,
+    fin_id: u32,
+    prefix: String,
+}
+
+static LOGGING: std::sync::Once = std::sync::Once::new();
+
+/// Quiets iceoryx2's console logger to warnings unless `IOX2_LOG_LEVEL` says otherwise.
+fn init_iceoryx2_logging() {
+    LOGGING.call_once(|| iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Warn));
+}
+
+/// For the stack's processes: iceoryx2 logs errors only (unless `IOX2_LOG_LEVEL` says
+/// otherwise). Its warnings are formatted where they happen — `Notifier::notify` inside the
+/// real-time cycle among them — and formatting allocates. Call before the first [`Ipc::open`].
+pub fn quiet_iceoryx2_logging() {
+    LOGGING.call_once(|| iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error));
+}
+
+/// An iceoryx2 config with `global.prefix = prefix` and everything else at its default.
+pub fn iceoryx2_config(prefix: &str) -> Result<iceoryx2::config::Config, IpcError> {
+    let mut cfg = iceoryx2::config::Config::default();
+    cfg.global.prefix = FileName::new(prefix.as_bytes())
+        .map_err(|e| IpcError::InvalidName { name: prefix.into(), detail: format!("{e:?}") })?;
+    Ok(cfg)
+}
+
+impl Ipc {
+    /// Creates the node `node_name` under `prefix` for fin `fin_id`, and cleans up the
+    /// resources of dead nodes (a SIGKILLed predecessor) under that prefix.
+    pub fn open(prefix: &str, node_name: &str, fin_id: u32) -> Result<Self, IpcError> {
+        init_iceoryx2_logging();
+        let cfg = iceoryx2_config(prefix)?;
+        if !domain_exists(prefix) {
+            mark_domain_created(prefix);
+        }
+        let name = NodeName::new(node_name)
+            .map_err(|e| IpcError::InvalidName { name: node_name.into(), detail: format!("{e:?}") })?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&cfg)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| IpcError::Node { node: node_name.into(), detail: format!("{e:?}") })?;
+        let _ = node.try_cleanup_dead_nodes();
+        Ok(Self { node, fin_id, prefix: prefix.into() })
+    }
+
+    /// The node.
+    pub fn node(&self) -> &Node<ipc::Service> {
+        &self.node
+    }
+
+    /// The fin this node serves.
+    pub fn fin_id(&self) -> u32 {
+        self.fin_id
+    }
+
+    /// The iceoryx2 prefix.
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    /// Removes what dead nodes under this prefix left behind; returns how many were cleaned.
+    /// Takes milliseconds when something is dead: never call it from the real-time loop.
+    pub fn cleanup_dead_nodes(&self) -> u64 {
+        self.node.try_cleanup_dead_nodes().cleanups
+    }
+
+    fn services<T: TopicSample>(&self) -> Result<TopicServices<T>, IpcError> {
+        let service = service_name(self.fin_id, T::TOPIC);
+        let name = ServiceName::new(&service)
+            .map_err(|e| IpcError::InvalidName { name: service.clone(), detail: format!("{e:?}") })?;
+        let err = |e: &dyn Debug| IpcError::Service { service: service.clone(), detail: format!("{e:?}") };
+        let pubsub = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<T>()
+            .history_size(HISTORY_SIZE)
+            .subscriber_max_buffer_size(MAX_SUBSCRIBER_BUFFER)
+            .subscriber_max_borrowed_samples(2)
+            .max_publishers(MAX_PUBLISHERS)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_NODES)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| err(&e))?;
+        let event = self
+            .node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(2 * MAX_PUBLISHERS)
+            .max_listeners(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_NODES)
+            .notifier_dead_event(EventId::new(NOTIFIER_DEAD_EVENT))
+            .open_or_create()
+            .map_err(|e| err(&e))?;
+        Ok(TopicServices { pubsub, event, service })
+    }
+
+    /// A publisher (with its notifier) for `T`'s topic. Retries once after dead-node cleanup
+    /// when the publisher slots are held by a dead process.
+    pub fn publisher<T: TopicSample>(&self) -> Result<TopicPublisher<T>, IpcError> {
+        let s = self.services::<T>()?;
+        let port_err =
+            |port, e: &dyn Debug| IpcError::Port { port, service: s.service.clone(), detail: format!("{e:?}") };
+        let publisher = match s.pubsub.publisher_builder().max_loaned_samples(2).create() {
+            Ok(p) => p,
+            Err(_) => {
+                s.pubsub.blocking_cleanup_dead_nodes(Duration::from_millis(100));
+                s.pubsub.publisher_builder().max_loaned_samples(2).create().map_err(|e| port_err("publisher", &e))?
+            }
+        };
+        let notifier = s.event.notifier_builder().create().map_err(|e| port_err("notifier", &e))?;
+        Ok(TopicPublisher { publisher, notifier, topic: T::TOPIC })
+    }
+
+    /// A subscriber (with its listener) for `T`'s topic holding up to `buffer` unread samples
+    /// (clamped to [`MAX_SUBSCRIBER_BUFFER`]); when full, the oldest is overwritten.
+    pub fn subscriber<T: TopicSample>(&self, buffer: usize) -> Result<TopicSubscriber<T>, IpcError> {
+        let s = self.services::<T>()?;
+        let port_err =
+            |port, e: &dyn Debug| IpcError::Port { port, service: s.service.clone(), detail: format!("{e:?}") };
+        let subscriber = s
+            .pubsub
+            .subscriber_builder()
+            .buffer_size(buffer.clamp(1, MAX_SUBSCRIBER_BUFFER))
+            .create()
+            .map_err(|e| port_err("subscriber", &e))?;
+        let listener = s.event.listener_builder().create().map_err(|e| port_err("listener", &e))?;
+        Ok(TopicSubscriber { subscriber, listener, topic: T::TOPIC, pubsub: s.pubsub })
+    }
+}
+
+struct TopicServices<T: TopicSample> {
+    pubsub: iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+    event: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+    service: String,
+}
+
+/// Sends samples of one topic and wakes its receivers.
+#[derive(Debug)]
+pub struct TopicPublisher<T: TopicSample> {
+    publisher: Publisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    topic: &'static str,
+}
+
+impl<T: TopicSample> TopicPublisher<T> {
+    /// Loans a slot in shared memory, writes `value` into it, sends it and notifies the
+    /// listeners. Returns the number of subscribers reached. No heap allocation while the set
+    /// of peers is unchanged.
+    pub fn publish(&self, value: T) -> Result<usize, IpcError> {
+        let err = |op| IpcError::Transfer { op, topic: self.topic };
+        let sample = self.publisher.loan_uninit().map_err(|_| err("loan"))?;
+        let reached = sample.write_payload(value).send().map_err(|_| err("send"))?;
+        self.notifier.notify().map_err(|_| err("notify"))?;
+        Ok(reached)
+    }
+
+    /// Connects subscribers that appeared since the last send and delivers their history
+    /// (iceoryx2 has no background thread: a publisher that is not sending must call this
+    /// for a late subscriber to receive the newest sample).
+    pub fn update_connections(&self) -> Result<(), IpcError> {
+        self.publisher
+            .update_connections()
+            .map_err(|_| IpcError::Transfer { op: "update connections", topic: self.topic })
+    }
+}
+
+/// Receives samples of one topic; blocks on the paired event instead of polling.
+pub struct TopicSubscriber<T: TopicSample> {
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+    topic: &'static str,
+    pubsub: iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+}
+
+impl<T: TopicSample> Debug for TopicSubscriber<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TopicSubscriber").field("topic", &self.topic).finish_non_exhaustive()
+    }
+}
+
+impl<T: TopicSample> TopicSubscriber<T> {
+    /// The name of the live node that owns publisher `id` on this topic, or `None` when that
+    /// publisher or its node is gone. Reads iceoryx2's service and node registries (and
+    /// allocates): call it once per new publisher, not per sample.
+    pub fn publisher_node_name(&self, id: &PublisherId) -> Option<String> {
+        use iceoryx2::node::NodeView;
+        use iceoryx2::service::port_factory::PortFactory as _;
+        let mut node_id = None;
+        self.pubsub.dynamic_config().list_publishers(|d| {
+            if d.publisher_id == *id {
+                node_id = Some(d.node_id);
+                CallbackProgression::Stop
+            } else {
+                CallbackProgression::Continue
+            }
+        });
+        let node_id = node_id?;
+        let mut name = None;
+        let _ = self.pubsub.nodes(|state| {
+            if let NodeState::Alive(view) = state {
+                if *view.id() == node_id {
+                    name = view.details().as_ref().map(|d| d.name().as_str().to_string());
+                    return CallbackProgression::Stop;
+                }
+            }
+            CallbackProgression::Continue
+        });
+        name
+    }
+
+    /// Takes the next unread sample, if any (non-blocking).
+    pub fn try_next(&self) -> Result<Option<T>, IpcError> {
+        match self.subscriber.receive() {
+            Ok(Some(s)) => Ok(Some(*s.payload())),
+            Ok(None) => Ok(None),
+            Err(_) => Err(IpcError::Transfer { op: "receive", topic: self.topic }),
+        }
+    }
+
+    /// Like [`TopicSubscriber::drain`], also passing the id of the publisher that sent each
+    /// sample (a restarted producer has a new one).
+    pub fn drain_with_origin(&self, mut f: impl FnMut(PublisherId, T)) -> Result<usize, IpcError> {
+        let mut n = 0;
+        loop {
+            match self.subscriber.receive() {
+                Ok(Some(s)) => {
+                    f(s.origin(), *s.payload());
+                    n += 1;
+                }
+                Ok(None) => return Ok(n),
+                Err(_) => return Err(IpcError::Transfer { op: "receive", topic: self.topic }),
+            }
+        }
+    }
+
+    /// Calls `f` on every unread sample in order; returns how many there were.
+    pub fn drain(&self, mut f: impl FnMut(T)) -> Result<usize, IpcError> {
+        self.drain_with_origin(|_, v| f(v))
+    }
+
+    /// Blocks until a publisher notifies or `timeout` passes, consuming the pending events.
+    /// Returns whether an event arrived. Call [`TopicSubscriber::drain`] afterwards.
+    pub fn wait(&self, timeout: Duration) -> Result<bool, IpcError> {
+        match self.listener.timed_wait(|_| {}, timeout) {
+            Ok(n) => Ok(n > 0),
+            // A signal (e.g. SIGTERM) interrupted the wait: the caller looks at its flags.
+            Err(ListenerWaitError::InterruptSignal) => Ok(false),
+            Err(_) => Err(IpcError::Transfer { op: "wait", topic: self.topic }),
+        }
+    }
+
+    /// Consumes pending events without blocking.
+    pub fn clear_events(&self) -> Result<(), IpcError> {
+        match self.listener.try_wait(|_| {}) {
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(_) => Err(IpcError::Transfer { op: "wait", topic: self.topic }),
+        }
+    }
+
+    /// The listener, to attach to a WaitSet.
+    pub fn listener(&self) -> &Listener<ipc::Service> {
+        &self.listener
+    }
+}
+
+/// After a stack has stopped: cleans up what dead nodes under `prefix` left and, when no node
+/// at all remains, removes iceoryx2's per-prefix management segment too, so that a clean run
+/// leaves nothing in `/dev/shm`. Returns whether the prefix is now entirely gone. Never call
+/// it while a process of that prefix may be starting.
+pub fn remove_unused_domain(prefix: &str) -> Result<bool, IpcError> {
+    init_iceoryx2_logging();
+    let cfg = iceoryx2_config(prefix)?;
+    let mut alive = 0usize;
+    let listed = Node::<ipc::Service>::list(&cfg, |state| {
+        match state {
+            NodeState::Dead(view) => {
+                let _ = view.try_remove_stale_resources();
+            }
+            _ => alive += 1,
+        }
+        CallbackProgression::Continue
+    });
+    listed.map_err(|e| IpcError::Node { node: format!("<list {prefix}>"), detail: format!("{e:?}") })?;
+    if alive > 0 {
+        return Ok(false);
+    }
+    // SAFETY: no node of this prefix exists; the caller guarantees none is being created.
+    let removed = unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&cfg) };
+    Ok(removed.is_ok())
+}
+
+/// Whether iceoryx2's management segment of `prefix` exists in `/dev/shm` — that is, whether
+/// some process (of this stack or any other iceoryx2 application) has used the prefix since
+/// the host booted or the segment was last removed.
+pub fn domain_exists(prefix: &str) -> bool {
+    std::fs::read_dir("/dev/shm").is_ok_and(|rd| {
+        rd.flatten().any(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            // `<prefix><40 hex digits>_node.<version>.global_mgmt`
+            name.strip_prefix(prefix).is_some_and(|rest| {
+                rest.len() > 40
+                    && rest[..40].bytes().all(|b| b.is_ascii_hexdigit())
+                    && rest[40..].starts_with("_node.")
+                    && rest.ends_with(".global_mgmt")
+            })
+        })
+    })
+}
+
+fn domain_marker(prefix: &str) -> std::path::PathBuf {
+    crate::stack::claim::claim_dir().join(format!("{prefix}.created-by-finstack"))
+}
+
+/// Notes that a finstack process is about to create `prefix`'s management segment.
+fn mark_domain_created(prefix: &str) {
+    let _ = std::fs::create_dir_all(crate::stack::claim::claim_dir());
+    let _ = std::fs::write(domain_marker(prefix), b"");
+}
+
+/// Whether finstack created `prefix`'s management segment (and so may remove it): no other
+/// iceoryx2 application on the host had used the prefix when a finstack process first did.
+pub fn domain_created_by_finstack(prefix: &str) -> bool {
+    domain_marker(prefix).exists()
+}
+
+/// After a stack has stopped: cleans up dead nodes and, when finstack created `prefix`'s
+/// management segment and no node of the prefix is alive, removes the segment too, so that a
+/// clean run leaves nothing in `/dev/shm` — but never a segment another iceoryx2 application
+/// on the host made (the default `iox2_` one of `iox2` tools, for instance).
+pub fn clean_up_domain(prefix: &str) -> Result<(), IpcError> {
+    if !domain_exists(prefix) || !domain_created_by_finstack(prefix) {
+        return remove_dead_nodes(prefix).map(|_| ());
+    }
+    if remove_unused_domain(prefix)? {
+        let _ = std::fs::remove_file(domain_marker(prefix));
+    }
+    Ok(())
+}
+
+/// After a stack has stopped: removes what dead nodes under `prefix` left, and nothing else.
+/// Returns how many dead nodes were cleaned.
+pub fn remove_dead_nodes(prefix: &str) -> Result<u64, IpcError> {
+    init_iceoryx2_logging();
+    let cfg = iceoryx2_config(prefix)?;
+    let mut cleaned = 0;
+    Node::<ipc::Service>::list(&cfg, |state| {
+        if let NodeState::Dead(view) = state {
+            cleaned += u64::from(view.try_remove_stale_resources().is_ok());
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| IpcError::Node { node: format!("<list {prefix}>"), detail: format!("{e:?}") })?;
+    Ok(cleaned)
+}
+
+/// Process ids of the live nodes named `node_name` under `prefix` (other than this process).
+pub fn live_nodes_named(prefix: &str, node_name: &str) -> Result<Vec<u32>, IpcError> {
+    init_iceoryx2_logging();
+    let cfg = iceoryx2_config(prefix)?;
+    let me = std::process::id();
+    let mut pids = Vec::new();
+    Node::<ipc::Service>::list(&cfg, |state| {
+        if let NodeState::Alive(view) = state {
+            if let Some(d) = iceoryx2::node::NodeView::details(&view) {
+                let pid = d.process_id().value() as u32;
+                if d.name().as_str() == node_name && pid != me {
+                    pids.push(pid);
+                }
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| IpcError::Node { node: format!("<list {prefix}>"), detail: format!("{e:?}") })?;
+    Ok(pids)
+}

@@ -1,0 +1,259 @@
+//! The wire types: fixed-size `#[repr(C)]` samples exchanged over iceoryx2 (DESIGN.md §2).
+//!
+//! Every sample carries a sequence number, CLOCK_MONOTONIC timestamps in nanoseconds
+//! (comparable across processes on one host) and the `source_id` of its producer, so that a
+//! hot swap is visible in the record. Type names are explicit and versioned: a process built
+//! from an incompatible layout fails to open the service instead of misreading it.
+
+use iceoryx2::prelude::ZeroCopySend;
+use serde::Serialize;
+
+/// Flag bits of [`StateSample::flags`].
+pub mod state_flags {
+    /// The plant emulator runs in lockstep with the controller.
+    pub const LOCKSTEP: u32 = 1 << 0;
+}
+
+/// Flag bits of [`CommandSample::flags`] and [`TelemetrySample::flags`].
+pub mod command_flags {
+    /// The controller is holding (u = 0, observer frozen): no fresh valid state.
+    pub const HOLD: u32 = 1 << 0;
+    /// The state used in this cycle was stale (older than `stale_after_periods`).
+    pub const STALE_STATE: u32 = 1 << 1;
+    /// This cycle's `response` exceeded the deadline.
+    pub const DEADLINE_MISS: u32 = 1 << 2;
+    /// One or more releases before this cycle were skipped.
+    pub const AFTER_SKIP: u32 = 1 << 3;
+    /// The last cycle of the run.
+    pub const LAST: u32 = 1 << 4;
+    /// The controller switched to another state source at this cycle.
+    pub const SOURCE_SWITCH: u32 = 1 << 5;
+    /// No valve output acknowledged the recent commands (valve driver silent or dead).
+    pub const NO_ACTUATION: u32 = 1 << 6;
+    /// Lockstep: the state of cycle k was late (a host stall of the emulator). This hold
+    /// command (u = 0, with [`HOLD`]) stands in until cycle k runs at the next release; a
+    /// lockstep plant does not step on it.
+    pub const LOCKSTEP_STALL: u32 = 1 << 7;
+}
+
+/// Commands of [`ControlSample::command`].
+pub mod control_commands {
+    /// Follow the state source `source_id` from the next cycle on.
+    pub const FOLLOW_SOURCE: u32 = 1;
+}
+
+/// Outcomes of [`ControlReply::status`].
+pub mod control_status {
+    /// Done: the controller follows the requested source from cycle `k` on.
+    pub const SWITCHED: u32 = 1;
+    /// Nothing to do: the controller already follows that source.
+    pub const ALREADY_FOLLOWING: u32 = 2;
+    /// Refused: no valid state sample of that source has reached the controller.
+    pub const UNKNOWN_SOURCE: u32 = 3;
+    /// Refused: the source's newest valid state is older than `stale_after_periods`
+    /// (`age_ns` says how old).
+    pub const STALE_SOURCE: u32 = 4;
+    /// Refused: the command is not one of [`super::control_commands`].
+    pub const UNKNOWN_COMMAND: u32 = 5;
+}
+
+/// Flag bits of [`ValveSample::flags`].
+pub mod valve_flags {
+    /// Produced in response to a command (the lockstep plant advances only on these).
+    pub const FROM_COMMAND: u32 = 1 << 0;
+    /// The watchdog vented both channels: no fresh command for `watchdog_periods`.
+    pub const WATCHDOG_VENTED: u32 = 1 << 1;
+    /// Vented because the driver is shutting down.
+    pub const SHUTDOWN_VENTED: u32 = 1 << 2;
+    /// The command was clamped to the valve range.
+    pub const CLAMPED: u32 = 1 << 3;
+    /// The command was not finite and was replaced by venting.
+    pub const REJECTED_COMMAND: u32 = 1 << 4;
+    /// The command stood in for a lockstep stall ([`super::command_flags::LOCKSTEP_STALL`]):
+    /// a lockstep plant does not advance on it.
+    pub const LOCKSTEP_STALL: u32 = 1 << 5;
+}
+
+/// `fin/<id>/state`: one measurement of the fin, from the plant emulator or a hardware driver.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[type_name("finstack.StateSample.v1")]
+#[repr(C)]
+pub struct StateSample {
+    /// Per-source sequence number, from 0.
+    pub seq: u64,
+    /// Model sample index k of this measurement (lockstep: the controller cycle it is for).
+    pub k: u64,
+    /// CLOCK_MONOTONIC time the measurement was taken, ns.
+    pub sample_time_ns: u64,
+    /// Model time t_k, s.
+    pub t_s: f64,
+    /// Measured position y, mm.
+    pub y_mm: f64,
+    /// True position z (emulator only; NaN from hardware), mm.
+    pub z_mm: f64,
+    /// Effective input the fin saw, V.
+    pub u_eff_v: f64,
+    /// Producer id.
+    pub source_id: u32,
+    /// [`state_flags`].
+    pub flags: u32,
+}
+
+/// `fin/<id>/command`: the controller's output for cycle k.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[type_name("finstack.CommandSample.v2")]
+#[repr(C)]
+pub struct CommandSample {
+    /// Commands sent before this one by this controller, from 0 (contiguous: a gap is a lost
+    /// sample).
+    pub seq: u64,
+    /// Cycle index k (lockstep: cycles run; freerun: the release index, so skips leave gaps).
+    pub k: u64,
+    /// Release time t_k, CLOCK_MONOTONIC ns.
+    pub release_ns: u64,
+    /// When the controller wrote this sample, just before loan → send, CLOCK_MONOTONIC ns.
+    /// (The cycle's `response` ends after the send returned: telemetry's `publish_ns`.)
+    pub written_ns: u64,
+    /// `seq` of the state sample used.
+    pub state_seq: u64,
+    /// Command u_k, V.
+    pub u_v: f64,
+    /// Controller id.
+    pub source_id: u32,
+    /// [`command_flags`].
+    pub flags: u32,
+}
+
+/// `fin/<id>/valve`: what the valve driver applied.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[type_name("finstack.ValveSample.v1")]
+#[repr(C)]
+pub struct ValveSample {
+    /// Per-driver sequence number, from 0.
+    pub seq: u64,
+    /// `k` of the command applied, or of the last one when vented.
+    pub command_k: u64,
+    /// Release time of that command, CLOCK_MONOTONIC ns.
+    pub release_ns: u64,
+    /// When the output was applied, CLOCK_MONOTONIC ns.
+    pub applied_ns: u64,
+    /// Lower-chamber channel, V.
+    pub lower_v: f64,
+    /// Upper-chamber channel, V.
+    pub upper_v: f64,
+    /// The command as received, V.
+    pub u_cmd_v: f64,
+    /// Driver id.
+    pub source_id: u32,
+    /// [`valve_flags`].
+    pub flags: u32,
+}
+
+/// `fin/<id>/telemetry`: everything about controller cycle k — the paper's figures (z_d, z,
+/// ẑ1, ẑ2, u, r) and the cycle's timestamps.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[type_name("finstack.TelemetrySample.v1")]
+#[repr(C)]
+pub struct TelemetrySample {
+    /// Cycles run before this one, from 0 (contiguous: a gap is a lost sample).
+    pub seq: u64,
+    /// Cycle index k: the trajectory row.
+    pub k: u64,
+    /// Release index (k plus the releases skipped so far).
+    pub release_index: u64,
+    /// Release time t_k, CLOCK_MONOTONIC ns.
+    pub release_ns: u64,
+    /// Actual wake-up, CLOCK_MONOTONIC ns.
+    pub wake_ns: u64,
+    /// When sending the command returned, CLOCK_MONOTONIC ns: the end of `response`.
+    pub publish_ns: u64,
+    /// `seq` of the state used.
+    pub state_seq: u64,
+    /// `sample_time_ns` of the state used.
+    pub state_sample_ns: u64,
+    /// t_k = k·period, s.
+    pub t_s: f64,
+    /// z_d(t_k), mm.
+    pub z_d_mm: f64,
+    /// y_k, mm.
+    pub z_mm: f64,
+    /// ẑ1_k, mm.
+    pub z1_hat_mm: f64,
+    /// ẑ2_k, mm/s.
+    pub z2_hat: f64,
+    /// u_k, V.
+    pub u_v: f64,
+    /// r_k, mm.
+    pub r_mm: f64,
+    /// Total releases skipped so far.
+    pub skipped_periods: u64,
+    /// Total deadline misses so far.
+    pub misses: u64,
+    /// Controller id.
+    pub source_id: u32,
+    /// `source_id` of the state used.
+    pub state_source_id: u32,
+    /// [`command_flags`].
+    pub flags: u32,
+    /// Padding to a multiple of 8 bytes.
+    pub reserved: u32,
+}
+
+impl TelemetrySample {
+    /// The trajectory row this telemetry sample records.
+    pub fn trajectory_row(&self) -> crate::data::trajectory::TrajectoryRow {
+        crate::data::trajectory::TrajectoryRow {
+            k: self.k,
+            t_s: self.t_s,
+            z_d_mm: self.z_d_mm,
+            z_mm: self.z_mm,
+            z1_hat_mm: self.z1_hat_mm,
+            z2_hat: self.z2_hat,
+            u_v: self.u_v,
+            r_mm: self.r_mm,
+        }
+    }
+}
+
+/// `fin/<id>/control`: operator commands to the controller (e.g. `finstack swap`), applied at
+/// the next cycle boundary.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[type_name("finstack.ControlSample.v2")]
+#[repr(C)]
+pub struct ControlSample {
+    /// Per-issuer sequence number.
+    pub seq: u64,
+    /// Chosen by the issuer, unique per request; the controller's [`ControlReply`] carries
+    /// it back. A request sent again with the same id gets the same answer.
+    pub request_id: u64,
+    /// When it was issued, CLOCK_MONOTONIC ns.
+    pub issued_ns: u64,
+    /// One of [`control_commands`].
+    pub command: u32,
+    /// The argument: the state source to follow.
+    pub source_id: u32,
+}
+
+/// `fin/<id>/control_reply`: the controller's answer to a [`ControlSample`] — what it did, at
+/// which cycle, or why it refused.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[type_name("finstack.ControlReply.v1")]
+#[repr(C)]
+pub struct ControlReply {
+    /// Per-controller sequence number.
+    pub seq: u64,
+    /// The request answered.
+    pub request_id: u64,
+    /// Cycle at which the answer took effect.
+    pub k: u64,
+    /// Age of the requested source's newest valid state at that cycle, ns (`u64::MAX`: none).
+    pub age_ns: u64,
+    /// The command answered.
+    pub command: u32,
+    /// The source requested.
+    pub source_id: u32,
+    /// One of [`control_status`].
+    pub status: u32,
+    /// The source followed after the answer.
+    pub following: u32,
+}
