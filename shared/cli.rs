@@ -287,7 +287,7 @@ pub fn main() -> ExitCode {
         Cmd::Sim { cfg, out, no_report } => load(&cfg).and_then(|cfg| {
             let out = default_out(out, &cfg.name);
             prepare_out_dir(&out)?;
-            let summary = crate::model::sim::run_sim_to_dir(&cfg, &out, |_, _| {})
+            let summary = crate::data::sim_dir::write(&cfg, &out, |_, _| {})
                 .map_err(|e| failure(format!("writing {}: {e}", out.display())))?;
             print!("{}", summary.tracking_text());
             if !no_report {
@@ -314,13 +314,8 @@ pub fn main() -> ExitCode {
                 crate::ops::launcher::RunError::RtRequired(_) => usage_error(&e.to_string()),
                 other => failure(other),
             })?;
-            print!("{}", crate::ops::launcher::summary_table(&summary));
-            let errors: Vec<String> = summary
-                .sections
-                .get("faults")
-                .and_then(|f| f.get("recording_errors"))
-                .and_then(|v| serde_json::from_value(v.clone()).ok())
-                .unwrap_or_default();
+            print!("{}", summary.table());
+            let errors = summary.recording_errors();
             if let Some(first) = errors.first() {
                 // Not all of the run reached the disk: the whole summary goes to stdout, and
                 // the run fails with the one line that names the file and the disk.

@@ -21,7 +21,7 @@ pub use config::{
     Wave,
 };
 pub use data::summary::RunSummary;
-pub use data::trajectory::{read_trajectory, write_trajectory, TrajectoryRow, TRAJECTORY_HEADER};
+pub use data::trajectory::{read_trajectory, write_trajectory, TRAJECTORY_HEADER};
 pub use model::adrc::{fal, Adrc, AdrcStep, Eso, Fal, Nlef};
 pub use model::cycle::control_cycle;
 pub use model::fin_model::{sample_time_s, FinModel, FinPlant, PlantOutput};

@@ -110,7 +110,7 @@ fn a_short_bench_under_cpu_load_yields_well_formed_outputs() {
     let read = common::run_python(common::PY_HLOG, &logs.iter().map(|p| p.as_path()).collect::<Vec<_>>());
     let lost = |topic: &str| -> u64 {
         let s = finstack::RunSummary::read(&sdir.join("summary.json")).unwrap();
-        s.sections["faults"]["lost_samples"][topic].as_u64().unwrap_or(0)
+        s.faults.expect("a run has a faults section").lost_samples.get(topic).copied().unwrap_or(0)
     };
     let max_intervals = r.phase_duration_s.ceil() as u64 + 2;
     for (i, log) in logs.iter().enumerate() {

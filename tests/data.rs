@@ -10,7 +10,7 @@ use std::process::Stdio;
 use std::time::Duration;
 
 use finstack::config::Config;
-use finstack::ops::launcher::FaultSection;
+use finstack::data::summary::FaultSection;
 use finstack::RunSummary;
 
 mod common;
@@ -18,7 +18,7 @@ use common::*;
 
 fn faults_of(dir: &Path) -> FaultSection {
     let s = RunSummary::read(&dir.join("summary.json")).unwrap();
-    serde_json::from_value(s.sections["faults"].clone()).unwrap()
+    s.faults.expect("a run has a faults section")
 }
 
 /// paper-sine shortened to `duration_s`; returns the file and the loaded config.
@@ -117,15 +117,15 @@ fn hist_files_decode_with_pypi_hdrhistogram_and_match_the_summary() {
     let out = dir.path().join("run");
     run_stack(&cfg, &out, &prefix("hi"), &[]);
     let summary = RunSummary::read(&out.join("summary.json")).unwrap();
-    let latency = &summary.sections["latency_ns"];
+    let latency = summary.latency_ns.expect("a run has latency figures");
     let measures = ["wake", "compute", "response", "actuation", "state_age"];
     let files: Vec<PathBuf> = measures.iter().map(|m| out.join(format!("{m}.hist"))).collect();
     let decoded = run_python(PY_HIST, &files.iter().map(PathBuf::as_path).collect::<Vec<_>>());
     for (m, f) in measures.iter().zip(&files) {
         let d = &decoded[f.to_str().unwrap()];
-        assert_eq!(d["count"], latency[m]["count"], "{m}: count");
-        assert_eq!(d["max"], latency[m]["max"], "{m}: max");
-        assert!(latency[m]["count"].as_u64().unwrap() > 0, "{m}: something was measured");
+        assert_eq!(d["count"].as_u64(), Some(latency[*m].count), "{m}: count");
+        assert_eq!(d["max"].as_u64(), Some(latency[*m].max), "{m}: max");
+        assert!(latency[*m].count > 0, "{m}: something was measured");
         // our own reader agrees with the independent one
         let ours = finstack::rt::latency::read_hist_file(f).unwrap().figures();
         assert_eq!((ours.count, ours.max), (d["count"].as_u64().unwrap(), d["max"].as_u64().unwrap()));
@@ -185,6 +185,14 @@ fn a_sigkilled_logger_without_restart_leaves_a_segment_pypi_mcap_opens() {
     assert_eq!(tel, (0..tel.len() as u64).collect::<Vec<_>>(), "telemetry 0..n, contiguous");
     assert!((tel.len() as u64) < cfg.loop_.cycles(), "the kill ended the recording early");
     assert!(finstack::stack::logger::is_finished_mcap(&bytes), "ends in a footer");
+    // what the producers sent after the logger's last checkpoint is counted as lost
+    let f = faults_of(&out);
+    assert!(!f.unrecorded_tail.is_empty(), "the tail after the last checkpoint is counted");
+    for (topic, sent) in sent(&cfg, &out) {
+        let (recorded, lost) = (f.recorded_samples.get(topic).copied().unwrap_or(0), f.lost_samples[topic]);
+        assert_eq!(recorded + lost, sent, "{topic}: recorded {recorded} + lost {lost} = sent");
+        assert!(f.unrecorded_tail[topic] <= lost, "{topic}: the tail is part of the loss");
+    }
 }
 
 /// A tmpfs mounted for the test, unmounted when dropped.

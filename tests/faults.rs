@@ -11,7 +11,7 @@ use std::path::Path;
 use std::process::Stdio;
 use std::time::Duration;
 
-use finstack::ops::launcher::FaultSection;
+use finstack::data::summary::FaultSection;
 use finstack::rt::now_ns;
 use finstack::wire::ipc::Ipc;
 use finstack::wire::samples::{command_flags, valve_flags, CommandSample, StateSample};
@@ -28,7 +28,7 @@ fn flags(v: &serde_json::Value) -> u64 {
 
 fn faults_of(dir: &Path) -> FaultSection {
     let s = RunSummary::read(&dir.join("summary.json")).unwrap();
-    serde_json::from_value(s.sections["faults"].clone()).unwrap()
+    s.faults.expect("a run has a faults section")
 }
 
 /// `finstack run` with faults; returns the run directory.

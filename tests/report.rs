@@ -10,7 +10,6 @@
 
 use std::path::Path;
 
-use finstack::ops::launcher::DeadlineSection;
 use finstack::rt::latency::LatencyHistogram;
 use finstack::view::report::{write_report, FigureFile, ReportError, ReportFiles};
 use finstack::RunSummary;
@@ -239,7 +238,7 @@ fn run_report_adds_latency_percentiles_and_the_response_timeline() {
     assert_eq!(names(&files), ["tracking", "observer", "command", "latency", "response_timeline"]);
     files.figures.iter().for_each(check_figure);
     let summary = RunSummary::read(&out.join("summary.json")).unwrap();
-    let deadline: DeadlineSection = serde_json::from_value(summary.sections["deadline"].clone()).unwrap();
+    let deadline = summary.deadline.expect("a run has a deadline section");
     let latency = svg_text(&files.figure("latency").unwrap().svg);
     for curve in ["wake", "compute", "response", "actuation", "state_age", "deadline 10 ms"] {
         assert!(latency.lines().any(|l| l == curve), "latency plot lacks {curve:?}");

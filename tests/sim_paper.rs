@@ -36,7 +36,7 @@ fn sine_tracks_within_5_mm_after_the_first_second() {
     assert_eq!(rows.len(), 1001);
     assert!(rows.iter().enumerate().all(|(i, r)| r.k == i as u64 && r.t_s == i as f64 * 0.01));
     // and it really swings both ways (the |u|/sign(u) reading of eq. 1)
-    let (lo, hi) = rows.iter().fold((0.0f64, 0.0f64), |(lo, hi), r| (lo.min(r.z_mm), hi.max(r.z_mm)));
+    let (lo, hi) = rows.iter().fold((0.0f64, 0.0f64), |(lo, hi), r| (lo.min(r.y_mm), hi.max(r.y_mm)));
     assert!(lo < -65.0 && hi > 65.0, "z range {lo}..{hi}");
 }
 
@@ -94,7 +94,7 @@ fn cycles_without_a_measurement_never_make_the_tracking_figures_nan() {
     // a held stretch with no state at all: y and r are NaN there
     let held: Vec<usize> = (0..rows.len()).filter(|&i| rows[i].t_s >= 2.0 && rows[i].t_s < 2.5).collect();
     for &i in &held {
-        rows[i].z_mm = f64::NAN;
+        rows[i].y_mm = f64::NAN;
         rows[i].r_mm = f64::NAN;
     }
     let f = finstack::TrackingFigures::compute(&rows, &[]);

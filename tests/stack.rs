@@ -11,8 +11,7 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use finstack::ops::launcher::{DeadlineSection, FaultSection, PlatformSection};
-use finstack::rt::latency::{parse_hgrm, LatencyFigures};
+use finstack::rt::latency::parse_hgrm;
 use finstack::wire::samples::valve_flags;
 use finstack::RunSummary;
 
@@ -29,8 +28,8 @@ fn mcap_contents(path: &Path) -> (BTreeMap<String, u64>, Option<serde_json::Valu
     (counts, topic(&messages, "valve").last().cloned())
 }
 
-fn section<T: serde::de::DeserializeOwned>(s: &RunSummary, key: &str) -> T {
-    serde_json::from_value(s.sections.get(key).unwrap_or_else(|| panic!("summary has {key}")).clone()).unwrap()
+fn section<T: Clone>(s: &Option<T>, key: &str) -> T {
+    s.clone().unwrap_or_else(|| panic!("summary has {key}"))
 }
 
 /// The whole contract of one lockstep run.
@@ -65,16 +64,16 @@ fn check_lockstep_run(cfg: &Path, tag: &str) {
 
     let summary = RunSummary::read(&run_dir.join("summary.json")).unwrap();
     let cycles = summary.cycles;
-    let faults: FaultSection = section(&summary, "faults");
+    let faults = section(&summary.faults, "faults");
     assert_eq!(faults.stale_states, 0, "{faults:?}");
     assert_eq!(faults.held_cycles, 0, "{faults:?}");
     assert!(faults.lost_samples.values().all(|&n| n == 0), "{faults:?}");
-    let deadline: DeadlineSection = section(&summary, "deadline");
+    let deadline = section(&summary.deadline, "deadline");
     assert_eq!(deadline.miss_events.len() as u64, deadline.response_misses, "every miss is named by cycle");
     assert_eq!(deadline.actuation_miss_events.len() as u64, deadline.actuation_misses);
 
     // Every histogram holds one value per cycle, in summary.json and in its .hgrm file.
-    let latency: BTreeMap<String, LatencyFigures> = section(&summary, "latency_ns");
+    let latency = section(&summary.latency_ns, "latency_ns");
     for measure in ["wake", "compute", "response", "state_age", "actuation"] {
         assert_eq!(latency[measure].count, cycles, "{measure} count");
         let hgrm = parse_hgrm(&std::fs::read_to_string(run_dir.join(format!("{measure}.hgrm"))).unwrap()).unwrap();
@@ -108,7 +107,7 @@ fn check_lockstep_run(cfg: &Path, tag: &str) {
     assert_ne!(last_valve["flags"].as_u64().unwrap() & u64::from(valve_flags::SHUTDOWN_VENTED), 0);
 
     // The loop made no system-allocator call; the platform section says what was obtained.
-    let platform: PlatformSection = section(&summary, "platform");
+    let platform = section(&summary.platform, "platform");
     assert_eq!(platform.loop_allocations.expect("RtAllocator installed").rt_system_allocations, 0);
     for p in ["fin-controller", "fin-valve", "fin-plant", "fin-logger"] {
         assert!(platform.processes.contains_key(p), "{p} missing from platform");

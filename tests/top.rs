@@ -268,6 +268,12 @@ fn live_stack_frame_shows_the_cycles_received() {
     assert!(frame.contains(&format!("{:.1} Hz", fin.last_second().rate_hz)), "{frame}");
 
     stack.wait_success();
+    // Joining made the loop allocate only inside its sends: iceoryx2 0.10 connects a new
+    // subscriber in the publisher's next send, and the summary says so.
+    let summary = finstack::RunSummary::read(&dir.path().join("run/summary.json")).unwrap();
+    let platform = summary.platform.expect("a run has a platform section");
+    let total = platform.loop_allocations.expect("the controller counts its allocations").rt_system_allocations;
+    assert_eq!(total, platform.loop_allocations_in_sends, "every loop allocation was made connecting the monitor");
     finstack::wire::ipc::remove_unused_domain(&prefix).unwrap();
     assert_eq!(shm_left(&prefix), Vec::<String>::new());
 }

@@ -1,5 +1,6 @@
-//! The files a run directory holds and every reader agrees on: `trajectory.csv` and
-//! `summary.json`.
+//! The files a run directory holds and every reader agrees on: `trajectory.csv`,
+//! `summary.json`, and the directory `finstack sim` writes.
 
+pub mod sim_dir;
 pub mod summary;
 pub mod trajectory;

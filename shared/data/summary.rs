@@ -1,13 +1,20 @@
 //! `summary.json` (DESIGN.md §6): what a run directory says about its run.
 
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
 use crate::model::metrics::TrackingFigures;
+use crate::rt::latency::{LatencyFigures, Outlier};
+use crate::rt::platform::HostInfo;
+use crate::rt::RtReport;
 
-/// The top level of `summary.json`. `sim` fills `tracking`; `run` adds the latency,
-/// deadline, fault and platform sections.
+/// The top level of `summary.json`: one definition that the launcher writes and the bench,
+/// the report and the tests read. `sim` fills `tracking`; `run` adds the latency, deadline,
+/// fault and platform sections, so a reader gets a parse error — not a silent `None` — when
+/// one of them lacks a field.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunSummary {
     /// The config's `name`.
@@ -18,10 +25,19 @@ pub struct RunSummary {
     pub cycles: u64,
     /// Tracking figures.
     pub tracking: TrackingFigures,
-    /// Everything else a run adds, kept as a JSON object so that each section is defined in
-    /// the module that measures it.
-    #[serde(flatten)]
-    pub sections: serde_json::Map<String, serde_json::Value>,
+    /// Latency figures per measure (`wake`, `compute`, `response`, `actuation`, `state_age`),
+    /// ns.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub latency_ns: Option<BTreeMap<String, LatencyFigures>>,
+    /// Deadline misses and skipped periods.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deadline: Option<DeadlineSection>,
+    /// What went wrong and what the stack did about it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub faults: Option<FaultSection>,
+    /// The machine and what each process obtained of it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub platform: Option<PlatformSection>,
 }
 
 impl RunSummary {
@@ -64,4 +80,229 @@ impl RunSummary {
         s += &format!("  whole run ({after_1s}; r includes each step's jump)\n");
         s
     }
+
+    /// The table `finstack run` prints: tracking, latency per measure, deadline, faults and
+    /// what each process obtained of the machine.
+    pub fn table(&self) -> String {
+        let mut s = self.tracking_text();
+        s += &format!(
+            "{:<12} {:>8} {:>10} {:>10} {:>10} {:>10}   (µs)\n",
+            "measure", "count", "p50", "p99", "p99.9", "max"
+        );
+        let us = |v: u64| v as f64 / 1000.0;
+        for name in ["wake", "compute", "response", "actuation", "state_age"] {
+            if let Some(f) = self.latency_ns.as_ref().and_then(|l| l.get(name)) {
+                let _ = writeln!(
+                    s,
+                    "{name:<12} {:>8} {:>10.1} {:>10.1} {:>10.1} {:>10.1}",
+                    f.count,
+                    us(f.p50),
+                    us(f.p99),
+                    us(f.p999),
+                    us(f.max)
+                );
+            }
+        }
+        if let Some(d) = &self.deadline {
+            let _ = writeln!(
+                s,
+                "deadline {:.3} ms: {} misses (response {}, actuation {}), {} skipped periods",
+                d.deadline_ns as f64 / 1e6,
+                d.misses,
+                d.response_misses,
+                d.actuation_misses,
+                d.skipped_periods
+            );
+            for (what, events) in [("response", &d.miss_events), ("actuation", &d.actuation_miss_events)] {
+                if !events.is_empty() {
+                    let listed: Vec<String> = events
+                        .iter()
+                        .take(10)
+                        .map(|o| format!("k={} {:.2} ms", o.k, o.value_ns as f64 / 1e6))
+                        .collect();
+                    let more = if events.len() > 10 { ", …" } else { "" };
+                    let _ = writeln!(s, "  {what} misses: {}{more}", listed.join(", "));
+                }
+            }
+        }
+        if let Some(f) = &self.faults {
+            let lost: u64 = f.lost_samples.values().sum();
+            let _ = writeln!(
+                s,
+                "faults: {} stale states, {} held cycles, {} rejected commands, {} lost samples",
+                f.stale_states, f.held_cycles, f.rejected_commands, lost
+            );
+        }
+        if let Some(p) = &self.platform {
+            let _ = writeln!(s, "host: {}", p.host.one_line());
+            for (name, rt) in &p.processes {
+                let core = rt.core.map_or("unpinned".to_string(), |c| format!("core {c}"));
+                let warn = if rt.warnings.is_empty() {
+                    String::new()
+                } else {
+                    format!(" — WARNING: {}", rt.warnings.join("; "))
+                };
+                let mlock = if rt.mlockall { "yes" } else { "NO" };
+                let _ = writeln!(s, "  {name:<15} {} {} {core}, mlockall {mlock}{warn}", rt.policy, rt.priority);
+            }
+            if let Some(a) = p.loop_allocations {
+                let in_sends = if p.loop_allocations_in_sends > 0 {
+                    format!(" ({} inside sends that connected a newly joined subscriber)", p.loop_allocations_in_sends)
+                } else {
+                    String::new()
+                };
+                let _ = writeln!(
+                    s,
+                    "controller loop: {} system-allocator calls{in_sends}; {} iceoryx2 per-sample blocks from the fixed pool (high-water {})",
+                    a.rt_system_allocations, a.pool_allocations, a.pool_high_water
+                );
+            }
+        }
+        s
+    }
+
+    /// Why the run directory is incomplete (a full disk, say), one line per file.
+    pub fn recording_errors(&self) -> &[String] {
+        self.faults.as_ref().map_or(&[], |f| &f.recording_errors)
+    }
+}
+
+/// The `deadline` section of `summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DeadlineSection {
+    /// The deadline, ns.
+    pub deadline_ns: u64,
+    /// Cycles whose `response` or `actuation` exceeded it.
+    pub misses: u64,
+    /// … of which by `response` (controller).
+    pub response_misses: u64,
+    /// … of which by `actuation` (valve driver).
+    pub actuation_misses: u64,
+    /// Releases never run.
+    pub skipped_periods: u64,
+    /// Cycles whose `response` missed, by cycle number.
+    pub miss_events: Vec<Outlier>,
+    /// Cycles whose `actuation` missed, by cycle number.
+    pub actuation_miss_events: Vec<Outlier>,
+    /// Cycles after which releases were skipped.
+    pub skip_events: Vec<Outlier>,
+}
+
+/// The `faults` section of `summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FaultSection {
+    /// Cycles that reused the previous state (no new one had arrived).
+    pub stale_states: u64,
+    /// Cycles held (u = 0) for lack of a fresh state.
+    pub held_cycles: u64,
+    /// Commands the valve driver rejected (non-finite).
+    pub rejected_commands: u64,
+    /// Commands the valve driver dropped, by reason: `non_finite`, and `foreign_publisher`
+    /// (published on the fin's command topic by anything but its controller).
+    pub rejected_commands_by_reason: BTreeMap<String, u64>,
+    /// `finstack swap` requests the controller refused (unknown or stale source).
+    pub refused_swaps: u64,
+    /// Receive errors the controller counted on `control` and `valve` (the loop went on).
+    pub receive_errors: u64,
+    /// State samples the controller rejected, by reason.
+    pub rejected_states: RejectedStates,
+    /// Cycles without valve acknowledgement.
+    pub missing_actuation_cycles: u64,
+    /// Times the valve watchdog vented.
+    pub watchdog_trips: u64,
+    /// Switches of the followed state source.
+    pub source_switches: u64,
+    /// Logger segments (1 + logger restarts).
+    pub logger_segments: u32,
+    /// Where the recording has holes, and how many samples each lost.
+    pub recording_gaps: Vec<RecordingGap>,
+    /// Faults injected by `--fault`, with the reaction observed.
+    pub injected: Vec<FaultReaction>,
+    /// Samples missing from the recording, per topic.
+    pub lost_samples: BTreeMap<String, u64>,
+    /// Samples recorded, per topic.
+    pub recorded_samples: BTreeMap<String, u64>,
+    /// Lockstep: valve samples that did not match the plant's step.
+    pub out_of_step: u64,
+    /// Samples published after the last logger's last checkpoint when it was killed and not
+    /// restarted, per topic (the producers' published counts less what was recorded or lost
+    /// before); included in `lost_samples`.
+    #[serde(default)]
+    pub unrecorded_tail: BTreeMap<String, u64>,
+    /// Samples the last logger received but could not write (e.g. a full disk), per topic;
+    /// included in `lost_samples`.
+    #[serde(default)]
+    pub unwritten_samples: BTreeMap<String, u64>,
+    /// Why the recording or the run directory is incomplete (a full disk, say), one line per
+    /// file; empty when everything was written.
+    #[serde(default)]
+    pub recording_errors: Vec<String>,
+}
+
+/// The `platform` section of `summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlatformSection {
+    /// The host.
+    pub host: HostInfo,
+    /// What each process obtained (policy, priority, core, mlock).
+    pub processes: BTreeMap<String, RtReport>,
+    /// Allocator activity in the controller's loop.
+    pub loop_allocations: Option<crate::rt::alloc::RtAllocStats>,
+    /// … of which made inside sends that connected a subscriber which joined the running
+    /// stack (a monitor: `finstack top`, `iox2 service subscribe`); iceoryx2 0.10 makes
+    /// them there.
+    #[serde(default)]
+    pub loop_allocations_in_sends: u64,
+}
+
+/// A gap in the recording between two logger segments.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RecordingGap {
+    /// Topic.
+    pub topic: String,
+    /// Producer.
+    pub source_id: u32,
+    /// First missing sequence number.
+    pub from_seq: u64,
+    /// Samples missing.
+    pub lost: u64,
+    /// Last recorded sample before the gap, CLOCK_MONOTONIC ns.
+    pub after_ns: u64,
+    /// First recorded sample after the gap, ns.
+    pub before_ns: u64,
+}
+
+/// Why a state sample was rejected.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RejectedStates {
+    /// y was NaN or ±inf.
+    pub non_finite: u64,
+    /// |y| exceeded `max_abs_y_mm`.
+    pub out_of_range: u64,
+    /// The sequence number did not increase (same producer).
+    pub sequence_backwards: u64,
+    /// The sample time lay in the future.
+    pub from_future: u64,
+    /// More sources than [`crate::stack::controller::MAX_SOURCES`] at once.
+    pub too_many_sources: u64,
+}
+
+impl RejectedStates {
+    /// All rejections.
+    pub fn total(&self) -> u64 {
+        self.non_finite + self.out_of_range + self.sequence_backwards + self.from_future + self.too_many_sources
+    }
+}
+
+/// The reaction a fault caused, in `summary.json` (`faults.injected`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FaultReaction {
+    /// The plan step.
+    pub fault: String,
+    /// What the stack did, in words.
+    pub reaction: String,
+    /// Time from the fault to the reaction, ms (`None`: not observed).
+    pub latency_ms: Option<f64>,
+    /// Controller cycles from the fault to the reaction, where that applies.
+    pub cycles: Option<u64>,
 }

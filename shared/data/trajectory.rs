@@ -3,30 +3,10 @@
 
 use std::io::{self, BufRead, Write};
 
+use crate::model::cycle::TrajectoryRow;
+
 /// The header line of `trajectory.csv`.
 pub const TRAJECTORY_HEADER: &str = "k,t_s,z_d_mm,z_mm,z1_hat_mm,z2_hat,u_v,r_mm";
-
-/// Row k: the measurement y_k (`z_mm`), the estimates ẑ1_k, ẑ2_k used in cycle k (before the
-/// observer update), the command u_k and the error r_k.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct TrajectoryRow {
-    /// Cycle index from 0.
-    pub k: u64,
-    /// t_k = k·period_s.
-    pub t_s: f64,
-    /// Reference z_d(t_k), mm.
-    pub z_d_mm: f64,
-    /// Measured position y_k, mm.
-    pub z_mm: f64,
-    /// ẑ1_k, mm.
-    pub z1_hat_mm: f64,
-    /// ẑ2_k, mm/s.
-    pub z2_hat: f64,
-    /// u_k, V.
-    pub u_v: f64,
-    /// r_k = z_d − y, mm.
-    pub r_mm: f64,
-}
 
 impl TrajectoryRow {
     /// Writes the row as one CSV line.
@@ -34,7 +14,7 @@ impl TrajectoryRow {
         writeln!(
             w,
             "{},{},{},{},{},{},{},{}",
-            self.k, self.t_s, self.z_d_mm, self.z_mm, self.z1_hat_mm, self.z2_hat, self.u_v, self.r_mm
+            self.k, self.t_s, self.z_d_mm, self.y_mm, self.z1_hat_mm, self.z2_hat, self.u_v, self.r_mm
         )
     }
 
@@ -43,7 +23,7 @@ impl TrajectoryRow {
         let mut it = line.trim_end().split(',');
         let k = it.next()?.parse().ok()?;
         let mut f = || it.next()?.parse::<f64>().ok();
-        let row = Self { k, t_s: f()?, z_d_mm: f()?, z_mm: f()?, z1_hat_mm: f()?, z2_hat: f()?, u_v: f()?, r_mm: f()? };
+        let row = Self { k, t_s: f()?, z_d_mm: f()?, y_mm: f()?, z1_hat_mm: f()?, z2_hat: f()?, u_v: f()?, r_mm: f()? };
         Some(row)
     }
 }

@@ -9,7 +9,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::config::STEP_TIME_EPS_S;
-use crate::data::trajectory::TrajectoryRow;
+use crate::model::cycle::TrajectoryRow;
 use crate::model::reference::Step;
 
 /// Start of the window the paper's "after the first second" claims are evaluated over.
@@ -76,14 +76,14 @@ impl TrackingFigures {
         let window = rows.iter().filter(|r| r.t_s >= SETTLE_TIME_S - STEP_TIME_EPS_S);
         let cycles_after_1s = window.clone().count() as u64;
         let late: Vec<&TrajectoryRow> =
-            window.filter(|r| measured(r) && r.r_mm.is_finite() && r.z_mm.is_finite()).collect();
+            window.filter(|r| measured(r) && r.r_mm.is_finite() && r.y_mm.is_finite()).collect();
         let max_abs = late.iter().map(|r| r.r_mm.abs()).fold(0.0, f64::max);
         let rms = if late.is_empty() {
             0.0
         } else {
             (late.iter().map(|r| r.r_mm * r.r_mm).sum::<f64>() / late.len() as f64).sqrt()
         };
-        let obs = late.iter().map(|r| (r.z1_hat_mm - r.z_mm).abs()).fold(0.0, f64::max);
+        let obs = late.iter().map(|r| (r.z1_hat_mm - r.y_mm).abs()).fold(0.0, f64::max);
         let steps = steps
             .iter()
             .enumerate()
@@ -110,21 +110,21 @@ impl TrackingFigures {
 fn step_figures(step: &Step, window: &[&TrajectoryRow]) -> Option<StepFigures> {
     let first = window.first()?;
     let last = window.last()?;
-    let y0 = first.z_mm;
+    let y0 = first.y_mm;
     let band = RESPONSE_BAND_FRACTION * (step.target_mm - y0).abs();
     let direction = if step.target_mm >= y0 { 1.0 } else { -1.0 };
-    let outside = |r: &&TrajectoryRow| (r.z_mm - step.target_mm).abs() > band;
+    let outside = |r: &&TrajectoryRow| (r.y_mm - step.target_mm).abs() > band;
     let response_time_s = match window.iter().rposition(outside) {
         None => Some(0.0),
         Some(j) if j + 1 < window.len() => Some(window[j + 1].t_s - step.t_s),
         Some(_) => None,
     };
-    let overshoot_mm = window.iter().map(|r| direction * (r.z_mm - step.target_mm)).fold(0.0, f64::max);
+    let overshoot_mm = window.iter().map(|r| direction * (r.y_mm - step.target_mm)).fold(0.0, f64::max);
     Some(StepFigures {
         t_s: step.t_s,
         target_mm: step.target_mm,
         response_time_s,
         overshoot_mm,
-        steady_state_error_mm: (last.z_mm - step.target_mm).abs(),
+        steady_state_error_mm: (last.y_mm - step.target_mm).abs(),
     })
 }

@@ -20,9 +20,10 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Config, PlantMode};
+use crate::data::summary::DeadlineSection;
 use crate::ops::baseline::run_timer_baseline;
 use crate::ops::ipc_bench::HopResult;
-use crate::ops::launcher::{run_stack, DeadlineSection, RunOptions};
+use crate::ops::launcher::{run_stack, RunOptions};
 use crate::rt::latency::{read_hist_file, write_hgrm_files, LatencyFigures, LatencyHistogram, Outlier};
 use crate::rt::platform::HostInfo;
 use crate::rt::{termination_requested, RtReport};
@@ -441,15 +442,10 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
             merge(&mut merged, "hop", "stack", h);
             write_hgrm_files(&sdir, &[("hop", h.clone())]).map_err(|e| out_err(&sdir, e))?;
         }
-        let deadline: DeadlineSection = summary
-            .sections
-            .get("deadline")
-            .and_then(|v| serde_json::from_value(v.clone()).ok())
-            .ok_or_else(|| out_err(&sdir, "summary.json has no deadline section"))?;
-        if let Some(p) = summary.sections.get("platform") {
-            if let Ok(p) = serde_json::from_value::<crate::ops::launcher::PlatformSection>(p.clone()) {
-                scheduling.extend(p.processes);
-            }
+        let deadline: DeadlineSection =
+            summary.deadline.ok_or_else(|| out_err(&sdir, "summary.json has no deadline section"))?;
+        if let Some(p) = summary.platform {
+            scheduling.extend(p.processes);
         }
         let sw = measures["wake"].latency;
         let ratio = |a: u64, b: u64| if b == 0 { 0.0 } else { a as f64 / b as f64 };

@@ -16,6 +16,7 @@
 //! - controller restarted → time to its first command;
 //! - logger killed/restarted → the samples missing between the recording's segments.
 
+use crate::data::summary::FaultReaction;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::str::FromStr;
@@ -97,19 +98,6 @@ pub struct FaultEvent {
     pub at_ns: u64,
     /// The process's pid after the step (a restart's new pid), if running.
     pub pid: Option<u32>,
-}
-
-/// The reaction a fault caused, in `summary.json` (`faults.injected`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct FaultReaction {
-    /// The plan step.
-    pub fault: String,
-    /// What the stack did, in words.
-    pub reaction: String,
-    /// Time from the fault to the reaction, ms (`None`: not observed).
-    pub latency_ms: Option<f64>,
-    /// Controller cycles from the fault to the reaction, where that applies.
-    pub cycles: Option<u64>,
 }
 
 /// The samples of one run the analysis needs, from every recording segment.

@@ -1,5 +1,6 @@
 //! `finstack run`: starts the four processes of one fin from one config, supervises them and
-//! merges what they measured into the run directory (DESIGN.md §2, §6).
+//! stops them; [`crate::ops::merge`] then turns what they measured into `summary.json`
+//! (DESIGN.md §2, §6).
 //!
 //! Start order is logger, plant, valve driver, controller; each must print its `READY` line
 //! before the next starts, so every port exists before the first release. An unexpected exit
@@ -16,23 +17,12 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use serde::{Deserialize, Serialize};
-
 use crate::config::Config;
 use crate::data::summary::RunSummary;
-use crate::data::trajectory::read_trajectory;
-use crate::model::metrics::TrackingFigures;
-use crate::model::reference::Reference;
 use crate::ops::faults::{Fault, FaultAction, FaultEvent};
-use crate::rt::latency::LatencyFigures;
-use crate::rt::platform::HostInfo;
-use crate::rt::{termination_requested, RtReport};
+use crate::rt::termination_requested;
 use crate::stack::claim::FinClaim;
-use crate::stack::controller::ControllerReport;
-use crate::stack::logger::LoggerReport;
-use crate::stack::plant::PlantReport;
 use crate::stack::process::{Role, READY_PREFIX, REPORT_PREFIX};
-use crate::stack::valve_driver::ValveReport;
 
 /// How long a process may take to print `READY`.
 pub const READY_TIMEOUT: Duration = Duration::from_secs(15);
@@ -83,84 +73,6 @@ pub enum RunError {
         /// What went wrong.
         detail: String,
     },
-}
-
-/// The `deadline` section of `summary.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct DeadlineSection {
-    /// The deadline, ns.
-    pub deadline_ns: u64,
-    /// Cycles whose `response` or `actuation` exceeded it.
-    pub misses: u64,
-    /// … of which by `response` (controller).
-    pub response_misses: u64,
-    /// … of which by `actuation` (valve driver).
-    pub actuation_misses: u64,
-    /// Releases never run.
-    pub skipped_periods: u64,
-    /// Cycles whose `response` missed, by cycle number.
-    pub miss_events: Vec<crate::rt::latency::Outlier>,
-    /// Cycles whose `actuation` missed, by cycle number.
-    pub actuation_miss_events: Vec<crate::rt::latency::Outlier>,
-    /// Cycles after which releases were skipped.
-    pub skip_events: Vec<crate::rt::latency::Outlier>,
-}
-
-/// The `faults` section of `summary.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct FaultSection {
-    /// Cycles that reused the previous state (no new one had arrived).
-    pub stale_states: u64,
-    /// Cycles held (u = 0) for lack of a fresh state.
-    pub held_cycles: u64,
-    /// Commands the valve driver rejected (non-finite).
-    pub rejected_commands: u64,
-    /// Commands the valve driver dropped, by reason: `non_finite`, and `foreign_publisher`
-    /// (published on the fin's command topic by anything but its controller).
-    pub rejected_commands_by_reason: BTreeMap<String, u64>,
-    /// `finstack swap` requests the controller refused (unknown or stale source).
-    pub refused_swaps: u64,
-    /// Receive errors the controller counted on `control` and `valve` (the loop went on).
-    pub receive_errors: u64,
-    /// State samples the controller rejected, by reason.
-    pub rejected_states: crate::stack::controller::RejectedStates,
-    /// Cycles without valve acknowledgement.
-    pub missing_actuation_cycles: u64,
-    /// Times the valve watchdog vented.
-    pub watchdog_trips: u64,
-    /// Switches of the followed state source.
-    pub source_switches: u64,
-    /// Logger segments (1 + logger restarts).
-    pub logger_segments: u32,
-    /// Where the recording has holes, and how many samples each lost.
-    pub recording_gaps: Vec<RecordingGap>,
-    /// Faults injected by `--fault`, with the reaction observed.
-    pub injected: Vec<crate::ops::faults::FaultReaction>,
-    /// Samples missing from the recording, per topic.
-    pub lost_samples: BTreeMap<String, u64>,
-    /// Samples recorded, per topic.
-    pub recorded_samples: BTreeMap<String, u64>,
-    /// Lockstep: valve samples that did not match the plant's step.
-    pub out_of_step: u64,
-    /// Samples the last logger received but could not write (e.g. a full disk), per topic;
-    /// included in `lost_samples`.
-    #[serde(default)]
-    pub unwritten_samples: BTreeMap<String, u64>,
-    /// Why the recording or the run directory is incomplete (a full disk, say), one line per
-    /// file; empty when everything was written.
-    #[serde(default)]
-    pub recording_errors: Vec<String>,
-}
-
-/// The `platform` section of `summary.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PlatformSection {
-    /// The host.
-    pub host: HostInfo,
-    /// What each process obtained (policy, priority, core, mlock).
-    pub processes: BTreeMap<String, RtReport>,
-    /// Allocator activity in the controller's loop.
-    pub loop_allocations: Option<crate::rt::alloc::RtAllocStats>,
 }
 
 /// Where and how to run.
@@ -309,16 +221,15 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     }
     drop(claim);
     let events = outcome?;
-    let mut summary = merge_results(cfg, &opts.out, &events)?;
+    let printed = PRINTED_REPORTS.lock().unwrap_or_else(|e| e.into_inner()).clone();
+    let mut summary = crate::ops::merge::merge_results(cfg, &opts.out, &events, &printed)?;
     let path = opts.out.join("summary.json");
     if let Err(e) = summary.write(&path) {
         // The disk is full, say: the summary still reaches the caller (and stdout), and says
         // that it is not in the run directory.
         let _ = std::fs::remove_file(&path);
-        if let Some(errors) = summary.sections.get_mut("faults").and_then(|f| f.get_mut("recording_errors")) {
-            if let Some(list) = errors.as_array_mut() {
-                list.push(serde_json::Value::String(format!("{}: {e}", path.display())));
-            }
+        if let Some(f) = summary.faults.as_mut() {
+            f.recording_errors.push(format!("{}: {e}", path.display()));
         }
     }
     Ok(summary)
@@ -498,295 +409,4 @@ fn supervise(
         }
         std::thread::sleep(Duration::from_millis(5));
     }
-}
-
-fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, RunError> {
-    let text = std::fs::read_to_string(path).map_err(|e| output_err(path, e))?;
-    serde_json::from_str(&text).map_err(|e| output_err(path, e))
-}
-
-/// A process's report: its file in `dir`, or else the copy it printed because the file could
-/// not be written (noted in `missing`).
-fn read_report<T: serde::de::DeserializeOwned>(
-    dir: &Path,
-    name: &str,
-    missing: &mut Vec<String>,
-) -> Result<T, RunError> {
-    let path = dir.join(name);
-    match read_json(&path) {
-        Ok(v) => Ok(v),
-        Err(e) => match printed_report(name) {
-            Some(text) => {
-                missing.push(format!("{}: not written (the process printed it on stdout instead)", path.display()));
-                serde_json::from_str(&text).map_err(|e| output_err(&path, e))
-            }
-            None => Err(e),
-        },
-    }
-}
-
-fn to_value<T: Serialize>(v: &T) -> serde_json::Value {
-    serde_json::to_value(v).expect("serialises")
-}
-
-/// A gap in the recording between two logger segments.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct RecordingGap {
-    /// Topic.
-    pub topic: String,
-    /// Producer.
-    pub source_id: u32,
-    /// First missing sequence number.
-    pub from_seq: u64,
-    /// Samples missing.
-    pub lost: u64,
-    /// Last recorded sample before the gap, CLOCK_MONOTONIC ns.
-    pub after_ns: u64,
-    /// First recorded sample after the gap, ns.
-    pub before_ns: u64,
-}
-
-/// The logger segments of a run, merged.
-struct MergedSegments {
-    /// The segments' reports, in order.
-    segments: Vec<LoggerReport>,
-    /// topic → (recorded, lost).
-    per_topic: BTreeMap<String, (u64, u64)>,
-    /// The holes between segments.
-    gaps: Vec<RecordingGap>,
-}
-
-/// Merges the logger segments of a run: recorded and lost samples per topic, and the gaps.
-fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
-    // A logger killed in the middle of a checkpoint leaves a segment cut short, and no
-    // restarted logger may have come to repair it: repair every one before reading.
-    for path in crate::stack::logger::recording_segments(dir) {
-        if let Err(e) = crate::stack::logger::repair_segment(&path) {
-            eprintln!("finstack: warning: cannot repair {}: {e}", path.display());
-        }
-    }
-    let mut segments = Vec::new();
-    for n in 0.. {
-        let path = dir.join(crate::stack::logger::segment_file("logger", "json", n));
-        if !path.exists() {
-            break;
-        }
-        segments.push(read_json::<LoggerReport>(&path)?);
-    }
-    if segments.is_empty() {
-        return Err(output_err(&dir.join("logger.json"), "no logger report (the logger never stopped cleanly)"));
-    }
-    let mut per_topic: BTreeMap<String, (u64, u64)> = BTreeMap::new();
-    let mut gaps = Vec::new();
-    for topic in ["state", "command", "valve", "telemetry", "control"] {
-        // One producer instance (publisher) may span several logger segments.
-        let mut by_publisher: BTreeMap<String, Vec<crate::stack::logger::SourceCounts>> = BTreeMap::new();
-        for seg in &segments {
-            for c in seg.topics.get(topic).into_iter().flatten() {
-                by_publisher.entry(c.publisher.clone()).or_default().push(c.clone());
-            }
-        }
-        let (mut recorded, mut lost) = (0, 0);
-        for (_, mut parts) in by_publisher {
-            parts.sort_by_key(|c| c.first_stamp_ns);
-            for (i, c) in parts.iter().enumerate() {
-                recorded += c.recorded;
-                lost += c.lost;
-                let Some(prev) = i.checked_sub(1).map(|j| &parts[j]) else { continue };
-                if c.first_seq > prev.last_seq + 1 {
-                    let n = c.first_seq - prev.last_seq - 1;
-                    lost += n;
-                    gaps.push(RecordingGap {
-                        topic: topic.into(),
-                        source_id: c.source_id,
-                        from_seq: prev.last_seq + 1,
-                        lost: n,
-                        after_ns: prev.last_stamp_ns,
-                        before_ns: c.first_stamp_ns,
-                    });
-                } else if c.first_seq <= prev.last_seq {
-                    // history re-delivered to the new segment: recorded twice
-                    recorded -= (prev.last_seq - c.first_seq + 1).min(c.recorded);
-                }
-            }
-        }
-        // What the last logger received but could not write (a full disk) is lost too. An
-        // earlier segment's unwritten samples already lie in the gap to the next segment.
-        lost += segments.last().and_then(|seg| seg.unwritten.get(topic)).copied().unwrap_or(0);
-        if recorded > 0 || lost > 0 {
-            per_topic.insert(topic.to_string(), (recorded, lost));
-        }
-    }
-    Ok(MergedSegments { segments, per_topic, gaps })
-}
-
-/// The trajectory rows of all logger segments, one per cycle, in k order.
-fn merged_trajectory(
-    dir: &Path,
-    segments: &[LoggerReport],
-) -> Result<Vec<crate::data::trajectory::TrajectoryRow>, RunError> {
-    let mut rows = Vec::new();
-    for seg in segments {
-        let path = dir.join(&seg.trajectory);
-        let file = std::fs::File::open(&path).map_err(|e| output_err(&path, e))?;
-        rows.extend(read_trajectory(BufReader::new(file)).map_err(|e| output_err(&path, e))?);
-    }
-    rows.sort_by_key(|r| r.k);
-    rows.dedup_by_key(|r| r.k);
-    Ok(rows)
-}
-
-/// The cycles the controller held (HOLD flag in its telemetry), from every recording
-/// segment: they had no fresh measurement.
-fn held_cycles(dir: &Path) -> std::collections::BTreeSet<u64> {
-    let hold = u64::from(crate::wire::samples::command_flags::HOLD);
-    crate::stack::logger::read_run_recording(dir)
-        .into_iter()
-        .filter(|m| m.topic == "telemetry" && m.u64("flags") & hold != 0)
-        .map(|m| m.u64("k"))
-        .collect()
-}
-
-/// Builds `summary.json` from what the processes left in `dir`; `events` are the faults the
-/// plan injected.
-pub fn merge_results(cfg: &Config, dir: &Path, events: &[FaultEvent]) -> Result<RunSummary, RunError> {
-    let mut missing = Vec::new();
-    let controller: ControllerReport = read_report(dir, "controller.json", &mut missing)?;
-    let valve: ValveReport = read_report(dir, "valve.json", &mut missing)?;
-    let MergedSegments { segments, per_topic, gaps } = merge_logger_segments(dir)?;
-    let plant_path = dir.join(format!("plant-{}.json", cfg.plant.source_id));
-    let plant: Option<PlantReport> = read_json(&plant_path).ok();
-    let rows = merged_trajectory(dir, &segments)?;
-    let held = held_cycles(dir);
-    let tracking =
-        TrackingFigures::compute_measured(&rows, &Reference::new(&cfg.reference).steps(), |r| !held.contains(&r.k));
-
-    let mut latency: BTreeMap<String, LatencyFigures> = controller.latency_ns.clone();
-    latency.extend(valve.latency_ns.clone());
-    let deadline = DeadlineSection {
-        deadline_ns: controller.deadline_ns,
-        misses: controller.counters.misses + valve.counters.misses,
-        response_misses: controller.counters.misses,
-        actuation_misses: valve.counters.misses,
-        skipped_periods: controller.counters.skipped_periods,
-        miss_events: controller.miss_events.clone(),
-        actuation_miss_events: valve.miss_events.clone(),
-        skip_events: controller.skip_events.clone(),
-    };
-    let lost_samples: BTreeMap<String, u64> = per_topic.iter().map(|(t, (_, l))| (t.clone(), *l)).collect();
-    let faults = FaultSection {
-        stale_states: controller.counters.stale_states,
-        held_cycles: controller.counters.held_cycles,
-        rejected_commands: valve.counters.rejected,
-        rejected_commands_by_reason: BTreeMap::from([
-            ("non_finite".to_string(), valve.counters.rejected),
-            ("foreign_publisher".to_string(), valve.counters.foreign_publisher),
-        ]),
-        refused_swaps: controller.counters.refused_controls,
-        receive_errors: controller.counters.receive_errors,
-        rejected_states: controller.counters.rejected_states,
-        missing_actuation_cycles: controller.counters.missing_actuation_cycles,
-        watchdog_trips: valve.counters.watchdog_trips,
-        source_switches: controller.counters.source_switches,
-        recorded_samples: per_topic.iter().map(|(t, (r, _))| (t.clone(), *r)).collect(),
-        injected: crate::ops::faults::analyse(events, dir, &lost_samples),
-        lost_samples,
-        recording_gaps: gaps,
-        logger_segments: segments.len() as u32,
-        unwritten_samples: segments.last().map(|seg| seg.unwritten.clone()).unwrap_or_default(),
-        recording_errors: segments
-            .iter()
-            .flat_map(|seg| seg.write_errors.iter().map(|e| dir.join(e).display().to_string()))
-            .chain(missing)
-            .collect(),
-        out_of_step: plant.as_ref().map_or(0, |p| p.counters.out_of_step),
-    };
-    let mut processes = BTreeMap::new();
-    processes.insert("fin-controller".to_string(), controller.rt.clone());
-    processes.insert("fin-valve".to_string(), valve.rt.clone());
-    if let Some(p) = &plant {
-        processes.insert("fin-plant".to_string(), p.rt.clone());
-    }
-    if let Some(rt) = segments.last().and_then(|l| l.rt.as_ref()) {
-        processes.insert("fin-logger".to_string(), rt.clone());
-    }
-    let platform =
-        PlatformSection { host: HostInfo::current(), processes, loop_allocations: controller.loop_allocations };
-    let mut sections = serde_json::Map::new();
-    sections.insert("latency_ns".into(), to_value(&latency));
-    sections.insert("deadline".into(), to_value(&deadline));
-    sections.insert("faults".into(), to_value(&faults));
-    sections.insert("platform".into(), to_value(&platform));
-    Ok(RunSummary { name: cfg.name.clone(), kind: "run".into(), cycles: rows.len() as u64, tracking, sections })
-}
-
-/// The table `finstack run` prints.
-pub fn summary_table(summary: &RunSummary) -> String {
-    let get = |k: &str| summary.sections.get(k).cloned().unwrap_or_default();
-    let latency: BTreeMap<String, LatencyFigures> = serde_json::from_value(get("latency_ns")).unwrap_or_default();
-    let mut s = summary.tracking_text();
-    s +=
-        &format!("{:<12} {:>8} {:>10} {:>10} {:>10} {:>10}   (µs)\n", "measure", "count", "p50", "p99", "p99.9", "max");
-    for name in ["wake", "compute", "response", "actuation", "state_age"] {
-        if let Some(f) = latency.get(name) {
-            let us = |v: u64| v as f64 / 1000.0;
-            s += &format!(
-                "{:<12} {:>8} {:>10.1} {:>10.1} {:>10.1} {:>10.1}\n",
-                name,
-                f.count,
-                us(f.p50),
-                us(f.p99),
-                us(f.p999),
-                us(f.max)
-            );
-        }
-    }
-    if let Ok(d) = serde_json::from_value::<DeadlineSection>(get("deadline")) {
-        s += &format!(
-            "deadline {:.3} ms: {} misses (response {}, actuation {}), {} skipped periods\n",
-            d.deadline_ns as f64 / 1e6,
-            d.misses,
-            d.response_misses,
-            d.actuation_misses,
-            d.skipped_periods
-        );
-        for (what, events) in [("response", &d.miss_events), ("actuation", &d.actuation_miss_events)] {
-            if !events.is_empty() {
-                let listed: Vec<String> =
-                    events.iter().take(10).map(|o| format!("k={} {:.2} ms", o.k, o.value_ns as f64 / 1e6)).collect();
-                s += &format!("  {what} misses: {}{}\n", listed.join(", "), if events.len() > 10 { ", …" } else { "" });
-            }
-        }
-    }
-    if let Ok(f) = serde_json::from_value::<FaultSection>(get("faults")) {
-        let lost: u64 = f.lost_samples.values().sum();
-        s += &format!(
-            "faults: {} stale states, {} held cycles, {} rejected commands, {} lost samples\n",
-            f.stale_states, f.held_cycles, f.rejected_commands, lost
-        );
-    }
-    if let Ok(p) = serde_json::from_value::<PlatformSection>(get("platform")) {
-        s += &format!("host: {}\n", p.host.one_line());
-        for (name, rt) in &p.processes {
-            let core = rt.core.map_or("unpinned".to_string(), |c| format!("core {c}"));
-            s += &format!(
-                "  {name:<15} {} {} {core}, mlockall {}{}\n",
-                rt.policy,
-                rt.priority,
-                if rt.mlockall { "yes" } else { "NO" },
-                if rt.warnings.is_empty() {
-                    String::new()
-                } else {
-                    format!(" — WARNING: {}", rt.warnings.join("; "))
-                }
-            );
-        }
-        if let Some(a) = p.loop_allocations {
-            s += &format!(
-                "controller loop: {} system-allocator calls; {} iceoryx2 per-sample blocks from the fixed pool (high-water {})\n",
-                a.rt_system_allocations, a.pool_allocations, a.pool_high_water
-            );
-        }
-    }
-    s
 }

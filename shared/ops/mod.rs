@@ -6,4 +6,5 @@ pub mod bench;
 pub mod faults;
 pub mod ipc_bench;
 pub mod launcher;
+pub mod merge;
 pub mod swap;

@@ -19,10 +19,12 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
+use crate::data::summary::RejectedStates;
+
 use crate::config::{Config, PlantMode};
-use crate::data::trajectory::TrajectoryRow;
 use crate::model::adrc::Adrc;
 use crate::model::cycle::control_cycle;
+use crate::model::cycle::TrajectoryRow;
 use crate::model::fin_model::sample_time_s;
 use crate::model::reference::Reference;
 use crate::rt::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
@@ -81,28 +83,6 @@ impl ControllerPorts {
     }
 }
 
-/// Why a state sample was rejected.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct RejectedStates {
-    /// y was NaN or ±inf.
-    pub non_finite: u64,
-    /// |y| exceeded `max_abs_y_mm`.
-    pub out_of_range: u64,
-    /// The sequence number did not increase (same producer).
-    pub sequence_backwards: u64,
-    /// The sample time lay in the future.
-    pub from_future: u64,
-    /// More sources than [`MAX_SOURCES`] at once.
-    pub too_many_sources: u64,
-}
-
-impl RejectedStates {
-    /// All rejections.
-    pub fn total(&self) -> u64 {
-        self.non_finite + self.out_of_range + self.sequence_backwards + self.from_future + self.too_many_sources
-    }
-}
-
 /// The newest accepted state of one source.
 #[derive(Debug, Clone, Copy)]
 struct SourceSlot {
@@ -148,6 +128,17 @@ pub struct ControllerCounters {
     pub lockstep_stalls: u64,
     /// Failed publishes (command or telemetry).
     pub publish_errors: u64,
+    /// Commands published: one per cycle plus one hold per lockstep stall (what a complete
+    /// recording of `command` holds).
+    #[serde(default)]
+    pub commands_published: u64,
+    /// System-allocator calls made inside the loop's sends (included in the loop's total).
+    /// iceoryx2 0.10 connects a subscriber that joined since the previous send inside that
+    /// send (`Connection::new` in `port/details/sender.rs`: a few allocations and an `mmap`
+    /// of the subscriber's segment), so a monitor joining a running stack costs the loop
+    /// these; the ports are not `Send`, so that work cannot move to another thread.
+    #[serde(default)]
+    pub allocations_in_sends: u64,
     /// Rejected state samples by reason.
     pub rejected_states: RejectedStates,
     /// Switches to another state source (`finstack swap`).
@@ -161,6 +152,15 @@ pub struct ControllerCounters {
     /// Cycles this controller instance skipped at its start because it resumed a run that
     /// an earlier instance began (`run-clock.json`), i.e. the cycle it resumed at.
     pub resumed_at_k: Option<u64>,
+}
+
+/// Runs one publish and adds the system-allocator calls it made on this thread to `count`
+/// (two relaxed atomic loads; see [`ControllerCounters::allocations_in_sends`]).
+fn counting_allocations<R>(count: &mut u64, publish: impl FnOnce() -> R) -> R {
+    let before = crate::rt::alloc::rt_system_allocations();
+    let result = publish();
+    *count += crate::rt::alloc::rt_system_allocations() - before;
+    result
 }
 
 /// What `fin-controller` writes to `controller.json` after its last cycle.
@@ -445,7 +445,10 @@ impl ControllerLoop {
                 following: self.followed.unwrap_or(0),
             };
             self.reply_seq += 1;
-            self.counters.publish_errors += u64::from(self.ports.control_reply.publish(reply).is_err());
+            let sent = counting_allocations(&mut self.counters.allocations_in_sends, || {
+                self.ports.control_reply.publish(reply)
+            });
+            self.counters.publish_errors += u64::from(sent.is_err());
         }
     }
 
@@ -589,7 +592,7 @@ impl ControllerLoop {
             state_sample_ns: state.map_or(0, |s| s.sample_time_ns),
             t_s: row.t_s,
             z_d_mm: row.z_d_mm,
-            z_mm: row.z_mm,
+            y_mm: row.y_mm,
             z1_hat_mm: row.z1_hat_mm,
             z2_hat: row.z2_hat,
             u_v: row.u_v,
@@ -601,7 +604,9 @@ impl ControllerLoop {
             flags: flags | if missed { command_flags::DEADLINE_MISS } else { 0 },
             reserved: 0,
         };
-        self.counters.publish_errors += u64::from(self.ports.telemetry.publish(telemetry).is_err());
+        let sent =
+            counting_allocations(&mut self.counters.allocations_in_sends, || self.ports.telemetry.publish(telemetry));
+        self.counters.publish_errors += u64::from(sent.is_err());
         self.counters.cycles += 1;
         self.k = k + 1;
         self.done = last;
@@ -622,9 +627,11 @@ impl ControllerLoop {
             source_id: CONTROLLER_SOURCE_ID,
             flags,
         };
-        let sent = self.ports.command.publish(command);
+        let sent =
+            counting_allocations(&mut self.counters.allocations_in_sends, || self.ports.command.publish(command));
         let publish_ns = now_ns();
         self.command_seq += 1;
+        self.counters.commands_published += u64::from(sent.is_ok());
         self.counters.publish_errors += u64::from(sent.is_err());
         publish_ns
     }
@@ -680,7 +687,7 @@ impl ControllerLoop {
                     k,
                     t_s: sample_time_s(k, self.s.period_s),
                     z_d_mm,
-                    z_mm: y,
+                    y_mm: y,
                     z1_hat_mm: self.ctl.eso().z1_hat_mm(),
                     z2_hat: self.ctl.eso().z2_hat(),
                     u_v: 0.0,

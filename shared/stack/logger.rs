@@ -117,6 +117,10 @@ pub struct LoggerReport {
     /// The write errors, one line per file (empty when all went well).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub write_errors: Vec<String>,
+    /// The logger stopped cleanly and drained every topic; `false` in the checkpoints, so a
+    /// report left by a killed logger says that samples after its last checkpoint are missing.
+    #[serde(default)]
+    pub finished: bool,
 }
 
 fn is_zero(v: &u64) -> bool {
@@ -631,6 +635,7 @@ impl Recorder {
             }
         }
         self.commit_trajectory(true);
+        self.report.finished = true;
         self.write_report().inspect_err(|e| eprintln!("fin-logger: {e}{}", filesystem_note(&self.report_path)))?;
         Ok(self.report)
     }

@@ -38,6 +38,10 @@ pub struct ValveCounters {
     pub clamped: u64,
     /// Failed publishes.
     pub publish_errors: u64,
+    /// Valve samples published: applied commands, watchdog vents and the shutdown vent
+    /// (what a complete recording of `valve` holds).
+    #[serde(default)]
+    pub samples_published: u64,
 }
 
 /// What `fin-valve` writes to `valve.json`.
@@ -240,8 +244,9 @@ impl ValveDriver {
             flags,
         };
         self.seq += 1;
-        if self.output.publish(sample).is_err() {
-            self.counters.publish_errors += 1;
+        match self.output.publish(sample) {
+            Ok(_) => self.counters.samples_published += 1,
+            Err(_) => self.counters.publish_errors += 1,
         }
     }
 

@@ -13,6 +13,7 @@
 //! Figures go to `DIR/figures/<name>.svg` and `.png`; `DIR/report.html` inlines every SVG
 //! and holds the tables of `summary.json`. Nothing in the page loads another file.
 
+use crate::model::cycle::TrajectoryRow;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::io::BufReader;
@@ -22,9 +23,8 @@ use serde::Deserialize;
 
 use crate::config::Config;
 use crate::data::summary::RunSummary;
-use crate::data::trajectory::{read_trajectory, TrajectoryRow};
-use crate::ops::launcher::{DeadlineSection, FaultSection, PlatformSection};
-use crate::rt::latency::{parse_hgrm, Hgrm, LatencyFigures, Outlier};
+use crate::data::trajectory::read_trajectory;
+use crate::rt::latency::{parse_hgrm, Hgrm, Outlier};
 use crate::view::plot::{
     format_us, percentile_panels_plot, time_series_plot, timeline_plot, xml_escape, Panel, PercentilePanel, PlotError,
     RefLine, Series, TimeSeriesPlot, TimelinePlot, TimelineSeries,
@@ -333,16 +333,10 @@ impl RunData {
 
     /// The deadline, µs: from `summary.json`, else `bench.json`, else `config.toml`.
     fn deadline_us(&self) -> Option<f64> {
-        let from_summary = self.section::<DeadlineSection>("deadline").map(|d| d.deadline_ns);
+        let from_summary = self.summary.as_ref().and_then(|s| s.deadline.as_ref()).map(|d| d.deadline_ns);
         let from_bench = || self.bench.as_ref()?.get("deadline_ns")?.as_u64();
         let from_config = || self.config.as_ref().map(|c| (c.deadline_s * 1e9).round() as u64);
         from_summary.or_else(from_bench).or_else(from_config).map(|ns| ns as f64 / 1000.0)
-    }
-
-    /// A `summary.json` section, if present and of the expected shape.
-    fn section<T: serde::de::DeserializeOwned>(&self, key: &str) -> Option<T> {
-        let v = self.summary.as_ref()?.sections.get(key)?;
-        serde_json::from_value(v.clone()).ok()
     }
 }
 
@@ -416,7 +410,7 @@ fn tracking_figure(run: &RunData, rows: &[TrajectoryRow], dir: &Path) -> Result<
     let fig_no = if run.is_step() { 11 } else { 9 };
     let fig = figure_file(dir, "tracking", format!("{}: tracking z_d, z and error r (paper Fig. {fig_no})", run.name));
     let (t, zd, z, r) =
-        (column(rows, |r| r.t_s), column(rows, |r| r.z_d_mm), column(rows, |r| r.z_mm), column(rows, |r| r.r_mm));
+        (column(rows, |r| r.t_s), column(rows, |r| r.z_d_mm), column(rows, |r| r.y_mm), column(rows, |r| r.r_mm));
     let bound_label = format!("±{PAPER_ERROR_BOUND_MM} mm (paper's bound after 1 s)");
     let bounds = if run.is_step() {
         vec![]
@@ -453,7 +447,7 @@ fn observer_figure(run: &RunData, rows: &[TrajectoryRow], dir: &Path) -> Result<
     let fig =
         figure_file(dir, "observer", format!("{}: ESO estimates ẑ1 against z, and ẑ2 (paper Fig. {fig_no})", run.name));
     let (t, z, z1, z2) =
-        (column(rows, |r| r.t_s), column(rows, |r| r.z_mm), column(rows, |r| r.z1_hat_mm), column(rows, |r| r.z2_hat));
+        (column(rows, |r| r.t_s), column(rows, |r| r.y_mm), column(rows, |r| r.z1_hat_mm), column(rows, |r| r.z2_hat));
     let plot = TimeSeriesPlot {
         title: &fig.title,
         x_label: "t (s)",
@@ -631,7 +625,7 @@ fn header_html(run: &RunData) -> String {
         esc(&run.dir.display().to_string()),
         env!("CARGO_PKG_VERSION")
     );
-    if let Some(p) = run.section::<PlatformSection>("platform") {
+    if let Some(p) = run.summary.as_ref().and_then(|s| s.platform.as_ref()) {
         let _ = writeln!(s, "<p class=\"meta\">host: {}</p>", esc(&p.host.one_line()));
     }
     if let Some(cfg) = &run.config {
@@ -695,7 +689,7 @@ fn tracking_html(s: &RunSummary, run: &RunData) -> String {
 /// Latency per measure: from `summary.json`, else from the `.hgrm` files themselves.
 fn latency_html(run: &RunData) -> String {
     let headers = ["measure", "count", "min (µs)", "p50 (µs)", "p99 (µs)", "p99.9 (µs)", "p99.99 (µs)", "max (µs)"];
-    if let Some(lat) = run.section::<BTreeMap<String, LatencyFigures>>("latency_ns") {
+    if let Some(lat) = run.summary.as_ref().and_then(|s| s.latency_ns.as_ref()) {
         let rank = |n: &str| MEASURE_ORDER.iter().position(|m| *m == n).unwrap_or(MEASURE_ORDER.len());
         let mut names: Vec<&String> = lat.keys().collect();
         names.sort_by_key(|n| (rank(n), n.as_str()));
@@ -751,7 +745,7 @@ fn outlier_rows(events: &[Outlier]) -> Vec<Vec<String>> {
 }
 
 fn deadline_html(run: &RunData) -> String {
-    let Some(d) = run.section::<DeadlineSection>("deadline") else { return String::new() };
+    let Some(d) = run.summary.as_ref().and_then(|s| s.deadline.as_ref()) else { return String::new() };
     let rows = [
         ("deadline", format_us(d.deadline_ns as f64 / 1000.0)),
         ("misses", d.misses.to_string()),
@@ -794,7 +788,7 @@ fn figures_html(figures: &[FigureFile]) -> Result<String, ReportError> {
 }
 
 fn faults_html(run: &RunData) -> String {
-    let Some(f) = run.section::<FaultSection>("faults") else { return String::new() };
+    let Some(f) = run.summary.as_ref().and_then(|s| s.faults.as_ref()) else { return String::new() };
     let rows = [
         ("stale states", f.stale_states.to_string()),
         ("held cycles", f.held_cycles.to_string()),
@@ -810,7 +804,7 @@ fn faults_html(run: &RunData) -> String {
 }
 
 fn platform_html(run: &RunData) -> String {
-    let Some(p) = run.section::<PlatformSection>("platform") else { return String::new() };
+    let Some(p) = run.summary.as_ref().and_then(|s| s.platform.as_ref()) else { return String::new() };
     let h = &p.host;
     let rows = [
         ("host", h.hostname.clone()),
@@ -852,40 +846,9 @@ fn platform_html(run: &RunData) -> String {
     s
 }
 
-/// Sections this page has no table for (and `bench.json`), as pretty JSON.
+/// `bench.json`, which this page has no table for, as pretty JSON.
 fn other_sections_html(run: &RunData) -> String {
-    let known = ["latency_ns", "deadline", "faults", "platform"];
-    let mut s = String::new();
-    let mut raw = |title: &str, v: &serde_json::Value| {
-        let text = serde_json::to_string_pretty(v).unwrap_or_default();
-        let _ = writeln!(s, "<details><summary>{}</summary><pre>{}</pre></details>", esc(title), esc(&text));
-    };
-    if let Some(sum) = &run.summary {
-        for (k, v) in &sum.sections {
-            let shown = known.contains(&k.as_str()) && section_parses(k, v);
-            if !shown {
-                raw(&format!("summary.json: {k}"), v);
-            }
-        }
-    }
-    if let Some(b) = &run.bench {
-        raw("bench.json", b);
-    }
-    if s.is_empty() {
-        s
-    } else {
-        format!("<h2>Other data</h2>\n{s}")
-    }
-}
-
-/// Whether a known section has the shape its table needs (else it is shown raw).
-fn section_parses(key: &str, v: &serde_json::Value) -> bool {
-    let v = v.clone();
-    match key {
-        "latency_ns" => serde_json::from_value::<BTreeMap<String, LatencyFigures>>(v).is_ok(),
-        "deadline" => serde_json::from_value::<DeadlineSection>(v).is_ok(),
-        "faults" => serde_json::from_value::<FaultSection>(v).is_ok(),
-        "platform" => serde_json::from_value::<PlatformSection>(v).is_ok(),
-        _ => false,
-    }
+    let Some(b) = &run.bench else { return String::new() };
+    let text = serde_json::to_string_pretty(b).unwrap_or_default();
+    format!("<h2>Other data</h2>\n<details><summary>bench.json</summary><pre>{}</pre></details>\n", esc(&text))
 }

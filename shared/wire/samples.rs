@@ -175,8 +175,9 @@ pub struct TelemetrySample {
     pub t_s: f64,
     /// z_d(t_k), mm.
     pub z_d_mm: f64,
-    /// y_k, mm.
-    pub z_mm: f64,
+    /// y_k, mm (recorded as `z_mm`, the trajectory.csv column).
+    #[serde(rename = "z_mm")]
+    pub y_mm: f64,
     /// ẑ1_k, mm.
     pub z1_hat_mm: f64,
     /// ẑ2_k, mm/s.
@@ -201,12 +202,12 @@ pub struct TelemetrySample {
 
 impl TelemetrySample {
     /// The trajectory row this telemetry sample records.
-    pub fn trajectory_row(&self) -> crate::data::trajectory::TrajectoryRow {
-        crate::data::trajectory::TrajectoryRow {
+    pub fn trajectory_row(&self) -> crate::model::cycle::TrajectoryRow {
+        crate::model::cycle::TrajectoryRow {
             k: self.k,
             t_s: self.t_s,
             z_d_mm: self.z_d_mm,
-            z_mm: self.z_mm,
+            y_mm: self.y_mm,
             z1_hat_mm: self.z1_hat_mm,
             z2_hat: self.z2_hat,
             u_v: self.u_v,

@@ -1,0 +1,297 @@
+//! The run directory after a run: the processes' reports and every logger segment merged
+//! into one `summary.json` (DESIGN.md §6) — recorded and lost samples per topic, the holes
+//! between logger segments, and the tracking figures of the cycles that had a measurement.
+
+use std::collections::BTreeMap;
+use std::io::BufReader;
+use std::path::Path;
+
+use crate::config::Config;
+use crate::data::summary::{DeadlineSection, FaultSection, PlatformSection, RecordingGap, RunSummary};
+use crate::data::trajectory::read_trajectory;
+use crate::model::metrics::TrackingFigures;
+use crate::model::reference::Reference;
+use crate::ops::faults::FaultEvent;
+use crate::ops::launcher::RunError;
+use crate::rt::latency::LatencyFigures;
+use crate::rt::platform::HostInfo;
+use crate::stack::controller::ControllerReport;
+use crate::stack::logger::{segment_file, LoggerReport};
+use crate::stack::plant::PlantReport;
+use crate::stack::valve_driver::ValveReport;
+
+fn output_err(path: &Path, e: impl std::fmt::Display) -> RunError {
+    RunError::Output { path: path.to_path_buf(), detail: e.to_string() }
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, RunError> {
+    let text = std::fs::read_to_string(path).map_err(|e| output_err(path, e))?;
+    serde_json::from_str(&text).map_err(|e| output_err(path, e))
+}
+
+/// A process's report: its file in `dir`, or else the copy it printed because the file could
+/// not be written (noted in `missing`).
+fn read_report<T: serde::de::DeserializeOwned>(
+    dir: &Path,
+    name: &str,
+    printed: &BTreeMap<String, String>,
+    missing: &mut Vec<String>,
+) -> Result<T, RunError> {
+    let path = dir.join(name);
+    match read_json(&path) {
+        Ok(v) => Ok(v),
+        Err(e) => match printed.get(name) {
+            Some(text) => {
+                missing.push(format!("{}: not written (the process printed it on stdout instead)", path.display()));
+                serde_json::from_str(text).map_err(|e| output_err(&path, e))
+            }
+            None => Err(e),
+        },
+    }
+}
+
+/// The logger segments of a run, merged.
+struct MergedSegments {
+    /// The segments' reports, in order.
+    segments: Vec<LoggerReport>,
+    /// topic → (recorded, lost).
+    per_topic: BTreeMap<String, (u64, u64)>,
+    /// The holes between segments.
+    gaps: Vec<RecordingGap>,
+    /// Segments that left no report, one line each.
+    notes: Vec<String>,
+}
+
+/// Merges the logger segments of a run: recorded and lost samples per topic, and the gaps.
+fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
+    // A logger killed in the middle of a checkpoint leaves a segment cut short, and no
+    // restarted logger may have come to repair it: repair every one before reading.
+    for path in crate::stack::logger::recording_segments(dir) {
+        if let Err(e) = crate::stack::logger::repair_segment(&path) {
+            eprintln!("finstack: warning: cannot repair {}: {e}", path.display());
+        }
+    }
+    // Every logger opens its recording before it is ready; one killed before its first
+    // checkpoint left no report: its segment counts as recording nothing, and the producers'
+    // counts put what it missed in the tail.
+    let mut segments = Vec::new();
+    let mut notes = Vec::new();
+    let count = crate::stack::logger::recording_segments(dir).len().max(1);
+    for n in 0..count as u32 {
+        let path = dir.join(segment_file("logger", "json", n));
+        if path.exists() {
+            segments.push(read_json::<LoggerReport>(&path)?);
+        } else {
+            notes.push(format!("{}: not written (the logger was killed before its first checkpoint)", path.display()));
+            segments.push(LoggerReport {
+                segment: n,
+                recording: segment_file("recording", "mcap", n),
+                trajectory: segment_file("trajectory", "csv", n),
+                ..LoggerReport::default()
+            });
+        }
+    }
+    let mut per_topic: BTreeMap<String, (u64, u64)> = BTreeMap::new();
+    let mut gaps = Vec::new();
+    for topic in ["state", "command", "valve", "telemetry", "control"] {
+        // One producer instance (publisher) may span several logger segments.
+        let mut by_publisher: BTreeMap<String, Vec<crate::stack::logger::SourceCounts>> = BTreeMap::new();
+        for seg in &segments {
+            for c in seg.topics.get(topic).into_iter().flatten() {
+                by_publisher.entry(c.publisher.clone()).or_default().push(c.clone());
+            }
+        }
+        let (mut recorded, mut lost) = (0, 0);
+        for (_, mut parts) in by_publisher {
+            parts.sort_by_key(|c| c.first_stamp_ns);
+            for (i, c) in parts.iter().enumerate() {
+                recorded += c.recorded;
+                lost += c.lost;
+                let Some(prev) = i.checked_sub(1).map(|j| &parts[j]) else { continue };
+                if c.first_seq > prev.last_seq + 1 {
+                    let n = c.first_seq - prev.last_seq - 1;
+                    lost += n;
+                    gaps.push(RecordingGap {
+                        topic: topic.into(),
+                        source_id: c.source_id,
+                        from_seq: prev.last_seq + 1,
+                        lost: n,
+                        after_ns: prev.last_stamp_ns,
+                        before_ns: c.first_stamp_ns,
+                    });
+                } else if c.first_seq <= prev.last_seq {
+                    // history re-delivered to the new segment: recorded twice
+                    recorded -= (prev.last_seq - c.first_seq + 1).min(c.recorded);
+                }
+            }
+        }
+        // What the last logger received but could not write (a full disk) is lost too. An
+        // earlier segment's unwritten samples already lie in the gap to the next segment.
+        lost += segments.last().and_then(|seg| seg.unwritten.get(topic)).copied().unwrap_or(0);
+        if recorded > 0 || lost > 0 {
+            per_topic.insert(topic.to_string(), (recorded, lost));
+        }
+    }
+    Ok(MergedSegments { segments, per_topic, gaps, notes })
+}
+
+/// The trajectory rows of all logger segments, one per cycle, in k order.
+fn merged_trajectory(
+    dir: &Path,
+    segments: &[LoggerReport],
+) -> Result<Vec<crate::model::cycle::TrajectoryRow>, RunError> {
+    let mut rows = Vec::new();
+    for seg in segments {
+        let path = dir.join(&seg.trajectory);
+        if !seg.finished && !path.is_file() {
+            continue; // a logger killed before it created the file
+        }
+        let file = std::fs::File::open(&path).map_err(|e| output_err(&path, e))?;
+        rows.extend(read_trajectory(BufReader::new(file)).map_err(|e| output_err(&path, e))?);
+    }
+    rows.sort_by_key(|r| r.k);
+    rows.dedup_by_key(|r| r.k);
+    Ok(rows)
+}
+
+/// The cycles the controller held (HOLD flag in its telemetry), from every recording
+/// segment: they had no fresh measurement.
+fn held_cycles(dir: &Path) -> std::collections::BTreeSet<u64> {
+    let hold = u64::from(crate::wire::samples::command_flags::HOLD);
+    crate::stack::logger::read_run_recording(dir)
+        .into_iter()
+        .filter(|m| m.topic == "telemetry" && m.u64("flags") & hold != 0)
+        .map(|m| m.u64("k"))
+        .collect()
+}
+
+/// What the producers published after the last logger's last checkpoint, per topic, when
+/// that logger was killed and none came after it: its `logger.json` is the checkpoint's, so
+/// the tail is the producers' own count of what they published less what the segments
+/// recorded or already count as lost. A producer the fault plan restarted left the report of
+/// its last instance only, so its topics are not counted here (their loss shows as gaps).
+fn unrecorded_tail(
+    segments: &[LoggerReport],
+    per_topic: &BTreeMap<String, (u64, u64)>,
+    events: &[FaultEvent],
+    controller: &ControllerReport,
+    valve: &ValveReport,
+    plant: Option<&PlantReport>,
+) -> BTreeMap<String, u64> {
+    if segments.last().is_none_or(|s| s.finished) {
+        return BTreeMap::new();
+    }
+    let restarted = |process: &str| events.iter().any(|e| e.fault.starts_with(&format!("restart:{process}@")));
+    let mut published = Vec::new();
+    if !restarted("controller") {
+        published.push(("command", controller.counters.commands_published));
+        published.push(("telemetry", controller.counters.cycles));
+    }
+    if !restarted("valve") {
+        published.push(("valve", valve.counters.samples_published));
+    }
+    if let Some(p) = plant.filter(|_| !restarted("plant")) {
+        published.push(("state", p.counters.states));
+    }
+    published
+        .into_iter()
+        .filter_map(|(topic, sent)| {
+            let (recorded, lost) = per_topic.get(topic).copied().unwrap_or_default();
+            let tail = sent.saturating_sub(recorded + lost);
+            (tail > 0).then(|| (topic.to_string(), tail))
+        })
+        .collect()
+}
+
+/// Builds `summary.json` from what the processes left in `dir`: their report files, or the
+/// copies they printed (`printed`, by file name) when the run directory would not take them;
+/// `events` are the faults the plan injected.
+pub fn merge_results(
+    cfg: &Config,
+    dir: &Path,
+    events: &[FaultEvent],
+    printed: &BTreeMap<String, String>,
+) -> Result<RunSummary, RunError> {
+    let mut missing = Vec::new();
+    let controller: ControllerReport = read_report(dir, "controller.json", printed, &mut missing)?;
+    let valve: ValveReport = read_report(dir, "valve.json", printed, &mut missing)?;
+    let MergedSegments { segments, mut per_topic, gaps, notes } = merge_logger_segments(dir)?;
+    missing.extend(notes);
+    let plant_path = dir.join(format!("plant-{}.json", cfg.plant.source_id));
+    let plant: Option<PlantReport> = read_json(&plant_path).ok();
+    let rows = merged_trajectory(dir, &segments)?;
+    let held = held_cycles(dir);
+    let tracking =
+        TrackingFigures::compute_measured(&rows, &Reference::new(&cfg.reference).steps(), |r| !held.contains(&r.k));
+
+    let mut latency: BTreeMap<String, LatencyFigures> = controller.latency_ns.clone();
+    latency.extend(valve.latency_ns.clone());
+    let deadline = DeadlineSection {
+        deadline_ns: controller.deadline_ns,
+        misses: controller.counters.misses + valve.counters.misses,
+        response_misses: controller.counters.misses,
+        actuation_misses: valve.counters.misses,
+        skipped_periods: controller.counters.skipped_periods,
+        miss_events: controller.miss_events.clone(),
+        actuation_miss_events: valve.miss_events.clone(),
+        skip_events: controller.skip_events.clone(),
+    };
+    let tail = unrecorded_tail(&segments, &per_topic, events, &controller, &valve, plant.as_ref());
+    for (topic, n) in &tail {
+        per_topic.entry(topic.clone()).or_default().1 += n;
+    }
+    let lost_samples: BTreeMap<String, u64> = per_topic.iter().map(|(t, (_, l))| (t.clone(), *l)).collect();
+    let faults = FaultSection {
+        stale_states: controller.counters.stale_states,
+        held_cycles: controller.counters.held_cycles,
+        rejected_commands: valve.counters.rejected,
+        rejected_commands_by_reason: BTreeMap::from([
+            ("non_finite".to_string(), valve.counters.rejected),
+            ("foreign_publisher".to_string(), valve.counters.foreign_publisher),
+        ]),
+        refused_swaps: controller.counters.refused_controls,
+        receive_errors: controller.counters.receive_errors,
+        rejected_states: controller.counters.rejected_states,
+        missing_actuation_cycles: controller.counters.missing_actuation_cycles,
+        watchdog_trips: valve.counters.watchdog_trips,
+        source_switches: controller.counters.source_switches,
+        recorded_samples: per_topic.iter().map(|(t, (r, _))| (t.clone(), *r)).collect(),
+        injected: crate::ops::faults::analyse(events, dir, &lost_samples),
+        lost_samples,
+        recording_gaps: gaps,
+        logger_segments: segments.len() as u32,
+        unrecorded_tail: tail,
+        unwritten_samples: segments.last().map(|seg| seg.unwritten.clone()).unwrap_or_default(),
+        recording_errors: segments
+            .iter()
+            .flat_map(|seg| seg.write_errors.iter().map(|e| dir.join(e).display().to_string()))
+            .chain(missing)
+            .collect(),
+        out_of_step: plant.as_ref().map_or(0, |p| p.counters.out_of_step),
+    };
+    let mut processes = BTreeMap::new();
+    processes.insert("fin-controller".to_string(), controller.rt.clone());
+    processes.insert("fin-valve".to_string(), valve.rt.clone());
+    if let Some(p) = &plant {
+        processes.insert("fin-plant".to_string(), p.rt.clone());
+    }
+    if let Some(rt) = segments.last().and_then(|l| l.rt.as_ref()) {
+        processes.insert("fin-logger".to_string(), rt.clone());
+    }
+    let platform = PlatformSection {
+        host: HostInfo::current(),
+        processes,
+        loop_allocations: controller.loop_allocations,
+        loop_allocations_in_sends: controller.counters.allocations_in_sends,
+    };
+    Ok(RunSummary {
+        name: cfg.name.clone(),
+        kind: "run".into(),
+        cycles: rows.len() as u64,
+        tracking,
+        latency_ns: Some(latency),
+        deadline: Some(deadline),
+        faults: Some(faults),
+        platform: Some(platform),
+    })
+}
