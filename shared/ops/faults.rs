@@ -18,11 +18,11 @@
 
 use crate::data::summary::FaultReaction;
 use std::collections::BTreeMap;
-use std::path::Path;
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
+use crate::stack::logger::RecordedMessage;
 use crate::wire::samples::{command_flags, valve_flags};
 
 /// What happens to the process.
@@ -111,20 +111,14 @@ struct Recorded {
     commands: Vec<u64>,
 }
 
-fn read_recordings(dir: &Path) -> Recorded {
+fn index_recording(recording: &[RecordedMessage]) -> Recorded {
     let mut r = Recorded::default();
-    for n in 0.. {
-        let path = dir.join(crate::stack::logger::segment_file("recording", "mcap", n));
-        if !path.exists() {
-            break;
-        }
-        for m in crate::stack::logger::read_recording(&path) {
-            match m.topic.as_str() {
-                "telemetry" => r.telemetry.push((m.u64("release_ns"), m.u64("k"), m.u64("flags") as u32)),
-                "valve" => r.valve.push((m.u64("applied_ns"), m.u64("flags") as u32)),
-                "command" => r.commands.push(m.u64("written_ns")),
-                _ => {}
-            }
+    for m in recording {
+        match m.topic.as_str() {
+            "telemetry" => r.telemetry.push((m.u64("release_ns"), m.u64("k"), m.u64("flags") as u32)),
+            "valve" => r.valve.push((m.u64("applied_ns"), m.u64("flags") as u32)),
+            "command" => r.commands.push(m.u64("written_ns")),
+            _ => {}
         }
     }
     r.telemetry.sort_unstable();
@@ -137,10 +131,15 @@ fn ms(from_ns: u64, to_ns: u64) -> f64 {
     to_ns.saturating_sub(from_ns) as f64 / 1e6
 }
 
-/// Measures the reaction to each carried-out fault from the run directory's recordings.
-/// `lost` is the logger gap list of the merged summary (topic → lost samples).
-pub fn analyse(events: &[FaultEvent], dir: &Path, lost: &BTreeMap<String, u64>) -> Vec<FaultReaction> {
-    let rec = read_recordings(dir);
+/// Measures the reaction to each carried-out fault from the run's recording (every segment,
+/// [`crate::stack::logger::read_run_recording`]). `lost` is the logger gap list of the merged
+/// summary (topic → lost samples).
+pub fn analyse(
+    events: &[FaultEvent],
+    recording: &[RecordedMessage],
+    lost: &BTreeMap<String, u64>,
+) -> Vec<FaultReaction> {
+    let rec = index_recording(recording);
     let first_telemetry_after =
         |t: u64, pred: &dyn Fn(u32) -> bool| rec.telemetry.iter().find(|(r, _, f)| *r >= t && pred(*f));
     let k_at = |t: u64| rec.telemetry.iter().rev().find(|(r, _, _)| *r < t).map(|(_, k, _)| *k);

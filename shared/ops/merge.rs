@@ -16,7 +16,7 @@ use crate::ops::launcher::RunError;
 use crate::rt::latency::LatencyFigures;
 use crate::rt::platform::HostInfo;
 use crate::stack::controller::ControllerReport;
-use crate::stack::logger::{segment_file, LoggerReport};
+use crate::stack::logger::{segment_file, LoggerReport, RecordedMessage};
 use crate::stack::plant::PlantReport;
 use crate::stack::valve_driver::ValveReport;
 
@@ -154,15 +154,11 @@ fn merged_trajectory(
     Ok(rows)
 }
 
-/// The cycles the controller held (HOLD flag in its telemetry), from every recording
-/// segment: they had no fresh measurement.
-fn held_cycles(dir: &Path) -> std::collections::BTreeSet<u64> {
+/// The cycles the controller held (HOLD flag in its telemetry): they had no fresh
+/// measurement.
+fn held_cycles(recording: &[RecordedMessage]) -> std::collections::BTreeSet<u64> {
     let hold = u64::from(crate::wire::samples::command_flags::HOLD);
-    crate::stack::logger::read_run_recording(dir)
-        .into_iter()
-        .filter(|m| m.topic == "telemetry" && m.u64("flags") & hold != 0)
-        .map(|m| m.u64("k"))
-        .collect()
+    recording.iter().filter(|m| m.topic == "telemetry" && m.u64("flags") & hold != 0).map(|m| m.u64("k")).collect()
 }
 
 /// What the producers published after the last logger's last checkpoint, per topic, when
@@ -220,7 +216,8 @@ pub fn merge_results(
     let plant_path = dir.join(format!("plant-{}.json", cfg.plant.source_id));
     let plant: Option<PlantReport> = read_json(&plant_path).ok();
     let rows = merged_trajectory(dir, &segments)?;
-    let held = held_cycles(dir);
+    let recording = crate::stack::logger::read_run_recording(dir);
+    let held = held_cycles(&recording);
     let tracking =
         TrackingFigures::compute_measured(&rows, &Reference::new(&cfg.reference).steps(), |r| !held.contains(&r.k));
 
@@ -256,7 +253,7 @@ pub fn merge_results(
         watchdog_trips: valve.counters.watchdog_trips,
         source_switches: controller.counters.source_switches,
         recorded_samples: per_topic.iter().map(|(t, (r, _))| (t.clone(), *r)).collect(),
-        injected: crate::ops::faults::analyse(events, dir, &lost_samples),
+        injected: crate::ops::faults::analyse(events, &recording, &lost_samples),
         lost_samples,
         recording_gaps: gaps,
         logger_segments: segments.len() as u32,

@@ -187,9 +187,9 @@ pub struct ControllerReport {
     pub loop_allocations: Option<crate::rt::alloc::RtAllocStats>,
 }
 
-/// The loop's fixed settings, derived from the config once.
+/// The loop's fixed settings, derived from the config once (never changed by a cycle).
 #[derive(Debug, Clone, Copy)]
-struct Settings {
+struct LoopSettings {
     period_s: f64,
     period_ns: u64,
     deadline_ns: u64,
@@ -268,7 +268,7 @@ impl RunEpoch {
 /// The control loop: owns the controller, the ports, the clock and the histograms.
 #[derive(Debug)]
 pub struct ControllerLoop {
-    s: Settings,
+    settings: LoopSettings,
     ctl: Adrc,
     reference: Reference,
     ports: ControllerPorts,
@@ -298,7 +298,7 @@ impl ControllerLoop {
     /// A loop for `cfg` on `ports`; allocates everything it will ever need.
     pub fn new(cfg: &Config, ports: ControllerPorts) -> Self {
         let period_ns = cfg.loop_.period_ns();
-        let s = Settings {
+        let settings = LoopSettings {
             period_s: cfg.loop_.period_s,
             period_ns,
             deadline_ns: cfg.loop_.deadline_ns(),
@@ -309,7 +309,7 @@ impl ControllerLoop {
             max_abs_y_mm: cfg.controller.max_abs_y_mm,
         };
         Self {
-            s,
+            settings,
             ctl: Adrc::new(&cfg.controller, cfg.loop_.period_s),
             reference: Reference::new(&cfg.reference),
             ports,
@@ -353,7 +353,7 @@ impl ControllerLoop {
     /// Sets the first release t_0.
     pub fn start(&mut self, t0_ns: u64) {
         self.started_ns = t0_ns;
-        self.clock = Some(PeriodicClock::new(t0_ns, self.s.period_ns));
+        self.clock = Some(PeriodicClock::new(t0_ns, self.settings.period_ns));
     }
 
     /// Starts in the run `epoch`: at its first release when it has not begun yet, otherwise
@@ -367,7 +367,7 @@ impl ControllerLoop {
         let next = epoch.next_index_after(now);
         self.started_ns = epoch.t0_ns + next * epoch.period_ns;
         self.clock = Some(PeriodicClock::starting_at(epoch.t0_ns, epoch.period_ns, next));
-        self.k = if self.s.lockstep { self.newest.map_or(next, |s| s.k) } else { next };
+        self.k = if self.settings.lockstep { self.newest.map_or(next, |s| s.k) } else { next };
         self.counters.resumed_at_k = Some(self.k);
         self.mode = Mode::Reseed;
     }
@@ -400,7 +400,7 @@ impl ControllerLoop {
     fn drain_states(&mut self) -> Result<(), IpcError> {
         let now = now_ns();
         let (max_abs_y, sources, rejected) =
-            (self.s.max_abs_y_mm, &mut self.sources, &mut self.counters.rejected_states);
+            (self.settings.max_abs_y_mm, &mut self.sources, &mut self.counters.rejected_states);
         let n = self
             .ports
             .state
@@ -467,8 +467,11 @@ impl ControllerLoop {
         }
         // Lockstep time is emulated: a source is live when its newest state is for one of
         // the last stale_after_periods cycles. In freerun it is the measurement's age.
-        let fresh =
-            if self.s.lockstep { latest.k + self.s.stale_after_periods >= k } else { age_ns <= self.s.stale_after_ns };
+        let fresh = if self.settings.lockstep {
+            latest.k + self.settings.stale_after_periods >= k
+        } else {
+            age_ns <= self.settings.stale_after_ns
+        };
         if !fresh {
             return (control_status::STALE_SOURCE, age_ns);
         }
@@ -492,7 +495,7 @@ impl ControllerLoop {
         self.counters.receive_errors += u64::from(drained.is_err());
         self.last_ack_ns = ack;
         let since = ack.unwrap_or(self.started_ns);
-        release_ns.saturating_sub(since) > self.s.stale_after_ns + self.s.period_ns
+        release_ns.saturating_sub(since) > self.settings.stale_after_ns + self.settings.period_ns
     }
 
     /// In lockstep, waits for the state of cycle `k` until `limit_ns`; returns whether it
@@ -528,22 +531,22 @@ impl ControllerLoop {
         self.drain_states()?;
         // Lockstep emulation: the cycle index is the emulated sample index, one per cycle run.
         // Freerun (hardware time): it is the release index, so skips leave gaps.
-        let k = if self.s.lockstep { self.k } else { rel.index };
+        let k = if self.settings.lockstep { self.k } else { rel.index };
         self.apply_control(k, rel.release_ns);
         let mut lockstep_arrived = None;
-        if self.s.lockstep {
+        if self.settings.lockstep {
             // While holding, do not wait: the plant is gone until a state shows up by itself.
             let wait_ns = if self.mode == Mode::Holding {
                 0
             } else {
-                (self.s.deadline_ns as f64 * LOCKSTEP_WAIT_FRACTION) as u64
+                (self.settings.deadline_ns as f64 * LOCKSTEP_WAIT_FRACTION) as u64
             };
             let arrived = self.wait_for_lockstep_state(k, rel.release_ns + wait_ns)?;
             if arrived {
                 self.consecutive_stalls = 0;
             } else {
                 self.consecutive_stalls += 1;
-                if self.consecutive_stalls < self.s.stale_after_periods {
+                if self.consecutive_stalls < self.settings.stale_after_periods {
                     // The emulated plant is late (a host stall): run cycle k at the next
                     // release rather than on an old state, so the trajectory stays exact; the
                     // valves get a hold command meanwhile. From stale_after_periods on it is
@@ -557,7 +560,7 @@ impl ControllerLoop {
             lockstep_arrived = Some(arrived);
         }
         let (row, flags, state) = self.compute(k, &rel, lockstep_arrived);
-        let last = k >= self.s.last_k;
+        let last = k >= self.settings.last_k;
         let no_actuation = self.actuation_missing(rel.release_ns);
         self.counters.missing_actuation_cycles += u64::from(no_actuation);
         let switched = std::mem::take(&mut self.switch_unannounced);
@@ -570,7 +573,7 @@ impl ControllerLoop {
         let publish_ns = self.publish_command(k, &rel, row.u_v, state_seq, flags);
 
         let response = publish_ns - rel.release_ns;
-        let missed = response > self.s.deadline_ns;
+        let missed = response > self.settings.deadline_ns;
         self.hist.wake.record(rel.wake_ns - rel.release_ns);
         self.hist.compute.record(publish_ns - rel.wake_ns);
         self.hist.response.record(response);
@@ -665,7 +668,7 @@ impl ControllerLoop {
         // In freerun it is the wall-clock age of the measurement.
         let fresh = state.filter(|s| match lockstep_arrived {
             Some(arrived) => arrived,
-            None => rel.release_ns.saturating_sub(s.sample_time_ns) <= self.s.stale_after_ns,
+            None => rel.release_ns.saturating_sub(s.sample_time_ns) <= self.settings.stale_after_ns,
         });
         match fresh {
             Some(s) => {
@@ -676,16 +679,16 @@ impl ControllerLoop {
                     self.mode = Mode::Tracking;
                 }
                 self.last_used_seq = Some(s.seq);
-                (control_cycle(&mut self.ctl, &self.reference, k, self.s.period_s, s.y_mm), flags, Some(s))
+                (control_cycle(&mut self.ctl, &self.reference, k, self.settings.period_s, s.y_mm), flags, Some(s))
             }
             None => {
                 self.mode = Mode::Holding;
                 self.counters.held_cycles += 1;
-                let z_d_mm = self.reference.at_sample(k, self.s.period_s);
+                let z_d_mm = self.reference.at_sample(k, self.settings.period_s);
                 let y = state.map_or(f64::NAN, |s| s.y_mm);
                 let row = TrajectoryRow {
                     k,
-                    t_s: sample_time_s(k, self.s.period_s),
+                    t_s: sample_time_s(k, self.settings.period_s),
                     z_d_mm,
                     y_mm: y,
                     z1_hat_mm: self.ctl.eso().z1_hat_mm(),
@@ -706,8 +709,8 @@ impl ControllerLoop {
         }
         ControllerReport {
             rt,
-            period_ns: self.s.period_ns,
-            deadline_ns: self.s.deadline_ns,
+            period_ns: self.settings.period_ns,
+            deadline_ns: self.settings.deadline_ns,
             counters: self.counters,
             latency_ns,
             miss_events: self.miss_events.events().to_vec(),
@@ -719,7 +722,7 @@ impl ControllerLoop {
 
     /// The measures with their names, plus the coordinated-omission-corrected variants.
     pub fn named_histograms(&self) -> Vec<(&'static str, LatencyHistogram)> {
-        let p = self.s.period_ns;
+        let p = self.settings.period_ns;
         vec![
             ("wake", self.hist.wake.clone()),
             ("compute", self.hist.compute.clone()),
