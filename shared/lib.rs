@@ -28,4 +28,4 @@ pub use model::fin_model::{sample_time_s, FinModel, FinPlant, PlantOutput};
 pub use model::metrics::{StepFigures, TrackingFigures};
 pub use model::reference::{Reference, Step};
 pub use model::sim::simulate;
-pub use model::valve::{ValveChannels, Watchdog};
+pub use model::valve_channels::{ValveChannels, Watchdog};

@@ -7,4 +7,4 @@ pub mod fin_model;
 pub mod metrics;
 pub mod reference;
 pub mod sim;
-pub mod valve;
+pub mod valve_channels;

@@ -8,7 +8,7 @@ use crate::model::cycle::control_cycle;
 use crate::model::cycle::TrajectoryRow;
 use crate::model::fin_model::FinPlant;
 use crate::model::reference::Reference;
-use crate::model::valve::ValveChannels;
+use crate::model::valve_channels::ValveChannels;
 
 /// Simulates cycles k = 0..=round(duration_s/period_s) and returns one row per cycle.
 /// `progress` is called with (k, last_k) every cycle.

@@ -8,7 +8,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
-use crate::model::valve::{ValveChannels, Watchdog};
+use crate::model::valve_channels::{ValveChannels, Watchdog};
 use crate::rt::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
 use crate::rt::{now_ns, termination_requested, RtReport};
 use crate::wire::ipc::{Ipc, IpcError, PublisherId, TopicPublisher, TopicSubscriber};

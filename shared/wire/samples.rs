@@ -149,8 +149,13 @@ pub struct ValveSample {
     pub flags: u32,
 }
 
-/// `fin/<id>/telemetry`: everything about controller cycle k — the paper's figures (z_d, z,
+/// `fin/<id>/telemetry`: everything about controller cycle k — the paper's figures (z_d, y,
 /// ẑ1, ẑ2, u, r) and the cycle's timestamps.
+///
+/// The figures repeat [`crate::TrajectoryRow`]'s fields instead of embedding one: a flat
+/// `#[repr(C)]` layout is what the stock `iox2` CLI and the recording's JSON schema show
+/// field by field, and it keeps the pure model free of wire derives;
+/// [`TelemetrySample::trajectory_row`] is the one place that maps between them.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
 #[type_name("finstack.TelemetrySample.v1")]
 #[repr(C)]

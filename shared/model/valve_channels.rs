@@ -1,5 +1,6 @@
-//! The proportional-valve mapping (DESIGN.md §2, paper §IV: u > 0 inflates the lower chamber,
-//! u < 0 the upper, |u| is the valve voltage) and the valve driver's watchdog.
+//! The two valve channels a command maps to (DESIGN.md §2, paper §IV: u > 0 inflates the lower chamber,
+//! u < 0 the upper, |u| is the valve voltage) and the watchdog rule; the process that applies
+//! them is [`crate::stack::valve_driver`].
 //!
 //! ```
 //! use finstack::ValveChannels;
