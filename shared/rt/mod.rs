@@ -22,6 +22,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use serde::{Deserialize, Serialize};
 
+/// The machine-wide folder of finstack's run-time files — the fins' claims and the iceoryx2
+/// domain markers: shared by every user (mode 1777, like `/tmp`), so that one user's stack
+/// also excludes another's.
+pub fn runtime_dir() -> std::path::PathBuf {
+    std::env::temp_dir().join("finstack")
+}
+
 /// CLOCK_MONOTONIC now, in nanoseconds. Comparable across processes on one host.
 pub fn now_ns() -> u64 {
     let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };

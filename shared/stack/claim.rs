@@ -54,15 +54,9 @@ pub struct FinClaim {
     path: PathBuf,
 }
 
-/// The folder of the claim files: shared by every user of the machine (mode 1777, like
-/// `/tmp`), so that one user's stack also excludes another's.
-pub fn claim_dir() -> PathBuf {
-    std::env::temp_dir().join("finstack")
-}
-
 /// The claim file of fin `fin` under iceoryx2 prefix `prefix`.
 pub fn claim_path(prefix: &str, fin: u32) -> PathBuf {
-    claim_dir().join(format!("{prefix}fin{fin}.claim"))
+    crate::rt::runtime_dir().join(format!("{prefix}fin{fin}.claim"))
 }
 
 fn io_err(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> ClaimError + '_ {
@@ -70,7 +64,7 @@ fn io_err(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> ClaimError +
 }
 
 fn open_claim_file(path: &std::path::Path) -> Result<File, ClaimError> {
-    let dir = claim_dir();
+    let dir = crate::rt::runtime_dir();
     if std::fs::create_dir(&dir).is_ok() {
         let _ = std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o1777));
     }

@@ -438,12 +438,12 @@ pub fn domain_exists(prefix: &str) -> bool {
 }
 
 fn domain_marker(prefix: &str) -> std::path::PathBuf {
-    crate::stack::claim::claim_dir().join(format!("{prefix}.created-by-finstack"))
+    crate::rt::runtime_dir().join(format!("{prefix}.created-by-finstack"))
 }
 
 /// Notes that a finstack process is about to create `prefix`'s management segment.
 fn mark_domain_created(prefix: &str) {
-    let _ = std::fs::create_dir_all(crate::stack::claim::claim_dir());
+    let _ = std::fs::create_dir_all(crate::rt::runtime_dir());
     let _ = std::fs::write(domain_marker(prefix), b"");
 }
 
