@@ -3,10 +3,11 @@
 //! text on a machine with no fonts installed.
 //!
 //! Text never depends on the viewer: DejaVu Sans (Bitstream Vera licence,
-//! `assets/fonts/DejaVuSans-LICENSE.txt`) is compiled into the binary, every label is laid
-//! out with it (advances and kerning), rasterised into the PNG and written into the SVG as glyph
-//! outlines (`<path>`), with the same string as an invisible `<text>` on top so that it can be
-//! searched and selected. The figure title is also the SVG's `<title>`.
+//! `assets/fonts/DejaVuSans-LICENSE.txt`) is compiled into the binary and is the only font the
+//! figures are set in. plotters draws each figure once, as SVG; usvg sets its text with the
+//! embedded font and resvg rasterises the result into the PNG, while the SVG file gets the
+//! same glyph outlines (`<path>`), with plotters' `<text>` invisibly on top so that labels
+//! can be searched and selected. The figure title is also the SVG's `<title>`.
 //!
 //! ```no_run
 //! use finstack::view::plot::{time_series_plot, Panel, RefLine, Series, TimeSeriesPlot};
@@ -26,12 +27,8 @@
 //! # Ok::<(), finstack::view::plot::PlotError>(())
 //! ```
 
-use std::cell::RefCell;
 use std::path::{Path, PathBuf};
-use std::rc::Rc;
-use std::sync::OnceLock;
 
-use ab_glyph::FontRef;
 use plotters::coord::ranged1d::ValueFormatter;
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -39,8 +36,8 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use crate::rt::latency::Hgrm;
 
-mod typeset;
-use typeset::Typeset;
+mod output;
+use output::FONT_FAMILY;
 
 /// The embedded font: DejaVu Sans (Bitstream Vera licence, see `assets/fonts/`).
 pub const FONT_TTF: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
@@ -55,10 +52,17 @@ pub const EXTRA_PANEL_HEIGHT_PX: u32 = 380;
 /// maximum of each of `MAX_DRAWN_POINTS / 2` consecutive buckets, so extremes are kept.
 pub const MAX_DRAWN_POINTS: usize = 4000;
 
-const TITLE_PX: f64 = 30.0;
-const AXIS_DESC_PX: f64 = 22.0;
-const TICK_PX: f64 = 18.0;
-const LEGEND_PX: f64 = 18.0;
+/// Font sizes (em), px.
+const TITLE_PX: f64 = 26.0;
+const AXIS_DESC_PX: f64 = 19.0;
+const TICK_PX: f64 = 15.5;
+const LEGEND_PX: f64 = 15.5;
+/// Height of one legend row, px.
+const LEGEND_ROW_PX: i32 = 27;
+/// plotters measures text (with the registered embedded font) taking its size as the line
+/// height, but writes it into the SVG as the em size: DejaVu Sans' line height (ascent −
+/// descent) is 2384 of its 2048 units per em, so the drawn text is this much wider than measured.
+const DRAWN_PER_MEASURED_WIDTH: f64 = 2384.0 / 2048.0;
 const LINE_WIDTH_PX: u32 = 2;
 
 /// Series colours (Tableau 10 without its red, which marks deadlines and misses).
@@ -481,7 +485,7 @@ impl XySpec {
 
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult {
         root.fill(&WHITE).map_err(err)?;
-        let body = root.titled(&self.title, ("sans-serif", TITLE_PX).into_font().color(&BLACK)).map_err(err)?;
+        let body = root.titled(&self.title, (FONT_FAMILY, TITLE_PX).into_font().color(&BLACK)).map_err(err)?;
         let areas = body.split_evenly((self.panels.len(), 1));
         // one legend width for all panels, so that their x axes line up
         let mut legend_w = 0;
@@ -552,8 +556,8 @@ impl XySpec {
             .configure_mesh()
             .x_desc(self.x_label.as_str())
             .y_desc(panel.y_label.as_str())
-            .axis_desc_style(("sans-serif", AXIS_DESC_PX))
-            .label_style(("sans-serif", TICK_PX))
+            .axis_desc_style((FONT_FAMILY, AXIS_DESC_PX))
+            .label_style((FONT_FAMILY, TICK_PX))
             .x_labels(12)
             .y_labels(10)
             .bold_line_style(BLACK.mix(0.18))
@@ -666,11 +670,12 @@ fn legend_width<DB: DrawingBackend>(
     area: &DrawingArea<DB, Shift>,
     entries: &[(String, Swatch)],
 ) -> Result<u32, String> {
-    let style = TextStyle::from(("sans-serif", LEGEND_PX).into_font());
+    let style = TextStyle::from((FONT_FAMILY, LEGEND_PX).into_font());
     let mut widest = 0;
     for (label, _) in entries {
         widest = widest.max(area.estimate_text_size(label, &style).map_err(err)?.0);
     }
+    let widest = (f64::from(widest) * DRAWN_PER_MEASURED_WIDTH).ceil() as u32;
     Ok((widest + SWATCH_PX as u32 + 30).clamp(150, FIGURE_WIDTH_PX / 3))
 }
 
@@ -679,8 +684,8 @@ fn draw_legend<DB: DrawingBackend>(
     entries: &[(String, Swatch)],
     top: i32,
 ) -> DrawResult {
-    let text = ("sans-serif", LEGEND_PX).into_font().color(&BLACK).pos(Pos::new(HPos::Left, VPos::Center));
-    let row_h = (LEGEND_PX * 1.5) as i32;
+    let text = (FONT_FAMILY, LEGEND_PX).into_font().color(&BLACK).pos(Pos::new(HPos::Left, VPos::Center));
+    let row_h = LEGEND_ROW_PX;
     for (i, (label, swatch)) in entries.iter().enumerate() {
         let y = top + row_h / 2 + i as i32 * row_h;
         let (x0, x1) = (4, 4 + SWATCH_PX);
@@ -698,66 +703,12 @@ fn draw_legend<DB: DrawingBackend>(
     Ok(())
 }
 
-// ---------------------------------------------------------------------------------------
-// Output: the same drawing to an SVG string and to an RGB buffer, both through `Typeset`.
-
-fn font() -> Result<&'static FontRef<'static>, PlotError> {
-    static FONT: OnceLock<Option<FontRef<'static>>> = OnceLock::new();
-    let f = FONT.get_or_init(|| {
-        // plotters' own text measuring (used by nothing that goes through `Typeset`, but
-        // by any direct plotters user of this binary) gets the same font.
-        let _ = plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, FONT_TTF);
-        FontRef::try_from_slice(FONT_TTF).ok()
-    });
-    f.as_ref().ok_or(PlotError::Font)
-}
-
 fn render(spec: &XySpec, height: u32, svg: &Path, png: &Path) -> Result<(), PlotError> {
-    let font = font()?;
+    output::prepare_fonts()?;
     let size = (FIGURE_WIDTH_PX, height);
-
-    let mut doc = String::new();
-    let glyphs = Rc::new(RefCell::new(String::new()));
-    {
-        let backend = Typeset { inner: SVGBackend::with_string(&mut doc, size), font, svg: Some(Rc::clone(&glyphs)) };
-        spec.draw(&backend.into_drawing_area())
-            .map_err(|detail| PlotError::Draw { path: svg.to_path_buf(), detail })?;
-    }
-    let doc = finish_svg(doc, &spec.title, &glyphs.borrow());
-    std::fs::write(svg, doc).map_err(|source| PlotError::Write { path: svg.to_path_buf(), source })?;
-
-    let mut rgb = vec![0u8; size.0 as usize * size.1 as usize * 3];
-    {
-        let backend = Typeset { inner: BitMapBackend::with_buffer(&mut rgb, size), font, svg: None };
-        spec.draw(&backend.into_drawing_area())
-            .map_err(|detail| PlotError::Draw { path: png.to_path_buf(), detail })?;
-    }
-    write_png(png, size, &rgb)
-}
-
-/// Adds the `<title>` after the opening tag and the collected text on top, before `</svg>`.
-fn finish_svg(mut doc: String, title: &str, glyphs: &str) -> String {
-    if let Some(end) = doc.rfind("</svg>") {
-        doc.insert_str(end, glyphs);
-    }
-    if let Some(open_end) = doc.find('>') {
-        doc.insert_str(open_end + 1, &format!("\n<title>{}</title>", xml_escape(title)));
-    }
-    doc
-}
-
-fn write_png(path: &Path, (w, h): (u32, u32), rgb: &[u8]) -> Result<(), PlotError> {
-    let write_err = |e: std::io::Error| PlotError::Write { path: path.to_path_buf(), source: e };
-    let encode_err = |e: png::EncodingError| write_err(std::io::Error::other(e));
-    let file = std::fs::File::create(path).map_err(write_err)?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w, h);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    enc.set_compression(png::Compression::Best);
-    enc.set_adaptive_filter(png::AdaptiveFilterType::Adaptive);
-    let mut writer = enc.write_header().map_err(encode_err)?;
-    writer.write_image_data(rgb).map_err(encode_err)?;
-    writer.finish().map_err(encode_err)
+    output::write_figure(&spec.title, size, svg, png, |doc| {
+        spec.draw(&SVGBackend::with_string(doc, size).into_drawing_area())
+    })
 }
 
 /// Escapes `& < > " '` for XML text and attributes.
@@ -779,7 +730,6 @@ pub fn xml_escape(s: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use ab_glyph::Font;
 
     #[test]
     fn percentile_labels_name_the_percentile_of_each_decade() {
@@ -799,9 +749,9 @@ mod tests {
 
     #[test]
     fn embedded_font_covers_every_character_the_figures_use() {
-        let font = font().expect("embedded font parses");
+        let font = ttf_parser::Face::parse(FONT_TTF, 0).expect("embedded font parses");
         for c in "µ±−ẑ₁₂ΔzuABCxyz0123456789%().,:/|–·≥ ".chars() {
-            assert_ne!(font.glyph_id(c).0, 0, "no glyph for {c:?}");
+            assert!(font.glyph_index(c).is_some_and(|g| g.0 != 0), "no glyph for {c:?}");
         }
     }
 }
