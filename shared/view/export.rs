@@ -24,7 +24,7 @@ use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use serde_json::Value;
+use serde_json::value::RawValue;
 
 /// The recording read from a run directory.
 pub const RECORDING_FILE: &str = "recording.mcap";
@@ -103,57 +103,48 @@ pub enum ExportError {
 #[derive(Debug, Default)]
 struct Fields<'a>(Vec<(String, Cow<'a, str>)>);
 
-fn skip_ws(s: &str) -> &str {
-    s.trim_start_matches([' ', '\t', '\n', '\r'])
-}
+/// A JSON object's members in text order, each value as the exact text it was written with.
+/// Not a `serde_json::Map`: it would keep one of two repeated keys, reprint numbers and nested
+/// JSON through `Value` instead of keeping their text, and keep text order only with
+/// `preserve_order`, which would reorder every other `Value` object finstack writes.
+struct Members<'a>(Vec<(String, &'a RawValue)>);
 
-/// The JSON value at the start of `s` (after optional whitespace), parsed by serde_json, and
-/// the text after it.
-fn next_token<T: serde::de::DeserializeOwned>(s: &str) -> Result<(T, &str), String> {
-    let mut stream = serde_json::Deserializer::from_str(s).into_iter::<T>();
-    let value = stream.next().ok_or("unexpected end of the JSON text")?.map_err(|e| e.to_string())?;
-    Ok((value, &s[stream.byte_offset()..]))
-}
-
-fn expect_end<'a>(rest: &str, fields: Vec<(String, Cow<'a, str>)>) -> Result<Fields<'a>, String> {
-    match skip_ws(rest) {
-        "" => Ok(Fields(fields)),
-        trailing => Err(format!("trailing characters after the object: {trailing:?}")),
+impl<'de: 'a, 'a> serde::Deserialize<'de> for Members<'a> {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        struct MembersVisitor<'a>(std::marker::PhantomData<&'a ()>);
+        impl<'de: 'a, 'a> serde::de::Visitor<'de> for MembersVisitor<'a> {
+            type Value = Members<'a>;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a JSON object")
+            }
+            fn visit_map<M: serde::de::MapAccess<'de>>(self, mut map: M) -> Result<Members<'a>, M::Error> {
+                let mut members = Vec::with_capacity(map.size_hint().unwrap_or(0));
+                while let Some(member) = map.next_entry::<String, &'de RawValue>()? {
+                    members.push(member);
+                }
+                Ok(Members(members))
+            }
+        }
+        deserializer.deserialize_map(MembersVisitor(std::marker::PhantomData))
     }
 }
 
 /// Parses a JSON object into its members, in text order, each value as its CSV cell: a string
 /// unescaped, `null` empty, anything else (numbers above all) exactly as written. Number text
-/// is never turned into an f64 and back, because serde_json's default float parsing is not
-/// always correctly rounded (`0.41000000000000003` would read back as `0.41`). serde_json
-/// does all the lexing (one `StreamDeserializer` per key and value); this only steps over the
-/// object's `{`, `:`, `,` and `}`.
+/// is never turned into an f64 and back: the cell must be the logger's own text.
 fn object_members(text: &str) -> Result<Fields<'_>, String> {
-    let mut rest = skip_ws(skip_ws(text).strip_prefix('{').ok_or("not a JSON object")?);
-    let mut fields = Vec::new();
-    if let Some(after) = rest.strip_prefix('}') {
-        return expect_end(after, fields);
-    }
-    loop {
-        let (key, after_key) = next_token::<String>(rest)?;
-        let value_text = skip_ws(skip_ws(after_key).strip_prefix(':').ok_or("expected ':' after a key")?);
-        let (value, after_value) = next_token::<Value>(value_text)?;
-        let raw = &value_text[..value_text.len() - after_value.len()];
-        let cell = match value {
-            Value::Null => Cow::Borrowed(""),
-            Value::String(s) => Cow::Owned(s),
+    let members: Members<'_> = serde_json::from_str(text).map_err(|e| e.to_string())?;
+    let mut fields = Vec::with_capacity(members.0.len());
+    for (key, raw) in members.0 {
+        let raw = raw.get();
+        let cell = match raw.as_bytes().first() {
+            Some(b'"') => Cow::Owned(serde_json::from_str::<String>(raw).map_err(|e| e.to_string())?),
+            _ if raw == "null" => Cow::Borrowed(""),
             _ => Cow::Borrowed(raw),
         };
         fields.push((key, cell));
-        rest = skip_ws(after_value);
-        if let Some(after) = rest.strip_prefix(',') {
-            rest = skip_ws(after);
-        } else if let Some(after) = rest.strip_prefix('}') {
-            return expect_end(after, fields);
-        } else {
-            return Err("expected ',' or '}' after a value".into());
-        }
     }
+    Ok(Fields(fields))
 }
 
 /// `<last topic component>.csv`, with characters other than letters, digits, `_`, `-` and `.`
