@@ -125,3 +125,16 @@ fn write_png(path: &Path, tree: &usvg::Tree) -> Result<(), PlotError> {
     writer.write_image_data(&rgb).map_err(encode_err)?;
     writer.finish().map_err(encode_err)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn embedded_font_covers_every_character_the_figures_use() {
+        let font = ttf_parser::Face::parse(FONT_TTF, 0).expect("embedded font parses");
+        for c in "µ±−ẑ₁₂ΔzuABCxyz0123456789%().,:/|–·≥ ".chars() {
+            assert!(font.glyph_index(c).is_some_and(|g| g.0 != 0), "no glyph for {c:?}");
+        }
+    }
+}
