@@ -1,0 +1,249 @@
+//! Reading a run directory: whatever of `config.toml`, `trajectory*.csv`, `summary.json`,
+//! `bench.json`, `*.hgrm` and `recording*.mcap` is there.
+
+use std::collections::BTreeMap;
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use super::{parse_err, read_text, ReportError, MEASURE_ORDER};
+use crate::config::Config;
+use crate::data::summary::RunSummary;
+use crate::data::trajectory::read_trajectory;
+use crate::model::cycle::TrajectoryRow;
+use crate::rt::latency::{parse_hgrm, Hgrm};
+use crate::wire::samples::command_flags;
+
+/// The `response` of one cycle, from the telemetry of `recording.mcap`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct CycleResponse {
+    pub(super) k: u64,
+    pub(super) response_us: f64,
+    pub(super) miss: bool,
+}
+
+/// The fields of a telemetry message the report needs (the rest is ignored).
+#[derive(Deserialize)]
+struct TelemetryTiming {
+    k: u64,
+    release_ns: u64,
+    publish_ns: u64,
+    flags: u32,
+}
+
+/// What the report takes from `config.toml`.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct ConfigFacts {
+    pub(super) name: String,
+    /// `[loop] period_s`, s.
+    pub(super) period_s: f64,
+    /// `[loop] deadline_s` (default: the period), s.
+    pub(super) deadline_s: f64,
+    /// `[loop] duration_s`, s.
+    pub(super) duration_s: f64,
+    /// `[controller] u_max_v`, V.
+    pub(super) u_max_v: f64,
+    /// `[reference] kind = "steps"`.
+    pub(super) steps: bool,
+    /// `[controller] discretization`.
+    pub(super) discretization: String,
+}
+
+impl ConfigFacts {
+    fn of(c: &Config) -> Self {
+        Self {
+            name: c.name.clone(),
+            period_s: c.loop_.period_s,
+            deadline_s: c.loop_.deadline_s(),
+            duration_s: c.loop_.duration_s,
+            u_max_v: c.controller.u_max_v,
+            steps: matches!(c.reference, crate::config::ReferenceConfig::Steps { .. }),
+            discretization: format!("{:?}", c.controller.discretization).to_lowercase(),
+        }
+    }
+
+    /// The same facts from a config this version cannot load (e.g. one written by a newer
+    /// finstack with fields this one does not know), read field by field; absent fields take
+    /// `Config::default()`'s values. `None` if the text is not TOML at all.
+    fn from_raw(text: &str) -> Option<Self> {
+        let v: toml::Value = toml::from_str(text).ok()?;
+        let d = Self::of(&Config::default());
+        let get = |sec: &str, key: &str| v.get(sec)?.get(key).cloned();
+        let num = |sec: &str, key: &str| {
+            let x = get(sec, key)?;
+            x.as_float().or_else(|| x.as_integer().map(|i| i as f64))
+        };
+        let text_of = |sec: &str, key: &str| get(sec, key)?.as_str().map(String::from);
+        let period_s = num("loop", "period_s").unwrap_or(d.period_s);
+        Some(Self {
+            name: v.get("name").and_then(|n| n.as_str()).map_or(d.name, String::from),
+            period_s,
+            deadline_s: num("loop", "deadline_s").unwrap_or(period_s),
+            duration_s: num("loop", "duration_s").unwrap_or(d.duration_s),
+            u_max_v: num("controller", "u_max_v").unwrap_or(d.u_max_v),
+            steps: text_of("reference", "kind").is_some_and(|k| k == "steps"),
+            discretization: text_of("controller", "discretization").unwrap_or(d.discretization),
+        })
+    }
+}
+
+/// Reads `config.toml`: with [`Config::from_toml_str`], else field by field with a note.
+fn read_config(path: &Path) -> Result<(ConfigFacts, Option<String>), ReportError> {
+    let text = read_text(path)?;
+    match Config::from_toml_str(&text) {
+        Ok(c) => Ok((ConfigFacts::of(&c), None)),
+        Err(e) => {
+            let note =
+                format!("config.toml does not load in this finstack ({e}); its settings were read field by field.");
+            ConfigFacts::from_raw(&text).map(|f| (f, Some(note))).ok_or_else(|| parse_err(path, e))
+        }
+    }
+}
+
+/// Everything found in a run directory; `None` / empty for what is absent.
+pub(super) struct RunData {
+    pub(super) dir: PathBuf,
+    pub(super) name: String,
+    pub(super) config: Option<ConfigFacts>,
+    pub(super) trajectory: Option<Vec<TrajectoryRow>>,
+    pub(super) summary: Option<RunSummary>,
+    pub(super) hgrms: Vec<(String, Hgrm)>,
+    /// Telemetry topic → cycles, from `recording.mcap`.
+    pub(super) telemetry: BTreeMap<String, Vec<CycleResponse>>,
+    pub(super) bench: Option<serde_json::Value>,
+    /// What the page should say about missing inputs.
+    pub(super) notes: Vec<String>,
+}
+
+impl RunData {
+    pub(super) fn load(dir: &Path) -> Result<Self, ReportError> {
+        if !dir.is_dir() {
+            return Err(ReportError::NotADirectory { path: dir.to_path_buf() });
+        }
+        let mut notes = Vec::new();
+        let config = optional(dir, "config.toml", read_config)?.map(|(facts, note)| {
+            notes.extend(note);
+            facts
+        });
+        // trajectory.csv plus the segments of restarted loggers (trajectory.1.csv, …), one row
+        // per cycle
+        let mut trajectory: Option<Vec<TrajectoryRow>> = None;
+        for n in 0.. {
+            let name = crate::stack::logger::segment_file("trajectory", "csv", n);
+            let Some(rows) = optional(dir, &name, |p| {
+                let file =
+                    std::fs::File::open(p).map_err(|source| ReportError::Read { path: p.to_path_buf(), source })?;
+                read_trajectory(BufReader::new(file)).map_err(|e| parse_err(p, e))
+            })?
+            else {
+                break;
+            };
+            trajectory.get_or_insert_with(Vec::new).extend(rows);
+        }
+        if let Some(rows) = &mut trajectory {
+            rows.sort_by_key(|r| r.k);
+            rows.dedup_by_key(|r| r.k);
+        }
+        let summary = optional(dir, "summary.json", |p| RunSummary::read(p).map_err(|e| parse_err(p, e)))?;
+        let bench: Option<serde_json::Value> =
+            optional(dir, "bench.json", |p| serde_json::from_str(&read_text(p)?).map_err(|e| parse_err(p, e)))?;
+        let mut telemetry: BTreeMap<String, Vec<CycleResponse>> = BTreeMap::new();
+        for path in crate::stack::logger::recording_segments(dir) {
+            for (topic, cycles) in read_telemetry(&path)? {
+                telemetry.entry(topic).or_default().extend(cycles);
+            }
+        }
+        for cycles in telemetry.values_mut() {
+            cycles.sort_by_key(|c| c.k);
+            cycles.dedup_by_key(|c| c.k);
+        }
+        let hgrms = read_hgrms(dir)?;
+        if trajectory.is_none() && hgrms.is_empty() {
+            return Err(ReportError::NothingToReport { dir: dir.to_path_buf() });
+        }
+        if trajectory.is_some() && config.is_none() {
+            notes.push("config.toml is absent: the command figure has no saturation limits.".into());
+        }
+        if dir.join("recording.mcap").is_file() && telemetry.is_empty() {
+            notes.push("recording.mcap holds no telemetry: no per-cycle response timeline.".into());
+        }
+        let name = summary
+            .as_ref()
+            .map(|s| s.name.clone())
+            .or_else(|| config.as_ref().map(|c| c.name.clone()))
+            .or_else(|| bench.as_ref().and_then(|b| b.get("config")?.as_str().map(String::from)))
+            .unwrap_or_else(|| dir.file_name().map_or("run".into(), |n| n.to_string_lossy().into_owned()));
+        Ok(Self { dir: dir.to_path_buf(), name, config, trajectory, summary, hgrms, telemetry, bench, notes })
+    }
+
+    /// True for a step reference (Figs. 11–12), false for a sine (Figs. 9–10).
+    pub(super) fn is_step(&self) -> bool {
+        if let Some(cfg) = &self.config {
+            return cfg.steps;
+        }
+        self.summary.as_ref().is_some_and(|s| !s.tracking.steps.is_empty())
+    }
+
+    /// The deadline, µs: from `summary.json`, else `bench.json`, else `config.toml`.
+    pub(super) fn deadline_us(&self) -> Option<f64> {
+        let from_summary = self.summary.as_ref().and_then(|s| s.deadline.as_ref()).map(|d| d.deadline_ns);
+        let from_bench = || self.bench.as_ref()?.get("deadline_ns")?.as_u64();
+        let from_config = || self.config.as_ref().map(|c| (c.deadline_s * 1e9).round() as u64);
+        from_summary.or_else(from_bench).or_else(from_config).map(|ns| ns as f64 / 1000.0)
+    }
+}
+
+/// `f(dir/name)` if that file exists, else `None`.
+fn optional<T>(
+    dir: &Path,
+    name: &str,
+    f: impl FnOnce(&Path) -> Result<T, ReportError>,
+) -> Result<Option<T>, ReportError> {
+    let p = dir.join(name);
+    if p.is_file() {
+        f(&p).map(Some)
+    } else {
+        Ok(None)
+    }
+}
+
+/// Every `*.hgrm` in `dir`, known measures first (see [`MEASURE_ORDER`]).
+fn read_hgrms(dir: &Path) -> Result<Vec<(String, Hgrm)>, ReportError> {
+    let rd = std::fs::read_dir(dir).map_err(|source| ReportError::Read { path: dir.to_path_buf(), source })?;
+    let mut found = Vec::new();
+    for entry in rd {
+        let path = entry.map_err(|source| ReportError::Read { path: dir.to_path_buf(), source })?.path();
+        if path.extension().is_some_and(|e| e == "hgrm") && path.is_file() {
+            let stem = path.file_stem().map_or(String::new(), |s| s.to_string_lossy().into_owned());
+            let h = parse_hgrm(&read_text(&path)?).map_err(|e| parse_err(&path, e))?;
+            found.push((stem, h));
+        }
+    }
+    let rank = |name: &str| MEASURE_ORDER.iter().position(|m| *m == name).unwrap_or(MEASURE_ORDER.len());
+    found.sort_by(|a, b| (rank(&a.0), &a.0).cmp(&(rank(&b.0), &b.0)));
+    Ok(found)
+}
+
+/// The `response` of every cycle of every `/fin/<id>/telemetry` channel of an MCAP file.
+fn read_telemetry(path: &Path) -> Result<BTreeMap<String, Vec<CycleResponse>>, ReportError> {
+    let bytes = std::fs::read(path).map_err(|source| ReportError::Read { path: path.to_path_buf(), source })?;
+    let mut out: BTreeMap<String, Vec<CycleResponse>> = BTreeMap::new();
+    // A file cut short in the middle of a write: read up to the last complete record.
+    for msg in mcap::MessageStream::new(&bytes).map_err(|e| parse_err(path, e))?.map_while(Result::ok) {
+        if !msg.channel.topic.ends_with("/telemetry") || msg.channel.message_encoding != "json" {
+            continue;
+        }
+        let t: TelemetryTiming = serde_json::from_slice(&msg.data)
+            .map_err(|e| parse_err(path, format!("{} message {}: {e}", msg.channel.topic, msg.sequence)))?;
+        out.entry(msg.channel.topic.clone()).or_default().push(CycleResponse {
+            k: t.k,
+            response_us: t.publish_ns.saturating_sub(t.release_ns) as f64 / 1000.0,
+            miss: t.flags & command_flags::DEADLINE_MISS != 0,
+        });
+    }
+    for cycles in out.values_mut() {
+        cycles.sort_by_key(|c| c.k);
+    }
+    Ok(out)
+}
