@@ -8,8 +8,11 @@
 //! [`POOL_BLOCK_BYTES`] bytes come from a static pool of [`POOL_BLOCKS`] blocks claimed and
 //! released with one atomic operation each — no lock, no syscall, no page fault (the pool is
 //! in `.bss`, locked by `mlockall`). Anything else that an RT thread allocates goes to the
-//! system allocator and is counted ([`rt_system_allocations`]): the loop's claim is that this
-//! count stays 0.
+//! system allocator and is counted ([`rt_system_allocations`]), and so is every block of
+//! system memory an RT thread frees ([`rt_system_frees`]: `free` takes the allocator's lock
+//! and may return pages to the kernel, as bad in the loop as `malloc`): the loop's claim is
+//! that both counts stay 0. [`pool_blocks_in_use`] tells whether the pool's blocks all came
+//! back (every loaned sample was sent or dropped).
 //!
 //! A binary installs it with `#[global_allocator] static ALLOC: RtAllocator = RtAllocator;`.
 
@@ -34,6 +37,7 @@ static POOL_ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
 static POOL_HIGH_WATER: AtomicU64 = AtomicU64::new(0);
 static POOL_EXHAUSTED: AtomicU64 = AtomicU64::new(0);
 static RT_SYSTEM_ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+static RT_SYSTEM_FREES: AtomicU64 = AtomicU64::new(0);
 static INSTALLED: AtomicBool = AtomicBool::new(false);
 
 thread_local! {
@@ -110,6 +114,9 @@ unsafe impl GlobalAlloc for RtAllocator {
         if pool_owns(ptr) {
             pool_free(ptr);
         } else {
+            if in_rt() {
+                RT_SYSTEM_FREES.fetch_add(1, Ordering::Relaxed);
+            }
             unsafe { System.dealloc(ptr, layout) }
         }
     }
@@ -144,25 +151,44 @@ pub fn leave_rt() {
 pub struct RtAllocStats {
     /// System-allocator calls made by RT threads. The loop's claim: 0.
     pub rt_system_allocations: u64,
+    /// Blocks of system memory freed by RT threads (whoever allocated them). The loop's
+    /// claim: 0. Absent from reports written before it was counted.
+    #[serde(default)]
+    pub rt_system_frees: u64,
     /// Blocks served from the fixed pool.
     pub pool_allocations: u64,
     /// Most pool blocks in use at once.
     pub pool_high_water: u64,
     /// Pool requests that found it full (each then counted as a system allocation).
     pub pool_exhausted: u64,
+    /// Pool blocks in use when the figures were taken.
+    #[serde(default)]
+    pub pool_in_use: u64,
 }
 
 /// The counters so far, or `None` when [`RtAllocator`] is not the global allocator.
 pub fn stats() -> Option<RtAllocStats> {
     INSTALLED.load(Ordering::Relaxed).then(|| RtAllocStats {
         rt_system_allocations: RT_SYSTEM_ALLOCATIONS.load(Ordering::Relaxed),
+        rt_system_frees: RT_SYSTEM_FREES.load(Ordering::Relaxed),
         pool_allocations: POOL_ALLOCATIONS.load(Ordering::Relaxed),
         pool_high_water: POOL_HIGH_WATER.load(Ordering::Relaxed),
         pool_exhausted: POOL_EXHAUSTED.load(Ordering::Relaxed),
+        pool_in_use: pool_blocks_in_use(),
     })
 }
 
 /// System-allocator calls made by RT threads so far.
 pub fn rt_system_allocations() -> u64 {
     RT_SYSTEM_ALLOCATIONS.load(Ordering::Relaxed)
+}
+
+/// Blocks of system memory freed by RT threads so far.
+pub fn rt_system_frees() -> u64 {
+    RT_SYSTEM_FREES.load(Ordering::Relaxed)
+}
+
+/// Pool blocks in use right now (0 when every pool allocation has been freed).
+pub fn pool_blocks_in_use() -> u64 {
+    u64::from(POOL_USED.load(Ordering::Relaxed).count_ones())
 }
