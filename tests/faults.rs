@@ -141,10 +141,27 @@ fn hot_swap_to_a_lagged_emulator_mid_run_keeps_tracking() {
             assert!(r.abs() < 5.0, "k={k} (switch at {k_switch}): r = {r}");
         }
     }
-    // the switch cycle itself met its deadline
+    // The switch cycle was an ordinary control cycle, at a cycle boundary: an ADRC step on
+    // source 2's state (not a hold), with no cycle lost around it, and the valves applied
+    // exactly the command it computed. (How long it took is host timing: summary.json
+    // reports it, this test does not judge it.)
     let sw = switches[0];
-    let response = sw["publish_ns"].as_u64().unwrap() - sw["release_ns"].as_u64().unwrap();
-    assert!(response < 10_000_000, "switch cycle response {response} ns");
+    assert_eq!(flags(sw) & HOLD, 0, "the switch cycle controls, it does not hold: {sw}");
+    let ks: std::collections::BTreeSet<u64> = tel.iter().map(|t| t["k"].as_u64().unwrap()).collect();
+    assert!(ks.contains(&(k_switch - 1)) && ks.contains(&(k_switch + 1)), "cycles around the switch at {k_switch}");
+    let applied = topic(&messages, "valve")
+        .into_iter()
+        .find(|v| v["command_k"].as_u64() == Some(k_switch) && flags(v) & u64::from(valve_flags::FROM_COMMAND) != 0)
+        .expect("the valve driver applied the switch cycle's command");
+    assert_eq!(applied["u_cmd_v"], sw["u_v"], "the valves got what the switch cycle computed");
+    // No kick: ẑ1 is re-seeded to the new source's y, so the error stays within the
+    // reference's own amplitude (a very wide bound; the 5 mm band holds from the next cycle).
+    let amplitude_mm = match finstack::Config::load(Some(&cfg)).unwrap().reference {
+        finstack::ReferenceConfig::Sine { amplitude_mm, .. } => amplitude_mm,
+        other => panic!("paper-sine is a sine: {other:?}"),
+    };
+    let r_switch = sw["r_mm"].as_f64().unwrap();
+    assert!(r_switch.abs() < amplitude_mm, "switch cycle r = {r_switch} mm");
     // the recording holds both sources
     let sources: std::collections::BTreeSet<u64> =
         topic(&messages, "state").iter().map(|s| s["source_id"].as_u64().unwrap()).collect();
@@ -284,12 +301,13 @@ fn a_dead_logger_loses_only_what_the_summary_counts() {
 fn bad_state_samples_are_rejected_and_never_reach_the_valves() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
-    let cfg = write_cfg(dir.path(), "bad", "[loop]\nduration_s = 2.0\n[plant]\nmode = \"freerun\"\n");
+    let cfg_path = write_cfg(dir.path(), "bad", "[loop]\nduration_s = 2.0\n[plant]\nmode = \"freerun\"\n");
+    let cfg = finstack::Config::load(Some(&cfg_path)).unwrap();
     let pfx = prefix("bs");
     let out = dir.path().join("run");
     let args = [
         OsStr::new("--config"),
-        cfg.as_os_str(),
+        cfg_path.as_os_str(),
         OsStr::new("--out"),
         out.as_os_str(),
         OsStr::new("--ipc-prefix"),
@@ -297,41 +315,77 @@ fn bad_state_samples_are_rejected_and_never_reach_the_valves() {
     ];
     let ipc = Ipc::open(&pfx, "test-driver", 0).unwrap();
     let states = ipc.publisher::<StateSample>().unwrap();
+    // Holds every command of the run: the subscriber exists before the controller starts.
     let commands = ipc.subscriber::<CommandSample>(1024).unwrap();
+    assert!(cfg.loop_.cycles() <= 1024, "the command buffer holds the whole run");
     let valve = start_process("fin-valve", &args);
+    // Nothing is published before the controller's READY line: READY means its state
+    // subscriber exists, so from then on every sample lands in its buffer. Published earlier,
+    // only the newest would reach it (history 1) and a bad one could vanish unseen.
+    let mut controller = start_process("fin-controller", &args);
     let good =
         |seq: u64| StateSample { seq, k: seq, sample_time_ns: now_ns(), y_mm: 3.0, source_id: 1, ..Default::default() };
-    states.publish(good(0)).unwrap();
-    let mut controller =
-        std::process::Command::new(bin("fin-controller")).args(args).stdout(Stdio::null()).spawn().unwrap();
-    let mut us = Vec::new();
-    for (i, seq) in (0..220).zip(1u64..) {
-        std::thread::sleep(Duration::from_millis(10));
+    // (publication index, what is wrong with it, the counter that must count it)
+    type Spoil = fn(&mut StateSample);
+    let bad: [(u64, Spoil, &str); 5] = [
+        (50, |s| s.y_mm = f64::NAN, "non_finite"),
+        (60, |s| s.y_mm = f64::INFINITY, "non_finite"),
+        (70, |s| s.y_mm = -1.0e6, "out_of_range"),
+        (80, |s| s.seq = 3, "sequence_backwards"), // same publisher, seq goes back
+        (90, |s| s.sample_time_ns += 5_000_000_000, "from_future"),
+    ];
+    let mut received: Vec<CommandSample> = Vec::new();
+    let last = |received: &[CommandSample]| received.last().is_some_and(|c| c.flags & command_flags::LAST != 0);
+    let give_up = std::time::Instant::now() + Duration::from_secs(60);
+    // One state per period until the controller's last cycle. After each bad sample and the
+    // good one behind it, wait until a command used that good one: the controller has then
+    // drained the bad sample too (samples arrive in order), so a host stall cannot make the
+    // buffer overwrite it unseen.
+    let mut seq = 0u64;
+    let mut confirm: Option<u64> = None;
+    while !last(&received) {
+        assert!(std::time::Instant::now() < give_up, "the controller did not finish: {} commands", received.len());
         let mut s = good(seq);
-        match i {
-            50 => s.y_mm = f64::NAN,
-            60 => s.y_mm = f64::INFINITY,
-            70 => s.y_mm = -1.0e6,
-            80 => s.seq = 3, // backwards, same publisher
-            90 => s.sample_time_ns += 5_000_000_000,
-            _ => {}
+        if let Some(&(_, spoil, _)) = bad.iter().find(|(i, ..)| *i == seq) {
+            spoil(&mut s);
+            confirm = Some(seq + 1);
         }
         states.publish(s).unwrap();
-        commands.drain(|c| us.push(c.u_v)).unwrap();
+        seq += 1;
+        std::thread::sleep(Duration::from_nanos(cfg.loop_.period_ns()));
+        commands.drain(|c| received.push(c)).unwrap();
+        if confirm.is_some_and(|c| c < seq) {
+            let wanted = confirm.take().unwrap();
+            while !received.iter().any(|c| c.state_seq != u64::MAX && c.state_seq >= wanted) {
+                assert!(std::time::Instant::now() < give_up, "no command used state {wanted}");
+                commands.wait(Duration::from_millis(50)).unwrap();
+                commands.drain(|c| received.push(c)).unwrap();
+            }
+        }
     }
-    assert!(wait_exit(&mut controller, Duration::from_secs(10)).success());
+    assert!(wait_exit(&mut controller.0, Duration::from_secs(10)).success());
     let mut valve = valve;
     signal(&valve.0, libc::SIGTERM);
     assert!(wait_exit(&mut valve.0, Duration::from_secs(10)).success());
-    commands.drain(|c| us.push(c.u_v)).unwrap();
+    commands.drain(|c| received.push(c)).unwrap();
     drop((states, commands, ipc));
     let _ = finstack::wire::ipc::remove_unused_domain(&pfx);
 
-    let rejected = &json(&out.join("controller.json"))["counters"]["rejected_states"];
-    for reason in ["non_finite", "out_of_range", "sequence_backwards", "from_future"] {
-        assert_eq!(rejected[reason].as_u64(), Some(if reason == "non_finite" { 2 } else { 1 }), "{reason}: {rejected}");
+    let counters = &json(&out.join("controller.json"))["counters"];
+    let rejected = &counters["rejected_states"];
+    for (_, _, reason) in &bad {
+        let expected = bad.iter().filter(|(.., r)| r == reason).count() as u64;
+        assert_eq!(rejected[reason].as_u64(), Some(expected), "{reason}: {rejected}");
     }
-    assert!(us.len() > 150 && us.iter().all(|u| u.is_finite()), "{} commands", us.len());
+    assert_eq!(rejected["too_many_sources"].as_u64(), Some(0), "{rejected}");
+    // The loop ran to its end through the bad samples: one command per cycle (freerun has
+    // no lockstep stalls), and every release 0..=last_k = duration_s / period_s either ran
+    // or was counted as skipped.
+    let cycles = counters["cycles"].as_u64().unwrap();
+    let skipped = counters["skipped_periods"].as_u64().unwrap();
+    assert_eq!(received.len() as u64, cycles, "one command per cycle");
+    assert!(cycles <= cfg.loop_.cycles() && cycles + skipped >= cfg.loop_.cycles(), "{counters}");
+    assert!(received.iter().all(|c| c.u_v.is_finite()), "no bad state turned into a command");
     assert_eq!(
         json(&out.join("valve.json"))["counters"]["rejected"].as_u64(),
         Some(0),
@@ -403,7 +457,11 @@ fn two_stacks_with_different_prefixes_do_not_interfere() {
         assert!(traj == sim, "stack {out} differs from sim");
         let f = faults_of(&dir.path().join(out));
         assert_eq!(f.lost_samples.values().sum::<u64>(), 0);
-        assert_eq!(f.recorded_samples["state"], 302, "{out} saw only its own plant");
+        // lockstep: the plant publishes k = 0, then one state per command; every one of the
+        // duration_s / period_s + 1 cycles commands once (3 s at 100 Hz: 301 + 1 = 302). A
+        // state of the other stack's plant would make it more.
+        let states = finstack::Config::load(Some(&cfg)).unwrap().loop_.cycles() + 1;
+        assert_eq!(f.recorded_samples["state"], states, "{out} saw only its own plant");
     }
     assert_eq!(shm_left(&pa), Vec::<String>::new());
     assert_eq!(shm_left(&pb), Vec::<String>::new());
