@@ -1,6 +1,6 @@
 //! The fin model of DESIGN.md §4 (paper eqs. 1–5).
 
-use finstack::{FinModel, FinPlant, FnSpec, PlantConfig, Wave};
+use finstack::{Config, FinModel, FinPlant, FnSpec, PlantConfig, ReferenceConfig, Wave};
 
 /// Values are a few tens of mm computed in a handful of operations.
 const EPS_MM: f64 = 1e-9;
@@ -37,7 +37,37 @@ fn reversing_u_mirrors_the_deflection_about_f() {
         let up = m.z_mm(u, t) - m.f_mm(t);
         let down = m.z_mm(-u, t) - m.f_mm(t);
         assert!((down + up).abs() < EPS_MM, "u={u}: {down} vs {up}");
-        assert!(up > 0.0 || u > 1.5, "positive u bends toward +z for moderate u (u={u}, z̄={up})");
+    }
+}
+
+/// DESIGN.md §4: the direction is sign(u), so u > 0 bends the fin toward +z. Not for every
+/// u: the kinematics fold over at large |u| (θ grows past 90°, ψ − θ past 180°) and z̄ falls
+/// again. What the controller needs (a fixed b0 > 0, paper eq. 20) is that from u = 0 up to
+/// the peak of z̄ the deflection is positive and rises with u, and that this range reaches
+/// the paper's ±70 mm sine on both sides of f. Checked on the paper's sine scenario (Table 1,
+/// the default config) over its whole run.
+#[test]
+fn positive_u_bends_toward_plus_z_rising_to_a_peak_beyond_the_paper_sine() {
+    let cfg = Config::default();
+    let m = FinModel::new(&cfg.plant);
+    let ReferenceConfig::Sine { amplitude_mm, offset_mm, .. } = cfg.reference else {
+        panic!("the default config is the paper's sine");
+    };
+    const DU_V: f64 = 1e-3; // input resolution of the walk, V
+    for i in 0..=10 {
+        let t = i as f64 * cfg.loop_.duration_s / 10.0;
+        let z_bar = |u: f64| m.z_mm(u, t) - m.f_mm(t);
+        // walk up from u = 0 while z̄ rises, to its peak (or the input limit)
+        let (mut u, mut peak) = (0.0, 0.0);
+        while u + DU_V <= cfg.controller.u_max_v && z_bar(u + DU_V) > peak {
+            u += DU_V;
+            peak = z_bar(u);
+        }
+        assert!(u > 0.0 && peak > 0.0, "t={t}: z̄ must rise from 0 for u > 0, z̄({DU_V}) = {}", z_bar(DU_V));
+        // both extremes of the sine lie within f ± z̄_peak
+        let f = m.f_mm(t);
+        assert!(f + peak >= offset_mm + amplitude_mm, "t={t}: +z reaches {} (u = {u} V)", f + peak);
+        assert!(f - peak <= offset_mm - amplitude_mm, "t={t}: −z reaches {} (u = {u} V)", f - peak);
     }
 }
 
