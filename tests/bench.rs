@@ -15,11 +15,25 @@ mod common;
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
+/// `--ipc-samples`: hops timed per IPC transport.
+const IPC_SAMPLES: u64 = 300;
+
 fn bench(out: &Path, prefix: &str, load: &str, path_env: Option<&str>) -> (BenchReport, String, String) {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_finstack"));
-    cmd.args(["bench", "--quiet", "--duration", "2", "--pairs", "1", "--ipc-samples", "300", "--load", load])
-        .args(["--ipc-prefix", prefix, "--out"])
-        .arg(out);
+    cmd.args([
+        "bench",
+        "--quiet",
+        "--duration",
+        "2",
+        "--pairs",
+        "1",
+        "--ipc-samples",
+        &IPC_SAMPLES.to_string(),
+        "--load",
+        load,
+    ])
+    .args(["--ipc-prefix", prefix, "--out"])
+    .arg(out);
     if let Some(p) = path_env {
         cmd.env("PATH", p);
     }
@@ -79,7 +93,8 @@ fn a_short_bench_under_cpu_load_yields_well_formed_outputs() {
     assert!(r.ratios[0].wake_p50 > 0.0);
     assert_eq!(r.ipc.len(), 4, "{:?}", r.ipc);
     for h in &r.ipc {
-        assert_eq!(h.latency_ns.count, 300, "{}", h.transport);
+        // one value per timed hop: exactly what --ipc-samples asked for
+        assert_eq!(h.latency_ns.count, IPC_SAMPLES, "{}", h.transport);
     }
     assert!(r.tools.stress_ng.contains("--cpu 2"), "{}", r.tools.stress_ng);
     assert!(r.scheduling.contains_key("baseline") && r.scheduling.contains_key("fin-controller"));

@@ -128,9 +128,13 @@ fn export_of_a_live_run_has_one_row_per_message() {
 
     let files = export_csv(&run).unwrap();
     let counts = mcap_counts(&run.join("recording.mcap"));
+    // Lockstep: every one of the duration_s / period_s + 1 cycles (2 s at 100 Hz: 201) sends
+    // a telemetry sample and a command, the valve applies each command and the plant answers
+    // each with a state, so every topic has at least one message per cycle.
+    let cycles = finstack::Config::load(Some(&config)).unwrap().loop_.cycles();
     for topic in ["command", "state", "telemetry", "valve"] {
         let n = counts.get(topic).copied().unwrap_or(0);
-        assert!(n > 100, "{topic}: {n} messages in a 2 s run at 100 Hz");
+        assert!(n as u64 >= cycles, "{topic}: {n} messages in a run of {cycles} cycles");
         let (header, _) = read_csv(&run.join(format!("{topic}.csv")));
         assert_eq!(header[2], "seq", "{topic}: fields in struct order");
     }

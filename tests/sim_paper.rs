@@ -9,8 +9,17 @@ use std::process::Command;
 
 use finstack::{read_trajectory, RunSummary, TRAJECTORY_HEADER};
 
+fn config_path(config: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config").join(config)
+}
+
+/// The loop settings of one of the repository's configs.
+fn loop_of(config: &str) -> finstack::config::LoopConfig {
+    finstack::Config::load(Some(&config_path(config))).unwrap().loop_
+}
+
 fn sim(config: &str, out: &Path) -> RunSummary {
-    let cfg = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config").join(config);
+    let cfg = config_path(config);
     let status = Command::new(env!("CARGO_BIN_EXE_finstack"))
         .args(["sim", "--config"])
         .arg(&cfg)
@@ -26,15 +35,17 @@ fn sim(config: &str, out: &Path) -> RunSummary {
 fn sine_tracks_within_5_mm_after_the_first_second() {
     let dir = tempfile::tempdir().unwrap();
     let s = sim("paper-sine.toml", dir.path());
-    assert_eq!(s.cycles, 1001);
+    // one cycle per k = 0..=duration_s / period_s (10 s at 100 Hz: 1001)
+    let lp = loop_of("paper-sine.toml");
+    assert_eq!(s.cycles, lp.cycles());
     assert!(s.tracking.max_abs_error_after_1s_mm < 5.0, "{:?}", s.tracking);
     assert!(s.tracking.max_abs_observer_error_after_1s_mm < 5.0, "ẑ1 must follow z: {:?}", s.tracking);
     // the trajectory file has the contract's header and one row per cycle
     let text = std::fs::read_to_string(dir.path().join("trajectory.csv")).unwrap();
     assert_eq!(text.lines().next(), Some(TRAJECTORY_HEADER));
     let rows = read_trajectory(text.as_bytes()).unwrap();
-    assert_eq!(rows.len(), 1001);
-    assert!(rows.iter().enumerate().all(|(i, r)| r.k == i as u64 && r.t_s == i as f64 * 0.01));
+    assert_eq!(rows.len() as u64, lp.cycles());
+    assert!(rows.iter().enumerate().all(|(i, r)| r.k == i as u64 && r.t_s == i as f64 * lp.period_s));
     // and it really swings both ways (the |u|/sign(u) reading of eq. 1)
     let (lo, hi) = rows.iter().fold((0.0f64, 0.0f64), |(lo, hi), r| (lo.min(r.z_mm), hi.max(r.z_mm)));
     assert!(lo < -65.0 && hi > 65.0, "z range {lo}..{hi}");
@@ -44,7 +55,8 @@ fn sine_tracks_within_5_mm_after_the_first_second() {
 fn steps_respond_within_half_a_second_without_overshoot() {
     let dir = tempfile::tempdir().unwrap();
     let s = sim("paper-step.toml", dir.path());
-    assert_eq!(s.cycles, 901);
+    // one cycle per k = 0..=duration_s / period_s (9 s at 100 Hz: 901)
+    assert_eq!(s.cycles, loop_of("paper-step.toml").cycles());
     let targets: Vec<f64> = s.tracking.steps.iter().map(|st| st.target_mm).collect();
     assert_eq!(targets, [35.0, 70.0, 55.0]);
     for st in &s.tracking.steps {

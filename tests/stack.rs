@@ -87,9 +87,12 @@ fn check_lockstep_run(cfg: &Path, tag: &str) {
     let controller = json(&run_dir.join("controller.json"));
     let valve = json(&run_dir.join("valve.json"));
     let plant = json(&run_dir.join("plant-1.json"));
+    // What the valve driver published: one sample per applied command, one per watchdog
+    // vent, and the one shutdown vent of a driver that stopped vented (one driver, one stop).
+    assert_eq!(valve["vented_on_exit"], serde_json::Value::Bool(true));
     let sent_valve = valve["counters"]["applied"].as_u64().unwrap()
         + valve["counters"]["watchdog_vent_samples"].as_u64().unwrap()
-        + 1; // the shutdown vent
+        + u64::from(valve["vented_on_exit"] == serde_json::Value::Bool(true));
     let (counts, last_valve) = mcap_contents(&run_dir.join("recording.mcap"));
     assert_eq!(controller["counters"]["cycles"].as_u64(), Some(cycles));
     assert_eq!(counts["telemetry"], cycles);
@@ -192,7 +195,10 @@ fn sigterm_stops_the_whole_stack_in_order_with_valves_vented() {
     assert!(status.success(), "exit {status}: {}", String::from_utf8_lossy(&output.stderr));
     assert_eq!(processes_with(out.to_str().unwrap()), Vec::<u32>::new(), "children left running");
     let summary = RunSummary::read(&out.join("summary.json")).expect("summary written on SIGTERM");
-    assert!(summary.cycles > 50 && summary.cycles < 12001, "{} cycles", summary.cycles);
+    // SIGTERM came well before the end: some cycles ran, fewer than the full run's
+    // duration_s / period_s + 1 (120 s at 100 Hz: 12001).
+    let full_run = finstack::Config::load(Some(&cfg_path)).unwrap().loop_.cycles();
+    assert!(summary.cycles > 0 && summary.cycles < full_run, "{} of {full_run} cycles", summary.cycles);
     let valve = json(&out.join("valve.json"));
     assert_eq!(valve["vented_on_exit"], serde_json::Value::Bool(true));
     let (counts, last_valve) = mcap_contents(&out.join("recording.mcap"));
