@@ -21,6 +21,10 @@ use crate::wire::samples::{state_flags, valve_flags, StateSample, ValveSample};
 /// Lockstep: how often an idle emulator re-offers its current state to late subscribers.
 pub const LOCKSTEP_IDLE_POLL: Duration = Duration::from_millis(10);
 
+/// Valve samples the emulator's subscriber holds unread; the lockstep loop's reused buffer
+/// has the same capacity, so a wake never grows it.
+pub const VALVE_BUFFER: usize = 64;
+
 /// In freerun, a valve output older than this many periods is treated as vented.
 pub const VALVE_SILENT_PERIODS: u64 = 3;
 
@@ -78,7 +82,7 @@ impl PlantEmulator {
             mode: cfg.plant.mode,
             source_id: cfg.plant.source_id,
             tick_ns: (step_s * 1e9).round() as u64,
-            valve: ipc.subscriber::<ValveSample>(64)?,
+            valve: ipc.subscriber::<ValveSample>(VALVE_BUFFER)?,
             state: ipc.publisher::<StateSample>()?,
             seq: 0,
             counters: PlantCounters::default(),
@@ -117,8 +121,10 @@ impl PlantEmulator {
     }
 
     fn run_lockstep(&mut self) -> Result<(), IpcError> {
-        // Reused across wakes: the loop allocates only if a wake brings more than 64 samples.
-        let mut received: Vec<ValveSample> = Vec::with_capacity(64);
+        // Allocated once, reused by every wake: a drain brings at most the subscriber's
+        // VALVE_BUFFER samples (plus any that land while it drains, after which the grown
+        // buffer is kept too).
+        let mut received: Vec<ValveSample> = Vec::with_capacity(VALVE_BUFFER);
         while !termination_requested() {
             self.valve.wait(LOCKSTEP_IDLE_POLL)?;
             received.clear();
