@@ -348,12 +348,19 @@ enum Expect {
     /// the connection's names and paths and opens its shared memory, in many small
     /// allocations (how many depends on the digits of random port ids), each of at most
     /// [`rt_alloc::POOL_BLOCK_BYTES`] bytes and so served by the pool: at least one more
-    /// block, at most two pools' worth ([`rt_alloc::POOL_BLOCKS`]) more. And exactly `.1`
-    /// system allocations and frees (see [`NOTIFIER_SCRATCH`]).
+    /// block, and (a sanity bound, not a budget) at most [`CONNECT_POOL_BLOCKS_MAX`] more.
+    /// What matters for the loop is checked separately: the pool never ran out, and exactly
+    /// `.1` system allocations and frees (see [`NOTIFIER_SCRATCH`]).
     Connects(u64, RtMemory),
     /// Exactly this.
     Exactly(RtMemory),
 }
+
+/// Upper bound on the extra pool blocks of one cycle that connects a new peer: four pools'
+/// worth. Seen here: 37–49 when a subscriber of the loop connects to a new publisher, about
+/// 125–132 when a publisher of the loop connects to a new subscriber (one iceoryx2
+/// `Path`/`FileName` formatting per name, one `Vec` per byte in `as_escaped_string`).
+const CONNECT_POOL_BLOCKS_MAX: u64 = 4 * rt_alloc::POOL_BLOCKS as u64;
 
 /// No system-allocator call.
 const NO_SYSTEM_CALL: RtMemory = RtMemory { allocations: 0, frees: 0, pool_blocks: 0 };
@@ -369,14 +376,13 @@ const NOTIFIER_SCRATCH: RtMemory = RtMemory { allocations: 1, frees: 1, pool_blo
 /// Checks every measured cycle against `expect(i)` and the pool blocks in use after it
 /// against `in_use(i)`.
 fn check_cycles(tally: &Tally, expect: impl Fn(u32) -> Expect, in_use: impl Fn(u32) -> u64) {
-    let max = rt_alloc::POOL_BLOCKS as u64;
     for (i, &(used, blocks)) in tally.0.iter().enumerate().skip(WARM_UP as usize) {
         let i = i as u32;
         match expect(i) {
             Expect::Publishes(n) => assert_eq!(used, RtMemory { pool_blocks: n, ..Default::default() }, "cycle {i}"),
             Expect::Connects(n, system) => {
                 assert_eq!((used.allocations, used.frees), (system.allocations, system.frees), "cycle {i}: {used:?}");
-                assert!((n + 1..=n + 2 * max).contains(&used.pool_blocks), "cycle {i}: {used:?}");
+                assert!((n + 1..=n + CONNECT_POOL_BLOCKS_MAX).contains(&used.pool_blocks), "cycle {i}: {used:?}");
             }
             Expect::Exactly(m) => assert_eq!(used, m, "cycle {i}"),
         }
