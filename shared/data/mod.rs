@@ -1,6 +1,6 @@
 //! The files a run directory holds and every reader agrees on: `trajectory.csv`,
 //! `summary.json`, and the directory `finstack sim` writes.
 
-pub mod sim_dir;
+pub(crate) mod sim_dir;
 pub mod summary;
-pub mod trajectory;
+pub(crate) mod trajectory;

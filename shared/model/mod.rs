@@ -2,9 +2,9 @@
 //! is deterministic, so `finstack sim` and the processes of `finstack run` agree bit for bit.
 
 pub mod adrc;
-pub mod cycle;
-pub mod fin_model;
-pub mod metrics;
-pub mod reference;
-pub mod sim;
-pub mod valve_channels;
+pub(crate) mod cycle;
+pub(crate) mod fin_model;
+pub(crate) mod metrics;
+pub(crate) mod reference;
+pub(crate) mod sim;
+pub(crate) mod valve_channels;

@@ -4,7 +4,7 @@
 pub mod baseline;
 pub mod bench;
 pub mod faults;
-pub mod ipc_bench;
-pub mod launcher;
-pub mod merge;
-pub mod swap;
+pub(crate) mod ipc_bench;
+pub(crate) mod launcher;
+pub(crate) mod merge;
+pub(crate) mod swap;

@@ -15,7 +15,7 @@
 
 pub mod alloc;
 pub mod latency;
-pub mod platform;
+pub(crate) mod platform;
 
 use std::io::Write;
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -4,7 +4,7 @@
 pub mod claim;
 pub mod controller;
 pub mod logger;
-pub mod plant;
+pub(crate) mod plant;
 pub mod process;
 pub mod service;
-pub mod valve_driver;
+pub(crate) mod valve_driver;

@@ -250,11 +250,6 @@ impl ValveDriver {
         }
     }
 
-    /// The channels currently applied.
-    pub fn channels(&self) -> ValveChannels {
-        self.channels
-    }
-
     /// The `actuation` histogram.
     pub fn actuation(&self) -> &LatencyHistogram {
         &self.actuation
