@@ -24,9 +24,7 @@ use serde::{Deserialize, Serialize};
 
 /// CLOCK_MONOTONIC now, in nanoseconds. Comparable across processes on one host.
 pub fn now_ns() -> u64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: valid pointer to a timespec; CLOCK_MONOTONIC always exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    let ts = rustix::time::clock_gettime(rustix::time::ClockId::Monotonic);
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
@@ -34,12 +32,10 @@ pub fn now_ns() -> u64 {
 /// only when a termination signal was received (see [`termination_requested`]); other
 /// interruptions resume the same absolute sleep.
 pub fn sleep_until_ns(t_ns: u64) {
-    let ts = libc::timespec { tv_sec: (t_ns / 1_000_000_000) as libc::time_t, tv_nsec: (t_ns % 1_000_000_000) as _ };
+    let ts = rustix::time::Timespec { tv_sec: (t_ns / 1_000_000_000) as _, tv_nsec: (t_ns % 1_000_000_000) as _ };
     loop {
-        // SAFETY: valid timespec; a null remainder is allowed with TIMER_ABSTIME.
-        let rc =
-            unsafe { libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut()) };
-        if rc != libc::EINTR || termination_requested() {
+        let rc = rustix::thread::clock_nanosleep_absolute(rustix::time::ClockId::Monotonic, &ts);
+        if rc != Err(rustix::io::Errno::INTR) || termination_requested() {
             return;
         }
     }
@@ -130,6 +126,8 @@ extern "C" fn on_termination(_sig: libc::c_int) {
 /// Installs SIGINT/SIGTERM handlers that only set a flag (no `SA_RESTART`, so blocking calls
 /// return and the loop can look at [`termination_requested`]).
 pub fn install_termination_handler() {
+    // Stays libc: rustix has no sigaction, nix's is unsafe as well, and signal-hook sets the
+    // SA_RESTART that would keep blocking waits from returning.
     // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
     unsafe {
         let mut action: libc::sigaction = std::mem::zeroed();
@@ -210,8 +208,7 @@ pub fn setup(req: &RtRequest) -> Result<(RtReport, RtGuard), RtSetupError> {
             // later mmap past the limit fail (iceoryx2's segments among them). Lock only what
             // is mapped now, if it fits, and say so.
             Some(limit) if !has_capability(CAP_IPC_LOCK) => {
-                // SAFETY: plain syscall.
-                let current = unsafe { libc::mlockall(libc::MCL_CURRENT) } == 0;
+                let current = rustix::mm::mlockall(rustix::mm::MlockAllFlags::CURRENT).is_ok();
                 warnings.push(format!(
                     "memory lock limit (RLIMIT_MEMLOCK) is {} KiB: {}; raise it for a fully locked process (ulimit -l unlimited, systemd LimitMEMLOCK=infinity)",
                     limit / 1024,
@@ -222,18 +219,15 @@ pub fn setup(req: &RtRequest) -> Result<(RtReport, RtGuard), RtSetupError> {
                     }
                 ));
             }
-            _ => {
-                // SAFETY: plain syscall.
-                if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
-                    warnings.push(format!("mlockall refused: {}", std::io::Error::last_os_error()));
-                } else {
-                    locked = true;
-                }
-            }
+            _ => match rustix::mm::mlockall(rustix::mm::MlockAllFlags::CURRENT | rustix::mm::MlockAllFlags::FUTURE) {
+                Ok(()) => locked = true,
+                Err(e) => warnings.push(format!("mlockall refused: {e}")),
+            },
         }
     }
     if let Some(prio) = req.fifo_priority {
         let param = libc::sched_param { sched_priority: prio };
+        // Stays libc: neither rustix nor nix wraps sched_setscheduler.
         // SAFETY: valid sched_param for the calling thread.
         if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
             warnings.push(format!("SCHED_FIFO {prio} refused: {}", std::io::Error::last_os_error()));
@@ -289,18 +283,14 @@ pub fn has_capability(cap: u32) -> bool {
         .is_some_and(|bits| bits & (1 << cap) != 0)
 }
 
-fn rlimit(resource: libc::__rlimit_resource_t) -> Option<u64> {
-    let mut lim = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
-    // SAFETY: getrlimit into a valid struct.
-    if unsafe { libc::getrlimit(resource, &mut lim) } != 0 || lim.rlim_cur == libc::RLIM_INFINITY {
-        return None;
-    }
-    Some(lim.rlim_cur)
+/// The soft limit of `resource`, or `None` when unlimited.
+fn rlimit(resource: rustix::process::Resource) -> Option<u64> {
+    rustix::process::getrlimit(resource).current
 }
 
 /// The soft `RLIMIT_MEMLOCK` in bytes, or `None` when unlimited.
 pub fn memlock_limit() -> Option<u64> {
-    rlimit(libc::RLIMIT_MEMLOCK)
+    rlimit(rustix::process::Resource::Memlock)
 }
 
 /// What the stack's processes will be refused, found before any of them starts: SCHED_FIFO up
@@ -308,7 +298,7 @@ pub fn memlock_limit() -> Option<u64> {
 pub fn preflight(max_priority: i32, cores: &[usize]) -> Vec<String> {
     let mut refused = Vec::new();
     if !has_capability(CAP_SYS_NICE) {
-        let rtprio = rlimit(libc::RLIMIT_RTPRIO).unwrap_or(u64::MAX);
+        let rtprio = rlimit(rustix::process::Resource::Rtprio).unwrap_or(u64::MAX);
         if rtprio < max_priority as u64 {
             refused.push(format!(
                 "SCHED_FIFO {max_priority} needs CAP_SYS_NICE or RLIMIT_RTPRIO >= {max_priority} (it is {rtprio})"
@@ -330,7 +320,8 @@ pub fn preflight(max_priority: i32, cores: &[usize]) -> Vec<String> {
 
 /// The calling thread's scheduling policy and priority, read back from the kernel.
 pub fn current_policy() -> (String, i32) {
-    // SAFETY: plain syscalls on the calling thread.
+    // Stays libc: neither rustix nor nix wraps sched_getscheduler/sched_getparam.
+    // SAFETY: plain syscalls on the calling thread, into a valid sched_param.
     let (policy, prio) = unsafe {
         let mut param = libc::sched_param { sched_priority: 0 };
         libc::sched_getparam(0, &mut param);
@@ -354,10 +345,9 @@ pub fn prefault_stack(bytes: usize) {
     const CHUNK: usize = 64 * 1024;
     fn touch(remaining: usize) {
         let mut buf = [0u8; CHUNK];
-        // SAFETY: writing to a local buffer; volatile so the touch is not optimised away.
-        unsafe { std::ptr::write_volatile(buf.as_mut_ptr(), 1) };
         for i in (0..CHUNK).step_by(4096) {
-            // SAFETY: in bounds.
+            // Stays unsafe: std has no safe volatile write, and a plain one may be optimised away.
+            // SAFETY: i < CHUNK, so the pointer is inside the local buffer.
             unsafe { std::ptr::write_volatile(buf.as_mut_ptr().add(i), 1) };
         }
         if remaining > CHUNK {

@@ -32,13 +32,9 @@ fn read(path: &str) -> Option<String> {
 impl HostInfo {
     /// Reads the facts of this machine.
     pub fn current() -> Self {
-        // SAFETY: uname fills a zeroed struct.
-        let (release, version, node) = unsafe {
-            let mut u: libc::utsname = std::mem::zeroed();
-            libc::uname(&mut u);
-            let s = |b: &[libc::c_char]| std::ffi::CStr::from_ptr(b.as_ptr()).to_string_lossy().into_owned();
-            (s(&u.release), s(&u.version), s(&u.nodename))
-        };
+        let u = rustix::system::uname();
+        let s = |c: &std::ffi::CStr| c.to_string_lossy().into_owned();
+        let (release, version, node) = (s(u.release()), s(u.version()), s(u.nodename()));
         let cpuinfo = read("/proc/cpuinfo").unwrap_or_default();
         let cpu_model = cpuinfo
             .lines()

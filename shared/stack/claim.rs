@@ -16,7 +16,7 @@
 
 use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, Write};
-use std::os::fd::{AsRawFd, FromRawFd, RawFd};
+use std::os::fd::{AsRawFd, BorrowedFd, FromRawFd, RawFd};
 use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::path::PathBuf;
 
@@ -91,11 +91,9 @@ impl FinClaim {
     pub fn acquire(prefix: &str, fin: u32, holder: &str) -> Result<FinClaim, ClaimError> {
         let path = claim_path(prefix, fin);
         let mut file = open_claim_file(&path)?;
-        // SAFETY: flock on an fd we own.
-        if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
-            let err = std::io::Error::last_os_error();
-            if err.raw_os_error() != Some(libc::EWOULDBLOCK) {
-                return Err(ClaimError::Io { path, source: err });
+        if let Err(err) = rustix::fs::flock(&file, rustix::fs::FlockOperation::NonBlockingLockExclusive) {
+            if err != rustix::io::Errno::WOULDBLOCK {
+                return Err(ClaimError::Io { path, source: err.into() });
             }
             let mut text = String::new();
             let _ = file.read_to_string(&mut text);
@@ -115,6 +113,7 @@ impl FinClaim {
         let path = claim_path(prefix, fin);
         if let Some(fd) = std::env::var(CLAIM_FD_ENV).ok().and_then(|v| v.parse::<RawFd>().ok()) {
             if is_same_file(fd, &path) {
+                // Stays unsafe: taking ownership of an inherited fd has no safe API.
                 // SAFETY: the fd was inherited open from the launcher and is ours alone now.
                 let file = unsafe { File::from_raw_fd(fd) };
                 return Ok(FinClaim { file, path });
@@ -136,20 +135,17 @@ impl FinClaim {
     /// For a `pre_exec` hook: lets the child inherit `fd` across `exec` (clears
     /// `FD_CLOEXEC`). Async-signal-safe.
     pub fn keep_open_in_child(fd: RawFd) -> std::io::Result<()> {
-        // SAFETY: fcntl on an fd of this (forked) process.
-        if unsafe { libc::fcntl(fd, libc::F_SETFD, 0) } != 0 {
-            return Err(std::io::Error::last_os_error());
-        }
-        Ok(())
+        // Stays unsafe: a raw fd (all a 'static pre_exec hook can hold) has no safe borrow.
+        // SAFETY: the caller's fd (the claim's) is open in this forked process during the call.
+        let fd = unsafe { BorrowedFd::borrow_raw(fd) };
+        rustix::io::fcntl_setfd(fd, rustix::io::FdFlags::empty()).map_err(std::io::Error::from)
     }
 }
 
-/// Whether the open fd `fd` is the file at `path` (same device and inode).
+/// Whether the open fd `fd` is the file at `path` (same device and inode). Reads the fd's
+/// file through `/proc/self/fd` (the kernel's link to the open file, even a renamed one), so
+/// that a number that is not an open fd of ours is never borrowed as one; not open: false.
 fn is_same_file(fd: RawFd, path: &std::path::Path) -> bool {
-    // SAFETY: fstat into a zeroed struct; an invalid fd just fails.
-    let mut st: libc::stat = unsafe { std::mem::zeroed() };
-    if unsafe { libc::fstat(fd, &mut st) } != 0 {
-        return false;
-    }
-    std::fs::metadata(path).is_ok_and(|m| m.dev() == st.st_dev && m.ino() == st.st_ino)
+    let Ok(st) = std::fs::metadata(format!("/proc/self/fd/{fd}")) else { return false };
+    std::fs::metadata(path).is_ok_and(|m| m.dev() == st.dev() && m.ino() == st.ino())
 }

@@ -648,16 +648,10 @@ fn report_write_error(path: &Path, e: &str) {
 
 /// ` (filesystem of DIR: N KiB free)`, from statvfs(3) of the file's directory.
 fn filesystem_note(path: &Path) -> String {
-    use std::os::unix::ffi::OsStrExt;
     let dir = path.parent().unwrap_or(Path::new("."));
-    let Ok(c) = std::ffi::CString::new(dir.as_os_str().as_bytes()) else { return String::new() };
-    // SAFETY: statvfs writes into the zeroed struct; `c` is a valid C string.
-    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
-    if unsafe { libc::statvfs(c.as_ptr(), &mut st) } != 0 {
-        return String::new();
-    }
-    let free = st.f_bavail as u64 * st.f_frsize as u64;
-    let total = st.f_blocks as u64 * st.f_frsize as u64;
+    let Ok(st) = rustix::fs::statvfs(dir) else { return String::new() };
+    let free = st.f_bavail * st.f_frsize;
+    let total = st.f_blocks * st.f_frsize;
     format!(" (filesystem of {}: {} of {} KiB free)", dir.display(), free / 1024, total / 1024)
 }
 

@@ -27,8 +27,10 @@ pub fn set_process_name(name: &str) {
     let mut buf = [0u8; 16];
     let n = name.len().min(15);
     buf[..n].copy_from_slice(&name.as_bytes()[..n]);
-    // SAFETY: PR_SET_NAME reads a NUL-terminated string of at most 16 bytes.
-    unsafe { libc::prctl(libc::PR_SET_NAME, buf.as_ptr() as libc::c_ulong, 0, 0, 0) };
+    // buf[15] is always NUL, so the name ends at the first NUL (as prctl would read it).
+    if let Ok(c) = std::ffi::CStr::from_bytes_until_nul(&buf) {
+        let _ = rustix::thread::set_name(c);
+    }
 }
 
 /// Runs `role` with `args` (and, for the plant, an optional `source_id` override) as this

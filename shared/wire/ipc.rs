@@ -414,6 +414,7 @@ pub fn remove_unused_domain(prefix: &str) -> Result<bool, IpcError> {
     if alive > 0 {
         return Ok(false);
     }
+    // Stays unsafe: iceoryx2 offers this removal only as an unsafe fn (it cannot see our callers).
     // SAFETY: no node of this prefix exists; the caller guarantees none is being created.
     let removed = unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&cfg) };
     Ok(removed.is_ok())
