@@ -289,7 +289,7 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     let claim = FinClaim::acquire(&cfg.ipc.prefix, cfg.fin.id, "finstack run")?;
     let refused = crate::rt::preflight(cfg.rt.controller_priority, &[cfg.rt.controller_core, cfg.rt.io_core]);
     if cfg.rt.require_rt && !refused.is_empty() {
-        return Err(RunError::RtRequired(refused.join("; ")));
+        return Err(RunError::RtRequired(crate::rt::join_warnings(&refused)));
     }
     for w in &refused {
         eprintln!("finstack: WARNING: {w} — the stack runs, but its latency figures are not real-time figures");

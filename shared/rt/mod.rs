@@ -174,14 +174,116 @@ pub struct RtReport {
     pub mlockall: bool,
     /// Whether `/dev/cpu_dma_latency` is held at 0.
     pub cpu_dma_latency_held: bool,
-    /// Everything that was refused, in words.
+    /// Everything that was refused, in words: the Display of each [`RtWarning`] (a record that
+    /// the launcher and reports read back; the typed warnings are [`setup`]'s).
     pub warnings: Vec<String>,
 }
 
-/// Why the real-time set-up failed with `require = true`.
+/// One part of the real-time set-up that [`setup`] was refused, or that [`preflight`] finds
+/// will be. Display is the warning as printed and recorded ([`RtReport::warnings`]). An OS
+/// error is kept as its [`rustix::io::Errno`] (Copy + Eq, displayed as `std::io::Error` is).
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("real-time set-up refused: {}", .0.join("; "))]
-pub struct RtSetupError(pub Vec<String>);
+#[non_exhaustive]
+pub enum RtWarning {
+    /// Pinning the thread to `core` failed (no such core, or outside the process's cpuset).
+    #[error("pinning to core {core} refused")]
+    PinRefused {
+        /// The requested core.
+        core: usize,
+    },
+    /// A finite `RLIMIT_MEMLOCK` without CAP_IPC_LOCK: only `mlockall(MCL_CURRENT)` was tried,
+    /// as `MCL_FUTURE` would make every later mmap past the limit fail.
+    #[error(
+        "memory lock limit (RLIMIT_MEMLOCK) is {} KiB: {}; raise it for a fully locked process (ulimit -l unlimited, systemd LimitMEMLOCK=infinity)",
+        .limit_bytes / 1024,
+        memlock_outcome(*.locked_current)
+    )]
+    MemlockLimited {
+        /// The soft limit, bytes.
+        limit_bytes: u64,
+        /// Whether the memory mapped at set-up fitted and was locked.
+        locked_current: bool,
+    },
+    /// `mlockall(MCL_CURRENT | MCL_FUTURE)` failed.
+    #[error("mlockall refused: {errno}")]
+    MlockallRefused {
+        /// The OS error.
+        errno: rustix::io::Errno,
+    },
+    /// `sched_setscheduler(SCHED_FIFO)` failed (no CAP_SYS_NICE and `RLIMIT_RTPRIO` too low).
+    #[error("SCHED_FIFO {priority} refused: {errno}")]
+    SchedRefused {
+        /// The requested priority.
+        priority: i32,
+        /// The OS error.
+        errno: rustix::io::Errno,
+    },
+    /// `/dev/cpu_dma_latency` could not be opened for writing.
+    #[error("/dev/cpu_dma_latency not available: {errno}")]
+    DmaLatencyUnavailable {
+        /// The OS error.
+        errno: rustix::io::Errno,
+    },
+    /// Writing 0 to `/dev/cpu_dma_latency` failed.
+    #[error("/dev/cpu_dma_latency write refused: {errno}")]
+    DmaLatencyWriteRefused {
+        /// The OS error.
+        errno: rustix::io::Errno,
+    },
+    /// Preflight: SCHED_FIFO at `priority` will be refused.
+    #[error("SCHED_FIFO {priority} needs CAP_SYS_NICE or RLIMIT_RTPRIO >= {priority} (it is {rtprio})")]
+    SchedNeedsPrivilege {
+        /// The highest priority the stack asks for.
+        priority: i32,
+        /// The soft `RLIMIT_RTPRIO`.
+        rtprio: u64,
+    },
+    /// Preflight: a full `mlockall` will be refused.
+    #[error("mlockall needs CAP_IPC_LOCK or an unlimited RLIMIT_MEMLOCK (it is {} KiB)", .limit_bytes / 1024)]
+    MemlockNeedsPrivilege {
+        /// The soft `RLIMIT_MEMLOCK`, bytes.
+        limit_bytes: u64,
+    },
+    /// Preflight: a configured core is not on this machine.
+    #[error("core {core} does not exist here ({cores} cores)")]
+    NoSuchCore {
+        /// The configured core.
+        core: usize,
+        /// The cores this machine has.
+        cores: usize,
+    },
+}
+
+fn memlock_outcome(locked_current: bool) -> &'static str {
+    if locked_current {
+        "locked the memory mapped now only, not later mappings (mlockall MCL_CURRENT)"
+    } else {
+        "the memory mapped now does not fit, nothing locked"
+    }
+}
+
+/// The warnings as one line, `; `-separated (how refusals are printed and reported).
+pub fn join_warnings(warnings: &[RtWarning]) -> String {
+    warnings.iter().map(ToString::to_string).collect::<Vec<_>>().join("; ")
+}
+
+/// Why the real-time set-up failed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum RtSetupError {
+    /// The request had `require = true` and these parts were refused (all of them, in the
+    /// order they were tried).
+    #[error("real-time set-up refused: {}", join_warnings(.warnings))]
+    Refused {
+        /// What was refused.
+        warnings: Vec<RtWarning>,
+    },
+}
+
+/// The errno of an OS error (`EIO` for the rare `std::io::Error` that carries none).
+fn errno_of(e: &std::io::Error) -> rustix::io::Errno {
+    rustix::io::Errno::from_io_error(e).unwrap_or(rustix::io::Errno::IO)
+}
 
 /// Keeps `/dev/cpu_dma_latency` open for as long as it lives.
 #[derive(Debug)]
@@ -198,7 +300,7 @@ pub fn setup(req: &RtRequest) -> Result<(RtReport, RtGuard), RtSetupError> {
         if core_affinity::set_for_current(core_affinity::CoreId { id: c }) {
             core = Some(c);
         } else {
-            warnings.push(format!("pinning to core {c} refused"));
+            warnings.push(RtWarning::PinRefused { core: c });
         }
     }
     let mut locked = false;
@@ -208,20 +310,12 @@ pub fn setup(req: &RtRequest) -> Result<(RtReport, RtGuard), RtSetupError> {
             // later mmap past the limit fail (iceoryx2's segments among them). Lock only what
             // is mapped now, if it fits, and say so.
             Some(limit) if !has_capability(CAP_IPC_LOCK) => {
-                let current = rustix::mm::mlockall(rustix::mm::MlockAllFlags::CURRENT).is_ok();
-                warnings.push(format!(
-                    "memory lock limit (RLIMIT_MEMLOCK) is {} KiB: {}; raise it for a fully locked process (ulimit -l unlimited, systemd LimitMEMLOCK=infinity)",
-                    limit / 1024,
-                    if current {
-                        "locked the memory mapped now only, not later mappings (mlockall MCL_CURRENT)"
-                    } else {
-                        "the memory mapped now does not fit, nothing locked"
-                    }
-                ));
+                let locked_current = rustix::mm::mlockall(rustix::mm::MlockAllFlags::CURRENT).is_ok();
+                warnings.push(RtWarning::MemlockLimited { limit_bytes: limit, locked_current });
             }
             _ => match rustix::mm::mlockall(rustix::mm::MlockAllFlags::CURRENT | rustix::mm::MlockAllFlags::FUTURE) {
                 Ok(()) => locked = true,
-                Err(e) => warnings.push(format!("mlockall refused: {e}")),
+                Err(errno) => warnings.push(RtWarning::MlockallRefused { errno }),
             },
         }
     }
@@ -230,7 +324,8 @@ pub fn setup(req: &RtRequest) -> Result<(RtReport, RtGuard), RtSetupError> {
         // Stays libc: neither rustix nor nix wraps sched_setscheduler.
         // SAFETY: valid sched_param for the calling thread.
         if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
-            warnings.push(format!("SCHED_FIFO {prio} refused: {}", std::io::Error::last_os_error()));
+            let errno = errno_of(&std::io::Error::last_os_error());
+            warnings.push(RtWarning::SchedRefused { priority: prio, errno });
         }
     }
     if req.prefault_stack_bytes > 0 {
@@ -241,12 +336,12 @@ pub fn setup(req: &RtRequest) -> Result<(RtReport, RtGuard), RtSetupError> {
             Ok(mut f) => match f.write_all(&0i32.to_ne_bytes()) {
                 Ok(()) => Some(f),
                 Err(e) => {
-                    warnings.push(format!("/dev/cpu_dma_latency write refused: {e}"));
+                    warnings.push(RtWarning::DmaLatencyWriteRefused { errno: errno_of(&e) });
                     None
                 }
             },
             Err(e) => {
-                warnings.push(format!("/dev/cpu_dma_latency not available: {e}"));
+                warnings.push(RtWarning::DmaLatencyUnavailable { errno: errno_of(&e) });
                 None
             }
         }
@@ -260,10 +355,10 @@ pub fn setup(req: &RtRequest) -> Result<(RtReport, RtGuard), RtSetupError> {
         priority,
         mlockall: locked,
         cpu_dma_latency_held: dma.is_some(),
-        warnings: warnings.clone(),
+        warnings: warnings.iter().map(ToString::to_string).collect(),
     };
     if req.require && !warnings.is_empty() {
-        return Err(RtSetupError(warnings));
+        return Err(RtSetupError::Refused { warnings });
     }
     Ok((report, RtGuard { _dma: dma }))
 }
@@ -295,24 +390,21 @@ pub fn memlock_limit() -> Option<u64> {
 
 /// What the stack's processes will be refused, found before any of them starts: SCHED_FIFO up
 /// to `max_priority`, memory locking, and the cores. Empty when everything will be granted.
-pub fn preflight(max_priority: i32, cores: &[usize]) -> Vec<String> {
+pub fn preflight(max_priority: i32, cores: &[usize]) -> Vec<RtWarning> {
     let mut refused = Vec::new();
     if !has_capability(CAP_SYS_NICE) {
         let rtprio = rlimit(rustix::process::Resource::Rtprio).unwrap_or(u64::MAX);
         if rtprio < max_priority as u64 {
-            refused.push(format!(
-                "SCHED_FIFO {max_priority} needs CAP_SYS_NICE or RLIMIT_RTPRIO >= {max_priority} (it is {rtprio})"
-            ));
+            refused.push(RtWarning::SchedNeedsPrivilege { priority: max_priority, rtprio });
         }
     }
     if let Some(limit) = memlock_limit().filter(|_| !has_capability(CAP_IPC_LOCK)) {
-        refused
-            .push(format!("mlockall needs CAP_IPC_LOCK or an unlimited RLIMIT_MEMLOCK (it is {} KiB)", limit / 1024));
+        refused.push(RtWarning::MemlockNeedsPrivilege { limit_bytes: limit });
     }
     let n = core_affinity::get_core_ids().map_or(0, |ids| ids.len());
     for &c in cores {
         if c >= n {
-            refused.push(format!("core {c} does not exist here ({n} cores)"));
+            refused.push(RtWarning::NoSuchCore { core: c, cores: n });
         }
     }
     refused
@@ -356,4 +448,38 @@ pub fn prefault_stack(bytes: usize) {
         std::hint::black_box(&buf);
     }
     touch(bytes);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rustix::io::Errno;
+
+    /// The warnings print (and are recorded) in the words they had as strings.
+    #[test]
+    fn warnings_keep_their_words() {
+        let eperm = std::io::Error::from_raw_os_error(libc::EPERM).to_string();
+        assert_eq!(RtWarning::MlockallRefused { errno: Errno::PERM }.to_string(), format!("mlockall refused: {eperm}"));
+        assert_eq!(
+            RtWarning::SchedRefused { priority: 80, errno: Errno::PERM }.to_string(),
+            format!("SCHED_FIFO 80 refused: {eperm}")
+        );
+        assert_eq!(RtWarning::PinRefused { core: 3 }.to_string(), "pinning to core 3 refused");
+        assert_eq!(
+            RtWarning::MemlockLimited { limit_bytes: 8 << 20, locked_current: true }.to_string(),
+            "memory lock limit (RLIMIT_MEMLOCK) is 8192 KiB: locked the memory mapped now only, not later mappings \
+             (mlockall MCL_CURRENT); raise it for a fully locked process (ulimit -l unlimited, systemd LimitMEMLOCK=infinity)"
+        );
+        assert_eq!(
+            RtWarning::MemlockNeedsPrivilege { limit_bytes: 8 << 20 }.to_string(),
+            "mlockall needs CAP_IPC_LOCK or an unlimited RLIMIT_MEMLOCK (it is 8192 KiB)"
+        );
+        let e = RtSetupError::Refused {
+            warnings: vec![RtWarning::PinRefused { core: 9 }, RtWarning::NoSuchCore { core: 9, cores: 2 }],
+        };
+        assert_eq!(
+            e.to_string(),
+            "real-time set-up refused: pinning to core 9 refused; core 9 does not exist here (2 cores)"
+        );
+    }
 }

@@ -18,12 +18,17 @@
 use std::fmt::Debug;
 use std::time::Duration;
 
-use iceoryx2::port::listener::{Listener, ListenerWaitError};
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::node::{NodeCreationFailure, NodeListFailure};
+use iceoryx2::port::listener::{Listener, ListenerCreateError, ListenerWaitError};
+use iceoryx2::port::notifier::{Notifier, NotifierCreateError, NotifierNotifyError};
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
+use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
+use iceoryx2::port::update_connections::{ConnectionFailure, UpdateConnections};
+use iceoryx2::port::{LoanError, ReceiveError, SendError};
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::event::EventOpenOrCreateError;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
+use iceoryx2::service::service_name::ServiceNameError;
 
 use crate::wire::samples::{CommandSample, ControlReply, ControlSample, StateSample, TelemetrySample, ValveSample};
 
@@ -73,51 +78,142 @@ pub fn service_name(fin_id: u32, topic: &str) -> String {
     format!("fin/{fin_id}/{topic}")
 }
 
-/// Why an IPC operation failed. iceoryx2's own error is kept as text.
+/// Why an IPC operation failed: one variant per operation, each holding iceoryx2's own error
+/// (all of them `Copy + Eq`, so a caller can match on the cause). Display gives the operation,
+/// the name it was done on and iceoryx2's error by its `Debug` name, as before these were
+/// typed. The transfer variants carry no text, so building one never allocates inside the
+/// real-time loop.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
 pub enum IpcError {
     /// The prefix or node name is not a valid iceoryx2 name.
-    #[error("invalid iceoryx2 name {name:?}: {detail}")]
+    #[error("invalid iceoryx2 name {name:?}: {source:?}")]
     InvalidName {
         /// The name.
         name: String,
         /// iceoryx2's reason.
-        detail: String,
+        source: SemanticStringError,
+    },
+    /// The service name of a topic is not a valid iceoryx2 service name.
+    #[error("invalid iceoryx2 name {name:?}: {source:?}")]
+    InvalidServiceName {
+        /// The service name.
+        name: String,
+        /// iceoryx2's reason.
+        source: ServiceNameError,
     },
     /// The node could not be created.
-    #[error("cannot create iceoryx2 node {node:?}: {detail}")]
+    #[error("cannot create iceoryx2 node {node:?}: {source:?}")]
     Node {
         /// Node name.
         node: String,
         /// iceoryx2's reason.
-        detail: String,
+        source: NodeCreationFailure,
     },
-    /// A service could not be opened or created (e.g. an incompatible sample layout).
-    #[error("cannot open service {service}: {detail}")]
-    Service {
+    /// The nodes of a prefix could not be listed (the clean-up and single-controller checks).
+    #[error("cannot create iceoryx2 node \"<list {prefix}>\": {source:?}")]
+    NodeList {
+        /// The iceoryx2 prefix.
+        prefix: String,
+        /// iceoryx2's reason.
+        source: NodeListFailure,
+    },
+    /// A topic's publish-subscribe service could not be opened or created (e.g. an
+    /// incompatible sample layout).
+    #[error("cannot open service {service}: {source:?}")]
+    PubSubService {
         /// Service name.
         service: String,
         /// iceoryx2's reason.
-        detail: String,
+        source: PublishSubscribeOpenOrCreateError,
     },
-    /// A port could not be created (e.g. the service's publisher slots are taken).
-    #[error("cannot create a {port} on {service}: {detail}")]
-    Port {
-        /// `publisher`, `subscriber`, `notifier` or `listener`.
-        port: &'static str,
+    /// A topic's event service could not be opened or created.
+    #[error("cannot open service {service}: {source:?}")]
+    EventService {
         /// Service name.
         service: String,
         /// iceoryx2's reason.
-        detail: String,
+        source: EventOpenOrCreateError,
     },
-    /// Sending, receiving or waiting failed. Carries no text, so that building it never
-    /// allocates inside the real-time loop.
-    #[error("{op} on the {topic} topic failed")]
-    Transfer {
-        /// `loan`, `send`, `notify`, `receive` or `wait`.
-        op: &'static str,
+    /// A publisher could not be created (e.g. the service's publisher slots are taken).
+    #[error("cannot create a publisher on {service}: {source:?}")]
+    Publisher {
+        /// Service name.
+        service: String,
+        /// iceoryx2's reason.
+        source: PublisherCreateError,
+    },
+    /// A subscriber could not be created (e.g. the service's subscriber slots are taken).
+    #[error("cannot create a subscriber on {service}: {source:?}")]
+    Subscriber {
+        /// Service name.
+        service: String,
+        /// iceoryx2's reason.
+        source: SubscriberCreateError,
+    },
+    /// A notifier could not be created.
+    #[error("cannot create a notifier on {service}: {source:?}")]
+    Notifier {
+        /// Service name.
+        service: String,
+        /// iceoryx2's reason.
+        source: NotifierCreateError,
+    },
+    /// A listener could not be created.
+    #[error("cannot create a listener on {service}: {source:?}")]
+    Listener {
+        /// Service name.
+        service: String,
+        /// iceoryx2's reason.
+        source: ListenerCreateError,
+    },
+    /// No shared-memory slot could be loaned for a sample (all loaned, or the segment is full).
+    #[error("loan on the {topic} topic failed")]
+    Loan {
         /// The topic.
         topic: &'static str,
+        /// iceoryx2's reason.
+        source: LoanError,
+    },
+    /// A loaned sample could not be sent.
+    #[error("send on the {topic} topic failed")]
+    Send {
+        /// The topic.
+        topic: &'static str,
+        /// iceoryx2's reason.
+        source: SendError,
+    },
+    /// The listeners could not be notified.
+    #[error("notify on the {topic} topic failed")]
+    Notify {
+        /// The topic.
+        topic: &'static str,
+        /// iceoryx2's reason.
+        source: NotifierNotifyError,
+    },
+    /// A sample could not be received.
+    #[error("receive on the {topic} topic failed")]
+    Receive {
+        /// The topic.
+        topic: &'static str,
+        /// iceoryx2's reason.
+        source: ReceiveError,
+    },
+    /// Waiting on the topic's listener failed (an interrupting signal is no error).
+    #[error("wait on the {topic} topic failed")]
+    Wait {
+        /// The topic.
+        topic: &'static str,
+        /// iceoryx2's reason.
+        source: ListenerWaitError,
+    },
+    /// A publisher could not connect subscribers that appeared since its last send.
+    #[error("update connections on the {topic} topic failed")]
+    UpdateConnections {
+        /// The topic.
+        topic: &'static str,
+        /// iceoryx2's reason.
+        source: ConnectionFailure,
     },
 }
 
@@ -146,8 +242,8 @@ pub fn quiet_iceoryx2_logging() {
 /// An iceoryx2 config with `global.prefix = prefix` and everything else at its default.
 pub fn iceoryx2_config(prefix: &str) -> Result<iceoryx2::config::Config, IpcError> {
     let mut cfg = iceoryx2::config::Config::default();
-    cfg.global.prefix = FileName::new(prefix.as_bytes())
-        .map_err(|e| IpcError::InvalidName { name: prefix.into(), detail: format!("{e:?}") })?;
+    cfg.global.prefix =
+        FileName::new(prefix.as_bytes()).map_err(|source| IpcError::InvalidName { name: prefix.into(), source })?;
     Ok(cfg)
 }
 
@@ -160,14 +256,14 @@ impl Ipc {
         if !domain_exists(prefix) {
             mark_domain_created(prefix);
         }
-        let name = NodeName::new(node_name)
-            .map_err(|e| IpcError::InvalidName { name: node_name.into(), detail: format!("{e:?}") })?;
+        let name =
+            NodeName::new(node_name).map_err(|source| IpcError::InvalidName { name: node_name.into(), source })?;
         let node = NodeBuilder::new()
             .name(&name)
             .config(&cfg)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
-            .map_err(|e| IpcError::Node { node: node_name.into(), detail: format!("{e:?}") })?;
+            .map_err(|source| IpcError::Node { node: node_name.into(), source })?;
         let _ = node.try_cleanup_dead_nodes();
         Ok(Self { node, fin_id, prefix: prefix.into() })
     }
@@ -196,8 +292,7 @@ impl Ipc {
     fn services<T: TopicSample>(&self) -> Result<TopicServices<T>, IpcError> {
         let service = service_name(self.fin_id, T::TOPIC);
         let name = ServiceName::new(&service)
-            .map_err(|e| IpcError::InvalidName { name: service.clone(), detail: format!("{e:?}") })?;
-        let err = |e: &dyn Debug| IpcError::Service { service: service.clone(), detail: format!("{e:?}") };
+            .map_err(|source| IpcError::InvalidServiceName { name: service.clone(), source })?;
         let pubsub = self
             .node
             .service_builder(&name)
@@ -210,7 +305,7 @@ impl Ipc {
             .max_nodes(MAX_NODES)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(|e| err(&e))?;
+            .map_err(|source| IpcError::PubSubService { service: service.clone(), source })?;
         let event = self
             .node
             .service_builder(&name)
@@ -220,7 +315,7 @@ impl Ipc {
             .max_nodes(MAX_NODES)
             .notifier_dead_event(EventId::new(NOTIFIER_DEAD_EVENT))
             .open_or_create()
-            .map_err(|e| err(&e))?;
+            .map_err(|source| IpcError::EventService { service: service.clone(), source })?;
         Ok(TopicServices { pubsub, event, service })
     }
 
@@ -228,16 +323,22 @@ impl Ipc {
     /// when the publisher slots are held by a dead process.
     pub fn publisher<T: TopicSample>(&self) -> Result<TopicPublisher<T>, IpcError> {
         let s = self.services::<T>()?;
-        let port_err =
-            |port, e: &dyn Debug| IpcError::Port { port, service: s.service.clone(), detail: format!("{e:?}") };
         let publisher = match s.pubsub.publisher_builder().max_loaned_samples(2).create() {
             Ok(p) => p,
             Err(_) => {
                 s.pubsub.blocking_cleanup_dead_nodes(Duration::from_millis(100));
-                s.pubsub.publisher_builder().max_loaned_samples(2).create().map_err(|e| port_err("publisher", &e))?
+                s.pubsub
+                    .publisher_builder()
+                    .max_loaned_samples(2)
+                    .create()
+                    .map_err(|source| IpcError::Publisher { service: s.service.clone(), source })?
             }
         };
-        let notifier = s.event.notifier_builder().create().map_err(|e| port_err("notifier", &e))?;
+        let notifier = s
+            .event
+            .notifier_builder()
+            .create()
+            .map_err(|source| IpcError::Notifier { service: s.service.clone(), source })?;
         Ok(TopicPublisher { publisher, notifier, topic: T::TOPIC })
     }
 
@@ -245,15 +346,17 @@ impl Ipc {
     /// (clamped to [`MAX_SUBSCRIBER_BUFFER`]); when full, the oldest is overwritten.
     pub fn subscriber<T: TopicSample>(&self, buffer: usize) -> Result<TopicSubscriber<T>, IpcError> {
         let s = self.services::<T>()?;
-        let port_err =
-            |port, e: &dyn Debug| IpcError::Port { port, service: s.service.clone(), detail: format!("{e:?}") };
         let subscriber = s
             .pubsub
             .subscriber_builder()
             .buffer_size(buffer.clamp(1, MAX_SUBSCRIBER_BUFFER))
             .create()
-            .map_err(|e| port_err("subscriber", &e))?;
-        let listener = s.event.listener_builder().create().map_err(|e| port_err("listener", &e))?;
+            .map_err(|source| IpcError::Subscriber { service: s.service.clone(), source })?;
+        let listener = s
+            .event
+            .listener_builder()
+            .create()
+            .map_err(|source| IpcError::Listener { service: s.service.clone(), source })?;
         Ok(TopicSubscriber { subscriber, listener, topic: T::TOPIC, pubsub: s.pubsub })
     }
 }
@@ -277,10 +380,10 @@ impl<T: TopicSample> TopicPublisher<T> {
     /// listeners. Returns the number of subscribers reached. No heap allocation while the set
     /// of peers is unchanged.
     pub fn publish(&self, value: T) -> Result<usize, IpcError> {
-        let err = |op| IpcError::Transfer { op, topic: self.topic };
-        let sample = self.publisher.loan_uninit().map_err(|_| err("loan"))?;
-        let reached = sample.write_payload(value).send().map_err(|_| err("send"))?;
-        self.notifier.notify().map_err(|_| err("notify"))?;
+        let topic = self.topic;
+        let sample = self.publisher.loan_uninit().map_err(|source| IpcError::Loan { topic, source })?;
+        let reached = sample.write_payload(value).send().map_err(|source| IpcError::Send { topic, source })?;
+        self.notifier.notify().map_err(|source| IpcError::Notify { topic, source })?;
         Ok(reached)
     }
 
@@ -288,9 +391,7 @@ impl<T: TopicSample> TopicPublisher<T> {
     /// (iceoryx2 has no background thread: a publisher that is not sending must call this
     /// for a late subscriber to receive the newest sample).
     pub fn update_connections(&self) -> Result<(), IpcError> {
-        self.publisher
-            .update_connections()
-            .map_err(|_| IpcError::Transfer { op: "update connections", topic: self.topic })
+        self.publisher.update_connections().map_err(|source| IpcError::UpdateConnections { topic: self.topic, source })
     }
 }
 
@@ -343,7 +444,7 @@ impl<T: TopicSample> TopicSubscriber<T> {
         match self.subscriber.receive() {
             Ok(Some(s)) => Ok(Some(*s.payload())),
             Ok(None) => Ok(None),
-            Err(_) => Err(IpcError::Transfer { op: "receive", topic: self.topic }),
+            Err(source) => Err(IpcError::Receive { topic: self.topic, source }),
         }
     }
 
@@ -358,7 +459,7 @@ impl<T: TopicSample> TopicSubscriber<T> {
                     n += 1;
                 }
                 Ok(None) => return Ok(n),
-                Err(_) => return Err(IpcError::Transfer { op: "receive", topic: self.topic }),
+                Err(source) => return Err(IpcError::Receive { topic: self.topic, source }),
             }
         }
     }
@@ -375,7 +476,7 @@ impl<T: TopicSample> TopicSubscriber<T> {
             Ok(n) => Ok(n > 0),
             // A signal (e.g. SIGTERM) interrupted the wait: the caller looks at its flags.
             Err(ListenerWaitError::InterruptSignal) => Ok(false),
-            Err(_) => Err(IpcError::Transfer { op: "wait", topic: self.topic }),
+            Err(source) => Err(IpcError::Wait { topic: self.topic, source }),
         }
     }
 
@@ -383,7 +484,7 @@ impl<T: TopicSample> TopicSubscriber<T> {
     pub fn clear_events(&self) -> Result<(), IpcError> {
         match self.listener.try_wait(|_| {}) {
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
-            Err(_) => Err(IpcError::Transfer { op: "wait", topic: self.topic }),
+            Err(source) => Err(IpcError::Wait { topic: self.topic, source }),
         }
     }
 
@@ -410,7 +511,7 @@ pub fn remove_unused_domain(prefix: &str) -> Result<bool, IpcError> {
         }
         CallbackProgression::Continue
     });
-    listed.map_err(|e| IpcError::Node { node: format!("<list {prefix}>"), detail: format!("{e:?}") })?;
+    listed.map_err(|source| IpcError::NodeList { prefix: prefix.into(), source })?;
     if alive > 0 {
         return Ok(false);
     }
@@ -480,7 +581,7 @@ pub fn remove_dead_nodes(prefix: &str) -> Result<u64, IpcError> {
         }
         CallbackProgression::Continue
     })
-    .map_err(|e| IpcError::Node { node: format!("<list {prefix}>"), detail: format!("{e:?}") })?;
+    .map_err(|source| IpcError::NodeList { prefix: prefix.into(), source })?;
     Ok(cleaned)
 }
 
@@ -501,6 +602,6 @@ pub fn live_nodes_named(prefix: &str, node_name: &str) -> Result<Vec<u32>, IpcEr
         }
         CallbackProgression::Continue
     })
-    .map_err(|e| IpcError::Node { node: format!("<list {prefix}>"), detail: format!("{e:?}") })?;
+    .map_err(|source| IpcError::NodeList { prefix: prefix.into(), source })?;
     Ok(pids)
 }
