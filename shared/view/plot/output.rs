@@ -119,8 +119,8 @@ fn write_png(path: &Path, tree: &usvg::Tree) -> Result<(), PlotError> {
     let mut enc = png::Encoder::new(std::io::BufWriter::new(file), size.width(), size.height());
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
-    enc.set_compression(png::Compression::Best);
-    enc.set_adaptive_filter(png::AdaptiveFilterType::Adaptive);
+    enc.set_compression(png::Compression::High);
+    enc.set_filter(png::Filter::Adaptive);
     let mut writer = enc.write_header().map_err(encode_err)?;
     writer.write_image_data(&rgb).map_err(encode_err)?;
     writer.finish().map_err(encode_err)
