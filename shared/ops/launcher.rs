@@ -8,21 +8,22 @@
 //! stops everything in order — controller, valve driver (vents), plant, logger (flushes
 //! last) — and still writes the summary.
 
-use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader, IsTerminal, Write};
+use std::io::{BufRead, BufReader};
 use std::os::fd::RawFd;
-use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use crate::config::Config;
 use crate::data::summary::RunSummary;
+use crate::ops::child::{self, Signal, Stopped, Target};
 use crate::ops::faults::{Fault, FaultAction, FaultEvent};
+use crate::ops::progress::Progress;
+use crate::ops::run_dir::{remove_previous_results, PrintedReports};
 use crate::rt::termination_requested;
 use crate::stack::claim::FinClaim;
-use crate::stack::process::{Role, READY_PREFIX, REPORT_PREFIX};
+use crate::stack::process::{Role, READY_PREFIX};
 
 /// How long a process may take to print `READY`.
 pub const READY_TIMEOUT: Duration = Duration::from_secs(15);
@@ -99,45 +100,153 @@ struct Proc {
     planned_exit: bool,
 }
 
+/// What every start of a process needs, from the launch to the last fault-plan restart.
+struct Launch<'a> {
+    opts: &'a RunOptions,
+    config_path: PathBuf,
+    claim: RawFd,
+    printed: PrintedReports,
+}
+
 fn output_err(path: &Path, e: impl std::fmt::Display) -> RunError {
     RunError::Output { path: path.to_path_buf(), detail: e.to_string() }
 }
 
-fn spawn(
-    role: Role,
-    opts: &RunOptions,
-    config_path: &Path,
-    claim: RawFd,
-) -> Result<(Proc, mpsc::Receiver<String>), RunError> {
-    let name = role.process_name();
-    let mut cmd = Command::new(&opts.exe);
-    cmd.arg("service").arg(role.word());
-    cmd.arg("--config").arg(config_path).arg("--out").arg(&opts.out).stdout(Stdio::piped()).stdin(Stdio::null());
-    cmd.env(crate::stack::claim::CLAIM_FD_ENV, claim.to_string());
-    // SAFETY: prctl, setpgid and fcntl are async-signal-safe.
-    unsafe {
-        cmd.pre_exec(move || {
-            // The child gets SIGTERM if the launcher dies.
-            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-            // Own process group: a terminal's Ctrl-C reaches only the launcher, which then
-            // stops the children in order.
-            libc::setpgid(0, 0);
-            // The fin's claim lives on in every process of the stack.
-            crate::stack::claim::FinClaim::keep_open_in_child(claim)
+impl Launch<'_> {
+    fn spawn(&self, role: Role) -> Result<(Proc, mpsc::Receiver<String>), RunError> {
+        let name = role.process_name();
+        let mut cmd = Command::new(&self.opts.exe);
+        cmd.arg("service").arg(role.word());
+        cmd.arg("--config").arg(&self.config_path).arg("--out").arg(&self.opts.out);
+        cmd.stdout(Stdio::piped()).stdin(Stdio::null());
+        cmd.env(crate::stack::claim::CLAIM_FD_ENV, self.claim.to_string());
+        // SIGTERM if the launcher dies, so that a service still shuts down cleanly; the fin's
+        // claim lives on in every process of the stack.
+        let claim = self.claim;
+        let mut child = child::spawn_with(&mut cmd, Signal::TERM, move || FinClaim::keep_open_in_child(claim))
+            .map_err(|source| RunError::Spawn { process: name.into(), path: self.opts.exe.clone(), source })?;
+        let stdout = child.stdout.take().expect("piped");
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
         });
+        Ok((Proc { name, child, planned_exit: false }, rx))
     }
-    let path = opts.exe.clone();
-    let mut child = cmd.spawn().map_err(|source| RunError::Spawn { process: name.into(), path, source })?;
-    let stdout = child.stdout.take().expect("piped");
-    let (tx, rx) = mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if tx.send(line).is_err() {
-                break;
+
+    fn start_one(&self, role: Role) -> Result<Proc, RunError> {
+        let (mut p, lines) = self.spawn(role)?;
+        let ready = wait_ready(&mut p, &lines);
+        // keep draining its stdout so that the child never blocks on a full pipe, and keep a
+        // report it prints because the run directory would not take it
+        let printed = self.printed.clone();
+        std::thread::spawn(move || lines.into_iter().for_each(|line| printed.take_line(&line)));
+        match ready {
+            Ok(()) => Ok(p),
+            Err(e) => {
+                child::kill(&mut p.child);
+                Err(e)
             }
         }
-    });
-    Ok((Proc { name, child, planned_exit: false }, rx))
+    }
+
+    fn start_all(&self, procs: &mut Vec<Proc>) -> Result<(), RunError> {
+        for role in Role::START_ORDER {
+            procs.push(self.start_one(role)?);
+        }
+        Ok(())
+    }
+
+    /// Carries out one fault-plan step.
+    fn inject(&self, fault: &Fault, procs: &mut Vec<Proc>) -> Result<FaultEvent, RunError> {
+        let at_ns = crate::rt::now_ns();
+        let current = procs.iter_mut().rev().find(|p| p.name == fault.process && !p.planned_exit);
+        let pid = match fault.action {
+            FaultAction::Kill | FaultAction::Term => {
+                if let Some(p) = current {
+                    p.planned_exit = true;
+                    let sig = if fault.action == FaultAction::Kill { Signal::KILL } else { Signal::TERM };
+                    let _ = child::signal(&p.child, sig);
+                }
+                None
+            }
+            FaultAction::Restart => {
+                let role = Role::from_process_name(fault.process).expect("fault plans name stack processes");
+                let p = self.start_one(role)?;
+                let pid = p.child.id();
+                procs.push(p);
+                Some(pid)
+            }
+        };
+        eprintln!("finstack: fault {fault} carried out");
+        Ok(FaultEvent { fault: fault.to_string(), at_ns, pid })
+    }
+
+    fn supervise(&self, cfg: &Config, procs: &mut Vec<Proc>) -> Result<Vec<FaultEvent>, RunError> {
+        let start = Instant::now();
+        let expected = Duration::from_secs_f64(cfg.loop_.duration_s + cfg.loop_.period_s);
+        let mut progress = Progress::for_run(self.opts.progress, cfg.loop_.duration_s, expected);
+        let mut plan: Vec<Fault> = self.opts.faults.clone();
+        plan.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
+        let mut plan = plan.into_iter().peekable();
+        let mut events = Vec::new();
+        loop {
+            if termination_requested() {
+                eprintln!("finstack: stop requested; stopping the stack");
+                return Ok(events);
+            }
+            while let Some(f) = plan.next_if(|f| start.elapsed().as_secs_f64() >= f.at_s) {
+                events.push(self.inject(&f, procs)?);
+            }
+            let finished = self.check_exits(procs)?;
+            let controller_alive =
+                procs.iter_mut().any(|p| p.name == "fin-controller" && matches!(p.child.try_wait(), Ok(None)));
+            // Done when the controller finished, or when it is gone for good (killed by the
+            // plan with no step left that could bring it back).
+            if !controller_alive && (finished || plan.peek().is_none()) {
+                progress.finish();
+                return Ok(events);
+            }
+            progress.tick();
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
+    /// Looks at the processes that exited: whether the controller finished the run, or an
+    /// exit that fails it.
+    fn check_exits(&self, procs: &mut [Proc]) -> Result<bool, RunError> {
+        let mut finished = false;
+        let mut failed = None;
+        for p in procs.iter_mut() {
+            let Ok(Some(status)) = p.child.try_wait() else { continue };
+            if p.planned_exit {
+                continue;
+            }
+            // A controller that ran to the end but could not write its results printed its
+            // report instead: the run is over, its summary says what is missing.
+            if p.name == "fin-controller"
+                && (status.success()
+                    || self.opts.out.join("controller.json").is_file()
+                    || self.printed.await_report("controller.json"))
+            {
+                finished = true;
+            } else if p.name == "fin-logger" {
+                // The recording failed (its own stderr line says why); the fin stays
+                // controlled to the end of the run. The summary lists the loss.
+                eprintln!("finstack: fin-logger exited ({status}); the stack runs on without a recording");
+                p.planned_exit = true;
+            } else if self.opts.keep_going && p.name != "fin-controller" {
+                eprintln!("finstack: {} exited ({status}); keeping the stack running (--keep-going)", p.name);
+                p.planned_exit = true;
+            } else {
+                failed = Some(RunError::UnexpectedExit { process: p.name.into(), status: status.to_string() });
+            }
+        }
+        failed.map_or(Ok(finished), Err)
+    }
 }
 
 fn wait_ready(p: &mut Proc, lines: &mpsc::Receiver<String>) -> Result<(), RunError> {
@@ -161,33 +270,13 @@ fn wait_ready(p: &mut Proc, lines: &mpsc::Receiver<String>) -> Result<(), RunErr
     }
 }
 
-fn signal(p: &Proc, sig: libc::c_int) {
-    // SAFETY: plain kill(2) on our own child.
-    unsafe { libc::kill(p.child.id() as libc::pid_t, sig) };
-}
-
-fn stop(p: &mut Proc) -> Option<ExitStatus> {
-    if let Ok(Some(s)) = p.child.try_wait() {
-        return Some(s);
-    }
-    signal(p, libc::SIGTERM);
-    let end = Instant::now() + STOP_TIMEOUT;
-    while Instant::now() < end {
-        if let Ok(Some(s)) = p.child.try_wait() {
-            return Some(s);
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    eprintln!("finstack: {} did not stop within {STOP_TIMEOUT:?}; killing it", p.name);
-    let _ = p.child.kill();
-    p.child.wait().ok()
-}
-
 /// Stops the started processes in shutdown order: controller, valve, plant, logger.
 fn stop_all(procs: &mut [Proc]) {
     for name in ["fin-controller", "fin-valve", "fin-plant", "fin-logger"] {
         for p in procs.iter_mut().filter(|p| p.name == name) {
-            stop(p);
+            if let Stopped::Killed(_) = child::stop(&mut p.child, Target::Process, STOP_TIMEOUT) {
+                eprintln!("finstack: {} did not stop within {STOP_TIMEOUT:?}; killing it", p.name);
+            }
         }
     }
 }
@@ -195,7 +284,6 @@ fn stop_all(procs: &mut [Proc]) {
 /// Runs the stack for `cfg` (already validated) and writes the run directory. Returns the
 /// summary.
 pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
-    PRINTED_REPORTS.lock().unwrap_or_else(|e| e.into_inner()).clear();
     // Claim the fin before anything touches its topics or the run directory: a second stack
     // on the same prefix and fin stops here.
     let claim = FinClaim::acquire(&cfg.ipc.prefix, cfg.fin.id, "finstack run")?;
@@ -210,9 +298,9 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     let config_path = opts.out.join("config.toml");
     std::fs::write(&config_path, cfg.to_toml_string()).map_err(|e| output_err(&config_path, e))?;
     remove_previous_results(&opts.out);
+    let launch = Launch { opts, config_path, claim: claim.raw_fd(), printed: PrintedReports::default() };
     let mut procs: Vec<Proc> = Vec::new();
-    let started = start_all(opts, &config_path, claim.raw_fd(), &mut procs);
-    let outcome = started.and_then(|()| supervise(cfg, opts, &config_path, claim.raw_fd(), &mut procs));
+    let outcome = launch.start_all(&mut procs).and_then(|()| launch.supervise(cfg, &mut procs));
     stop_all(&mut procs);
     // iceoryx2's per-prefix management segment goes only if finstack created it: with the
     // default prefix it may be shared with every other iceoryx2 application on the host.
@@ -221,8 +309,7 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     }
     drop(claim);
     let events = outcome?;
-    let printed = PRINTED_REPORTS.lock().unwrap_or_else(|e| e.into_inner()).clone();
-    let mut summary = crate::ops::merge::merge_results(cfg, &opts.out, &events, &printed)?;
+    let mut summary = crate::ops::merge::merge_results(cfg, &opts.out, &events, &launch.printed.snapshot())?;
     let path = opts.out.join("summary.json");
     if let Err(e) = summary.write(&path) {
         // The disk is full, say: the summary still reaches the caller (and stdout), and says
@@ -233,180 +320,4 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
         }
     }
     Ok(summary)
-}
-
-/// Removes what an earlier run left in `dir`, so that nothing stale is merged.
-fn remove_previous_results(dir: &Path) {
-    let Ok(entries) = std::fs::read_dir(dir) else { return };
-    for e in entries.flatten() {
-        let name = e.file_name().to_string_lossy().into_owned();
-        let stale = ["controller", "valve", "plant-", "logger", "recording", "trajectory", "summary", "run-clock"]
-            .iter()
-            .any(|p| name.starts_with(p))
-            || name.ends_with(".hgrm")
-            || name.ends_with(".hist")
-            || name.ends_with(".hlog");
-        if stale && e.path().is_file() {
-            let _ = std::fs::remove_file(e.path());
-        }
-    }
-}
-
-/// Reports the processes printed instead of writing them (`REPORT <name> <json>`: the run
-/// directory was full), by file name.
-static PRINTED_REPORTS: std::sync::Mutex<BTreeMap<String, String>> = std::sync::Mutex::new(BTreeMap::new());
-
-fn printed_report(name: &str) -> Option<String> {
-    PRINTED_REPORTS.lock().unwrap_or_else(|e| e.into_inner()).get(name).cloned()
-}
-
-/// Whether a process that just exited printed its report `name` (its stdout is read by
-/// another thread, which may still be at it: allow it a moment).
-fn await_printed_report(name: &str) -> bool {
-    let end = Instant::now() + Duration::from_millis(500);
-    while printed_report(name).is_none() {
-        if Instant::now() > end {
-            return false;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    true
-}
-
-fn start_one(role: Role, opts: &RunOptions, config_path: &Path, claim: RawFd) -> Result<Proc, RunError> {
-    let (mut p, lines) = spawn(role, opts, config_path, claim)?;
-    let ready = wait_ready(&mut p, &lines);
-    // keep draining its stdout so that the child never blocks on a full pipe, and keep a
-    // report it prints because the run directory would not take it
-    std::thread::spawn(move || {
-        for line in lines {
-            if let Some((name, json)) = line.strip_prefix(REPORT_PREFIX).and_then(|r| r.trim_start().split_once(' ')) {
-                PRINTED_REPORTS.lock().unwrap_or_else(|e| e.into_inner()).insert(name.to_string(), json.to_string());
-            }
-        }
-    });
-    match ready {
-        Ok(()) => Ok(p),
-        Err(e) => {
-            let _ = p.child.kill();
-            let _ = p.child.wait();
-            Err(e)
-        }
-    }
-}
-
-fn start_all(opts: &RunOptions, config_path: &Path, claim: RawFd, procs: &mut Vec<Proc>) -> Result<(), RunError> {
-    for role in Role::START_ORDER {
-        procs.push(start_one(role, opts, config_path, claim)?);
-    }
-    Ok(())
-}
-
-/// Carries out one fault-plan step.
-fn inject(
-    fault: &Fault,
-    opts: &RunOptions,
-    config_path: &Path,
-    claim: RawFd,
-    procs: &mut Vec<Proc>,
-) -> Result<FaultEvent, RunError> {
-    let at_ns = crate::rt::now_ns();
-    let current = procs.iter_mut().rev().find(|p| p.name == fault.process && !p.planned_exit);
-    let pid = match fault.action {
-        FaultAction::Kill | FaultAction::Term => {
-            if let Some(p) = current {
-                p.planned_exit = true;
-                signal(p, if fault.action == FaultAction::Kill { libc::SIGKILL } else { libc::SIGTERM });
-            }
-            None
-        }
-        FaultAction::Restart => {
-            let role = Role::from_process_name(fault.process).expect("fault plans name stack processes");
-            let p = start_one(role, opts, config_path, claim)?;
-            let pid = p.child.id();
-            procs.push(p);
-            Some(pid)
-        }
-    };
-    eprintln!("finstack: fault {fault} carried out");
-    Ok(FaultEvent { fault: fault.to_string(), at_ns, pid })
-}
-
-fn supervise(
-    cfg: &Config,
-    opts: &RunOptions,
-    config_path: &Path,
-    claim: RawFd,
-    procs: &mut Vec<Proc>,
-) -> Result<Vec<FaultEvent>, RunError> {
-    let start = Instant::now();
-    let duration = Duration::from_secs_f64(cfg.loop_.duration_s + cfg.loop_.period_s);
-    let tty = std::io::stderr().is_terminal();
-    let mut last_print = Instant::now();
-    let mut plan: Vec<Fault> = opts.faults.clone();
-    plan.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
-    let mut plan = plan.into_iter().peekable();
-    let mut events = Vec::new();
-    loop {
-        if termination_requested() {
-            eprintln!("finstack: stop requested; stopping the stack");
-            return Ok(events);
-        }
-        while let Some(f) = plan.next_if(|f| start.elapsed().as_secs_f64() >= f.at_s) {
-            events.push(inject(&f, opts, config_path, claim, procs)?);
-        }
-        let mut finished = false;
-        let mut failed = None;
-        for p in procs.iter_mut() {
-            if let Ok(Some(status)) = p.child.try_wait() {
-                if p.planned_exit {
-                    continue;
-                }
-                // A controller that ran to the end but could not write its results printed
-                // its report instead: the run is over, its summary says what is missing.
-                if p.name == "fin-controller"
-                    && (status.success()
-                        || opts.out.join("controller.json").is_file()
-                        || await_printed_report("controller.json"))
-                {
-                    finished = true;
-                } else if p.name == "fin-logger" {
-                    // The recording failed (its own stderr line says why); the fin stays
-                    // controlled to the end of the run. The summary lists the loss.
-                    eprintln!("finstack: fin-logger exited ({status}); the stack runs on without a recording");
-                    p.planned_exit = true;
-                } else if opts.keep_going && p.name != "fin-controller" {
-                    eprintln!("finstack: {} exited ({status}); keeping the stack running (--keep-going)", p.name);
-                    p.planned_exit = true;
-                } else {
-                    failed = Some(RunError::UnexpectedExit { process: p.name.into(), status: status.to_string() });
-                }
-            }
-        }
-        if let Some(e) = failed {
-            return Err(e);
-        }
-        let controller_alive =
-            procs.iter_mut().any(|p| p.name == "fin-controller" && matches!(p.child.try_wait(), Ok(None)));
-        // Done when the controller finished, or when it is gone for good (killed by the plan
-        // with no step left that could bring it back).
-        if !controller_alive && (finished || plan.peek().is_none()) {
-            if opts.progress && tty {
-                eprintln!();
-            }
-            return Ok(events);
-        }
-        if opts.progress && last_print.elapsed() >= Duration::from_millis(if tty { 200 } else { 5000 }) {
-            last_print = Instant::now();
-            let frac = (start.elapsed().as_secs_f64() / duration.as_secs_f64()).min(1.0);
-            if tty {
-                let bar = "#".repeat((frac * 40.0) as usize);
-                eprint!("\r[{bar:<40}] {:>5.1} % of {:.1} s", frac * 100.0, cfg.loop_.duration_s);
-                let _ = std::io::stderr().flush();
-            } else {
-                eprintln!("finstack: running, {:.0} % of {:.1} s", frac * 100.0, cfg.loop_.duration_s);
-            }
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
 }

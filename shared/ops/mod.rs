@@ -3,8 +3,11 @@
 
 pub mod baseline;
 pub mod bench;
+pub mod child;
 pub mod faults;
 pub mod ipc_bench;
 pub mod launcher;
 pub mod merge;
+pub mod progress;
+pub mod run_dir;
 pub mod swap;

@@ -6,6 +6,8 @@ use std::process::{Child, Command, Output, Stdio};
 use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+use finstack::ops::child;
+
 static SERIAL: Mutex<()> = Mutex::new(());
 
 /// Serialises the real-time tests of one test binary: they pin to the same cores.
@@ -101,36 +103,32 @@ pub struct Guard(pub Child);
 
 impl Drop for Guard {
     fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
+        child::kill(&mut self.0);
     }
 }
 
-/// Starts one of the stack's binaries and waits for its READY line.
+/// Starts one of the stack's binaries and waits for its READY line. It runs in a process group
+/// of its own and dies with the test's thread, as under `finstack run`.
 pub fn start_process(name: &str, args: &[&std::ffi::OsStr]) -> Guard {
-    let mut child = Command::new(bin(name)).args(args).stdout(Stdio::piped()).spawn().unwrap();
+    let mut cmd = Command::new(bin(name));
+    cmd.args(args).stdout(Stdio::piped());
+    let mut guard = Guard(child::spawn(&mut cmd, child::Signal::KILL).unwrap());
     let mut line = String::new();
-    std::io::BufRead::read_line(&mut std::io::BufReader::new(child.stdout.take().unwrap()), &mut line).unwrap();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(guard.0.stdout.take().unwrap()), &mut line).unwrap();
     assert!(line.starts_with("READY"), "{name}: {line:?}");
-    Guard(child)
+    guard
 }
 
-/// Sends `sig` to a child.
+/// Sends `sig` (a `libc::SIG*` number) to a child.
 pub fn signal(child: &Child, sig: i32) {
-    // SAFETY: plain kill(2) on our own child.
-    unsafe { libc::kill(child.id() as i32, sig) };
+    let sig = child::Signal::from_named_raw(sig).unwrap_or_else(|| panic!("{sig} is not a signal"));
+    // a child that is already gone has nothing left to be told
+    let _ = child::signal(child, sig);
 }
 
 /// Waits for a child to exit, at most `timeout`.
 pub fn wait_exit(child: &mut Child, timeout: Duration) -> std::process::ExitStatus {
-    let end = Instant::now() + timeout;
-    loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            return s;
-        }
-        assert!(Instant::now() < end, "process did not exit within {timeout:?}");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    child::wait_timeout(child, timeout).unwrap_or_else(|| panic!("process did not exit within {timeout:?}"))
 }
 
 /// Waits until the file at `path` has at least `bytes` bytes.
