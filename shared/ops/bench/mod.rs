@@ -1,0 +1,223 @@
+//! `finstack bench`: the deadline evidence. In one run, on the controller's core and policy:
+//!
+//! 1. a **platform baseline** per pair: the bare timer loop of [`crate::ops::baseline`] and, when
+//!    rt-tests is installed, Debian's `cyclictest` beside it as an external cross-check;
+//! 2. the **full stack** (`finstack run` with the plant in freerun mode) at `--rate`;
+//! 3. baseline/stack **pairs** alternating, so that drift of the machine shows in both, with
+//!    stack/baseline ratios computed pair by pair;
+//! 4. optional **load** from `stress-ng`, started and stopped by the bench;
+//! 5. the **IPC hop** comparison of [`crate::ops::ipc_bench`].
+//!
+//! Every phase lasts `--duration` seconds. Outputs: one `.hgrm` per measure and phase, merged
+//! `.hgrm` per measure, `bench.json` with the side-by-side table, and the percentile plot.
+
+mod cyclictest;
+mod load;
+mod phases;
+mod plot;
+mod recording;
+mod schema;
+mod table;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+pub use cyclictest::read_cyclictest_json;
+pub use load::Load;
+pub use schema::{BenchReport, MeasureFigures, PairRatios, Phase, Tools, DEADLINE_MEASURES};
+pub use table::bench_table;
+
+use crate::config::{Config, PlantMode};
+use crate::ops::ipc_bench::HopResult;
+use crate::ops::progress::Progress;
+use crate::rt::latency::{write_hgrm_files, LatencyHistogram};
+use crate::rt::platform::HostInfo;
+use crate::rt::{termination_requested, RtRequest};
+use load::LoadGenerator;
+use phases::{baseline_phase, stack_phase, Results};
+
+/// What to benchmark.
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    /// Output directory.
+    pub out: PathBuf,
+    /// Length of every phase, s.
+    pub duration_s: f64,
+    /// Loop rate, Hz.
+    pub rate_hz: f64,
+    /// Load profile.
+    pub load: Load,
+    /// Baseline/stack pairs.
+    pub pairs: u32,
+    /// Samples per transport in the IPC comparison (0 skips it).
+    pub ipc_samples: u64,
+    /// Send rate of the IPC comparison, Hz.
+    pub ipc_rate_hz: f64,
+    /// The `finstack` executable (the binaries of the stack are beside it).
+    pub finstack_exe: PathBuf,
+    /// Show progress.
+    pub progress: bool,
+}
+
+/// Why a bench failed.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    /// A stack phase failed.
+    #[error("stack phase {pair}: {source}")]
+    Stack {
+        /// Pair number.
+        pair: u32,
+        /// Why.
+        source: crate::ops::launcher::RunError,
+    },
+    /// The baseline could not get its scheduling (with `require_rt`).
+    #[error("baseline: {0}")]
+    Baseline(#[from] crate::rt::RtSetupError),
+    /// The IPC comparison failed.
+    #[error(transparent)]
+    Ipc(#[from] crate::ops::ipc_bench::IpcBenchError),
+    /// Reading or writing results failed.
+    #[error("{path}: {detail}")]
+    Output {
+        /// File.
+        path: PathBuf,
+        /// What went wrong.
+        detail: String,
+    },
+    /// Stopped by SIGINT/SIGTERM.
+    #[error("interrupted")]
+    Interrupted,
+}
+
+fn out_err(path: &Path, e: impl std::fmt::Display) -> BenchError {
+    BenchError::Output { path: path.to_path_buf(), detail: e.to_string() }
+}
+
+/// The settings every phase of one bench shares.
+struct Bench<'a> {
+    /// The config as the bench runs it: its rate and phase length, the plant in freerun.
+    cfg: Config,
+    opts: &'a BenchOptions,
+    /// The controller's scheduling, which the baseline measures with.
+    request: RtRequest,
+    period_ns: u64,
+    deadline_ns: u64,
+    /// Releases per phase.
+    cycles: u64,
+}
+
+impl<'a> Bench<'a> {
+    fn new(cfg: &Config, opts: &'a BenchOptions) -> Self {
+        let mut cfg = cfg.clone();
+        cfg.loop_.period_s = 1.0 / opts.rate_hz;
+        cfg.loop_.deadline_s = cfg.loop_.deadline_s.filter(|d| *d <= cfg.loop_.period_s);
+        cfg.loop_.duration_s = opts.duration_s;
+        cfg.plant.mode = PlantMode::Freerun;
+        cfg.plant.rate_hz = opts.rate_hz;
+        let request = crate::stack::process::Role::Controller.rt_request(&cfg);
+        let (period_ns, deadline_ns, cycles) = (cfg.loop_.period_ns(), cfg.loop_.deadline_ns(), cfg.loop_.cycles());
+        Self { cfg, opts, request, period_ns, deadline_ns, cycles }
+    }
+
+    /// About how long the whole bench takes: two phases per pair, a few seconds of start and
+    /// stop per pair, and the IPC comparison (which sends at a quarter of the pace it could).
+    fn expected_s(&self) -> f64 {
+        let (opts, pairs) = (self.opts, f64::from(self.opts.pairs));
+        let ipc_s = opts.ipc_samples as f64 / opts.ipc_rate_hz * 4.0 + 2.0;
+        opts.duration_s * 2.0 * pairs + 3.0 * pairs + ipc_s
+    }
+}
+
+fn which(name: &str) -> Option<PathBuf> {
+    std::env::var_os("PATH")?.to_str()?.split(':').map(|d| Path::new(d).join(name)).find(|p| p.is_file())
+}
+
+/// Runs the bench and writes `opts.out`.
+pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, BenchError> {
+    let wall = Instant::now();
+    std::fs::create_dir_all(&opts.out).map_err(|e| out_err(&opts.out, e))?;
+    let b = Bench::new(cfg, opts);
+    let config_path = opts.out.join("config.toml");
+    std::fs::write(&config_path, b.cfg.to_toml_string()).map_err(|e| out_err(&config_path, e))?;
+    let total_s = b.expected_s();
+    let mut progress = Progress::for_bench(opts.progress, Duration::from_secs_f64(total_s));
+    let (load, stress_ng) = LoadGenerator::start(opts.load, total_s.ceil() as u64 + 30);
+    let cyclictest_available = cyclictest::available();
+    if load.is_some() {
+        std::thread::sleep(Duration::from_secs(1)); // let the load ramp up
+    }
+    let mut results = Results::default();
+    for pair in 1..=opts.pairs {
+        if termination_requested() {
+            return Err(BenchError::Interrupted);
+        }
+        progress.phase(&format!("pair {pair}/{}: platform baseline", opts.pairs));
+        let baseline_wake = baseline_phase(&b, pair, &mut results)?;
+        progress.phase(&format!("pair {pair}/{}: full stack at {} Hz", opts.pairs, opts.rate_hz));
+        stack_phase(&b, pair, &baseline_wake, &mut results)?;
+    }
+    let ipc = ipc_phase(&b, &config_path, &mut progress)?;
+    drop(load);
+    if let Err(e) = crate::wire::ipc::clean_up_domain(&b.cfg.ipc.prefix) {
+        eprintln!("finstack bench: warning: iceoryx2 clean-up of prefix {:?}: {e}", b.cfg.ipc.prefix);
+    }
+    progress.finish();
+    let table = write_merged(&opts.out, &results.merged, b.deadline_ns)?;
+    let report = BenchReport {
+        config: b.cfg.name.clone(),
+        rate_hz: opts.rate_hz,
+        period_ns: b.period_ns,
+        deadline_ns: b.deadline_ns,
+        phase_duration_s: opts.duration_s,
+        pairs: opts.pairs,
+        tools: Tools { load: opts.load, stress_ng, cyclictest_available },
+        host: HostInfo::current(),
+        scheduling: results.scheduling,
+        phases: results.phases,
+        table,
+        ratios: results.ratios,
+        ipc,
+        wall_time_s: wall.elapsed().as_secs_f64(),
+    };
+    crate::stack::process::write_report(&opts.out, "bench.json", &report).map_err(|e| out_err(&opts.out, e))?;
+    plot::write_percentile_plot(&opts.out, &report)?;
+    Ok(report)
+}
+
+/// The IPC hop comparison, unless `--ipc-samples 0`.
+fn ipc_phase(b: &Bench, config_path: &Path, progress: &mut Progress) -> Result<Vec<HopResult>, BenchError> {
+    let opts = b.opts;
+    if opts.ipc_samples == 0 {
+        return Ok(Vec::new());
+    }
+    progress.phase("IPC hop comparison");
+    let out = opts.out.join("ipc");
+    Ok(crate::ops::ipc_bench::compare(
+        &b.cfg,
+        config_path,
+        &opts.finstack_exe,
+        opts.ipc_samples,
+        opts.ipc_rate_hz,
+        &out,
+    )?)
+}
+
+/// Writes one `<measure>-<kind>.hgrm` per merged histogram into `dir`; returns the figures as
+/// `bench.json`'s table: measure → kind → figures.
+fn write_merged(
+    dir: &Path,
+    merged: &BTreeMap<(String, String), LatencyHistogram>,
+    deadline_ns: u64,
+) -> Result<BTreeMap<String, BTreeMap<String, MeasureFigures>>, BenchError> {
+    let mut table: BTreeMap<String, BTreeMap<String, MeasureFigures>> = BTreeMap::new();
+    for ((measure, kind), h) in merged {
+        // cyclictest's figures count misses whatever the measure it stands beside
+        let m = if kind == "cyclictest" { "cyclictest" } else { measure.as_str() };
+        table.entry(measure.clone()).or_default().insert(kind.clone(), MeasureFigures::of(h, deadline_ns, m));
+    }
+    let names: Vec<String> = merged.keys().map(|(measure, kind)| format!("{measure}-{kind}")).collect();
+    let named: Vec<(&str, LatencyHistogram)> = names.iter().map(String::as_str).zip(merged.values().cloned()).collect();
+    write_hgrm_files(dir, &named).map_err(|e| out_err(dir, e))?;
+    Ok(table)
+}

@@ -1,0 +1,131 @@
+//! `bench.json`: what a bench measured, in a form a script can compare across machines and
+//! runs. Its keys are a published format: rename nothing.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use super::load::Load;
+use crate::ops::ipc_bench::HopResult;
+use crate::rt::latency::{LatencyFigures, LatencyHistogram, Outlier};
+use crate::rt::platform::HostInfo;
+use crate::rt::RtReport;
+
+/// A measure's figures in `bench.json`: the latency figures plus misses per million cycles.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MeasureFigures {
+    /// Latency figures, ns.
+    #[serde(flatten)]
+    pub latency: LatencyFigures,
+    /// Values above the deadline (deadline-bound measures only, see [`DEADLINE_MEASURES`]).
+    pub misses: u64,
+    /// `misses` per million values.
+    pub misses_per_million: f64,
+}
+
+/// The measures a deadline applies to (DESIGN.md §3); for the others `misses` is 0.
+pub const DEADLINE_MEASURES: [&str; 6] = ["wake", "response", "actuation", "wake_co", "response_co", "cyclictest"];
+
+impl MeasureFigures {
+    /// The figures of `measure`'s histogram `h`, misses counted against `deadline_ns`.
+    pub fn of(h: &LatencyHistogram, deadline_ns: u64, measure: &str) -> Self {
+        let f = h.figures();
+        let misses = if DEADLINE_MEASURES.contains(&measure) {
+            h.histogram().count_between(deadline_ns + 1, crate::rt::latency::HIGHEST_NS)
+        } else {
+            0
+        };
+        let mpm = if f.count == 0 { 0.0 } else { misses as f64 * 1e6 / f.count as f64 };
+        Self { latency: f, misses, misses_per_million: mpm }
+    }
+}
+
+/// One phase of the bench.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Phase {
+    /// Pair number from 1.
+    pub pair: u32,
+    /// `baseline` or `stack`.
+    pub kind: String,
+    /// Per measure.
+    pub measures: BTreeMap<String, MeasureFigures>,
+    /// Releases skipped.
+    pub skipped_periods: u64,
+    /// Late cycles by number.
+    pub miss_events: Vec<Outlier>,
+    /// cyclictest's figures for the same phase (baseline phases, when installed).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cyclictest: Option<MeasureFigures>,
+    /// Where the phase's files are.
+    pub dir: String,
+}
+
+/// Stack/baseline ratios of one pair.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PairRatios {
+    /// Pair number.
+    pub pair: u32,
+    /// stack wake p50 / baseline wake p50.
+    pub wake_p50: f64,
+    /// stack wake p99 / baseline wake p99.
+    pub wake_p99: f64,
+    /// stack wake p99.9 / baseline wake p99.9.
+    pub wake_p999: f64,
+}
+
+impl PairRatios {
+    /// The ratios of pair `pair`; 0 where the baseline figure is 0 (no ratio to speak of).
+    pub fn of(pair: u32, stack_wake: &LatencyFigures, baseline_wake: &LatencyFigures) -> Self {
+        let ratio = |a: u64, b: u64| if b == 0 { 0.0 } else { a as f64 / b as f64 };
+        Self {
+            pair,
+            wake_p50: ratio(stack_wake.p50, baseline_wake.p50),
+            wake_p99: ratio(stack_wake.p99, baseline_wake.p99),
+            wake_p999: ratio(stack_wake.p999, baseline_wake.p999),
+        }
+    }
+}
+
+/// The external tools the bench used, and whether they were there.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Tools {
+    /// The load profile asked for.
+    pub load: Load,
+    /// The stress-ng command run, or why none was.
+    pub stress_ng: String,
+    /// Whether cyclictest was found.
+    pub cyclictest_available: bool,
+}
+
+/// `bench.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BenchReport {
+    /// Config name.
+    pub config: String,
+    /// Loop rate, Hz.
+    pub rate_hz: f64,
+    /// Period, ns.
+    pub period_ns: u64,
+    /// Deadline, ns.
+    pub deadline_ns: u64,
+    /// Length of each phase, s.
+    pub phase_duration_s: f64,
+    /// Pairs.
+    pub pairs: u32,
+    /// Load and tools.
+    pub tools: Tools,
+    /// The host.
+    pub host: HostInfo,
+    /// Scheduling obtained: `baseline` and each stack process.
+    pub scheduling: BTreeMap<String, RtReport>,
+    /// Every phase.
+    pub phases: Vec<Phase>,
+    /// Merged over all pairs: measure → {"baseline"|"stack"|"cyclictest"} → figures.
+    pub table: BTreeMap<String, BTreeMap<String, MeasureFigures>>,
+    /// Pair-by-pair ratios.
+    pub ratios: Vec<PairRatios>,
+    /// The IPC hop comparison.
+    pub ipc: Vec<HopResult>,
+    /// Wall time of the whole bench, s.
+    pub wall_time_s: f64,
+}
