@@ -12,15 +12,16 @@
 use std::io::{BufRead, BufReader, Read, Write};
 use std::os::unix::net::UnixDatagram;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::{Child, ChildStdin, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
+use crate::ops::child;
 use crate::rt::latency::{LatencyFigures, LatencyHistogram};
 use crate::rt::{self, now_ns, PeriodicClock};
-use crate::wire::ipc::Ipc;
+use crate::wire::ipc::{Ipc, TopicPublisher};
 use crate::wire::samples::CommandSample;
 
 /// The transports compared.
@@ -186,62 +187,91 @@ fn compare_one(
     rate_hz: f64,
     out: &Path,
 ) -> Result<HopResult, IpcBenchError> {
-    let rerr = |d: String| IpcBenchError::Receiver { transport: transport.name(), detail: d };
-    let serr = |d: String| IpcBenchError::Sender { transport: transport.name(), detail: d };
-    std::fs::create_dir_all(out).map_err(|e| rerr(e.to_string()))?;
+    std::fs::create_dir_all(out).map_err(|e| receiver_err(transport, e))?;
     let socket: PathBuf = out.join(format!("hop-{}.sock", std::process::id()));
     let _ = std::fs::remove_file(&socket);
-    let mut child = Command::new(finstack_exe)
-        .arg("ipc-hop-receiver")
-        .arg("--config")
-        .arg(config_path)
-        .args(["--transport", transport.name(), "--samples", &samples.to_string(), "--socket"])
-        .arg(&socket)
-        .arg("--out")
-        .arg(out)
-        .stdin(if transport == Transport::Pipe { Stdio::piped() } else { Stdio::null() })
-        .stdout(Stdio::piped())
-        .spawn()
-        .map_err(|e| rerr(format!("cannot start {}: {e}", finstack_exe.display())))?;
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().expect("piped")).read_line(&mut line).map_err(|e| rerr(e.to_string()))?;
-    if !line.starts_with("READY") {
-        let _ = child.kill();
-        return Err(rerr(format!("did not become ready ({})", child.wait().map_or("?".into(), |s| s.to_string()))));
+    let receiver = Receiver { finstack_exe, config_path, transport, samples, socket: &socket, out };
+    let mut child = receiver.start()?;
+    let pipe = child.stdin.take();
+    let sent = match send_timed(cfg, transport, &socket, pipe, samples, rate_hz) {
+        Ok(sent) => sent,
+        Err(detail) => {
+            child::kill(&mut child);
+            return Err(IpcBenchError::Sender { transport: transport.name(), detail });
+        }
+    };
+    receiver.finish(child, sent)
+}
+
+fn receiver_err(transport: Transport, detail: impl std::fmt::Display) -> IpcBenchError {
+    IpcBenchError::Receiver { transport: transport.name(), detail: detail.to_string() }
+}
+
+/// The receiving process of one transport (`finstack ipc-hop-receiver`).
+struct Receiver<'a> {
+    finstack_exe: &'a Path,
+    config_path: &'a Path,
+    transport: Transport,
+    samples: u64,
+    socket: &'a Path,
+    out: &'a Path,
+}
+
+impl Receiver<'_> {
+    /// Starts it and waits for its READY line, so that its set-up is not timed.
+    fn start(&self) -> Result<Child, IpcBenchError> {
+        let err = |d: String| receiver_err(self.transport, d);
+        let mut child = Command::new(self.finstack_exe)
+            .arg("ipc-hop-receiver")
+            .arg("--config")
+            .arg(self.config_path)
+            .args(["--transport", self.transport.name(), "--samples", &self.samples.to_string(), "--socket"])
+            .arg(self.socket)
+            .arg("--out")
+            .arg(self.out)
+            .stdin(if self.transport == Transport::Pipe { Stdio::piped() } else { Stdio::null() })
+            .stdout(Stdio::piped())
+            .spawn()
+            .map_err(|e| err(format!("cannot start {}: {e}", self.finstack_exe.display())))?;
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().expect("piped")).read_line(&mut line).map_err(|e| err(e.to_string()))?;
+        if !line.starts_with("READY") {
+            let status = child::kill(&mut child).map_or("?".into(), |s| s.to_string());
+            return Err(err(format!("did not become ready ({status})")));
+        }
+        Ok(child)
     }
-    let mut pipe = child.stdin.take();
-    let sender_cfg = cfg.clone();
+
+    /// Waits for it to record every sample and reads back its histogram.
+    fn finish(&self, mut child: Child, sent: u64) -> Result<HopResult, IpcBenchError> {
+        let status = child.wait().map_err(|e| receiver_err(self.transport, e))?;
+        if !status.success() {
+            return Err(receiver_err(self.transport, format!("exited with {status}")));
+        }
+        let name = self.transport.name();
+        let hist = crate::rt::latency::read_hist_file(&self.out.join(format!("{name}.hist")))
+            .map_err(|e| receiver_err(self.transport, e))?;
+        Ok(HopResult { transport: name.into(), sent, latency_ns: hist.figures() })
+    }
+}
+
+/// Sends `samples` commands at `rate_hz` on an absolute-time schedule, from a thread on the
+/// controller's core and priority. Returns how many were sent.
+fn send_timed(
+    cfg: &Config,
+    transport: Transport,
+    socket: &Path,
+    pipe: Option<ChildStdin>,
+    samples: u64,
+    rate_hz: f64,
+) -> Result<u64, String> {
     let period_ns = (1e9 / rate_hz).round() as u64;
-    let socket2 = socket.clone();
-    let sent = std::thread::scope(|scope| {
+    std::thread::scope(|scope| {
         scope
-            .spawn(move || -> Result<u64, String> {
-                let request = crate::stack::process::Role::Controller.rt_request(&sender_cfg);
+            .spawn(move || {
+                let request = crate::stack::process::Role::Controller.rt_request(cfg);
                 let (_rt, _guard) = rt::setup(&request).map_err(|e| e.to_string())?;
-                let ipc = match transport {
-                    Transport::Iceoryx2Event | Transport::Iceoryx2Poll => Some(
-                        Ipc::open(&sender_cfg.ipc.prefix, "ipc-hop-sender", sender_cfg.fin.id)
-                            .map_err(|e| e.to_string())?,
-                    ),
-                    _ => None,
-                };
-                let publisher = match &ipc {
-                    Some(ipc) => Some(ipc.publisher::<CommandSample>().map_err(|e| e.to_string())?),
-                    None => None,
-                };
-                let uds = match transport {
-                    Transport::Uds => {
-                        let s = UnixDatagram::unbound().map_err(|e| e.to_string())?;
-                        s.connect(&socket2).map_err(|e| format!("connect: {e}"))?;
-                        Some(s)
-                    }
-                    _ => None,
-                };
-                // let the receiver's subscriber connect before timing starts
-                if let Some(p) = &publisher {
-                    std::thread::sleep(Duration::from_millis(50));
-                    p.update_connections().map_err(|e| e.to_string())?;
-                }
+                let mut sender = Sender::open(transport, cfg, socket, pipe)?;
                 let mut clock = PeriodicClock::new(now_ns() + 20 * period_ns, period_ns);
                 for seq in 0..samples {
                     let r = clock.wait();
@@ -252,30 +282,57 @@ fn compare_one(
                         written_ns: now_ns(),
                         ..Default::default()
                     };
-                    match (&publisher, &uds, &mut pipe) {
-                        (Some(p), _, _) => {
-                            p.publish(s).map_err(|e| e.to_string())?;
-                        }
-                        (_, Some(u), _) => {
-                            u.send(&to_bytes(&s)).map_err(|e| e.to_string())?;
-                        }
-                        (_, _, Some(w)) => w.write_all(&to_bytes(&s)).map_err(|e| e.to_string())?,
-                        _ => unreachable!("one transport is open"),
-                    }
+                    sender.send(&s)?;
                     clock.finish(now_ns());
                 }
-                drop(pipe);
                 Ok(samples)
             })
             .join()
             .expect("sender does not panic")
     })
-    .map_err(serr)?;
-    let status = child.wait().map_err(|e| rerr(e.to_string()))?;
-    if !status.success() {
-        return Err(rerr(format!("exited with {status}")));
+}
+
+/// The sending end of one transport, open before the timed sends start. Dropping it closes
+/// the pipe, which ends a pipe receiver.
+enum Sender {
+    /// Both iceoryx2 modes: only their receivers differ. Boxed: the ports are large, and the
+    /// box is made once, before the timed sends.
+    Iceoryx2(Box<Iceoryx2Sender>),
+    Uds(UnixDatagram),
+    Pipe(ChildStdin),
+}
+
+/// The publisher is dropped before the node it was made by.
+struct Iceoryx2Sender {
+    publisher: TopicPublisher<CommandSample>,
+    _ipc: Ipc,
+}
+
+impl Sender {
+    fn open(transport: Transport, cfg: &Config, socket: &Path, pipe: Option<ChildStdin>) -> Result<Self, String> {
+        match transport {
+            Transport::Iceoryx2Event | Transport::Iceoryx2Poll => {
+                let ipc = Ipc::open(&cfg.ipc.prefix, "ipc-hop-sender", cfg.fin.id).map_err(|e| e.to_string())?;
+                let publisher = ipc.publisher::<CommandSample>().map_err(|e| e.to_string())?;
+                // let the receiver's subscriber connect before timing starts
+                std::thread::sleep(Duration::from_millis(50));
+                publisher.update_connections().map_err(|e| e.to_string())?;
+                Ok(Sender::Iceoryx2(Box::new(Iceoryx2Sender { publisher, _ipc: ipc })))
+            }
+            Transport::Uds => {
+                let sock = UnixDatagram::unbound().map_err(|e| e.to_string())?;
+                sock.connect(socket).map_err(|e| format!("connect: {e}"))?;
+                Ok(Sender::Uds(sock))
+            }
+            Transport::Pipe => pipe.map(Sender::Pipe).ok_or_else(|| "the receiver's stdin is not a pipe".into()),
+        }
     }
-    let hist = crate::rt::latency::read_hist_file(&out.join(format!("{}.hist", transport.name())))
-        .map_err(|e| rerr(e.to_string()))?;
-    Ok(HopResult { transport: transport.name().into(), sent, latency_ns: hist.figures() })
+
+    fn send(&mut self, s: &CommandSample) -> Result<(), String> {
+        match self {
+            Sender::Iceoryx2(i) => i.publisher.publish(*s).map(drop).map_err(|e| e.to_string()),
+            Sender::Uds(sock) => sock.send(&to_bytes(s)).map(drop).map_err(|e| e.to_string()),
+            Sender::Pipe(w) => w.write_all(&to_bytes(s)).map_err(|e| e.to_string()),
+        }
+    }
 }
