@@ -3,8 +3,11 @@
 
 pub mod baseline;
 pub mod bench;
+pub mod child;
 pub mod faults;
 pub(crate) mod ipc_bench;
 pub(crate) mod launcher;
 pub(crate) mod merge;
+pub(crate) mod progress;
+pub(crate) mod run_dir;
 pub(crate) mod swap;
