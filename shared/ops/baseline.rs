@@ -11,8 +11,6 @@ use crate::rt::{self, now_ns, termination_requested, PeriodicClock, RtReport, Rt
 pub struct BaselineResult {
     /// Wake latency = actual wake − release, ns.
     pub wake: LatencyHistogram,
-    /// Wake-ups later than the deadline.
-    pub misses: u64,
     /// Releases skipped because a wake-up came after the next release.
     pub skipped_periods: u64,
     /// The late wake-ups by cycle number.
@@ -40,7 +38,6 @@ pub fn run_timer_baseline(
                 let mut wake = LatencyHistogram::new();
                 let mut events = OutlierLog::with_capacity(4096);
                 let mut samples = Vec::with_capacity(usize::try_from(cycles).unwrap_or(usize::MAX));
-                let mut misses = 0;
                 let mut clock = PeriodicClock::new(now_ns() + period_ns, period_ns);
                 for k in 0..cycles {
                     let r = clock.wait();
@@ -53,14 +50,12 @@ pub fn run_timer_baseline(
                         samples.push((r.release_ns, late));
                     }
                     if late > deadline_ns {
-                        misses += 1;
                         events.push(Outlier { k, release_ns: r.release_ns, value_ns: late });
                     }
                     clock.finish(now_ns());
                 }
                 Ok(BaselineResult {
                     wake,
-                    misses,
                     skipped_periods: clock.skipped_total(),
                     miss_events: events.events().to_vec(),
                     rt: rt_report,

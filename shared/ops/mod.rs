@@ -1,7 +1,7 @@
 //! Operating a stack: start and supervise it (`run`), inject faults, swap its state source,
 //! and measure it against the platform (`bench`).
 
-pub mod baseline;
+pub(crate) mod baseline;
 pub mod bench;
 pub mod child;
 pub mod faults;
