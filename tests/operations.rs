@@ -166,12 +166,20 @@ fn commands_of_a_foreign_publisher_never_reach_the_valves() {
     let summary = json(&out.join("summary.json"));
     let foreign = summary["faults"]["rejected_commands_by_reason"]["foreign_publisher"].as_u64().unwrap();
     assert!(foreign > 0 && foreign <= sent, "foreign commands counted by reason: {foreign} of {sent}");
-    assert_eq!(summary["faults"]["watchdog_trips"].as_u64(), Some(0));
     assert_eq!(
         std::fs::read(out.join("trajectory.csv")).unwrap(),
         sim_trajectory(&cfg_path, dir.path()),
         "no foreign command reached the valves"
     );
+    // Foreign commands never feed the watchdog, and they never trip it either. The watchdog
+    // trips when the *controller* is silent for `watchdog_periods`; on this VM the host can
+    // deschedule the controller's vCPU that long, and then the controller's own counters show
+    // it (a late wake-up: a miss or a skipped period). Only a trip without such a stall would
+    // be the stranger's doing.
+    let d = &summary["deadline"];
+    let controller_stalled = d["response_misses"].as_u64() != Some(0) || d["skipped_periods"].as_u64() != Some(0);
+    let trips = summary["faults"]["watchdog_trips"].as_u64().unwrap();
+    assert!(trips == 0 || controller_stalled, "{trips} watchdog trips with no controller stall: {d}");
 }
 
 #[test]

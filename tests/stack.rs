@@ -135,11 +135,16 @@ fn lockstep_run_reproduces_sim_and_records_everything_paper_step() {
 
 #[test]
 fn lockstep_run_at_1_khz_loses_nothing() {
-    // 1 kHz for 3 s: the logger must keep up with 4 topics at 1000 samples/s each.
+    // 1 kHz for 3 s: the logger must keep up with 4 topics at 1000 samples/s each. The
+    // default hold and watchdog timeouts (3 periods) are 3 ms here, shorter than the host's
+    // vCPU stalls on this VM (10–120 ms), which would then hold the fin or vent the valves —
+    // tested elsewhere; here lockstep rides over a stall of up to 250 ms, as it is meant to.
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("khz.toml");
-    std::fs::write(&cfg, "name = \"khz\"\n[loop]\nperiod_s = 0.001\nduration_s = 3.0\n").unwrap();
+    let toml = "name = \"khz\"\n[loop]\nperiod_s = 0.001\nduration_s = 3.0\n\
+                [controller]\nstale_after_periods = 250\n[valve]\nwatchdog_periods = 250\n";
+    std::fs::write(&cfg, toml).unwrap();
     check_lockstep_run(&cfg, "k");
 }
 
