@@ -261,17 +261,7 @@ fn lockstep_plant(
         let mut plant = FinPlant::new(&cfg.plant, cfg.loop_.period_s);
         let mut seq = 0;
         let mut publish = |out: finstack::PlantOutput| {
-            let s = StateSample {
-                seq,
-                k: out.k,
-                sample_time_ns: now_ns(),
-                t_s: out.t_s,
-                y_mm: out.y_mm,
-                z_mm: out.z_mm,
-                u_eff_v: out.u_eff_v,
-                source_id: 1,
-                ..Default::default()
-            };
+            let s = StateSample::measured(&out, seq, 1, 0);
             state.publish(s).unwrap();
             seq += 1;
         };

@@ -90,17 +90,8 @@ impl PlantEmulator {
     }
 
     fn publish(&mut self, out: PlantOutput) {
-        let sample = StateSample {
-            seq: self.seq,
-            k: out.k,
-            sample_time_ns: now_ns(),
-            t_s: out.t_s,
-            y_mm: out.y_mm,
-            z_mm: out.z_mm,
-            u_eff_v: out.u_eff_v,
-            source_id: self.source_id,
-            flags: if self.mode == PlantMode::Lockstep { state_flags::LOCKSTEP } else { 0 },
-        };
+        let flags = if self.mode == PlantMode::Lockstep { state_flags::LOCKSTEP } else { 0 };
+        let sample = StateSample::measured(&out, self.seq, self.source_id, flags);
         self.seq += 1;
         self.counters.states += 1;
         self.counters.publish_errors += u64::from(self.state.publish(sample).is_err());

@@ -99,6 +99,23 @@ pub struct StateSample {
     pub flags: u32,
 }
 
+impl StateSample {
+    /// The sample of plant output `out`, measured now: number `seq` of producer `source_id`.
+    pub fn measured(out: &crate::PlantOutput, seq: u64, source_id: u32, flags: u32) -> Self {
+        Self {
+            seq,
+            k: out.k,
+            sample_time_ns: crate::rt::now_ns(),
+            t_s: out.t_s,
+            y_mm: out.y_mm,
+            z_mm: out.z_mm,
+            u_eff_v: out.u_eff_v,
+            source_id,
+            flags,
+        }
+    }
+}
+
 /// `fin/<id>/command`: the controller's output for cycle k.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
 #[type_name("finstack.CommandSample.v2")]
