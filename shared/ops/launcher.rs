@@ -108,7 +108,9 @@ struct Launch<'a> {
     printed: PrintedReports,
 }
 
-fn output_err(path: &Path, e: impl std::fmt::Display) -> RunError {
+/// `RunError::Output` for `path`: the one way the launcher and the merge name a run-directory
+/// file they could not read or write.
+pub(crate) fn output_err(path: &Path, e: impl std::fmt::Display) -> RunError {
     RunError::Output { path: path.to_path_buf(), detail: e.to_string() }
 }
 

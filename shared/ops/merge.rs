@@ -11,18 +11,14 @@ use crate::data::summary::{DeadlineSection, FaultSection, PlatformSection, Recor
 use crate::data::trajectory::read_trajectory;
 use crate::model::metrics::TrackingFigures;
 use crate::model::reference::Reference;
-use crate::ops::faults::FaultEvent;
-use crate::ops::launcher::RunError;
+use crate::ops::faults::{Fault, FaultAction, FaultEvent};
+use crate::ops::launcher::{output_err, RunError};
 use crate::rt::latency::LatencyFigures;
 use crate::rt::platform::HostInfo;
 use crate::stack::controller::ControllerReport;
 use crate::stack::logger::{segment_file, LoggerReport, RecordedMessage};
 use crate::stack::plant::PlantReport;
 use crate::stack::valve_driver::ValveReport;
-
-fn output_err(path: &Path, e: impl std::fmt::Display) -> RunError {
-    RunError::Output { path: path.to_path_buf(), detail: e.to_string() }
-}
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, RunError> {
     let text = std::fs::read_to_string(path).map_err(|e| output_err(path, e))?;
@@ -177,16 +173,21 @@ fn unrecorded_tail(
     if segments.last().is_none_or(|s| s.finished) {
         return BTreeMap::new();
     }
-    let restarted = |process: &str| events.iter().any(|e| e.fault.starts_with(&format!("restart:{process}@")));
+    let restarted = |process: &str| {
+        events
+            .iter()
+            .filter_map(|e| e.fault.parse::<Fault>().ok())
+            .any(|f| f.action == FaultAction::Restart && f.process == process)
+    };
     let mut published = Vec::new();
-    if !restarted("controller") {
+    if !restarted("fin-controller") {
         published.push(("command", controller.counters.commands_published));
         published.push(("telemetry", controller.counters.cycles));
     }
-    if !restarted("valve") {
+    if !restarted("fin-valve") {
         published.push(("valve", valve.counters.samples_published));
     }
-    if let Some(p) = plant.filter(|_| !restarted("plant")) {
+    if let Some(p) = plant.filter(|_| !restarted("fin-plant")) {
         published.push(("state", p.counters.states));
     }
     published
