@@ -60,7 +60,10 @@ enum Cmd {
         #[arg(long)]
         no_report: bool,
         /// Inject a fault: `<kill|term|restart>:<plant|valve|controller|logger>@<seconds>`
-        /// after start, e.g. `--fault kill:plant@3 --fault restart:plant@4`. Repeatable.
+        /// after start, e.g. `--fault kill:plant@3 --fault restart:plant@4`; or a stall of
+        /// known cause: `hog:core<N>@<s>+<ms>ms` (a SCHED_FIFO spinner takes core N: the
+        /// platform's) or `stall:controller@<s>+<ms>ms` (the controller burns inside one
+        /// cycle: the stack's own). Repeatable.
         #[arg(long = "fault", value_parser = parse_fault)]
         faults: Vec<crate::ops::faults::Fault>,
         /// Keep running when a process other than the controller exits (reported in the
@@ -109,17 +112,26 @@ enum Cmd {
         #[arg(long)]
         csv: bool,
     },
-    /// Jitter benchmark: platform baseline (built-in timer loop and cyclictest) and the full
-    /// stack in alternating pairs, optional stress-ng load, and the IPC hop comparison.
+    /// Jitter benchmark: platform baseline (built-in timer loop, then cyclictest) and the full
+    /// stack in alternating pairs, every stack miss attributed to the stack or the platform,
+    /// optional stress-ng load, and the IPC hop comparison.
     Bench {
         #[command(flatten)]
         cfg: ConfigArg,
         /// Output directory (default: runs/bench-<name>).
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Length of every phase (each baseline and each stack phase), seconds.
+        /// Length of each stack phase, seconds.
         #[arg(long, default_value_t = 10.0)]
         duration: f64,
+        /// Length of each baseline and each cyclictest phase, seconds (default: --duration).
+        #[arg(long)]
+        baseline_duration: Option<f64>,
+        /// Instead of baseline/stack pairs, A/B pairs of two stack variants: `sentinel` (with
+        /// and without the sentinels: their cost) or `valve-placement` (valve driver on the I/O
+        /// core or on the controller's).
+        #[arg(long, value_enum)]
+        compare: Option<crate::ops::bench::Compare>,
         /// Loop rate, Hz (the plant emulator free-runs at the same rate).
         #[arg(long, default_value_t = 100.0)]
         rate: f64,
@@ -140,7 +152,7 @@ enum Cmd {
         quiet: bool,
     },
     /// One process of the stack (started by `finstack run`; the `fin-*` binaries run the same
-    /// code): `controller`, `valve`, `plant` or `logger`.
+    /// code): `controller`, `valve`, `plant`, `logger`, or `sentinel --core N`.
     #[command(hide = true)]
     Service {
         /// Which process.
@@ -151,6 +163,9 @@ enum Cmd {
         /// Plant only: override `[plant] source_id` (run a second emulator beside the first).
         #[arg(long)]
         source_id: Option<u32>,
+        /// Sentinel only: the core to watch (required).
+        #[arg(long)]
+        core: Option<usize>,
     },
     /// Receiver side of the IPC hop comparison (started by `finstack bench`).
     #[command(hide = true)]
@@ -211,6 +226,13 @@ fn check_fault_plan(cfg: &Config, faults: &[crate::ops::faults::Fault]) -> Resul
             )));
         }
         match f.action {
+            FaultAction::Hog => {
+                let cores = std::thread::available_parallelism().map_or(1, usize::from);
+                if f.core.is_some_and(|c| c >= cores) {
+                    return Err(usage_error(&format!("--fault {f}: this machine has cores 0..={}", cores - 1)));
+                }
+            }
+            FaultAction::Stall => {}
             FaultAction::Kill | FaultAction::Term => stopped.push(f.process),
             FaultAction::Restart => match stopped.iter().position(|p| *p == f.process) {
                 Some(i) => {
@@ -282,7 +304,9 @@ fn exe() -> PathBuf {
 /// Parses the command line and runs the command.
 pub fn main() -> ExitCode {
     let result = match Cli::parse().command {
-        Cmd::Service { role, args, source_id } => return crate::stack::service::run(role, &args, source_id),
+        Cmd::Service { role, args, source_id, core } => {
+            return crate::stack::service::run(role, &args, crate::stack::service::RoleArgs { source_id, core })
+        }
         Cmd::Check { cfg } => check(&cfg),
         Cmd::Sim { cfg, out, no_report } => load(&cfg).and_then(|cfg| {
             let out = default_out(out, &cfg.name);
@@ -331,38 +355,54 @@ pub fn main() -> ExitCode {
             println!("wrote {}", opts.out.display());
             Ok(())
         }),
-        Cmd::Bench { cfg, out, duration, rate, load: profile, pairs, ipc_samples, ipc_rate, quiet } => load(&cfg)
-            .and_then(|cfg| {
-                if !(duration.is_finite() && duration > 0.0) {
-                    return Err(usage_error(&format!("--duration = {duration}: must be > 0 seconds")));
-                }
-                let max_rate = 1.0 / crate::config::MIN_PERIOD_S;
-                if !(rate.is_finite() && rate > 0.0 && rate <= max_rate) {
-                    return Err(usage_error(&format!("--rate = {rate}: must satisfy 0 < rate <= {max_rate} Hz")));
-                }
-                if pairs == 0 {
-                    return Err(usage_error("--pairs = 0: must be at least 1"));
-                }
-                if !(ipc_rate.is_finite() && ipc_rate > 0.0) {
-                    return Err(usage_error(&format!("--ipc-rate = {ipc_rate}: must be > 0 Hz")));
-                }
-                crate::rt::install_termination_handler();
-                let opts = BenchOptions {
-                    out: default_out(out, &format!("bench-{}", cfg.name)),
-                    duration_s: duration,
-                    rate_hz: rate,
-                    load: profile,
-                    pairs,
-                    ipc_samples,
-                    ipc_rate_hz: ipc_rate,
-                    finstack_exe: exe(),
-                    progress: !quiet,
-                };
-                let report = crate::ops::bench::run_bench(&cfg, &opts).map_err(failure)?;
-                print!("{}", crate::ops::bench::bench_table(&report));
-                println!("wrote {}", opts.out.display());
-                Ok(())
-            }),
+        Cmd::Bench {
+            cfg,
+            out,
+            duration,
+            baseline_duration,
+            compare,
+            rate,
+            load: profile,
+            pairs,
+            ipc_samples,
+            ipc_rate,
+            quiet,
+        } => load(&cfg).and_then(|cfg| {
+            if !(duration.is_finite() && duration > 0.0) {
+                return Err(usage_error(&format!("--duration = {duration}: must be > 0 seconds")));
+            }
+            if let Some(d) = baseline_duration.filter(|d| !(d.is_finite() && *d > 0.0)) {
+                return Err(usage_error(&format!("--baseline-duration = {d}: must be > 0 seconds")));
+            }
+            let max_rate = 1.0 / crate::config::MIN_PERIOD_S;
+            if !(rate.is_finite() && rate > 0.0 && rate <= max_rate) {
+                return Err(usage_error(&format!("--rate = {rate}: must satisfy 0 < rate <= {max_rate} Hz")));
+            }
+            if pairs == 0 {
+                return Err(usage_error("--pairs = 0: must be at least 1"));
+            }
+            if !(ipc_rate.is_finite() && ipc_rate > 0.0) {
+                return Err(usage_error(&format!("--ipc-rate = {ipc_rate}: must be > 0 Hz")));
+            }
+            crate::rt::install_termination_handler();
+            let opts = BenchOptions {
+                out: default_out(out, &format!("bench-{}", cfg.name)),
+                duration_s: duration,
+                rate_hz: rate,
+                load: profile,
+                pairs,
+                baseline_duration,
+                compare,
+                ipc_samples,
+                ipc_rate_hz: ipc_rate,
+                finstack_exe: exe(),
+                progress: !quiet,
+            };
+            let report = crate::ops::bench::run_bench(&cfg, &opts).map_err(failure)?;
+            print!("{}", crate::ops::bench::bench_table(&report));
+            println!("wrote {}", opts.out.display());
+            Ok(())
+        }),
         Cmd::Swap { cfg, fin, to, timeout_ms } => load(&cfg).and_then(|mut cfg| {
             cfg.fin.id = fin.unwrap_or(cfg.fin.id);
             use crate::ops::swap::SwapOutcome;
@@ -380,17 +420,17 @@ pub fn main() -> ExitCode {
         }),
         Cmd::Top { cfg, fins, refresh_ms } => load(&cfg).and_then(|cfg| {
             let fins = if fins.is_empty() { vec![cfg.fin.id] } else { fins };
-            crate::view::top::run_top(&cfg.ipc.prefix, &fins, std::time::Duration::from_millis(refresh_ms)).map_err(
-                |e| {
-                    use crate::view::top::TopError;
-                    match e {
-                        TopError::NoFins | TopError::DuplicateFin(_) | TopError::InvalidRefresh(_) => {
-                            usage_error(&e.to_string())
-                        }
-                        other => failure(other),
+            let refresh = std::time::Duration::from_millis(refresh_ms);
+            let (core, deadline) = (cfg.rt.controller_core, cfg.loop_.deadline_ns());
+            crate::view::top::run_top(&cfg.ipc.prefix, &fins, refresh, core, deadline).map_err(|e| {
+                use crate::view::top::TopError;
+                match e {
+                    TopError::NoFins | TopError::DuplicateFin(_) | TopError::InvalidRefresh(_) => {
+                        usage_error(&e.to_string())
                     }
-                },
-            )
+                    other => failure(other),
+                }
+            })
         }),
         Cmd::Export { dir, csv } => {
             if !csv {

@@ -58,6 +58,8 @@ pub struct Config {
     pub ipc: IpcConfig,
     /// Cores and scheduling of the processes.
     pub rt: RtConfig,
+    /// The per-core stall sentinels that attribute each deadline miss.
+    pub sentinel: SentinelConfig,
 }
 
 /// `[loop]`: the controller's period and run length.
@@ -349,8 +351,12 @@ pub struct RtConfig {
     pub controller_core: usize,
     /// SCHED_FIFO priority of the controller (1..=99).
     pub controller_priority: i32,
-    /// Core of the valve driver, plant emulator and logger.
+    /// Core of the plant emulator and logger (and of the valve driver unless `valve_core`).
     pub io_core: usize,
+    /// Core of the valve driver (default: `io_core`). On `controller_core` it wakes without a
+    /// cross-core interrupt, below the controller's priority.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub valve_core: Option<usize>,
     /// SCHED_FIFO priority of the valve driver (1..=99, below the controller's).
     pub valve_priority: i32,
     /// SCHED_FIFO priority of the plant emulator (1..=99).
@@ -365,10 +371,60 @@ impl Default for RtConfig {
             controller_core: 1,
             controller_priority: 80,
             io_core: 0,
+            valve_core: None,
             valve_priority: 70,
             plant_priority: 60,
             require_rt: false,
         }
+    }
+}
+
+impl RtConfig {
+    /// The valve driver's core: `valve_core`, or `io_core`.
+    pub fn valve_core(&self) -> usize {
+        self.valve_core.unwrap_or(self.io_core)
+    }
+
+    /// The distinct cores the stack's processes run on, in ascending order.
+    pub fn stack_cores(&self) -> Vec<usize> {
+        let mut cores = vec![self.controller_core, self.io_core, self.valve_core()];
+        cores.sort_unstable();
+        cores.dedup();
+        cores
+    }
+}
+
+/// `[sentinel]`: one small process per core the stack uses, SCHED_FIFO above every stack
+/// process, waking at `rate_hz` on an absolute-time clock and recording each wake-up later
+/// than `threshold_us`: a stall of its core that the stack saw at the same moment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SentinelConfig {
+    /// Start the sentinels with the stack (`finstack run`).
+    pub enabled: bool,
+    /// Wake-ups per second.
+    pub rate_hz: f64,
+    /// A wake-up later than this is a stall, µs.
+    pub threshold_us: f64,
+    /// SCHED_FIFO priority, above `rt.controller_priority`.
+    pub priority: i32,
+}
+
+impl Default for SentinelConfig {
+    fn default() -> Self {
+        Self { enabled: true, rate_hz: 1000.0, threshold_us: 200.0, priority: 99 }
+    }
+}
+
+impl SentinelConfig {
+    /// The wake-up period, ns.
+    pub fn period_ns(&self) -> u64 {
+        (1e9 / self.rate_hz).round() as u64
+    }
+
+    /// The stall threshold, ns.
+    pub fn threshold_ns(&self) -> u64 {
+        (self.threshold_us * 1e3).round() as u64
     }
 }
 
@@ -384,6 +440,7 @@ impl Default for Config {
             fin: FinConfig::default(),
             ipc: IpcConfig::default(),
             rt: RtConfig::default(),
+            sentinel: SentinelConfig::default(),
         }
     }
 }
@@ -592,6 +649,20 @@ impl Config {
         }
         if rt.valve_priority >= rt.controller_priority {
             v.push("rt.valve_priority", &rt.valve_priority.to_string(), "must be below rt.controller_priority");
+        }
+        let s = &self.sentinel;
+        if v.positive("sentinel.rate_hz", s.rate_hz) && s.rate_hz > 1.0 / MIN_PERIOD_S {
+            v.push("sentinel.rate_hz", &s.rate_hz.to_string(), "must be at most 10000 Hz");
+        }
+        v.positive("sentinel.threshold_us", s.threshold_us);
+        if !(1..=99).contains(&s.priority) {
+            v.push("sentinel.priority", &s.priority.to_string(), "must be a SCHED_FIFO priority in 1..=99");
+        } else if s.enabled && s.priority <= rt.controller_priority.max(rt.valve_priority).max(rt.plant_priority) {
+            v.push(
+                "sentinel.priority",
+                &s.priority.to_string(),
+                "must be above every stack process's priority (rt.controller_priority and the others)",
+            );
         }
     }
 }

@@ -74,7 +74,7 @@ fn a_short_bench_under_cpu_load_yields_well_formed_outputs() {
     // counts: 100 Hz × 2 s = 200 releases (201, k = 0..=200) within 1 %: every release is
     // either measured or counted as skipped (a host stall skips releases, it never hides them)
     let expected = r.rate_hz * r.phase_duration_s;
-    for phase in &r.phases {
+    for phase in r.phases.iter().filter(|p| p.kind != "cyclictest") {
         for (measure, f) in &phase.measures {
             if measure == "hop" || measure.ends_with("_co") {
                 continue; // hop pairs valve and telemetry samples; *_co adds synthetic values
@@ -88,8 +88,20 @@ fn a_short_bench_under_cpu_load_yields_well_formed_outputs() {
         assert!(r.table.contains_key(measure), "table lacks {measure}: {:?}", r.table.keys());
     }
     assert!(r.table["wake"].contains_key("baseline") && r.table["wake"].contains_key("stack"));
-    assert_eq!(r.phases.len(), 2);
+    // baseline, cyclictest in a phase of its own (when installed), stack
+    let kinds: Vec<&str> = r.phases.iter().map(|p| p.kind.as_str()).collect();
+    let want: &[&str] =
+        if r.tools.cyclictest_available { &["baseline", "cyclictest", "stack"] } else { &["baseline", "stack"] };
+    assert_eq!(kinds, want);
     assert_eq!(r.ratios.len(), 1);
+    // the headline: the stack's own misses per million, every miss attributed
+    let stack = r.phases.iter().find(|p| p.kind == "stack").unwrap();
+    let h = r.headline.expect("bench.json has a headline");
+    let by = stack.by_cause.expect("a stack phase attributes its misses");
+    assert_eq!((h.stack_misses, h.platform_misses), (by.stack, by.platform));
+    let resp = &r.table["response"]["stack"];
+    assert_eq!(resp.by_cause.expect("table.response.stack.by_cause").total(), resp.misses);
+    assert!(h.cycles as f64 >= expected * 0.99, "{h:?}");
     assert!(r.ratios[0].wake_p50 > 0.0);
     assert_eq!(r.ipc.len(), 4, "{:?}", r.ipc);
     for h in &r.ipc {
@@ -155,6 +167,34 @@ fn a_short_bench_under_cpu_load_yields_well_formed_outputs() {
         assert!(h.total_count > 0, "{}", f.display());
         assert_eq!(h.rows.last().unwrap().total_count, h.total_count, "{}", f.display());
     }
+}
+
+#[test]
+fn a_valve_placement_comparison_runs_both_placements_in_alternating_pairs() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bench");
+    let pfx = format!("fb{}v_", std::process::id());
+    let res = Command::new(env!("CARGO_BIN_EXE_finstack"))
+        .args(["bench", "--quiet", "--duration", "1", "--pairs", "2", "--ipc-samples", "0"])
+        .args(["--compare", "valve-placement", "--ipc-prefix", &pfx, "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let r: BenchReport = serde_json::from_str(&std::fs::read_to_string(out.join("bench.json")).unwrap()).unwrap();
+    assert_eq!(r.compare.as_deref(), Some("valve-placement"));
+    let kinds: Vec<(u32, &str)> = r.phases.iter().map(|p| (p.pair, p.kind.as_str())).collect();
+    let (io, same) = ("stack-valve-io-core", "stack-valve-same-core");
+    assert_eq!(kinds, [(1, io), (1, same), (2, same), (2, io)], "A/B, then B/A");
+    let cfg = finstack::Config::default();
+    for p in &r.phases {
+        let s = finstack::RunSummary::read(&Path::new(&p.dir).join("summary.json")).unwrap();
+        let valve_core = s.platform.unwrap().processes["fin-valve"].core;
+        let want = if p.kind == same { cfg.rt.controller_core } else { cfg.rt.io_core };
+        assert_eq!(valve_core, Some(want), "{}: the valve driver's core", p.kind);
+    }
+    assert!(r.table["actuation"].contains_key(io) && r.table["actuation"].contains_key(same));
 }
 
 #[test]

@@ -102,8 +102,9 @@ fn mcap_counts(path: &Path) -> BTreeMap<String, usize> {
     let bytes = std::fs::read(path).unwrap();
     let mut counts = BTreeMap::new();
     for msg in mcap::MessageStream::new(&bytes).unwrap() {
-        let topic = msg.unwrap().channel.topic.rsplit('/').next().unwrap().to_string();
-        *counts.entry(topic).or_insert(0) += 1;
+        // keyed as the export names the files: `telemetry`, `host1_stall`, …
+        let name = finstack::view::export::csv_file_name(&msg.unwrap().channel.topic);
+        *counts.entry(name.trim_end_matches(".csv").to_string()).or_insert(0) += 1;
     }
     counts
 }

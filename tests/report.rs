@@ -250,10 +250,16 @@ fn run_report_adds_latency_percentiles_and_the_response_timeline() {
     assert!(at("deadline 10 ms") < at("state age (µs, log)") && at("state age (µs, log)") < at("state_age"));
     assert!(at("actuation") < at("state age (µs, log)"), "the latencies stay in the deadline's panel");
     let timeline = svg_text(&files.figure("response_timeline").unwrap().svg);
-    let misses = format!("deadline miss ({})", deadline.response_misses);
+    // each response miss marked by its cause, as summary.json attributes it
+    let stack =
+        format!("miss, the stack's own ({})", finstack::data::attribution::ByCause::of(&deadline.miss_events).stack);
+    let platform = format!(
+        "miss, the platform's (its core stalled) ({})",
+        finstack::data::attribution::ByCause::of(&deadline.miss_events).platform
+    );
     assert!(
-        timeline.contains(&misses),
-        "timeline marks the {} response misses of summary.json",
+        timeline.contains(&stack) && timeline.contains(&platform),
+        "timeline marks the {} response misses of summary.json by cause",
         deadline.response_misses
     );
     let html = check_html(&files);

@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use finstack::stack::process::{ProcessArgs, Role};
+use finstack::stack::service::RoleArgs;
 
 #[global_allocator]
 static ALLOC: finstack::rt::alloc::RtAllocator = finstack::rt::alloc::RtAllocator;
@@ -20,5 +21,5 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    finstack::stack::service::run(Role::Controller, &cli.args, None)
+    finstack::stack::service::run(Role::Controller, &cli.args, RoleArgs::default())
 }

@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use finstack::stack::process::{ProcessArgs, Role};
+use finstack::stack::service::RoleArgs;
 
 /// The logger: subscribes to state, command, valve and telemetry; writes recording.mcap,
 /// trajectory.csv and logger.json (a restarted logger: `recording.<n>.mcap`, …); flushes every
@@ -18,5 +19,5 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    finstack::stack::service::run(Role::Logger, &cli.args, None)
+    finstack::stack::service::run(Role::Logger, &cli.args, RoleArgs::default())
 }

@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use finstack::stack::process::{ProcessArgs, Role};
+use finstack::stack::service::RoleArgs;
 
 /// The plant emulator: the paper's fin model driven by the applied valve voltages; publishes
 /// the measured position. Swap it for a hardware driver that speaks the same topics.
@@ -20,5 +21,5 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    finstack::stack::service::run(Role::Plant, &cli.args, cli.source_id)
+    finstack::stack::service::run(Role::Plant, &cli.args, RoleArgs { source_id: cli.source_id, core: None })
 }

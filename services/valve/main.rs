@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use finstack::stack::process::{ProcessArgs, Role};
+use finstack::stack::service::RoleArgs;
 
 /// The valve driver: wakes on each command, maps u to the lower/upper channels, clamps,
 /// publishes what it applied; vents both channels when commands stop or on shutdown.
@@ -17,5 +18,5 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    finstack::stack::service::run(Role::Valve, &cli.args, None)
+    finstack::stack::service::run(Role::Valve, &cli.args, RoleArgs::default())
 }

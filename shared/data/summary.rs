@@ -6,8 +6,9 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::data::attribution::{ByCause, MissEvent};
 use crate::model::metrics::TrackingFigures;
-use crate::rt::latency::{LatencyFigures, Outlier};
+use crate::rt::latency::LatencyFigures;
 use crate::rt::platform::HostInfo;
 use crate::rt::RtReport;
 
@@ -104,25 +105,34 @@ impl RunSummary {
             }
         }
         if let Some(d) = &self.deadline {
-            let _ = writeln!(
-                s,
-                "deadline {:.3} ms: {} misses (response {}, actuation {}), {} skipped periods",
-                d.deadline_ns as f64 / 1e6,
-                d.misses,
-                d.response_misses,
-                d.actuation_misses,
-                d.skipped_periods
-            );
-            for (what, events) in [("response", &d.miss_events), ("actuation", &d.actuation_miss_events)] {
+            s += &d.headline(self.cycles);
+            s.push('\n');
+            for (what, events) in
+                [("response", &d.miss_events), ("actuation", &d.actuation_miss_events), ("skip", &d.skip_events)]
+            {
                 if !events.is_empty() {
-                    let listed: Vec<String> = events
-                        .iter()
-                        .take(10)
-                        .map(|o| format!("k={} {:.2} ms", o.k, o.value_ns as f64 / 1e6))
-                        .collect();
+                    let listed: Vec<String> = events.iter().take(10).map(event_text).collect();
                     let more = if events.len() > 10 { ", …" } else { "" };
-                    let _ = writeln!(s, "  {what} misses: {}{more}", listed.join(", "));
+                    let _ = writeln!(s, "  {what}: {}{more}", listed.join(", "));
                 }
+            }
+            if !d.sentinels.is_empty() {
+                let cores: Vec<String> = d
+                    .sentinels
+                    .iter()
+                    .map(|w| {
+                        let steal = d.steal_ns_by_core.get(&w.core.to_string()).copied().unwrap_or(0);
+                        format!(
+                            "core {}: {} stalls > {:.0} µs, longest {:.2} ms, steal {:.0} ms",
+                            w.core,
+                            w.stalls,
+                            w.threshold_ns as f64 / 1e3,
+                            w.longest_stall_ns as f64 / 1e6,
+                            steal as f64 / 1e6
+                        )
+                    })
+                    .collect();
+                let _ = writeln!(s, "  sentinels: {}", cores.join("; "));
             }
         }
         if let Some(f) = &self.faults {
@@ -178,14 +188,100 @@ pub struct DeadlineSection {
     pub response_misses: u64,
     /// … of which by `actuation` (valve driver).
     pub actuation_misses: u64,
+    /// `misses` by cause ([`crate::data::attribution`]); adds up to `misses` (a miss beyond
+    /// the events kept counts as the stack's).
+    #[serde(default)]
+    pub by_cause: ByCause,
     /// Releases never run.
     pub skipped_periods: u64,
-    /// Cycles whose `response` missed, by cycle number.
-    pub miss_events: Vec<Outlier>,
-    /// Cycles whose `actuation` missed, by cycle number.
-    pub actuation_miss_events: Vec<Outlier>,
-    /// Cycles after which releases were skipped.
-    pub skip_events: Vec<Outlier>,
+    /// The skip events by cause.
+    #[serde(default)]
+    pub skips_by_cause: ByCause,
+    /// Cycles whose `response` missed, by cycle number, each with its cause.
+    pub miss_events: Vec<MissEvent>,
+    /// Cycles whose `actuation` missed, by cycle number, each with its cause.
+    pub actuation_miss_events: Vec<MissEvent>,
+    /// Cycles after which releases were skipped (value: the cycle's length), with causes.
+    pub skip_events: Vec<MissEvent>,
+    /// What each core's sentinel saw: the evidence of the platform's misses.
+    #[serde(default)]
+    pub sentinels: Vec<SentinelWatch>,
+    /// Steal time of each core over the run, ns (`/proc/stat`, one-tick resolution: the time
+    /// the host ran something else on the vCPU): supporting evidence only.
+    #[serde(default)]
+    pub steal_ns_by_core: BTreeMap<String, u64>,
+}
+
+impl DeadlineSection {
+    /// Misses that were the stack's own (response and actuation).
+    pub fn stack_misses(&self) -> u64 {
+        self.by_cause.stack
+    }
+}
+
+/// What one core's sentinel saw during a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SentinelWatch {
+    /// The core.
+    pub core: u32,
+    /// A wake-up later than this was a stall, ns.
+    pub threshold_ns: u64,
+    /// Wake-ups (0 when only the recording was left).
+    pub wakes: u64,
+    /// Stalls seen.
+    pub stalls: u64,
+    /// The longest, ns.
+    pub longest_stall_ns: u64,
+    /// All of them together, ns.
+    pub total_stall_ns: u64,
+    /// Where the stalls were read: `report` (`sentinel-<core>.json`) or `recording` (the
+    /// sentinel left no report: its `host/<core>/stall` messages).
+    pub source: String,
+}
+
+/// One event as the run table lists it: `k=750 13.60 ms [platform: core 1 stalled 13.6 ms]`.
+fn event_text(e: &MissEvent) -> String {
+    let why = match e.cause {
+        crate::data::attribution::Cause::Platform => format!(
+            "platform: core {} stalled {:.1} ms",
+            e.core.map_or("?".to_string(), |c| c.to_string()),
+            e.core_stall_ns as f64 / 1e6
+        ),
+        crate::data::attribution::Cause::Stack if e.core_stall_ns > 0 => {
+            format!("stack: its core stalled only {:.2} ms", e.core_stall_ns as f64 / 1e6)
+        }
+        crate::data::attribution::Cause::Stack => "stack".to_string(),
+    };
+    format!("k={} {:.2} ms [{why}]", e.k, e.value_ns as f64 / 1e6)
+}
+
+impl DeadlineSection {
+    /// The deadline proof in one line: `N cycles, M misses, of which S were the stack's own;
+    /// each of the other P came with a stall of its core that a higher-priority timer saw
+    /// too`, and the skipped periods.
+    pub fn headline(&self, cycles: u64) -> String {
+        let others = if self.by_cause.platform == 0 {
+            String::new()
+        } else {
+            format!(
+                "; each of the other {} came with a stall of its core that a higher-priority timer saw too",
+                self.by_cause.platform
+            )
+        };
+        let watched =
+            if self.sentinels.is_empty() { " (no sentinel watched: every miss counts as the stack's)" } else { "" };
+        format!(
+            "deadline {:.3} ms: {cycles} cycles, {} misses (response {}, actuation {}), of which {} were the stack's own{others}; {} skipped periods in {} skips, {} of them the stack's{watched}",
+            self.deadline_ns as f64 / 1e6,
+            self.misses,
+            self.response_misses,
+            self.actuation_misses,
+            self.by_cause.stack,
+            self.skipped_periods,
+            self.skips_by_cause.total(),
+            self.skips_by_cause.stack,
+        )
+    }
 }
 
 /// The `faults` section of `summary.json`.
@@ -305,4 +401,7 @@ pub struct FaultReaction {
     pub latency_ms: Option<f64>,
     /// Controller cycles from the fault to the reaction, where that applies.
     pub cycles: Option<u64>,
+    /// A hog or stall: the misses and skips in its window, by cause.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub causes: Option<ByCause>,
 }

@@ -1,11 +1,21 @@
-//! Fault rehearsal for `finstack run --fault …`: a plan of process kills and restarts at given
-//! times, and, after the run, the reaction each one caused, measured from the recording.
+//! Fault rehearsal for `finstack run --fault …`: a plan of process kills and restarts, and of
+//! stalls whose cause is known, at given times; after the run, the reaction each one caused,
+//! measured from the recording.
 //!
 //! ```
 //! use finstack::ops::faults::{Fault, FaultAction};
 //! let f: Fault = "kill:plant@2.5".parse().unwrap();
 //! assert_eq!((f.action, f.process, f.at_s), (FaultAction::Kill, "fin-plant", 2.5));
+//! let hog: Fault = "hog:core1@2+50ms".parse().unwrap();
+//! assert_eq!((hog.action, hog.core, hog.duration_ms), (FaultAction::Hog, Some(1), 50.0));
+//! assert_eq!(hog.to_string(), "hog:core1@2+50ms");
 //! ```
+//!
+//! The two stalls are the ground truth of the deadline proof ([`crate::data::attribution`]):
+//! - `hog:core<N>@<s>+<ms>ms`: a SCHED_FIFO spinner at the sentinels' priority takes core N
+//!   for that long — the platform's (the sentinel of core N is held off as long);
+//! - `stall:controller@<s>+<ms>ms`: the controller burns that long inside one cycle while its
+//!   core is free — the stack's own (the sentinel, above it, wakes on time).
 //!
 //! Reactions (DESIGN.md §2, the fault-tolerance issue):
 //! - plant killed → the controller holds: time and cycles from the kill to the first HOLD cycle;
@@ -16,7 +26,8 @@
 //! - controller restarted → time to its first command;
 //! - logger killed/restarted → the samples missing between the recording's segments.
 
-use crate::data::summary::FaultReaction;
+use crate::data::attribution::{ByCause, MissEvent};
+use crate::data::summary::{DeadlineSection, FaultReaction};
 use std::collections::BTreeMap;
 use std::str::FromStr;
 
@@ -35,46 +46,77 @@ pub enum FaultAction {
     Term,
     /// Start the process again (after a kill or stop).
     Restart,
+    /// Take a core with a SCHED_FIFO spinner for `duration_ms`.
+    Hog,
+    /// Make the controller burn `duration_ms` inside one cycle.
+    Stall,
 }
 
 /// One step of a fault plan: `<kill|term|restart>:<plant|valve|controller|logger>@<seconds>`,
-/// seconds after the stack became ready.
+/// `hog:core<N>@<seconds>+<ms>ms` or `stall:controller@<seconds>+<ms>ms`, seconds after the
+/// stack became ready.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Fault {
     /// Seconds after the first release.
     pub at_s: f64,
     /// What to do.
     pub action: FaultAction,
-    /// Which process (`fin-plant`, `fin-valve`, `fin-controller`, `fin-logger`).
+    /// Which process (`fin-plant`, `fin-valve`, `fin-controller`, `fin-logger`); `core` for a
+    /// hog.
     pub process: &'static str,
+    /// The core a hog takes.
+    #[serde(default)]
+    pub core: Option<usize>,
+    /// How long a hog or stall lasts, ms (0 for the others).
+    #[serde(default)]
+    pub duration_ms: f64,
 }
 
 impl FromStr for Fault {
     type Err = String;
 
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let rule = "must look like kill:plant@2.5 (actions kill, term, restart; processes plant, valve, controller, logger; seconds >= 0)";
+        let rule = "must look like kill:plant@2.5 (actions kill, term, restart; processes plant, valve, controller, logger; seconds >= 0), hog:core1@2+50ms or stall:controller@2+30ms";
         let bad = || format!("--fault {s:?}: {rule}");
         let (action, rest) = s.split_once(':').ok_or_else(bad)?;
-        let (process, at) = rest.split_once('@').ok_or_else(bad)?;
+        let (target, when) = rest.split_once('@').ok_or_else(bad)?;
         let action = match action {
             "kill" => FaultAction::Kill,
             "term" => FaultAction::Term,
             "restart" => FaultAction::Restart,
+            "hog" => FaultAction::Hog,
+            "stall" => FaultAction::Stall,
             _ => return Err(bad()),
         };
-        let process = match process {
-            "plant" => "fin-plant",
-            "valve" => "fin-valve",
-            "controller" => "fin-controller",
-            "logger" => "fin-logger",
+        let timed = matches!(action, FaultAction::Hog | FaultAction::Stall);
+        let (at, duration_ms) = if timed {
+            let (at, length) = when.split_once('+').ok_or_else(bad)?;
+            let ms: f64 = length.strip_suffix("ms").and_then(|v| v.parse().ok()).ok_or_else(bad)?;
+            if !(ms.is_finite() && ms > 0.0 && ms <= 10_000.0) {
+                return Err(format!("--fault {s:?}: the length must satisfy 0 < ms <= 10000"));
+            }
+            (at, ms)
+        } else {
+            (when, 0.0)
+        };
+        let (process, core) = match (action, target) {
+            (FaultAction::Hog, t) => {
+                let core = t.strip_prefix("core").and_then(|c| c.parse().ok()).ok_or_else(bad)?;
+                ("core", Some(core))
+            }
+            (FaultAction::Stall, "controller") => ("fin-controller", None),
+            (FaultAction::Stall, _) => return Err(bad()),
+            (_, "plant") => ("fin-plant", None),
+            (_, "valve") => ("fin-valve", None),
+            (_, "controller") => ("fin-controller", None),
+            (_, "logger") => ("fin-logger", None),
             _ => return Err(bad()),
         };
         let at_s: f64 = at.parse().map_err(|_| bad())?;
         if !(at_s.is_finite() && at_s >= 0.0) {
             return Err(bad());
         }
-        Ok(Self { at_s, action, process })
+        Ok(Self { at_s, action, process, core, duration_ms })
     }
 }
 
@@ -84,8 +126,16 @@ impl std::fmt::Display for Fault {
             FaultAction::Kill => "kill",
             FaultAction::Term => "term",
             FaultAction::Restart => "restart",
+            FaultAction::Hog => "hog",
+            FaultAction::Stall => "stall",
         };
-        write!(f, "{a}:{}@{}", self.process.trim_start_matches("fin-"), self.at_s)
+        match (self.action, self.core) {
+            (FaultAction::Hog, Some(core)) => write!(f, "{a}:core{core}@{}+{}ms", self.at_s, self.duration_ms),
+            (FaultAction::Stall, _) => {
+                write!(f, "{a}:{}@{}+{}ms", self.process.trim_start_matches("fin-"), self.at_s, self.duration_ms)
+            }
+            _ => write!(f, "{a}:{}@{}", self.process.trim_start_matches("fin-"), self.at_s),
+        }
     }
 }
 
@@ -154,6 +204,16 @@ pub fn analyse(
             };
             let valve = |flag| valve_after(t0, flag).map(|t| (t, None));
             // (when and after how many cycles it was observed, what it is, what its absence means)
+            if matches!(fault.action, FaultAction::Hog | FaultAction::Stall) {
+                // classified against the attributed misses by `classify_stalls`
+                return FaultReaction {
+                    fault: e.fault.clone(),
+                    reaction: "no deadline miss in the stall's window".into(),
+                    latency_ms: None,
+                    cycles: None,
+                    causes: Some(ByCause::default()),
+                };
+            }
             let (observed, seen, missing) = match (fault.action, fault.process) {
                 (FaultAction::Kill | FaultAction::Term, "fin-plant") => (
                     telemetry(&|f| f & command_flags::HOLD != 0),
@@ -192,7 +252,13 @@ pub fn analyse(
                         "recording continues in a new segment; {total} samples not recorded ({})",
                         per.join(", ")
                     );
-                    return FaultReaction { fault: e.fault.clone(), reaction, latency_ms: None, cycles: None };
+                    return FaultReaction {
+                        fault: e.fault.clone(),
+                        reaction,
+                        latency_ms: None,
+                        cycles: None,
+                        causes: None,
+                    };
                 }
             };
             FaultReaction {
@@ -200,7 +266,37 @@ pub fn analyse(
                 reaction: if observed.is_some() { seen } else { missing }.into(),
                 latency_ms: observed.map(|(t, _)| ms(t0, t)),
                 cycles: observed.and_then(|(_, k)| k),
+                causes: None,
             }
         })
         .collect()
+}
+
+/// Fills in the reaction to each hog and stall of `events` (the entries of `reactions` with
+/// `causes`): the misses and skips of `deadline` whose window overlaps the stall's, by cause.
+pub fn classify_stalls(reactions: &mut [FaultReaction], events: &[FaultEvent], deadline: &DeadlineSection) {
+    for (r, e) in reactions.iter_mut().zip(events) {
+        let Ok(fault) = e.fault.parse::<Fault>() else { continue };
+        if !matches!(fault.action, FaultAction::Hog | FaultAction::Stall) {
+            continue;
+        }
+        let (from, to) = (e.at_ns, e.at_ns + (fault.duration_ms * 1e6) as u64);
+        let hit: Vec<&MissEvent> = [&deadline.miss_events, &deadline.actuation_miss_events, &deadline.skip_events]
+            .into_iter()
+            .flatten()
+            .filter(|m| m.release_ns <= to && m.release_ns + m.value_ns >= from)
+            .collect();
+        let mut by = ByCause::default();
+        hit.iter().for_each(|m| by.add(m.cause, 1));
+        r.causes = Some(by);
+        if let Some(first) = hit.iter().min_by_key(|m| m.release_ns) {
+            r.latency_ms = Some(ms(from, first.release_ns + first.value_ns));
+            r.reaction = format!(
+                "{} misses and skips in the stall's window: {} the platform's, {} the stack's",
+                hit.len(),
+                by.platform,
+                by.stack
+            );
+        }
+    }
 }

@@ -1,12 +1,12 @@
-//! `finstack run`: starts the four processes of one fin from one config, supervises them and
-//! stops them; [`crate::ops::merge`] then turns what they measured into `summary.json`
-//! (DESIGN.md §2, §6).
+//! `finstack run`: starts the four processes of one fin from one config, with a stall
+//! sentinel on each core they use, supervises them and stops them; [`crate::ops::merge`] then
+//! turns what they measured into `summary.json` (DESIGN.md §2, §6).
 //!
-//! Start order is logger, plant, valve driver, controller; each must print its `READY` line
-//! before the next starts, so every port exists before the first release. An unexpected exit
-//! stops the rest (controller first, so the valves vent) and fails the run. SIGINT/SIGTERM
-//! stops everything in order — controller, valve driver (vents), plant, logger (flushes
-//! last) — and still writes the summary.
+//! Start order is the sentinels, logger, plant, valve driver, controller; each must print its
+//! `READY` line before the next starts, so every port exists before the first release. An
+//! unexpected exit stops the rest (controller first, so the valves vent) and fails the run.
+//! SIGINT/SIGTERM stops everything in order — controller, valve driver (vents), plant, logger
+//! (flushes), sentinels last — and still writes the summary.
 
 use std::io::{BufRead, BufReader};
 use std::os::fd::RawFd;
@@ -115,11 +115,11 @@ pub(crate) fn output_err(path: &Path, e: impl std::fmt::Display) -> RunError {
 }
 
 impl Launch<'_> {
-    fn spawn(&self, role: Role) -> Result<(Proc, mpsc::Receiver<String>), RunError> {
+    fn spawn(&self, role: Role, extra: &[String]) -> Result<(Proc, mpsc::Receiver<String>), RunError> {
         let name = role.process_name();
         let mut cmd = Command::new(&self.opts.exe);
         cmd.arg("service").arg(role.word());
-        cmd.arg("--config").arg(&self.config_path).arg("--out").arg(&self.opts.out);
+        cmd.arg("--config").arg(&self.config_path).arg("--out").arg(&self.opts.out).args(extra);
         cmd.stdout(Stdio::piped()).stdin(Stdio::null());
         cmd.env(crate::stack::claim::CLAIM_FD_ENV, self.claim.to_string());
         // SIGTERM if the launcher dies, so that a service still shuts down cleanly; the fin's
@@ -140,7 +140,11 @@ impl Launch<'_> {
     }
 
     fn start_one(&self, role: Role) -> Result<Proc, RunError> {
-        let (mut p, lines) = self.spawn(role)?;
+        self.start_one_with(role, &[])
+    }
+
+    fn start_one_with(&self, role: Role, extra: &[String]) -> Result<Proc, RunError> {
+        let (mut p, lines) = self.spawn(role, extra)?;
         let ready = wait_ready(&mut p, &lines);
         // keep draining its stdout so that the child never blocks on a full pipe, and keep a
         // report it prints because the run directory would not take it
@@ -155,7 +159,14 @@ impl Launch<'_> {
         }
     }
 
-    fn start_all(&self, procs: &mut Vec<Proc>) -> Result<(), RunError> {
+    /// Starts the sentinels (one per core the stack uses, unless `[sentinel] enabled = false`),
+    /// then the fin's processes in [`Role::START_ORDER`].
+    fn start_all(&self, cfg: &Config, procs: &mut Vec<Proc>) -> Result<(), RunError> {
+        if cfg.sentinel.enabled {
+            for core in cfg.rt.stack_cores() {
+                procs.push(self.start_one_with(Role::Sentinel, &["--core".to_string(), core.to_string()])?);
+            }
+        }
         for role in Role::START_ORDER {
             procs.push(self.start_one(role)?);
         }
@@ -163,7 +174,7 @@ impl Launch<'_> {
     }
 
     /// Carries out one fault-plan step.
-    fn inject(&self, fault: &Fault, procs: &mut Vec<Proc>) -> Result<FaultEvent, RunError> {
+    fn inject(&self, cfg: &Config, fault: &Fault, procs: &mut Vec<Proc>) -> Result<FaultEvent, RunError> {
         let at_ns = crate::rt::now_ns();
         let current = procs.iter_mut().rev().find(|p| p.name == fault.process && !p.planned_exit);
         let pid = match fault.action {
@@ -181,6 +192,20 @@ impl Launch<'_> {
                 let pid = p.child.id();
                 procs.push(p);
                 Some(pid)
+            }
+            FaultAction::Stall => {
+                let pid = current.map(|p| p.child.id());
+                match pid.map(|pid| crate::rt::request_stall(pid, (fault.duration_ms * 1e6) as u64)) {
+                    Some(Ok(())) => {}
+                    Some(Err(e)) => eprintln!("finstack: fault {fault}: {e}"),
+                    None => eprintln!("finstack: fault {fault}: no controller running"),
+                }
+                pid
+            }
+            FaultAction::Hog => {
+                let core = fault.core.expect("a hog names its core");
+                hog_core(cfg, core, Duration::from_secs_f64(fault.duration_ms / 1e3));
+                None
             }
         };
         eprintln!("finstack: fault {fault} carried out");
@@ -201,7 +226,7 @@ impl Launch<'_> {
                 return Ok(events);
             }
             while let Some(f) = plan.next_if(|f| start.elapsed().as_secs_f64() >= f.at_s) {
-                events.push(self.inject(&f, procs)?);
+                events.push(self.inject(cfg, &f, procs)?);
             }
             let finished = self.check_exits(procs)?;
             let controller_alive =
@@ -235,6 +260,11 @@ impl Launch<'_> {
                     || self.printed.await_report("controller.json"))
             {
                 finished = true;
+            } else if p.name == "fin-sentinel" {
+                // Its core goes unwatched: a miss there can no longer be shown to be the
+                // platform's, and counts as the stack's.
+                eprintln!("finstack: fin-sentinel exited ({status}); its core's misses count as the stack's");
+                p.planned_exit = true;
             } else if p.name == "fin-logger" {
                 // The recording failed (its own stderr line says why); the fin stays
                 // controlled to the end of the run. The summary lists the loss.
@@ -249,6 +279,30 @@ impl Launch<'_> {
         }
         failed.map_or(Ok(finished), Err)
     }
+}
+
+/// `hog:core<N>`: a thread pinned to `core` at the sentinels' SCHED_FIFO priority spins for
+/// `length`, so that nothing of the stack's — nor the sentinel, of equal priority and FIFO —
+/// runs there meanwhile. Started in the background; the launcher goes on supervising.
+fn hog_core(cfg: &Config, core: usize, length: Duration) {
+    let request = crate::rt::RtRequest {
+        core: Some(core),
+        fifo_priority: Some(cfg.sentinel.priority),
+        lock_memory: false,
+        prefault_stack_bytes: 0,
+        cpu_dma_latency_zero: false,
+        require: false,
+    };
+    std::thread::spawn(move || {
+        match crate::rt::setup(&request) {
+            Ok((report, _guard)) if report.warnings.is_empty() => {}
+            Ok((report, _guard)) => {
+                eprintln!("finstack: hog of core {core}: {} — it is not a real hog", report.warnings.join("; "))
+            }
+            Err(e) => eprintln!("finstack: hog of core {core}: {e}"),
+        }
+        crate::rt::burn_until_ns(crate::rt::now_ns() + length.as_nanos() as u64);
+    });
 }
 
 fn wait_ready(p: &mut Proc, lines: &mpsc::Receiver<String>) -> Result<(), RunError> {
@@ -272,9 +326,10 @@ fn wait_ready(p: &mut Proc, lines: &mpsc::Receiver<String>) -> Result<(), RunErr
     }
 }
 
-/// Stops the started processes in shutdown order: controller, valve, plant, logger.
+/// Stops the started processes in shutdown order: controller, valve, plant, logger, and the
+/// sentinels last, so that they watch the whole run.
 fn stop_all(procs: &mut [Proc]) {
-    for name in ["fin-controller", "fin-valve", "fin-plant", "fin-logger"] {
+    for name in ["fin-controller", "fin-valve", "fin-plant", "fin-logger", "fin-sentinel"] {
         for p in procs.iter_mut().filter(|p| p.name == name) {
             if let Stopped::Killed(_) = child::stop(&mut p.child, Target::Process, STOP_TIMEOUT) {
                 eprintln!("finstack: {} did not stop within {STOP_TIMEOUT:?}; killing it", p.name);
@@ -289,7 +344,8 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     // Claim the fin before anything touches its topics or the run directory: a second stack
     // on the same prefix and fin stops here.
     let claim = FinClaim::acquire(&cfg.ipc.prefix, cfg.fin.id, "finstack run")?;
-    let refused = crate::rt::preflight(cfg.rt.controller_priority, &[cfg.rt.controller_core, cfg.rt.io_core]);
+    let top_priority = if cfg.sentinel.enabled { cfg.sentinel.priority } else { cfg.rt.controller_priority };
+    let refused = crate::rt::preflight(top_priority, &cfg.rt.stack_cores());
     if cfg.rt.require_rt && !refused.is_empty() {
         return Err(RunError::RtRequired(crate::rt::join_warnings(&refused)));
     }
@@ -302,8 +358,10 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     remove_previous_results(&opts.out);
     let launch = Launch { opts, config_path, claim: claim.raw_fd(), printed: PrintedReports::default() };
     let mut procs: Vec<Proc> = Vec::new();
-    let outcome = launch.start_all(&mut procs).and_then(|()| launch.supervise(cfg, &mut procs));
+    let steal_before = crate::rt::platform::steal_ns_per_cpu();
+    let outcome = launch.start_all(cfg, &mut procs).and_then(|()| launch.supervise(cfg, &mut procs));
     stop_all(&mut procs);
+    let steal = crate::rt::platform::steal_delta(&steal_before, &crate::rt::platform::steal_ns_per_cpu());
     // iceoryx2's per-prefix management segment goes only if finstack created it: with the
     // default prefix it may be shared with every other iceoryx2 application on the host.
     if let Err(e) = crate::wire::ipc::clean_up_domain(&cfg.ipc.prefix) {
@@ -312,6 +370,10 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     drop(claim);
     let events = outcome?;
     let mut summary = crate::ops::merge::merge_results(cfg, &opts.out, &events, &launch.printed.snapshot())?;
+    if let Some(d) = summary.deadline.as_mut() {
+        let cores: Vec<String> = cfg.rt.stack_cores().iter().map(ToString::to_string).collect();
+        d.steal_ns_by_core = steal.into_iter().filter(|(cpu, _)| cores.contains(cpu)).collect();
+    }
     let path = opts.out.join("summary.json");
     if let Err(e) = summary.write(&path) {
         // The disk is full, say: the summary still reaches the caller (and stdout), and says

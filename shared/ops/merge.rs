@@ -7,7 +7,8 @@ use std::io::BufReader;
 use std::path::Path;
 
 use crate::config::Config;
-use crate::data::summary::{DeadlineSection, FaultSection, PlatformSection, RecordingGap, RunSummary};
+use crate::data::attribution::{attribute_all, ByCause, Cause, CoreStalls};
+use crate::data::summary::{DeadlineSection, FaultSection, PlatformSection, RecordingGap, RunSummary, SentinelWatch};
 use crate::data::trajectory::read_trajectory;
 use crate::model::metrics::TrackingFigures;
 use crate::model::reference::Reference;
@@ -18,7 +19,9 @@ use crate::rt::platform::HostInfo;
 use crate::stack::controller::ControllerReport;
 use crate::stack::logger::{segment_file, LoggerReport, RecordedMessage};
 use crate::stack::plant::PlantReport;
+use crate::stack::sentinel::{self, SentinelReport};
 use crate::stack::valve_driver::ValveReport;
+use crate::wire::samples::StallSample;
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, RunError> {
     let text = std::fs::read_to_string(path).map_err(|e| output_err(path, e))?;
@@ -89,7 +92,7 @@ fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
     }
     let mut per_topic: BTreeMap<String, (u64, u64)> = BTreeMap::new();
     let mut gaps = Vec::new();
-    for topic in ["state", "command", "valve", "telemetry", "control"] {
+    for topic in ["state", "command", "valve", "telemetry", "control", "stall", "steal"] {
         // One producer instance (publisher) may span several logger segments.
         let mut by_publisher: BTreeMap<String, Vec<crate::stack::logger::SourceCounts>> = BTreeMap::new();
         for seg in &segments {
@@ -200,6 +203,80 @@ fn unrecorded_tail(
         .collect()
 }
 
+/// The sentinels' stalls of the cores in `cores`: each sentinel's `sentinel-<core>.json`, or,
+/// for one that left none (killed), its `host/<core>/stall` messages in the recording.
+fn sentinel_stalls(dir: &Path, cores: &[usize], recording: &[RecordedMessage]) -> (CoreStalls, Vec<SentinelWatch>) {
+    let mut all = Vec::new();
+    let mut watches = Vec::new();
+    for &core in cores {
+        let report: Option<SentinelReport> = read_json(&dir.join(sentinel::report_file(core))).ok();
+        let (stalls, wakes, threshold_ns, source) = match report {
+            Some(r) => (r.stalls, r.wakes, r.threshold_ns, "report"),
+            None => {
+                let recorded: Vec<StallSample> = recording
+                    .iter()
+                    .filter(|m| m.topic == "stall" && m.u64("core") == core as u64)
+                    .filter_map(|m| serde_json::from_value(m.value.clone()).ok())
+                    .collect();
+                if recorded.is_empty() {
+                    continue; // no sentinel on this core, or one that saw nothing and left nothing
+                }
+                (recorded, 0, 0, "recording")
+            }
+        };
+        watches.push(SentinelWatch {
+            core: core as u32,
+            threshold_ns,
+            wakes,
+            stalls: stalls.len() as u64,
+            longest_stall_ns: stalls.iter().map(|s| s.late_ns).max().unwrap_or(0),
+            total_stall_ns: stalls.iter().map(|s| s.late_ns).sum(),
+            source: source.to_string(),
+        });
+        all.extend(stalls);
+    }
+    (CoreStalls::from_samples(all), watches)
+}
+
+/// The deadline section with every miss and skip attributed ([`crate::data::attribution`]):
+/// a response miss or a skip on the controller's core; an actuation miss on the valve
+/// driver's core or the controller's (a late command makes a late actuation).
+fn attributed_deadline(
+    cfg: &Config,
+    dir: &Path,
+    controller: &ControllerReport,
+    valve: &ValveReport,
+    recording: &[RecordedMessage],
+) -> DeadlineSection {
+    let controller_core = controller.rt.core.unwrap_or(cfg.rt.controller_core) as u32;
+    let valve_core = valve.rt.core.unwrap_or(cfg.rt.valve_core()) as u32;
+    let (stalls, sentinels) = sentinel_stalls(dir, &cfg.rt.stack_cores(), recording);
+    let deadline_ns = controller.deadline_ns;
+    let period_ns = cfg.loop_.period_ns();
+    let miss_events = attribute_all(&controller.miss_events, deadline_ns, &[controller_core], &stalls);
+    let actuation_miss_events = attribute_all(&valve.miss_events, deadline_ns, &[valve_core, controller_core], &stalls);
+    let skip_events = attribute_all(&controller.skip_events, period_ns, &[controller_core], &stalls);
+    let misses = controller.counters.misses + valve.counters.misses;
+    let mut by_cause = ByCause::of(&miss_events);
+    by_cause.merge(&ByCause::of(&actuation_miss_events));
+    // misses beyond the events kept cannot be shown to be the platform's
+    by_cause.add(Cause::Stack, misses.saturating_sub(by_cause.total()));
+    DeadlineSection {
+        deadline_ns,
+        misses,
+        response_misses: controller.counters.misses,
+        actuation_misses: valve.counters.misses,
+        by_cause,
+        skipped_periods: controller.counters.skipped_periods,
+        skips_by_cause: ByCause::of(&skip_events),
+        miss_events,
+        actuation_miss_events,
+        skip_events,
+        sentinels,
+        steal_ns_by_core: BTreeMap::new(),
+    }
+}
+
 /// Builds `summary.json` from what the processes left in `dir`: their report files, or the
 /// copies they printed (`printed`, by file name) when the run directory would not take them;
 /// `events` are the faults the plan injected.
@@ -224,16 +301,7 @@ pub fn merge_results(
 
     let mut latency: BTreeMap<String, LatencyFigures> = controller.latency_ns.clone();
     latency.extend(valve.latency_ns.clone());
-    let deadline = DeadlineSection {
-        deadline_ns: controller.deadline_ns,
-        misses: controller.counters.misses + valve.counters.misses,
-        response_misses: controller.counters.misses,
-        actuation_misses: valve.counters.misses,
-        skipped_periods: controller.counters.skipped_periods,
-        miss_events: controller.miss_events.clone(),
-        actuation_miss_events: valve.miss_events.clone(),
-        skip_events: controller.skip_events.clone(),
-    };
+    let deadline = attributed_deadline(cfg, dir, &controller, &valve, &recording);
     let tail = unrecorded_tail(&segments, &per_topic, events, &controller, &valve, plant.as_ref());
     for (topic, n) in &tail {
         per_topic.entry(topic.clone()).or_default().1 += n;
@@ -254,7 +322,11 @@ pub fn merge_results(
         watchdog_trips: valve.counters.watchdog_trips,
         source_switches: controller.counters.source_switches,
         recorded_samples: per_topic.iter().map(|(t, (r, _))| (t.clone(), *r)).collect(),
-        injected: crate::ops::faults::analyse(events, &recording, &lost_samples),
+        injected: {
+            let mut injected = crate::ops::faults::analyse(events, &recording, &lost_samples);
+            crate::ops::faults::classify_stalls(&mut injected, events, &deadline);
+            injected
+        },
         lost_samples,
         recording_gaps: gaps,
         logger_segments: segments.len() as u32,
@@ -275,6 +347,11 @@ pub fn merge_results(
     }
     if let Some(rt) = segments.last().and_then(|l| l.rt.as_ref()) {
         processes.insert("fin-logger".to_string(), rt.clone());
+    }
+    for core in cfg.rt.stack_cores() {
+        if let Ok(r) = read_json::<SentinelReport>(&dir.join(sentinel::report_file(core))) {
+            processes.insert(format!("fin-sentinel-{core}"), r.rt);
+        }
     }
     let platform = PlatformSection {
         host: HostInfo::current(),

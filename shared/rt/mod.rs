@@ -18,7 +18,7 @@ pub mod latency;
 pub(crate) mod platform;
 
 use std::io::Write;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use serde::{Deserialize, Serialize};
 
@@ -149,6 +149,58 @@ pub fn install_termination_handler() {
 /// Whether SIGINT or SIGTERM arrived since [`install_termination_handler`].
 pub fn termination_requested() -> bool {
     TERMINATION.load(Ordering::Relaxed)
+}
+
+static STALL_REQUEST_US: AtomicU64 = AtomicU64::new(0);
+
+extern "C" fn on_stall_request(_sig: libc::c_int, info: *mut libc::siginfo_t, _ctx: *mut libc::c_void) {
+    // SAFETY: the kernel hands a valid siginfo to an SA_SIGINFO handler; reading its value
+    // and storing to an atomic are async-signal-safe.
+    let us = unsafe { (*info).si_value().sival_ptr as usize as u64 };
+    STALL_REQUEST_US.store(us, Ordering::SeqCst);
+}
+
+/// The signal of [`request_stall`].
+pub const STALL_SIGNAL: libc::c_int = libc::SIGUSR1;
+
+/// Fault rehearsal (`--fault stall:controller@…`): installs the handler through which
+/// [`request_stall`] asks this process to burn CPU inside its next cycle
+/// ([`take_stall_request_ns`]). `SA_RESTART`, so it interrupts nothing.
+pub fn install_stall_injection() {
+    // SAFETY: the handler only reads its siginfo and stores to an atomic.
+    unsafe {
+        let mut action: libc::sigaction = std::mem::zeroed();
+        action.sa_sigaction = on_stall_request as *const () as usize;
+        libc::sigemptyset(&mut action.sa_mask);
+        action.sa_flags = libc::SA_SIGINFO | libc::SA_RESTART;
+        libc::sigaction(STALL_SIGNAL, &action, std::ptr::null_mut());
+    }
+}
+
+/// Asks process `pid` (which called [`install_stall_injection`]) to burn `duration_ns` of
+/// CPU inside its next cycle: `sigqueue(2)` with the length in µs as the signal's value.
+pub fn request_stall(pid: u32, duration_ns: u64) -> std::io::Result<()> {
+    let value = libc::sigval { sival_ptr: (duration_ns / 1000) as usize as *mut libc::c_void };
+    // SAFETY: sigqueue takes a pid, a signal number and a plain value.
+    if unsafe { libc::sigqueue(pid as libc::pid_t, STALL_SIGNAL, value) } == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
+}
+
+/// The stall asked for since the last call, ns (0: none); clears it. Lock- and
+/// allocation-free: called in the real-time cycle.
+pub fn take_stall_request_ns() -> u64 {
+    STALL_REQUEST_US.swap(0, Ordering::Relaxed) * 1000
+}
+
+/// Spins on the CPU until CLOCK_MONOTONIC reaches `t_ns` (a stall the caller is asked to
+/// cause; never a way to wait).
+pub fn burn_until_ns(t_ns: u64) {
+    while now_ns() < t_ns {
+        std::hint::spin_loop();
+    }
 }
 
 /// What a process asks of the scheduler and memory manager.

@@ -77,3 +77,45 @@ impl HostInfo {
         )
     }
 }
+
+/// Steal time per CPU since boot, ns: the `steal` column of each `cpuN` line of `/proc/stat`
+/// (time the hypervisor ran something else while this vCPU wanted to run), in clock ticks of
+/// `sysconf(_SC_CLK_TCK)` — so one tick (10 ms at 100 Hz) is its resolution. Empty where the
+/// file cannot be read.
+pub fn steal_ns_per_cpu() -> std::collections::BTreeMap<usize, u64> {
+    let ticks_per_s = rustix::param::clock_ticks_per_second().max(1);
+    let text = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+    parse_steal(&text, ticks_per_s)
+}
+
+fn parse_steal(text: &str, ticks_per_s: u64) -> std::collections::BTreeMap<usize, u64> {
+    text.lines()
+        .filter_map(|line| {
+            let mut f = line.split_whitespace();
+            let cpu: usize = f.next()?.strip_prefix("cpu")?.parse().ok()?;
+            let steal: u64 = f.nth(7)?.parse().ok()?;
+            Some((cpu, steal * 1_000_000_000 / ticks_per_s))
+        })
+        .collect()
+}
+
+/// The steal time each CPU gained from `before` to `after` (two [`steal_ns_per_cpu`]), by
+/// CPU number as a string (the JSON key).
+pub fn steal_delta(
+    before: &std::collections::BTreeMap<usize, u64>,
+    after: &std::collections::BTreeMap<usize, u64>,
+) -> std::collections::BTreeMap<String, u64> {
+    after.iter().map(|(cpu, a)| (cpu.to_string(), a.saturating_sub(*before.get(cpu).unwrap_or(a)))).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn steal_is_the_eighth_value_of_each_cpu_line() {
+        let text = "cpu  26187 0 2975 23460 473 0 87 44 0 0\ncpu0 12767 0 1257 12485 35 0 23 21 0 0\ncpu1 13419 0 1717 10975 437 0 64 23 0 0\nintr 1 2\n";
+        let s = super::parse_steal(text, 100);
+        assert_eq!(s.len(), 2, "the aggregate line is not a CPU");
+        assert_eq!(s[&0], 210_000_000);
+        assert_eq!(s[&1], 230_000_000);
+    }
+}

@@ -528,6 +528,11 @@ impl ControllerLoop {
     /// ADRC step, publish command and telemetry, record. `run_cycle` is `wait` + this; the
     /// criterion bench times this alone.
     pub fn run_released(&mut self, rel: Release) -> Result<(), IpcError> {
+        // Fault rehearsal: a stall of the stack's own, asked for by `--fault stall:…`.
+        let stall_ns = crate::rt::take_stall_request_ns();
+        if stall_ns > 0 {
+            crate::rt::burn_until_ns(now_ns() + stall_ns);
+        }
         self.drain_states()?;
         // Lockstep emulation: the cycle index is the emulated sample index, one per cycle run.
         // Freerun (hardware time): it is the release index, so skips leave gaps.
@@ -607,8 +612,10 @@ impl ControllerLoop {
             flags: flags | if missed { command_flags::DEADLINE_MISS } else { 0 },
             reserved: 0,
         };
+        // Sent without an event: the logger and `finstack top` drain on timers of their own,
+        // and a notification would cost this cycle a cross-core wake-up.
         let sent =
-            counting_allocations(&mut self.counters.allocations_in_sends, || self.ports.telemetry.publish(telemetry));
+            counting_allocations(&mut self.counters.allocations_in_sends, || self.ports.telemetry.send(telemetry));
         self.counters.publish_errors += u64::from(sent.is_err());
         self.counters.cycles += 1;
         self.k = k + 1;

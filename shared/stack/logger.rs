@@ -1,9 +1,12 @@
 //! `fin-logger`: records every sample of every topic of one fin (DESIGN.md §2, §6).
 //!
 //! It is an ordinary subscriber with a deep buffer ([`crate::wire::ipc::MAX_SUBSCRIBER_BUFFER`]
-//! samples per topic) that wakes on the telemetry event (at most every
-//! [`DRAIN_INTERVAL`]) and drains all four topics, so nothing is lost at 100 Hz or 1 kHz;
-//! safe overflow means a slow logger can never block a publisher. It writes
+//! samples per topic) that wakes on its own timer every [`DRAIN_INTERVAL`] (nobody notifies
+//! it: the controller's telemetry is sent without an event, which saves its cycle a
+//! cross-core wake-up) and drains all four topics and the sentinels' `host/<core>/stall`, so
+//! nothing is lost at 100 Hz or 1 kHz; safe overflow means a slow logger can never block a
+//! publisher. Once a second it also records each stack core's steal time from `/proc/stat`
+//! as `host/<core>/steal`. It writes
 //!
 //! - `trajectory.csv` from the telemetry (the same rows `finstack sim` writes);
 //! - `recording.mcap`: one JSON-encoded channel per topic with a JSON schema, log time =
@@ -44,7 +47,7 @@ use serde::{Deserialize, Serialize};
 use crate::data::trajectory::TRAJECTORY_HEADER;
 use crate::rt::{now_ns, termination_requested};
 use crate::wire::ipc::{Ipc, IpcError, TopicSample, TopicSubscriber, MAX_SUBSCRIBER_BUFFER};
-use crate::wire::samples::{CommandSample, StateSample, TelemetrySample, ValveSample};
+use crate::wire::samples::{CommandSample, StallSample, StateSample, TelemetrySample, ValveSample};
 
 /// Longest time between two drains.
 pub const DRAIN_INTERVAL: Duration = Duration::from_millis(10);
@@ -161,9 +164,42 @@ recordable! {
     TelemetrySample => publish_ns,
 }
 
+impl Recordable for StallSample {
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn source_id(&self) -> u32 {
+        self.source_id
+    }
+    fn stamp_ns(&self) -> u64 {
+        self.release_ns + self.late_ns
+    }
+}
+
+/// `host/<core>/steal` in the recording: a core's steal time, sampled once a second from
+/// `/proc/stat` by the logger (one-tick resolution; supporting evidence for the sentinels).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct StealSample {
+    /// Per-core sequence number.
+    pub seq: u64,
+    /// When it was read, CLOCK_MONOTONIC ns.
+    pub sample_ns: u64,
+    /// Steal time since the logger started, ns.
+    pub steal_ns: u64,
+    /// Steal time since the previous sample, ns.
+    pub interval_steal_ns: u64,
+    /// The core.
+    pub core: u32,
+    /// Producer id: the core again.
+    pub source_id: u32,
+}
+
+/// How often the steal time is sampled.
+pub const STEAL_INTERVAL: Duration = Duration::from_secs(1);
+
 /// A JSON schema for `T`, derived from the fields of its serialised default (integers and
 /// numbers), titled with the topic.
-pub fn json_schema<T: Recordable>() -> serde_json::Value {
+pub fn json_schema<T: Serialize + Default>(topic: &str) -> serde_json::Value {
     let sample = serde_json::to_value(T::default()).expect("samples serialise");
     let mut properties = serde_json::Map::new();
     for (name, value) in sample.as_object().expect("samples are structs") {
@@ -172,7 +208,7 @@ pub fn json_schema<T: Recordable>() -> serde_json::Value {
     }
     serde_json::json!({
         "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": format!("finstack {}", T::TOPIC),
+        "title": format!("finstack {topic}"),
         "type": "object",
         "properties": properties,
     })
@@ -183,12 +219,25 @@ struct Channel<T: Recordable> {
     id: u16,
 }
 
+struct StealChannel {
+    core: usize,
+    id: u16,
+    start_ns: u64,
+    last_ns: u64,
+    seq: u64,
+}
+
 /// The logger: four subscriptions, the MCAP writer and the trajectory file.
 pub struct Recorder {
     state: Channel<StateSample>,
     command: Channel<CommandSample>,
     valve: Channel<ValveSample>,
     telemetry: Channel<TelemetrySample>,
+    /// One per core the stack uses: its sentinel's stalls.
+    stalls: Vec<Channel<StallSample>>,
+    /// One per core the stack uses: (core, MCAP channel, the steal time at the start, the
+    /// last sample's, samples written).
+    steal: Vec<StealChannel>,
     mcap: mcap::Writer<SharedFile>,
     mcap_file: SharedFile,
     mcap_path: PathBuf,
@@ -427,10 +476,10 @@ pub fn next_segment(dir: &Path) -> u32 {
 }
 
 impl Recorder {
-    /// Opens the four subscriptions and creates the next segment's files in `dir`:
-    /// `recording.mcap` and `trajectory.csv` for the first logger of a run,
-    /// `recording.<n>.mcap` and `trajectory.<n>.csv` for a restarted one.
-    pub fn new(ipc: &Ipc, dir: &Path, rt: Option<crate::rt::RtReport>) -> Result<Self, RecorderError> {
+    /// Opens the four subscriptions and those of the sentinels of `cores`, and creates the
+    /// next segment's files in `dir`: `recording.mcap` and `trajectory.csv` for the first
+    /// logger of a run, `recording.<n>.mcap` and `trajectory.<n>.csv` for a restarted one.
+    pub fn new(ipc: &Ipc, dir: &Path, rt: Option<crate::rt::RtReport>, cores: &[usize]) -> Result<Self, RecorderError> {
         std::fs::create_dir_all(dir).map_err(|e| write_err(dir, e))?;
         let segment = next_segment(dir);
         for n in 0..segment {
@@ -457,17 +506,34 @@ impl Recorder {
             .create(mcap_file.clone())
             .map_err(|e| write_err(&mcap_path, e))?;
         let fin = ipc.fin_id();
-        let channel_id = |mcap: &mut mcap::Writer<SharedFile>, topic: &str, schema: serde_json::Value| {
+        let channel_id = |mcap: &mut mcap::Writer<SharedFile>, path: &str, topic: &str, schema: serde_json::Value| {
             let name = format!("finstack.{topic}");
             let schema_id = mcap.add_schema(&name, "jsonschema", schema.to_string().as_bytes())?;
-            let full = format!("/fin/{fin}/{topic}");
-            mcap.add_channel(schema_id, &full, "json", &BTreeMap::new())
+            mcap.add_channel(schema_id, path, "json", &BTreeMap::new())
         };
-        let mut open = |topic: &str, schema| channel_id(&mut mcap, topic, schema).map_err(|e| write_err(&mcap_path, e));
-        let state_id = open(StateSample::TOPIC, json_schema::<StateSample>())?;
-        let command_id = open(CommandSample::TOPIC, json_schema::<CommandSample>())?;
-        let valve_id = open(ValveSample::TOPIC, json_schema::<ValveSample>())?;
-        let tel_id = open(TelemetrySample::TOPIC, json_schema::<TelemetrySample>())?;
+        let mut open = |path: String, topic: &str, schema| {
+            channel_id(&mut mcap, &path, topic, schema).map_err(|e| write_err(&mcap_path, e))
+        };
+        let fin_path = |topic: &str| format!("/fin/{fin}/{topic}");
+        let state_id = open(fin_path(StateSample::TOPIC), StateSample::TOPIC, json_schema::<StateSample>("state"))?;
+        let command_id =
+            open(fin_path(CommandSample::TOPIC), CommandSample::TOPIC, json_schema::<CommandSample>("command"))?;
+        let valve_id = open(fin_path(ValveSample::TOPIC), ValveSample::TOPIC, json_schema::<ValveSample>("valve"))?;
+        let tel_id = open(
+            fin_path(TelemetrySample::TOPIC),
+            TelemetrySample::TOPIC,
+            json_schema::<TelemetrySample>("telemetry"),
+        )?;
+        let steal_now = crate::rt::platform::steal_ns_per_cpu();
+        let mut stalls = Vec::new();
+        let mut steal = Vec::new();
+        for &core in cores {
+            let id = open(format!("/host/{core}/stall"), "stall", json_schema::<StallSample>("stall"))?;
+            stalls.push(Channel { sub: ipc.subscriber_at(core as u32, MAX_SUBSCRIBER_BUFFER)?, id });
+            let id = open(format!("/host/{core}/steal"), "steal", json_schema::<StealSample>("steal"))?;
+            let start_ns = steal_now.get(&core).copied().unwrap_or(0);
+            steal.push(StealChannel { core, id, start_ns, last_ns: start_ns, seq: 0 });
+        }
         let trajectory_path = dir.join(segment_file("trajectory", "csv", segment));
         let mut trajectory =
             CommitFile::create(&trajectory_path, Vec::new()).map_err(|e| write_err(&trajectory_path, e))?;
@@ -478,6 +544,8 @@ impl Recorder {
             command: Channel { sub: ipc.subscriber(buf)?, id: command_id },
             valve: Channel { sub: ipc.subscriber(buf)?, id: valve_id },
             telemetry: Channel { sub: ipc.subscriber(buf)?, id: tel_id },
+            stalls,
+            steal,
             mcap,
             mcap_file,
             mcap_path,
@@ -503,10 +571,15 @@ impl Recorder {
     /// reported and counted (see the module documentation).
     pub fn run(mut self) -> Result<LoggerReport, RecorderError> {
         let mut last_checkpoint = std::time::Instant::now();
+        let mut last_steal = std::time::Instant::now();
         self.checkpoint();
         while !termination_requested() {
-            self.telemetry.sub.wait(DRAIN_INTERVAL)?;
+            std::thread::sleep(DRAIN_INTERVAL);
             self.drain_all()?;
+            if last_steal.elapsed() >= STEAL_INTERVAL {
+                self.record_steal()?;
+                last_steal = std::time::Instant::now();
+            }
             if last_checkpoint.elapsed() >= CHECKPOINT_INTERVAL {
                 self.checkpoint();
                 last_checkpoint = std::time::Instant::now();
@@ -595,16 +668,76 @@ impl Recorder {
         }
     }
 
+    /// Records each stack core's steal time since the start (`host/<core>/steal`).
+    pub fn record_steal(&mut self) -> Result<(), RecorderError> {
+        if self.mcap_failed() || self.steal.is_empty() {
+            return Ok(());
+        }
+        let now = crate::rt::platform::steal_ns_per_cpu();
+        let stamp = now_ns();
+        for ch in &mut self.steal {
+            let Some(&total) = now.get(&ch.core) else { continue };
+            let sample = StealSample {
+                seq: ch.seq,
+                sample_ns: stamp,
+                steal_ns: total.saturating_sub(ch.start_ns),
+                interval_steal_ns: total.saturating_sub(ch.last_ns),
+                core: ch.core as u32,
+                source_id: ch.core as u32,
+            };
+            let header = mcap::records::MessageHeader {
+                channel_id: ch.id,
+                sequence: ch.seq as u32,
+                log_time: stamp + self.epoch_offset_ns,
+                publish_time: stamp + self.epoch_offset_ns,
+            };
+            let data = serde_json::to_vec(&sample).expect("samples serialise");
+            self.mcap.write_to_known_channel(&header, &data).map_err(|e| write_err(&self.mcap_path, e))?;
+            // counted like a topic, so that logger.json says what the file holds
+            let counts = self.report.topics.entry("steal".to_string()).or_default();
+            // one "publisher" per core and logger segment: a restarted logger counts afresh
+            let publisher = format!("proc-stat-cpu{}-segment{}", ch.core, self.report.segment);
+            let i = match counts.iter().position(|c| c.publisher == publisher) {
+                Some(i) => i,
+                None => {
+                    let first = SourceCounts {
+                        source_id: sample.source_id,
+                        publisher,
+                        first_seq: sample.seq,
+                        first_stamp_ns: stamp,
+                        ..SourceCounts::default()
+                    };
+                    counts.push(first);
+                    counts.len() - 1
+                }
+            };
+            counts[i].recorded += 1;
+            counts[i].last_seq = sample.seq;
+            counts[i].last_stamp_ns = stamp;
+            ch.seq += 1;
+            ch.last_ns = total;
+        }
+        Ok(())
+    }
+
     /// Drains every topic once.
     pub fn drain_all(&mut self) -> Result<(), RecorderError> {
-        for clear in [self.state.sub.clear_events(), self.command.sub.clear_events(), self.valve.sub.clear_events()] {
+        for clear in [
+            self.state.sub.clear_events(),
+            self.command.sub.clear_events(),
+            self.valve.sub.clear_events(),
+            self.telemetry.sub.clear_events(),
+        ] {
             clear?;
         }
         let offset = self.epoch_offset_ns;
         let writing = !self.mcap_failed();
         let writing_rows = self.trajectory.failed().is_none();
-        let Self { state, command, valve, telemetry, mcap, mcap_path, trajectory, report, .. } = self;
+        let Self { state, command, valve, telemetry, stalls, mcap, mcap_path, trajectory, report, .. } = self;
         let mut out = Sink { mcap, mcap_path, report, epoch_offset_ns: offset, writing };
+        for stall in stalls.iter_mut() {
+            drain_channel(stall, &mut out, |_| {})?;
+        }
         drain_channel(state, &mut out, |_| {})?;
         drain_channel(command, &mut out, |_| {})?;
         drain_channel(valve, &mut out, |_| {})?;
@@ -727,6 +860,10 @@ fn drain_channel<T: Recordable>(
             also(&sample);
         }
     })?;
+    // a topic that has had no sample (a core without a sentinel) is not in the report
+    if report.topics.get(T::TOPIC).is_some_and(Vec::is_empty) {
+        report.topics.remove(T::TOPIC);
+    }
     result
 }
 

@@ -6,5 +6,6 @@ pub mod controller;
 pub mod logger;
 pub(crate) mod plant;
 pub mod process;
+pub mod sentinel;
 pub mod service;
 pub(crate) mod valve_driver;

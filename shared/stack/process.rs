@@ -114,10 +114,14 @@ pub enum Role {
     Plant,
     /// `fin-logger`: `[rt] io_core`, SCHED_OTHER.
     Logger,
+    /// `fin-sentinel`: one per core the stack uses (`--core`), SCHED_FIFO `[sentinel]
+    /// priority`, above every other role. Not a fin's process: it watches a core.
+    Sentinel,
 }
 
 impl Role {
-    /// Every role, in start order (the controller last, once every port it needs exists).
+    /// Every role of a fin's stack, in start order (the controller last, once every port it
+    /// needs exists). The sentinels start before them, one per core.
     pub const START_ORDER: [Role; 4] = [Role::Logger, Role::Plant, Role::Valve, Role::Controller];
 
     /// The name the process runs under (`ps`, reports, fault plans).
@@ -127,6 +131,7 @@ impl Role {
             Role::Valve => "fin-valve",
             Role::Plant => "fin-plant",
             Role::Logger => "fin-logger",
+            Role::Sentinel => "fin-sentinel",
         }
     }
 
@@ -137,6 +142,7 @@ impl Role {
             Role::Valve => "valve",
             Role::Plant => "plant",
             Role::Logger => "logger",
+            Role::Sentinel => "sentinel",
         }
     }
 
@@ -145,14 +151,24 @@ impl Role {
         Self::START_ORDER.into_iter().find(|r| r.process_name() == name)
     }
 
-    /// The real-time request of this role under `cfg`.
+    /// The real-time request of this role under `cfg` (a sentinel's: the one on the
+    /// controller's core; [`crate::stack::sentinel::rt_request`] gives any core's).
     pub fn rt_request(self, cfg: &Config) -> RtRequest {
         let rt = &cfg.rt;
         match self {
             Role::Controller => rt_request(cfg, rt.controller_core, Some(rt.controller_priority)),
-            Role::Valve => rt_request(cfg, rt.io_core, Some(rt.valve_priority)),
+            Role::Valve => rt_request(cfg, rt.valve_core(), Some(rt.valve_priority)),
             Role::Plant => rt_request(cfg, rt.io_core, Some(rt.plant_priority)),
             Role::Logger => rt_request(cfg, rt.io_core, None),
+            Role::Sentinel => crate::stack::sentinel::rt_request(cfg, rt.controller_core),
+        }
+    }
+
+    /// The core this role runs on under `cfg` (a sentinel's is its `--core`).
+    pub fn core(self, cfg: &Config) -> Option<usize> {
+        match self {
+            Role::Sentinel => None,
+            _ => self.rt_request(cfg).core,
         }
     }
 }
@@ -173,10 +189,20 @@ pub struct Started {
 /// about anything refused (exit 2 when `require_rt` and refused: the deployment does not
 /// meet the config).
 pub fn start(process: &str, args: &ProcessArgs, role: Role) -> Result<Started, ExitCode> {
+    start_with(process, args, |cfg| role.rt_request(cfg))
+}
+
+/// [`start`] with the real-time request `request` makes of the config (a sentinel's, for
+/// the core on its command line).
+pub fn start_with(
+    process: &str,
+    args: &ProcessArgs,
+    request: impl FnOnce(&Config) -> RtRequest,
+) -> Result<Started, ExitCode> {
     let cfg = args.load_or_exit(process)?;
     crate::wire::ipc::quiet_iceoryx2_logging();
     crate::rt::install_termination_handler();
-    let (rt, guard) = crate::rt::setup(&role.rt_request(&cfg)).map_err(|e| {
+    let (rt, guard) = crate::rt::setup(&request(&cfg)).map_err(|e| {
         eprintln!("{process}: error: {e} (the config sets rt.require_rt = true)");
         ExitCode::from(2)
     })?;

@@ -1,4 +1,4 @@
-//! The four stack processes as roles of one executable: `finstack service <role>` (hidden
+//! The stack's processes as roles of one executable: `finstack service <role>` (hidden
 //! from the top-level help) is what `finstack run` starts, and the `fin-*` binaries are thin
 //! wrappers that run the same code for a hand-started lab set-up. One build, one version:
 //! the launcher never picks up a stale binary from an older build.
@@ -15,6 +15,7 @@ use crate::stack::controller::{ControllerLoop, ControllerPorts, RunEpoch};
 use crate::stack::logger::Recorder;
 use crate::stack::plant::PlantEmulator;
 use crate::stack::process::{self, ProcessArgs, Role, Started};
+use crate::stack::sentinel::Sentinel;
 use crate::stack::valve_driver::ValveDriver;
 use crate::wire::ipc::Ipc;
 
@@ -33,16 +34,26 @@ pub fn set_process_name(name: &str) {
     }
 }
 
-/// Runs `role` with `args` (and, for the plant, an optional `source_id` override) as this
-/// process, returning its exit code.
-pub fn run(role: Role, args: &ProcessArgs, source_id: Option<u32>) -> ExitCode {
+/// What a role takes from the command line beside [`ProcessArgs`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RoleArgs {
+    /// Plant only: override `[plant] source_id`.
+    pub source_id: Option<u32>,
+    /// Sentinel only: the core to watch.
+    pub core: Option<usize>,
+}
+
+/// Runs `role` with `args` (and the role's own `extra`) as this process, returning its exit
+/// code.
+pub fn run(role: Role, args: &ProcessArgs, extra: RoleArgs) -> ExitCode {
     let name = role.process_name();
     set_process_name(name);
     let result = match role {
         Role::Controller => controller(args),
         Role::Valve => valve(args),
-        Role::Plant => plant(args, source_id),
+        Role::Plant => plant(args, extra.source_id),
         Role::Logger => logger(args),
+        Role::Sentinel => sentinel(args, extra.core),
     };
     result.err().unwrap_or(ExitCode::SUCCESS)
 }
@@ -62,6 +73,7 @@ fn controller(args: &ProcessArgs) -> Result<(), ExitCode> {
         return Err(fail(&msg));
     }
     let ipc = Ipc::open(&cfg.ipc.prefix, &node_name, cfg.fin.id).map_err(|e| fail(&e))?;
+    rt::install_stall_injection();
     let mut control = ControllerLoop::new(&cfg, ControllerPorts::open(&ipc).map_err(|e| fail(&e))?);
     process::announce_ready(NAME);
     if !control.wait_for_first_state(FIRST_STATE_TIMEOUT).map_err(|e| fail(&e))? {
@@ -143,12 +155,32 @@ fn plant(args: &ProcessArgs, source_id: Option<u32>) -> Result<(), ExitCode> {
     finish(NAME, args, process::write_report(&args.out, &name, &plant.report(rt_report)), result)
 }
 
+fn sentinel(args: &ProcessArgs, core: Option<usize>) -> Result<(), ExitCode> {
+    const NAME: &str = "fin-sentinel";
+    let Some(core) = core else {
+        eprintln!("{NAME}: --core is required: the core to watch");
+        return Err(ExitCode::from(2));
+    };
+    let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
+    let Started { cfg, rt: rt_report, guard: _rt_guard } =
+        process::start_with(NAME, args, |cfg| crate::stack::sentinel::rt_request(cfg, core))?;
+    let ipc = Ipc::open(&cfg.ipc.prefix, &crate::stack::sentinel::node_name(core), cfg.fin.id).map_err(|e| fail(&e))?;
+    let mut sentinel = Sentinel::new(&cfg, &ipc, core);
+    process::announce_ready(NAME);
+    sentinel.run();
+    let report = sentinel.report(rt_report);
+    let hist_name = format!("sentinel-{core}");
+    let written = process::write_report(&args.out, &crate::stack::sentinel::report_file(core), &report)
+        .and(latency::write_hgrm_files(&args.out, &[(hist_name.as_str(), sentinel.wake().clone())]));
+    finish(NAME, args, written, Ok(()))
+}
+
 fn logger(args: &ProcessArgs) -> Result<(), ExitCode> {
     const NAME: &str = "fin-logger";
     let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
     let Started { cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, args, Role::Logger)?;
     let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
-    let recorder = Recorder::new(&ipc, &args.out, Some(rt_report)).map_err(|e| fail(&e))?;
+    let recorder = Recorder::new(&ipc, &args.out, Some(rt_report), &cfg.rt.stack_cores()).map_err(|e| fail(&e))?;
     process::announce_ready(NAME);
     recorder.run().map(|_| ()).map_err(|e| fail(&e))
 }

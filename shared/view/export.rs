@@ -147,12 +147,17 @@ fn object_members(text: &str) -> Result<Fields<'_>, String> {
     Ok(Fields(fields))
 }
 
-/// `<last topic component>.csv`, with characters other than letters, digits, `_`, `-` and `.`
-/// replaced by `_`: `/fin/3/telemetry` → `telemetry.csv`.
+/// `<last topic component>.csv` — or `host<core>_<topic>.csv` for the machine's topics, one
+/// per core — with characters other than letters, digits, `_`, `-` and `.` replaced by `_`:
+/// `/fin/3/telemetry` → `telemetry.csv`, `/host/1/stall` → `host1_stall.csv`.
 pub fn csv_file_name(topic: &str) -> String {
-    let last = topic.rsplit('/').find(|part| !part.is_empty()).unwrap_or("channel");
+    let parts: Vec<&str> = topic.split('/').filter(|part| !part.is_empty()).collect();
+    let name = match parts[..] {
+        ["host", core, last] => format!("host{core}_{last}"),
+        _ => parts.last().unwrap_or(&"channel").to_string(),
+    };
     let stem: String =
-        last.chars().map(|c| if c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.') { c } else { '_' }).collect();
+        name.chars().map(|c| if c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.') { c } else { '_' }).collect();
     format!("{stem}.csv")
 }
 

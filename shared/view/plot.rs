@@ -180,15 +180,26 @@ pub struct TimelinePlot<'a> {
     pub y_label: &'a str,
     /// Curves.
     pub series: Vec<TimelineSeries<'a>>,
-    /// Points to mark, (k, value).
-    pub marks: &'a [(f64, f64)],
-    /// Legend text of the marks.
-    pub mark_label: &'a str,
+    /// Points to mark, (k, value), in groups of their own legend text: the first group red
+    /// (the alert colour), the next ones in muted colours.
+    pub marks: Vec<TimelineMarks<'a>>,
     /// Threshold line (drawn red and dashed).
     pub threshold: Option<RefLine<'a>>,
     /// Logarithmic y axis (values ≤ 0 are then left out).
     pub log_y: bool,
 }
+
+/// One group of marked points of a [`TimelinePlot`].
+#[derive(Debug, Clone, Copy)]
+pub struct TimelineMarks<'a> {
+    /// Legend text (the count is added).
+    pub label: &'a str,
+    /// (k, value).
+    pub points: &'a [(f64, f64)],
+}
+
+/// Colours of the second and later mark groups (the first is [`ALERT`]).
+const MUTED_MARKS: [RGBColor; 2] = [RGBColor(0x7f, 0x7f, 0x7f), RGBColor(0x94, 0x67, 0xbd)];
 
 /// Writes `plot` to `svg` and `png`.
 pub fn time_series_plot(plot: &TimeSeriesPlot, svg: &Path, png: &Path) -> Result<(), PlotError> {
@@ -208,7 +219,7 @@ pub fn time_series_plot(plot: &TimeSeriesPlot, svg: &Path, png: &Path) -> Result
             curves.push(Curve::solid(s.label, finite(&pts, false), curves.len()));
         }
         let refs = p.ref_lines.iter().map(|r| (r.label.to_string(), r.y, REFERENCE)).collect();
-        panels.push(PanelSpec { y_label: p.y_label.to_string(), curves, marks: None, refs, log_y: false });
+        panels.push(PanelSpec { y_label: p.y_label.to_string(), curves, marks: Vec::new(), refs, log_y: false });
     }
     let spec =
         XySpec { title: plot.title.to_string(), x_label: plot.x_label.to_string(), x_axis: XAxis::Linear, panels };
@@ -283,7 +294,7 @@ pub fn percentile_panels_plot(
         }
         x_max = out.iter().flat_map(|c| c.points.iter().map(|p| p.0)).fold(x_max, f64::max);
         let refs = p.deadline_us.map(|d| (format!("deadline {}", format_us(d)), d, ALERT)).into_iter().collect();
-        specs.push(PanelSpec { y_label: p.y_label.into(), curves: out, marks: None, refs, log_y: true });
+        specs.push(PanelSpec { y_label: p.y_label.into(), curves: out, marks: Vec::new(), refs, log_y: true });
     }
     if specs.is_empty() {
         return Err(PlotError::NoData { title: title.into(), what: "every histogram is empty".into() });
@@ -303,9 +314,17 @@ pub fn percentile_panels_plot(
 pub fn timeline_plot(plot: &TimelinePlot, svg: &Path, png: &Path) -> Result<(), PlotError> {
     let curves: Vec<Curve> =
         plot.series.iter().enumerate().map(|(i, s)| Curve::solid(s.label, finite(s.points, plot.log_y), i)).collect();
-    let marks = Curve::solid(plot.mark_label, finite(plot.marks, plot.log_y), 0);
+    let marks = plot
+        .marks
+        .iter()
+        .enumerate()
+        .map(|(i, m)| {
+            let color = if i == 0 { ALERT } else { MUTED_MARKS[(i - 1) % MUTED_MARKS.len()] };
+            Curve { label: m.label.to_string(), points: finite(m.points, plot.log_y), color, dashed: false }
+        })
+        .collect();
     let refs = plot.threshold.iter().map(|r| (r.label.to_string(), r.y, ALERT)).collect();
-    let panel = PanelSpec { y_label: plot.y_label.to_string(), curves, marks: Some(marks), refs, log_y: plot.log_y };
+    let panel = PanelSpec { y_label: plot.y_label.to_string(), curves, marks, refs, log_y: plot.log_y };
     let spec = XySpec {
         title: plot.title.to_string(),
         x_label: plot.x_label.to_string(),

@@ -30,7 +30,9 @@ use iceoryx2::service::builder::event::EventOpenOrCreateError;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
 use iceoryx2::service::service_name::ServiceNameError;
 
-use crate::wire::samples::{CommandSample, ControlReply, ControlSample, StateSample, TelemetrySample, ValveSample};
+use crate::wire::samples::{
+    CommandSample, ControlReply, ControlSample, StallSample, StateSample, TelemetrySample, ValveSample,
+};
 
 /// Identifies one publisher port (a restarted process gets a new one).
 pub type PublisherId = iceoryx2::identifiers::UniquePublisherId;
@@ -50,8 +52,11 @@ pub const NOTIFIER_DEAD_EVENT: usize = 254;
 
 /// A sample type and the topic it travels on.
 pub trait TopicSample: Debug + Copy + Default + ZeroCopySend + 'static {
-    /// The last component of the service name, `fin/<id>/<TOPIC>`.
+    /// The last component of the service name, `<SCOPE>/<id>/<TOPIC>`.
     const TOPIC: &'static str;
+    /// The first component: `fin` for a fin's topics (the id is the fin's), `host` for the
+    /// machine's (the id is a core).
+    const SCOPE: &'static str = "fin";
 }
 
 impl TopicSample for StateSample {
@@ -72,10 +77,20 @@ impl TopicSample for ControlSample {
 impl TopicSample for ControlReply {
     const TOPIC: &'static str = "control_reply";
 }
+impl TopicSample for StallSample {
+    const TOPIC: &'static str = "stall";
+    const SCOPE: &'static str = "host";
+}
 
-/// The service name of a topic: `fin/<fin_id>/<topic>`.
+/// The service name of a fin's topic: `fin/<fin_id>/<topic>`.
 pub fn service_name(fin_id: u32, topic: &str) -> String {
     format!("fin/{fin_id}/{topic}")
+}
+
+/// The service name of `T`'s topic for `id` (a fin, or a core for the host's topics):
+/// `<scope>/<id>/<topic>`.
+pub fn topic_service_name<T: TopicSample>(id: u32) -> String {
+    format!("{}/{id}/{}", T::SCOPE, T::TOPIC)
 }
 
 /// Why an IPC operation failed: one variant per operation, each holding iceoryx2's own error
@@ -289,8 +304,8 @@ impl Ipc {
         self.node.try_cleanup_dead_nodes().cleanups
     }
 
-    fn services<T: TopicSample>(&self) -> Result<TopicServices<T>, IpcError> {
-        let service = service_name(self.fin_id, T::TOPIC);
+    fn services<T: TopicSample>(&self, id: u32) -> Result<TopicServices<T>, IpcError> {
+        let service = topic_service_name::<T>(id);
         let name = ServiceName::new(&service)
             .map_err(|source| IpcError::InvalidServiceName { name: service.clone(), source })?;
         let pubsub = self
@@ -322,7 +337,12 @@ impl Ipc {
     /// A publisher (with its notifier) for `T`'s topic. Retries once after dead-node cleanup
     /// when the publisher slots are held by a dead process.
     pub fn publisher<T: TopicSample>(&self) -> Result<TopicPublisher<T>, IpcError> {
-        let s = self.services::<T>()?;
+        self.publisher_at(self.fin_id)
+    }
+
+    /// A publisher for `T`'s topic of `id` (a core for the host's topics), as [`Ipc::publisher`].
+    pub fn publisher_at<T: TopicSample>(&self, id: u32) -> Result<TopicPublisher<T>, IpcError> {
+        let s = self.services::<T>(id)?;
         let publisher = match s.pubsub.publisher_builder().max_loaned_samples(2).create() {
             Ok(p) => p,
             Err(_) => {
@@ -345,7 +365,13 @@ impl Ipc {
     /// A subscriber (with its listener) for `T`'s topic holding up to `buffer` unread samples
     /// (clamped to [`MAX_SUBSCRIBER_BUFFER`]); when full, the oldest is overwritten.
     pub fn subscriber<T: TopicSample>(&self, buffer: usize) -> Result<TopicSubscriber<T>, IpcError> {
-        let s = self.services::<T>()?;
+        self.subscriber_at(self.fin_id, buffer)
+    }
+
+    /// A subscriber for `T`'s topic of `id` (a core for the host's topics), as
+    /// [`Ipc::subscriber`].
+    pub fn subscriber_at<T: TopicSample>(&self, id: u32, buffer: usize) -> Result<TopicSubscriber<T>, IpcError> {
+        let s = self.services::<T>(id)?;
         let subscriber = s
             .pubsub
             .subscriber_builder()
@@ -380,11 +406,18 @@ impl<T: TopicSample> TopicPublisher<T> {
     /// listeners. Returns the number of subscribers reached. No heap allocation while the set
     /// of peers is unchanged.
     pub fn publish(&self, value: T) -> Result<usize, IpcError> {
+        let reached = self.send(value)?;
+        self.notifier.notify().map_err(|source| IpcError::Notify { topic: self.topic, source })?;
+        Ok(reached)
+    }
+
+    /// Loans, writes and sends `value` without waking anyone: for readers that drain on a
+    /// timer of their own (the logger, `finstack top`), where a notification would only cost
+    /// the sender a cross-core wake-up. Returns the number of subscribers reached.
+    pub fn send(&self, value: T) -> Result<usize, IpcError> {
         let topic = self.topic;
         let sample = self.publisher.loan_uninit().map_err(|source| IpcError::Loan { topic, source })?;
-        let reached = sample.write_payload(value).send().map_err(|source| IpcError::Send { topic, source })?;
-        self.notifier.notify().map_err(|source| IpcError::Notify { topic, source })?;
-        Ok(reached)
+        sample.write_payload(value).send().map_err(|source| IpcError::Send { topic, source })
     }
 
     /// Connects subscribers that appeared since the last send and delivers their history

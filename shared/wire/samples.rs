@@ -280,3 +280,31 @@ pub struct ControlReply {
     /// The source followed after the answer.
     pub following: u32,
 }
+
+/// `host/<core>/stall`: one stall of a core, seen by its `fin-sentinel` — a wake-up of a
+/// SCHED_FIFO timer loop above every stack process that came later than the threshold. The
+/// core could run nothing of the stack's for at least `late_ns` from `release_ns` on.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend, Serialize, serde::Deserialize)]
+#[type_name("finstack.StallSample.v1")]
+#[repr(C)]
+pub struct StallSample {
+    /// Per-sentinel sequence number, from 0 (contiguous: a gap is a lost sample).
+    pub seq: u64,
+    /// The release the sentinel was due to wake at, CLOCK_MONOTONIC ns: the stall began no
+    /// later than this.
+    pub release_ns: u64,
+    /// How late it woke, ns: the stall lasted at least this long.
+    pub late_ns: u64,
+    /// The core.
+    pub core: u32,
+    /// Producer id: the core again (every sample names its producer; a core has one
+    /// sentinel).
+    pub source_id: u32,
+}
+
+impl StallSample {
+    /// Whether the stall overlaps the interval `[from_ns, to_ns]`.
+    pub fn overlaps(&self, from_ns: u64, to_ns: u64) -> bool {
+        self.release_ns <= to_ns && self.release_ns + self.late_ns >= from_ns
+    }
+}

@@ -1,15 +1,21 @@
 //! `finstack bench`: the deadline evidence. In one run, on the controller's core and policy:
 //!
-//! 1. a **platform baseline** per pair: the bare timer loop of [`crate::ops::baseline`] and, when
-//!    rt-tests is installed, Debian's `cyclictest` beside it as an external cross-check;
-//! 2. the **full stack** (`finstack run` with the plant in freerun mode) at `--rate`;
+//! 1. a **platform baseline** per pair: the bare timer loop of [`crate::ops::baseline`], then,
+//!    when rt-tests is installed, Debian's `cyclictest` in a phase of its own as an external
+//!    cross-check (side by side on one core and priority, each would perturb the other);
+//! 2. the **full stack** (`finstack run` with the plant in freerun mode, its sentinels
+//!    attributing every miss) at `--rate`;
 //! 3. baseline/stack **pairs** alternating, so that drift of the machine shows in both, with
-//!    stack/baseline ratios computed pair by pair;
+//!    stack/baseline ratios computed pair by pair; or, with `--compare`, **A/B pairs** of two
+//!    variants of the stack (with and without the sentinels; the valve driver on the I/O
+//!    core or on the controller's), alternating which goes first;
 //! 4. optional **load** from `stress-ng`, started and stopped by the bench;
 //! 5. the **IPC hop** comparison of [`crate::ops::ipc_bench`].
 //!
-//! Every phase lasts `--duration` seconds. Outputs: one `.hgrm` per measure and phase, merged
-//! `.hgrm` per measure, `bench.json` with the side-by-side table, and the percentile plot.
+//! Stack phases last `--duration` seconds, baseline and cyclictest phases
+//! `--baseline-duration` (default: the same). Outputs: one `.hgrm` per measure and phase,
+//! merged `.hgrm` per measure, `bench.json` with the side-by-side table and the headline —
+//! the stack's own misses per million cycles — and the percentile plot.
 
 mod cyclictest;
 mod load;
@@ -25,7 +31,7 @@ use std::time::{Duration, Instant};
 
 pub use cyclictest::read_cyclictest_json;
 pub use load::Load;
-pub use schema::{BenchReport, MeasureFigures, PairRatios, Phase, Tools, DEADLINE_MEASURES};
+pub use schema::{BenchReport, Headline, MeasureFigures, PairRatios, Phase, Tools, DEADLINE_MEASURES};
 pub use table::bench_table;
 
 use crate::config::{Config, PlantMode};
@@ -35,7 +41,66 @@ use crate::rt::latency::{write_hgrm_files, LatencyHistogram};
 use crate::rt::platform::HostInfo;
 use crate::rt::{termination_requested, RtRequest};
 use load::LoadGenerator;
-use phases::{baseline_phase, stack_phase, Results};
+use phases::{baseline_phase, cyclictest_phase, stack_phase, Results};
+
+/// The A/B comparisons `finstack bench --compare` runs instead of baseline/stack pairs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Compare {
+    /// The stack with its sentinels (`stack`) and without (`stack-no-sentinel`): what the
+    /// witness costs the stack.
+    Sentinel,
+    /// The valve driver on the I/O core (`stack-valve-io-core`) and on the controller's core
+    /// below the controller's priority (`stack-valve-same-core`): a same-core wake needs no
+    /// cross-core interrupt.
+    ValvePlacement,
+}
+
+impl Compare {
+    /// The kebab-case name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Compare::Sentinel => "sentinel",
+            Compare::ValvePlacement => "valve-placement",
+        }
+    }
+
+    /// The two variants compared, A then B.
+    fn variants(self) -> [StackVariant; 2] {
+        match self {
+            Compare::Sentinel => [
+                StackVariant { kind: "stack", sentinel: true, valve_on_controller_core: false },
+                StackVariant { kind: "stack-no-sentinel", sentinel: false, valve_on_controller_core: false },
+            ],
+            Compare::ValvePlacement => [
+                StackVariant { kind: "stack-valve-io-core", sentinel: true, valve_on_controller_core: false },
+                StackVariant { kind: "stack-valve-same-core", sentinel: true, valve_on_controller_core: true },
+            ],
+        }
+    }
+}
+
+/// How one stack phase sets up the stack.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct StackVariant {
+    /// The phase kind in `bench.json` and its directory name.
+    pub kind: &'static str,
+    /// Run the sentinels.
+    pub sentinel: bool,
+    /// Put the valve driver on the controller's core.
+    pub valve_on_controller_core: bool,
+}
+
+impl StackVariant {
+    /// The bench's default stack phase.
+    const STACK: StackVariant = StackVariant { kind: "stack", sentinel: true, valve_on_controller_core: false };
+
+    fn apply(&self, cfg: &mut Config) {
+        cfg.sentinel.enabled = self.sentinel;
+        if self.valve_on_controller_core {
+            cfg.rt.valve_core = Some(cfg.rt.controller_core);
+        }
+    }
+}
 
 /// What to benchmark.
 #[derive(Debug, Clone)]
@@ -50,6 +115,10 @@ pub struct BenchOptions {
     pub load: Load,
     /// Baseline/stack pairs.
     pub pairs: u32,
+    /// Length of each baseline and cyclictest phase, s (`None`: `duration_s`).
+    pub baseline_duration: Option<f64>,
+    /// Run A/B pairs of two stack variants instead of baseline/stack pairs.
+    pub compare: Option<Compare>,
     /// Samples per transport in the IPC comparison (0 skips it).
     pub ipc_samples: u64,
     /// Send rate of the IPC comparison, Hz.
@@ -58,6 +127,13 @@ pub struct BenchOptions {
     pub finstack_exe: PathBuf,
     /// Show progress.
     pub progress: bool,
+}
+
+impl BenchOptions {
+    /// Length of each baseline and cyclictest phase, s.
+    pub fn baseline_duration_s(&self) -> f64 {
+        self.baseline_duration.unwrap_or(self.duration_s)
+    }
 }
 
 /// Why a bench failed.
@@ -103,8 +179,8 @@ struct Bench<'a> {
     request: RtRequest,
     period_ns: u64,
     deadline_ns: u64,
-    /// Releases per phase.
-    cycles: u64,
+    /// Releases per baseline phase.
+    baseline_cycles: u64,
 }
 
 impl<'a> Bench<'a> {
@@ -116,16 +192,24 @@ impl<'a> Bench<'a> {
         cfg.plant.mode = PlantMode::Freerun;
         cfg.plant.rate_hz = opts.rate_hz;
         let request = crate::stack::process::Role::Controller.rt_request(&cfg);
-        let (period_ns, deadline_ns, cycles) = (cfg.loop_.period_ns(), cfg.loop_.deadline_ns(), cfg.loop_.cycles());
-        Self { cfg, opts, request, period_ns, deadline_ns, cycles }
+        let (period_ns, deadline_ns) = (cfg.loop_.period_ns(), cfg.loop_.deadline_ns());
+        let baseline_cycles = (opts.baseline_duration_s() * opts.rate_hz).round().max(1.0) as u64;
+        Self { cfg, opts, request, period_ns, deadline_ns, baseline_cycles }
     }
 
-    /// About how long the whole bench takes: two phases per pair, a few seconds of start and
-    /// stop per pair, and the IPC comparison (which sends at a quarter of the pace it could).
+    /// About how long the whole bench takes: the phases of each pair, a few seconds of start
+    /// and stop per stack phase, and the IPC comparison (which sends at a quarter of the pace
+    /// it could).
     fn expected_s(&self) -> f64 {
         let (opts, pairs) = (self.opts, f64::from(self.opts.pairs));
         let ipc_s = opts.ipc_samples as f64 / opts.ipc_rate_hz * 4.0 + 2.0;
-        opts.duration_s * 2.0 * pairs + 3.0 * pairs + ipc_s
+        let pair_s = if opts.compare.is_some() {
+            2.0 * (opts.duration_s + 3.0)
+        } else {
+            let platform = if cyclictest::available() { 2.0 } else { 1.0 };
+            opts.duration_s + 3.0 + platform * opts.baseline_duration_s()
+        };
+        pair_s * pairs + ipc_s
     }
 }
 
@@ -152,10 +236,26 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
         if termination_requested() {
             return Err(BenchError::Interrupted);
         }
+        if let Some(compare) = opts.compare {
+            // A then B in odd pairs, B then A in even ones: neither always goes first.
+            let mut variants = compare.variants();
+            if pair % 2 == 0 {
+                variants.reverse();
+            }
+            for v in &variants {
+                progress.phase(&format!("pair {pair}/{}: {} at {} Hz", opts.pairs, v.kind, opts.rate_hz));
+                stack_phase(&b, pair, v, None, &mut results)?;
+            }
+            continue;
+        }
         progress.phase(&format!("pair {pair}/{}: platform baseline", opts.pairs));
         let baseline_wake = baseline_phase(&b, pair, &mut results)?;
+        if cyclictest_available {
+            progress.phase(&format!("pair {pair}/{}: cyclictest", opts.pairs));
+            cyclictest_phase(&b, pair, &mut results)?;
+        }
         progress.phase(&format!("pair {pair}/{}: full stack at {} Hz", opts.pairs, opts.rate_hz));
-        stack_phase(&b, pair, &baseline_wake, &mut results)?;
+        stack_phase(&b, pair, &StackVariant::STACK, Some(&baseline_wake), &mut results)?;
     }
     let ipc = ipc_phase(&b, &config_path, &mut progress)?;
     drop(load);
@@ -163,7 +263,13 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
         eprintln!("finstack bench: warning: iceoryx2 clean-up of prefix {:?}: {e}", b.cfg.ipc.prefix);
     }
     progress.finish();
-    let table = write_merged(&opts.out, &results.merged, b.deadline_ns)?;
+    let mut table = write_merged(&opts.out, &results.merged, b.deadline_ns)?;
+    for ((kind, measure), by) in &results.by_cause {
+        if let Some(f) = table.get_mut(measure).and_then(|kinds| kinds.get_mut(kind)) {
+            f.by_cause = Some(*by);
+        }
+    }
+    let headline = headline(&results, &table);
     let report = BenchReport {
         config: b.cfg.name.clone(),
         rate_hz: opts.rate_hz,
@@ -177,12 +283,40 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
         phases: results.phases,
         table,
         ratios: results.ratios,
+        headline,
+        compare: opts.compare.map(|c| c.name().to_string()),
+        baseline_duration_s: if opts.compare.is_some() { 0.0 } else { opts.baseline_duration_s() },
         ipc,
         wall_time_s: wall.elapsed().as_secs_f64(),
     };
     crate::stack::process::write_report(&opts.out, "bench.json", &report).map_err(|e| out_err(&opts.out, e))?;
     plot::write_percentile_plot(&opts.out, &report)?;
     Ok(report)
+}
+
+/// The stack's own misses and the platform's over every stack phase (of kind `stack`, or
+/// both variants of a `--compare`), beside the bare timer loop's.
+fn headline(results: &Results, table: &BTreeMap<String, BTreeMap<String, MeasureFigures>>) -> Option<Headline> {
+    if results.stack_cycles == 0 {
+        return None;
+    }
+    let mut by = crate::data::attribution::ByCause::default();
+    for c in results.by_cause.values() {
+        by.merge(c);
+    }
+    let per_million = |n: u64| n as f64 * 1e6 / results.stack_cycles as f64;
+    Some(Headline {
+        cycles: results.stack_cycles,
+        stack_misses: by.stack,
+        stack_misses_per_million: per_million(by.stack),
+        platform_misses: by.platform,
+        platform_misses_per_million: per_million(by.platform),
+        stack_skips: results.stack_skips,
+        baseline_misses_per_million: table
+            .get("wake")
+            .and_then(|k| k.get("baseline"))
+            .map_or(0.0, |f| f.misses_per_million),
+    })
 }
 
 /// The IPC hop comparison, unless `--ipc-samples 0`.

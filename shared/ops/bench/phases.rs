@@ -1,5 +1,6 @@
-//! The two phases of a bench pair, baseline then stack, on the same settings, and what they
-//! add up to over all pairs.
+//! The phases of a bench pair — the bare timer loop, cyclictest in a phase of its own, the
+//! stack (or the two variants of a `--compare`) — on the same settings, and what they add up
+//! to over all pairs.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -7,7 +8,8 @@ use std::path::Path;
 use super::cyclictest::Cyclictest;
 use super::recording::{hop_histogram, write_stack_interval_logs};
 use super::schema::{MeasureFigures, PairRatios, Phase};
-use super::{out_err, Bench, BenchError};
+use super::{out_err, Bench, BenchError, StackVariant};
+use crate::data::attribution::{ByCause, Cause, MissEvent};
 use crate::data::summary::DeadlineSection;
 use crate::ops::baseline::{run_timer_baseline, BaselineResult};
 use crate::ops::launcher::{run_stack, RunOptions};
@@ -28,6 +30,12 @@ pub(super) struct Results {
     pub scheduling: BTreeMap<String, RtReport>,
     /// Stack/baseline ratios, pair by pair.
     pub ratios: Vec<PairRatios>,
+    /// Misses by cause per stack kind and measure (`response`, `actuation`), over all pairs.
+    pub by_cause: BTreeMap<(String, String), ByCause>,
+    /// Cycles, skips of the stack's own, over all phases of the kind measured.
+    pub stack_cycles: u64,
+    /// …
+    pub stack_skips: u64,
 }
 
 impl Results {
@@ -36,43 +44,73 @@ impl Results {
     }
 }
 
-/// The platform baseline of pair `pair`, with cyclictest beside it when installed. Returns its
-/// wake figures, for the pair's ratios.
+/// The platform baseline of pair `pair`: the bare timer loop alone on the controller's core
+/// and priority. Returns its wake figures, for the pair's ratios. Its late wake-ups are the
+/// platform's by definition: the loop is its own witness.
 pub(super) fn baseline_phase(b: &Bench, pair: u32, results: &mut Results) -> Result<LatencyFigures, BenchError> {
     let dir = b.opts.out.join(format!("pair-{pair}-baseline"));
     std::fs::create_dir_all(&dir).map_err(|e| out_err(&dir, e))?;
-    let mut ct = Cyclictest::start(&b.cfg, b.period_ns, b.opts.duration_s, &dir.join("cyclictest.json"));
-    let base = run_timer_baseline(&b.request, b.period_ns, b.deadline_ns, b.cycles)?;
-    let ct_hist = ct.as_mut().and_then(Cyclictest::finish);
-    write_baseline_files(&dir, pair, &base, ct_hist.as_ref())?;
+    let base = run_timer_baseline(&b.request, b.period_ns, b.deadline_ns, b.baseline_cycles)?;
+    write_baseline_files(&dir, pair, &base)?;
     results.scheduling.insert("baseline".to_string(), base.rt.clone());
     results.merge("wake", "baseline", &base.wake);
-    if let Some(h) = &ct_hist {
-        results.merge("wake", "cyclictest", h);
-    }
     let measures = BTreeMap::from([("wake".to_string(), MeasureFigures::of(&base.wake, b.deadline_ns, "wake"))]);
+    let core = b.cfg.rt.controller_core as u32;
+    let miss_events = base
+        .miss_events
+        .iter()
+        .map(|o| MissEvent {
+            k: o.k,
+            release_ns: o.release_ns,
+            value_ns: o.value_ns,
+            cause: Cause::Platform,
+            core_stall_ns: o.value_ns,
+            core: Some(core),
+        })
+        .collect();
     results.phases.push(Phase {
         pair,
         kind: "baseline".into(),
         measures,
         skipped_periods: base.skipped_periods,
-        miss_events: base.miss_events.clone(),
-        cyclictest: ct_hist.as_ref().map(|h| MeasureFigures::of(h, b.deadline_ns, "cyclictest")),
+        miss_events,
+        by_cause: None,
+        cyclictest: None,
         dir: dir.display().to_string(),
     });
     Ok(base.wake.figures())
 }
 
-/// `wake.hgrm` (and `cyclictest.hgrm`) and the 1 s interval log `wake.hlog`.
-fn write_baseline_files(
-    dir: &Path,
-    pair: u32,
-    base: &BaselineResult,
-    cyclictest: Option<&LatencyHistogram>,
-) -> Result<(), BenchError> {
-    let mut named = vec![("wake", base.wake.clone())];
-    named.extend(cyclictest.map(|h| ("cyclictest", h.clone())));
-    write_hgrm_files(dir, &named).map_err(|e| out_err(dir, e))?;
+/// Debian's cyclictest as an external cross-check, in a phase of its own (run beside the
+/// baseline on the same core and priority, each would perturb the other).
+pub(super) fn cyclictest_phase(b: &Bench, pair: u32, results: &mut Results) -> Result<(), BenchError> {
+    let dir = b.opts.out.join(format!("pair-{pair}-cyclictest"));
+    std::fs::create_dir_all(&dir).map_err(|e| out_err(&dir, e))?;
+    let Some(mut ct) =
+        Cyclictest::start(&b.cfg, b.period_ns, b.opts.baseline_duration_s(), &dir.join("cyclictest.json"))
+    else {
+        return Ok(());
+    };
+    let Some(h) = ct.finish() else { return Ok(()) };
+    write_hgrm_files(&dir, &[("cyclictest", h.clone())]).map_err(|e| out_err(&dir, e))?;
+    results.merge("wake", "cyclictest", &h);
+    let figures = MeasureFigures::of(&h, b.deadline_ns, "cyclictest");
+    results.phases.push(Phase {
+        pair,
+        kind: "cyclictest".into(),
+        measures: BTreeMap::from([("wake".to_string(), figures)]),
+        skipped_periods: 0,
+        miss_events: Vec::new(),
+        by_cause: None,
+        cyclictest: Some(figures),
+        dir: dir.display().to_string(),
+    });
+    Ok(())
+}
+
+/// `wake.hgrm` and the 1 s interval log `wake.hlog`.
+fn write_baseline_files(dir: &Path, pair: u32, base: &BaselineResult) -> Result<(), BenchError> {
+    write_hgrm_files(dir, &[("wake", base.wake.clone())]).map_err(|e| out_err(dir, e))?;
     if base.samples.is_empty() {
         return Ok(());
     }
@@ -82,25 +120,29 @@ fn write_baseline_files(
     crate::rt::latency::write_interval_log(&hlog, &base.samples, offset, &comment).map_err(|e| out_err(&hlog, e))
 }
 
-/// The full stack of pair `pair` (`finstack run`, plant in freerun), compared with the pair's
-/// baseline wake figures `baseline_wake`.
+/// The full stack of pair `pair` (`finstack run`, plant in freerun) as `variant` sets it up,
+/// compared with the pair's baseline wake figures `baseline_wake` when there is a baseline.
 pub(super) fn stack_phase(
     b: &Bench,
     pair: u32,
-    baseline_wake: &LatencyFigures,
+    variant: &StackVariant,
+    baseline_wake: Option<&LatencyFigures>,
     results: &mut Results,
 ) -> Result<(), BenchError> {
-    let dir = b.opts.out.join(format!("pair-{pair}-stack"));
+    let kind = variant.kind;
+    let dir = b.opts.out.join(format!("pair-{pair}-{kind}"));
     let mut cfg = b.cfg.clone();
     cfg.name = format!("{}-bench-{pair}", b.cfg.name);
+    variant.apply(&mut cfg);
     let run_opts =
         RunOptions { out: dir.clone(), exe: b.opts.finstack_exe.clone(), progress: false, ..RunOptions::default() };
     let summary = run_stack(&cfg, &run_opts).map_err(|source| BenchError::Stack { pair, source })?;
-    let mut measures = read_stack_measures(&dir, b.deadline_ns, results)?;
+    let cycles = summary.cycles;
+    let mut measures = read_stack_measures(&dir, kind, b.deadline_ns, results)?;
     write_stack_interval_logs(&dir, pair)?;
     if let Some(h) = hop_histogram(&dir) {
         measures.insert("hop".to_string(), MeasureFigures::of(&h, b.deadline_ns, "hop"));
-        results.merge("hop", "stack", &h);
+        results.merge("hop", kind, &h);
         write_hgrm_files(&dir, &[("hop", h)]).map_err(|e| out_err(&dir, e))?;
     }
     let deadline: DeadlineSection =
@@ -108,13 +150,29 @@ pub(super) fn stack_phase(
     if let Some(p) = summary.platform {
         results.scheduling.extend(p.processes);
     }
-    results.ratios.push(PairRatios::of(pair, &measures["wake"].latency, baseline_wake));
+    if let Some(base) = baseline_wake {
+        results.ratios.push(PairRatios::of(pair, &measures["wake"].latency, base));
+    }
+    for (measure, events) in [("response", &deadline.miss_events), ("actuation", &deadline.actuation_miss_events)] {
+        let mut by = ByCause::of(events);
+        let counted = if measure == "response" { deadline.response_misses } else { deadline.actuation_misses };
+        by.add(Cause::Stack, counted.saturating_sub(by.total()));
+        if let Some(m) = measures.get_mut(measure) {
+            m.by_cause = Some(by);
+        }
+        results.by_cause.entry((kind.to_string(), measure.to_string())).or_default().merge(&by);
+    }
+    if kind == "stack" || b.opts.compare.is_some() {
+        results.stack_cycles += cycles;
+        results.stack_skips += deadline.skips_by_cause.stack;
+    }
     results.phases.push(Phase {
         pair,
-        kind: "stack".into(),
+        kind: kind.into(),
         measures,
         skipped_periods: deadline.skipped_periods,
         miss_events: deadline.miss_events,
+        by_cause: Some(deadline.by_cause),
         cyclictest: None,
         dir: dir.display().to_string(),
     });
@@ -124,6 +182,7 @@ pub(super) fn stack_phase(
 /// The figures of each `.hist` the stack wrote in `dir`, merged into `results` on the way.
 fn read_stack_measures(
     dir: &Path,
+    kind: &str,
     deadline_ns: u64,
     results: &mut Results,
 ) -> Result<BTreeMap<String, MeasureFigures>, BenchError> {
@@ -132,7 +191,7 @@ fn read_stack_measures(
         let path = dir.join(format!("{m}.hist"));
         let h = read_hist_file(&path).map_err(|e| out_err(&path, e))?;
         measures.insert(m.to_string(), MeasureFigures::of(&h, deadline_ns, m));
-        results.merge(m, "stack", &h);
+        results.merge(m, kind, &h);
     }
     Ok(measures)
 }

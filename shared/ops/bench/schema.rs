@@ -6,8 +6,9 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use super::load::Load;
+use crate::data::attribution::{ByCause, MissEvent};
 use crate::ops::ipc_bench::HopResult;
-use crate::rt::latency::{LatencyFigures, LatencyHistogram, Outlier};
+use crate::rt::latency::{LatencyFigures, LatencyHistogram};
 use crate::rt::platform::HostInfo;
 use crate::rt::RtReport;
 
@@ -21,6 +22,10 @@ pub struct MeasureFigures {
     pub misses: u64,
     /// `misses` per million values.
     pub misses_per_million: f64,
+    /// `response` and `actuation` of the stack: the misses by cause
+    /// ([`crate::data::attribution`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub by_cause: Option<ByCause>,
 }
 
 /// The measures a deadline applies to (DESIGN.md §3); for the others `misses` is 0.
@@ -36,7 +41,7 @@ impl MeasureFigures {
             0
         };
         let mpm = if f.count == 0 { 0.0 } else { misses as f64 * 1e6 / f.count as f64 };
-        Self { latency: f, misses, misses_per_million: mpm }
+        Self { latency: f, misses, misses_per_million: mpm, by_cause: None }
     }
 }
 
@@ -45,15 +50,20 @@ impl MeasureFigures {
 pub struct Phase {
     /// Pair number from 1.
     pub pair: u32,
-    /// `baseline` or `stack`.
+    /// `baseline`, `cyclictest`, `stack`, or a variant of the stack in a `--compare` bench
+    /// (see [`super::Compare`]).
     pub kind: String,
     /// Per measure.
     pub measures: BTreeMap<String, MeasureFigures>,
     /// Releases skipped.
     pub skipped_periods: u64,
-    /// Late cycles by number.
-    pub miss_events: Vec<Outlier>,
-    /// cyclictest's figures for the same phase (baseline phases, when installed).
+    /// Late cycles by number: the stack's response misses with their causes; the baseline's
+    /// late wake-ups (the platform's by definition: the loop is the witness itself).
+    pub miss_events: Vec<MissEvent>,
+    /// The stack's response and actuation misses by cause.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub by_cause: Option<ByCause>,
+    /// cyclictest's figures (its own phase, when installed).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cyclictest: Option<MeasureFigures>,
     /// Where the phase's files are.
@@ -124,8 +134,38 @@ pub struct BenchReport {
     pub table: BTreeMap<String, BTreeMap<String, MeasureFigures>>,
     /// Pair-by-pair ratios.
     pub ratios: Vec<PairRatios>,
+    /// The deadline proof over all stack phases: whose each miss was.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub headline: Option<Headline>,
+    /// The A/B comparison run instead of baseline/stack pairs (`sentinel`,
+    /// `valve-placement`), if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub compare: Option<String>,
+    /// Length of each baseline and cyclictest phase, s.
+    #[serde(default)]
+    pub baseline_duration_s: f64,
     /// The IPC hop comparison.
     pub ipc: Vec<HopResult>,
     /// Wall time of the whole bench, s.
     pub wall_time_s: f64,
+}
+
+/// The headline of `bench.json`: the stack's own misses per million cycles, with what the
+/// machine itself lost beside it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Headline {
+    /// Cycles run by the stack phases.
+    pub cycles: u64,
+    /// Response and actuation misses that were the stack's own.
+    pub stack_misses: u64,
+    /// … per million cycles.
+    pub stack_misses_per_million: f64,
+    /// Misses that came with a stall of their core (the platform's).
+    pub platform_misses: u64,
+    /// … per million cycles.
+    pub platform_misses_per_million: f64,
+    /// Skipped periods whose skip was the stack's own.
+    pub stack_skips: u64,
+    /// Late wake-ups of the bare timer loop (baseline phases), per million.
+    pub baseline_misses_per_million: f64,
 }

@@ -10,8 +10,8 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use super::output::{self, FONT_FAMILY};
 use super::{
-    decimate, format_number, percentile_label, PlotError, ALERT, EXTRA_PANEL_HEIGHT_PX, FIGURE_WIDTH_PX,
-    MAX_DRAWN_POINTS, PALETTE, PANEL_FIGURE_HEIGHT_PX,
+    decimate, format_number, percentile_label, PlotError, EXTRA_PANEL_HEIGHT_PX, FIGURE_WIDTH_PX, MAX_DRAWN_POINTS,
+    PALETTE, PANEL_FIGURE_HEIGHT_PX,
 };
 
 /// Font sizes (em), px.
@@ -44,8 +44,8 @@ impl Curve {
 pub(super) struct PanelSpec {
     pub(super) y_label: String,
     pub(super) curves: Vec<Curve>,
-    /// Marked points, drawn as red circles.
-    pub(super) marks: Option<Curve>,
+    /// Groups of marked points, drawn as circles in each group's colour.
+    pub(super) marks: Vec<Curve>,
     /// (label, y, colour) of the dashed reference lines.
     pub(super) refs: Vec<(String, f64, RGBColor)>,
     pub(super) log_y: bool,
@@ -78,13 +78,13 @@ impl XySpec {
     }
 
     fn all_points(&self) -> impl Iterator<Item = &(f64, f64)> {
-        self.panels.iter().flat_map(|p| p.curves.iter().chain(p.marks.as_ref()).flat_map(|c| c.points.iter()))
+        self.panels.iter().flat_map(|p| p.curves.iter().chain(&p.marks).flat_map(|c| c.points.iter()))
     }
 
     /// Fails when a panel has nothing at all to draw.
     pub(super) fn check(&self) -> Result<(), PlotError> {
         for p in &self.panels {
-            let n = p.curves.iter().chain(p.marks.as_ref()).map(|c| c.points.len()).sum::<usize>();
+            let n = p.curves.iter().chain(&p.marks).map(|c| c.points.len()).sum::<usize>();
             if n == 0 {
                 let what = format!("panel {:?} has no finite point", p.y_label);
                 return Err(PlotError::NoData { title: self.title.clone(), what });
@@ -197,7 +197,7 @@ fn y_range(panel: &PanelSpec) -> (f64, f64) {
     let ys = panel
         .curves
         .iter()
-        .chain(panel.marks.as_ref())
+        .chain(&panel.marks)
         .flat_map(|c| c.points.iter().map(|p| p.1))
         .chain(panel.refs.iter().map(|r| r.1))
         .filter(|y| y.is_finite() && (!panel.log_y || *y > 0.0));
@@ -252,8 +252,9 @@ where
         let dashed = DashedLineSeries::new([(xr.0, *y), (xr.1, *y)], 10, 6, color.stroke_width(LINE_WIDTH_PX));
         chart.draw_series(dashed).map_err(err)?;
     }
-    if let Some(m) = &panel.marks {
-        let marks = decimate(&m.points, MAX_DRAWN_POINTS).into_iter().map(|p| Circle::new(p, 5, ALERT.stroke_width(2)));
+    for m in &panel.marks {
+        let marks =
+            decimate(&m.points, MAX_DRAWN_POINTS).into_iter().map(|p| Circle::new(p, 5, m.color.stroke_width(2)));
         chart.draw_series(marks).map_err(err)?;
     }
     Ok(())
@@ -277,8 +278,8 @@ fn legend_entries(panel: &PanelSpec) -> Vec<(String, Swatch)> {
             e.push((label.clone(), Swatch::Dashed(*c)));
         }
     }
-    if let Some(m) = &panel.marks {
-        e.push((format!("{} ({})", m.label, m.points.len()), Swatch::Circle(ALERT)));
+    for m in &panel.marks {
+        e.push((format!("{} ({})", m.label, m.points.len()), Swatch::Circle(m.color)));
     }
     e
 }

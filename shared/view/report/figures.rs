@@ -7,11 +7,12 @@ use std::path::Path;
 
 use super::load::RunData;
 use super::{FigureFile, ReportError, PAPER_ERROR_BOUND_MM};
+use crate::data::attribution::Cause;
 use crate::model::cycle::TrajectoryRow;
 use crate::rt::latency::Hgrm;
 use crate::view::plot::{
     format_us, percentile_panels_plot, time_series_plot, timeline_plot, Panel, PercentilePanel, PlotError, RefLine,
-    Series, TimeSeriesPlot, TimelinePlot, TimelineSeries,
+    Series, TimeSeriesPlot, TimelineMarks, TimelinePlot, TimelineSeries,
 };
 
 /// Measures that no deadline applies to, drawn in a panel of their own: `state_age` is about
@@ -162,6 +163,9 @@ fn latency_figure(run: &RunData, dir: &Path) -> Result<FigureFile, ReportError> 
     draw_figure(dir, "latency", title, |title, svg, png| percentile_panels_plot(title, &panels, svg, png))
 }
 
+/// (k, value) of a marked cycle.
+type Point = (f64, f64);
+
 /// `response` per cycle of every fin from the recording, deadline misses marked.
 fn timeline_figure(run: &RunData, dir: &Path) -> Result<FigureFile, ReportError> {
     let points: Vec<(String, Vec<(f64, f64)>)> = run
@@ -172,8 +176,21 @@ fn timeline_figure(run: &RunData, dir: &Path) -> Result<FigureFile, ReportError>
             (format!("response, {fin}"), cycles.iter().map(|c| (c.k as f64, c.response_us)).collect())
         })
         .collect();
-    let marks: Vec<(f64, f64)> =
-        run.telemetry.values().flatten().filter(|c| c.miss).map(|c| (c.k as f64, c.response_us)).collect();
+    // Each miss marked by its cause (summary.json's attribution): the stack's own in red, the
+    // platform's — its core stalled too — in grey.
+    let platform: std::collections::BTreeSet<u64> = run
+        .summary
+        .as_ref()
+        .and_then(|s| s.deadline.as_ref())
+        .map(|d| d.miss_events.iter().filter(|e| e.cause == Cause::Platform).map(|e| e.k).collect())
+        .unwrap_or_default();
+    let (platform_marks, stack_marks): (Vec<Point>, Vec<Point>) = run
+        .telemetry
+        .values()
+        .flatten()
+        .filter(|c| c.miss)
+        .map(|c| (c.k as f64, c.response_us))
+        .partition(|(k, _)| platform.contains(&(*k as u64)));
     let deadline = run.deadline_us();
     let deadline_label = deadline.map(|d| format!("deadline {}", format_us(d))).unwrap_or_default();
     let title = format!("{}: response per cycle (publish − release)", run.name);
@@ -183,8 +200,10 @@ fn timeline_figure(run: &RunData, dir: &Path) -> Result<FigureFile, ReportError>
             x_label: "cycle k",
             y_label: "response (µs, log)",
             series: points.iter().map(|(label, points)| TimelineSeries { label, points }).collect(),
-            marks: &marks,
-            mark_label: "deadline miss",
+            marks: vec![
+                TimelineMarks { label: "miss, the stack's own", points: &stack_marks },
+                TimelineMarks { label: "miss, the platform's (its core stalled)", points: &platform_marks },
+            ],
             threshold: deadline.map(|y| RefLine { label: &deadline_label, y }),
             log_y: true,
         };

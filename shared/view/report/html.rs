@@ -6,8 +6,9 @@ use std::path::Path;
 
 use super::load::RunData;
 use super::{read_text, FigureFile, ReportError, FIGURES_DIR, MEASURE_ORDER};
+use crate::data::attribution::MissEvent;
 use crate::data::summary::RunSummary;
-use crate::rt::latency::{Hgrm, Outlier};
+use crate::rt::latency::Hgrm;
 use crate::view::plot::{format_us, xml_escape};
 
 const STYLE: &str = "body{font-family:'DejaVu Sans',Verdana,sans-serif;margin:2em auto;max-width:1250px;color:#222;\
@@ -200,28 +201,65 @@ pub fn hgrm_value_at(h: &Hgrm, q: f64) -> Option<f64> {
     h.rows.iter().find(|r| r.quantile >= q).map(|r| r.value_us)
 }
 
-fn outlier_rows(events: &[Outlier]) -> Vec<Vec<String>> {
-    events.iter().map(|e| vec![e.k.to_string(), e.release_ns.to_string(), us(e.value_ns)]).collect()
+fn event_rows(events: &[MissEvent]) -> Vec<Vec<String>> {
+    events
+        .iter()
+        .map(|e| {
+            vec![
+                e.k.to_string(),
+                e.release_ns.to_string(),
+                us(e.value_ns),
+                e.cause.name().to_string(),
+                e.core.map_or(String::new(), |c| c.to_string()),
+                us(e.core_stall_ns),
+            ]
+        })
+        .collect()
 }
 
 fn deadline_html(run: &RunData) -> String {
     let Some(d) = run.summary.as_ref().and_then(|s| s.deadline.as_ref()) else { return String::new() };
+    let cycles = run.summary.as_ref().map_or(0, |s| s.cycles);
     let rows = [
         ("deadline", format_us(d.deadline_ns as f64 / 1000.0)),
         ("misses", d.misses.to_string()),
         ("… by response (controller)", d.response_misses.to_string()),
         ("… by actuation (valve driver)", d.actuation_misses.to_string()),
+        ("… the stack's own", d.by_cause.stack.to_string()),
+        ("… the platform's (its core stalled too)", d.by_cause.platform.to_string()),
         ("skipped periods", d.skipped_periods.to_string()),
     ];
-    let mut s = format!("<h2>Deadline</h2>\n{}", kv_table(&rows));
-    let headers = ["cycle k", "release (ns, CLOCK_MONOTONIC)", "value (µs)"];
-    if !d.miss_events.is_empty() {
-        s += "<h3>Misses by cycle</h3>\n";
-        s += &table(&headers, &outlier_rows(&d.miss_events));
+    let mut s = format!("<h2>Deadline</h2>\n<p>{}</p>\n{}", esc(&d.headline(cycles)), kv_table(&rows));
+    if !d.sentinels.is_empty() {
+        let headers = ["core", "stalls", "longest (µs)", "total (µs)", "steal (µs)", "from"];
+        let rows: Vec<Vec<String>> = d
+            .sentinels
+            .iter()
+            .map(|w| {
+                let steal = d.steal_ns_by_core.get(&w.core.to_string()).copied().unwrap_or(0);
+                vec![
+                    w.core.to_string(),
+                    w.stalls.to_string(),
+                    us(w.longest_stall_ns),
+                    us(w.total_stall_ns),
+                    us(steal),
+                    esc(&w.source),
+                ]
+            })
+            .collect();
+        s += "<h3>What the sentinels saw</h3>\n";
+        s += &table(&headers, &rows);
     }
-    if !d.skip_events.is_empty() {
-        s += "<h3>Skips by cycle</h3>\n";
-        s += &table(&headers, &outlier_rows(&d.skip_events));
+    let headers = ["cycle k", "release (ns, CLOCK_MONOTONIC)", "value (µs)", "cause", "core", "core stall (µs)"];
+    for (title, events) in [
+        ("Response misses by cycle", &d.miss_events),
+        ("Actuation misses by cycle", &d.actuation_miss_events),
+        ("Skips by cycle", &d.skip_events),
+    ] {
+        if !events.is_empty() {
+            s += &format!("<h3>{title}</h3>\n");
+            s += &table(&headers, &event_rows(events));
+        }
     }
     s
 }

@@ -1,28 +1,40 @@
-//! The telemetry feeds: one iceoryx2 subscriber per fin, drained into the model each frame.
+//! The telemetry feeds: one iceoryx2 subscriber per fin, and one to the sentinel of the
+//! controllers' core, drained into the model each frame (the stalls first).
 
 use super::model::TopState;
 use super::{TopError, NODE_NAME};
 use crate::wire::ipc::{Ipc, TopicSubscriber, MAX_SUBSCRIBER_BUFFER};
-use crate::wire::samples::TelemetrySample;
+use crate::wire::samples::{StallSample, TelemetrySample};
 
 /// One fin's subscription. Declared before the node so that it is dropped first.
 pub(super) struct Feed {
     subscriber: TopicSubscriber<TelemetrySample>,
+    /// The first feed's: `host/<controller core>/stall`.
+    stalls: Option<TopicSubscriber<StallSample>>,
     ipc: Ipc,
 }
 
-pub(super) fn open_feeds(prefix: &str, fins: &[u32]) -> Result<Vec<Feed>, TopError> {
+pub(super) fn open_feeds(prefix: &str, fins: &[u32], controller_core: u32) -> Result<Vec<Feed>, TopError> {
     fins.iter()
-        .map(|&fin| {
+        .enumerate()
+        .map(|(i, &fin)| {
             let ipc = Ipc::open(prefix, NODE_NAME, fin)?;
             let subscriber = ipc.subscriber::<TelemetrySample>(MAX_SUBSCRIBER_BUFFER)?;
-            Ok(Feed { subscriber, ipc })
+            let stalls = if i == 0 {
+                Some(ipc.subscriber_at::<StallSample>(controller_core, MAX_SUBSCRIBER_BUFFER)?)
+            } else {
+                None
+            };
+            Ok(Feed { subscriber, stalls, ipc })
         })
         .collect()
 }
 
-/// Drains every feed into `state`; returns the samples taken.
+/// Drains every feed into `state`, the stalls first; returns the telemetry samples taken.
 pub(super) fn drain_feeds(feeds: &[Feed], state: &mut TopState) -> Result<usize, TopError> {
+    for stalls in feeds.iter().filter_map(|f| f.stalls.as_ref()) {
+        stalls.drain(|s| state.observe_stall(&s))?;
+    }
     let mut n = 0;
     for feed in feeds {
         let fin = feed.ipc.fin_id();

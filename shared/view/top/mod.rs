@@ -104,11 +104,22 @@ fn event_loop(
 /// way out, errors and panics included. All iceoryx2 ports stay on the calling thread. On
 /// the way out, when no other node uses `prefix` any more, its iceoryx2 management segment is
 /// removed too ([`crate::wire::ipc::clean_up_domain`]), so that `top` leaves nothing behind.
-pub fn run_top(prefix: &str, fins: &[u32], refresh: Duration) -> Result<(), TopError> {
+///
+/// Misses are attributed live against the sentinel of `controller_core` with the response
+/// deadline `deadline_ns` (the config's `[rt] controller_core` and `[loop] deadline_s`).
+pub fn run_top(
+    prefix: &str,
+    fins: &[u32],
+    refresh: Duration,
+    controller_core: usize,
+    deadline_ns: u64,
+) -> Result<(), TopError> {
     if !(MIN_REFRESH..=MAX_REFRESH).contains(&refresh) {
         return Err(TopError::InvalidRefresh(refresh));
     }
-    let mut state = TopState::new(fins)?.with_title(format!("finstack top  ·  prefix {prefix}"));
+    let mut state = TopState::new(fins)?
+        .with_title(format!("finstack top  ·  prefix {prefix}"))
+        .with_timing(controller_core, deadline_ns);
     if !std::io::stdout().is_terminal() {
         return Err(TopError::NotATerminal);
     }
@@ -120,7 +131,7 @@ pub fn run_top(prefix: &str, fins: &[u32], refresh: Duration) -> Result<(), TopE
 
 /// Opens the feeds and runs the view until the user quits; the nodes are dropped on return.
 fn watch(prefix: &str, fins: &[u32], refresh: Duration, state: &mut TopState) -> Result<(), TopError> {
-    let feeds = feed::open_feeds(prefix, fins)?;
+    let feeds = feed::open_feeds(prefix, fins, state.controller_core())?;
     crate::rt::install_termination_handler();
     let _screen = terminal::Screen::enter()?;
     let mut tui = Terminal::new(CrosstermBackend::new(std::io::stdout())).map_err(terminal_err("open the terminal"))?;

@@ -4,8 +4,9 @@ use std::collections::VecDeque;
 
 use hdrhistogram::Histogram;
 
-use crate::rt::latency::{LatencyFigures, LatencyHistogram, HIGHEST_NS, LOWEST_NS, SIGNIFICANT_DIGITS};
-use crate::wire::samples::{command_flags, TelemetrySample};
+use crate::data::attribution::{attribute, ByCause, CoreStalls};
+use crate::rt::latency::{LatencyFigures, LatencyHistogram, Outlier, HIGHEST_NS, LOWEST_NS, SIGNIFICANT_DIGITS};
+use crate::wire::samples::{command_flags, StallSample, TelemetrySample};
 
 use super::TopError;
 
@@ -16,6 +17,8 @@ pub const WINDOW_NS: u64 = 1_000_000_000;
 pub const HISTORY_STEP_NS: u64 = 50_000_000;
 /// Sparkline points kept per fin: 512 × 50 ms = 25.6 s.
 pub const HISTORY_POINTS: usize = 512;
+/// Sentinel stalls kept to attribute the misses `top` sees (the newest).
+pub const STALLS_KEPT: usize = 4096;
 /// What the controller of a fin is doing, as far as its telemetry tells.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Mode {
@@ -73,6 +76,8 @@ pub struct FinView {
     history_step: Option<u64>,
     r_mm: VecDeque<f64>,
     u_v: VecDeque<f64>,
+    /// The response misses `top` received, by cause.
+    seen_misses: ByCause,
 }
 
 impl FinView {
@@ -92,6 +97,7 @@ impl FinView {
             history_step: None,
             r_mm: VecDeque::with_capacity(HISTORY_POINTS),
             u_v: VecDeque::with_capacity(HISTORY_POINTS),
+            seen_misses: ByCause::default(),
         }
     }
 
@@ -205,6 +211,12 @@ impl FinView {
     pub fn u_history_v(&self) -> &VecDeque<f64> {
         &self.u_v
     }
+
+    /// The response misses received since `top` started, by cause (the platform's when the
+    /// sentinel of the controller's core saw a stall as long, [`crate::data::attribution`]).
+    pub fn seen_misses(&self) -> ByCause {
+        self.seen_misses
+    }
 }
 
 /// Drops the cycles released [`WINDOW_NS`] or more before `now_ns`: the window is
@@ -237,6 +249,12 @@ fn push_bounded(history: &mut VecDeque<f64>, v: f64) {
 pub struct TopState {
     title: String,
     fins: Vec<FinView>,
+    /// The controllers' core, whose sentinel's stalls attribute the misses.
+    controller_core: u32,
+    /// The response deadline, ns.
+    deadline_ns: u64,
+    /// The newest stalls of that core, oldest first.
+    stalls: VecDeque<StallSample>,
 }
 
 impl TopState {
@@ -250,7 +268,38 @@ impl TopState {
                 return Err(TopError::DuplicateFin(*id));
             }
         }
-        Ok(Self { title: "finstack top".into(), fins: fins.iter().map(|&id| FinView::new(id)).collect() })
+        Ok(Self {
+            title: "finstack top".into(),
+            fins: fins.iter().map(|&id| FinView::new(id)).collect(),
+            controller_core: crate::config::RtConfig::default().controller_core as u32,
+            deadline_ns: crate::config::LoopConfig::default().deadline_ns(),
+            stalls: VecDeque::new(),
+        })
+    }
+
+    /// Sets the core the fins' controllers run on (`[rt] controller_core`) and their
+    /// response deadline: what attributing a miss needs.
+    pub fn with_timing(mut self, controller_core: usize, deadline_ns: u64) -> Self {
+        self.controller_core = controller_core as u32;
+        self.deadline_ns = deadline_ns;
+        self
+    }
+
+    /// The core whose sentinel attributes the misses.
+    pub fn controller_core(&self) -> u32 {
+        self.controller_core
+    }
+
+    /// Feeds one stall of a sentinel; feed the stalls before the telemetry of the same frame
+    /// (a sentinel publishes a stall before the late cycle it delayed can finish).
+    pub fn observe_stall(&mut self, stall: &StallSample) {
+        if stall.core != self.controller_core {
+            return;
+        }
+        if self.stalls.len() == STALLS_KEPT {
+            self.stalls.pop_front();
+        }
+        self.stalls.push_back(*stall);
     }
 
     /// Sets the header line's title.
@@ -267,13 +316,18 @@ impl TopState {
     /// Feeds one telemetry sample of fin `fin_id`; returns false (and ignores it) when that fin
     /// is not shown.
     pub fn observe(&mut self, fin_id: u32, sample: &TelemetrySample) -> bool {
-        match self.fins.iter_mut().find(|f| f.fin_id == fin_id) {
-            Some(fin) => {
-                fin.observe(sample);
-                true
-            }
-            None => false,
+        let cause = (sample.flags & command_flags::DEADLINE_MISS != 0).then(|| {
+            let stalls = CoreStalls::from_samples(self.stalls.iter().copied());
+            let response = sample.publish_ns.saturating_sub(sample.release_ns);
+            let miss = Outlier { k: sample.k, release_ns: sample.release_ns, value_ns: response };
+            attribute(&miss, self.deadline_ns, &[self.controller_core], &stalls).cause
+        });
+        let Some(fin) = self.fins.iter_mut().find(|f| f.fin_id == fin_id) else { return false };
+        if let Some(c) = cause {
+            fin.seen_misses.add(c, 1);
         }
+        fin.observe(sample);
+        true
     }
 
     /// Moves the clock to `now_ns` (CLOCK_MONOTONIC): drops cycles released more than

@@ -118,8 +118,14 @@ fn counters_line(fin: &FinView) -> String {
         1 => " (1 swap)".into(),
         n => format!(" ({n} swaps)"),
     };
+    let seen = fin.seen_misses();
+    let causes = if seen.total() == 0 {
+        String::new()
+    } else {
+        format!(" (seen: {} stack, {} platform)", seen.stack, seen.platform)
+    };
     format!(
-        "cycles {}  recv {}  lost {}  {:.1} Hz  misses {misses}  skipped {skipped}  state src {state_src}{swaps}",
+        "cycles {}  recv {}  lost {}  {:.1} Hz  misses {misses}{causes}  skipped {skipped}  state src {state_src}{swaps}",
         fin.cycles(),
         fin.received(),
         fin.lost(),
