@@ -59,14 +59,21 @@ enum Cmd {
         /// Do not write figures and report.html.
         #[arg(long)]
         no_report: bool,
-        /// Inject a fault: `<kill|term|restart>:<plant|valve|controller|logger>@<seconds>`
-        /// after start, e.g. `--fault kill:plant@3 --fault restart:plant@4`. Repeatable.
+        /// Inject a fault: `<kill|term|restart>:<plant|valve|controller|logger|hardware>@<seconds>`
+        /// after start, e.g. `--fault kill:plant@3 --fault restart:plant@4`; with the hardware
+        /// driver also `unplug:hardware@S` / `replug:hardware@S` (the link to the device is
+        /// dropped, then mended). Repeatable.
         #[arg(long = "fault", value_parser = parse_fault)]
         faults: Vec<crate::ops::faults::Fault>,
         /// Keep running when a process other than the controller exits (reported in the
         /// summary); implied by --fault.
         #[arg(long)]
         keep_going: bool,
+        /// What provides the fin's state: the plant emulator, the hardware driver on the
+        /// device of `[hardware]`, or both (the controller follows the emulator until
+        /// `finstack swap --to <hardware.source_id>`). `hardware` and `both` run freerun.
+        #[arg(long, value_enum, default_value_t = crate::ops::launcher::PlantSource::Emulator)]
+        plant: crate::ops::launcher::PlantSource,
     },
     /// Make a fin's controller follow another state source (hot swap), at a cycle boundary.
     /// Refused (exit 1, with the reason) when that source is not delivering valid, fresh
@@ -140,7 +147,7 @@ enum Cmd {
         quiet: bool,
     },
     /// One process of the stack (started by `finstack run`; the `fin-*` binaries run the same
-    /// code): `controller`, `valve`, `plant` or `logger`.
+    /// code): `controller`, `valve`, `plant`, `logger` or `hardware`.
     #[command(hide = true)]
     Service {
         /// Which process.
@@ -212,6 +219,13 @@ fn check_fault_plan(cfg: &Config, faults: &[crate::ops::faults::Fault]) -> Resul
         }
         match f.action {
             FaultAction::Kill | FaultAction::Term => stopped.push(f.process),
+            FaultAction::Unplug => stopped.push("fin-hw (unplugged)"),
+            FaultAction::Replug => match stopped.iter().position(|p| *p == "fin-hw (unplugged)") {
+                Some(i) => {
+                    stopped.remove(i);
+                }
+                None => return Err(usage_error(&format!("--fault {f}: replugs without an earlier unplug in the plan"))),
+            },
             FaultAction::Restart => match stopped.iter().position(|p| *p == f.process) {
                 Some(i) => {
                     stopped.remove(i);
@@ -223,6 +237,24 @@ fn check_fault_plan(cfg: &Config, faults: &[crate::ops::faults::Fault]) -> Resul
                     )))
                 }
             },
+        }
+    }
+    Ok(())
+}
+
+/// A fault plan must name only processes that the run starts.
+fn check_plant_plan(plant: crate::ops::launcher::PlantSource, faults: &[crate::ops::faults::Fault]) -> Result<(), ExitCode> {
+    for f in faults {
+        let missing = match f.process {
+            "fin-hw" => !plant.has_hardware(),
+            "fin-plant" => !plant.has_emulator(),
+            _ => false,
+        };
+        if missing {
+            return Err(usage_error(&format!(
+                "--fault {f}: this run has no {} (see --plant)",
+                f.process
+            )));
         }
     }
     Ok(())
@@ -297,8 +329,9 @@ pub fn main() -> ExitCode {
             Ok(())
         }),
         Cmd::Report { dir } => report(&dir),
-        Cmd::Run { cfg, out, quiet, no_report, faults, keep_going } => load(&cfg).and_then(|cfg| {
+        Cmd::Run { cfg, out, quiet, no_report, faults, keep_going, plant } => load(&cfg).and_then(|cfg| {
             check_fault_plan(&cfg, &faults)?;
+            check_plant_plan(plant, &faults)?;
             let out = default_out(out, &cfg.name);
             prepare_out_dir(&out)?;
             crate::rt::install_termination_handler();
@@ -309,9 +342,12 @@ pub fn main() -> ExitCode {
                 progress: !quiet,
                 keep_going: keep_going || !faults.is_empty(),
                 faults,
+                plant,
             };
             let summary = crate::ops::launcher::run_stack(&cfg, &opts).map_err(|e| match e {
-                crate::ops::launcher::RunError::RtRequired(_) => usage_error(&e.to_string()),
+                crate::ops::launcher::RunError::RtRequired(_) | crate::ops::launcher::RunError::Config { .. } => {
+                    usage_error(&e.to_string())
+                }
                 other => failure(other),
             })?;
             print!("{}", summary.table());

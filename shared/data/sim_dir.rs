@@ -26,6 +26,7 @@ pub fn write(cfg: &Config, out: &std::path::Path, progress: impl FnMut(u64, u64)
         deadline: None,
         faults: None,
         platform: None,
+        hardware: None,
     };
     summary.write(&out.join("summary.json"))?;
     Ok(summary)

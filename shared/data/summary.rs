@@ -38,6 +38,9 @@ pub struct RunSummary {
     /// The machine and what each process obtained of it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub platform: Option<PlatformSection>,
+    /// The hardware driver and its device (`finstack run --plant hardware|both`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hardware: Option<HardwareSection>,
 }
 
 impl RunSummary {
@@ -90,7 +93,7 @@ impl RunSummary {
             "measure", "count", "p50", "p99", "p99.9", "max"
         );
         let us = |v: u64| v as f64 / 1000.0;
-        for name in ["wake", "compute", "response", "actuation", "state_age"] {
+        for name in ["wake", "compute", "response", "actuation", "state_age", "device_io"] {
             if let Some(f) = self.latency_ns.as_ref().and_then(|l| l.get(name)) {
                 let _ = writeln!(
                     s,
@@ -132,6 +135,9 @@ impl RunSummary {
                 "faults: {} stale states, {} held cycles, {} rejected commands, {} lost samples",
                 f.stale_states, f.held_cycles, f.rejected_commands, lost
             );
+        }
+        if let Some(h) = &self.hardware {
+            s += &h.text();
         }
         if let Some(p) = &self.platform {
             let _ = writeln!(s, "host: {}", p.host.one_line());
@@ -305,4 +311,130 @@ pub struct FaultReaction {
     pub latency_ms: Option<f64>,
     /// Controller cycles from the fault to the reaction, where that applies.
     pub cycles: Option<u64>,
+}
+
+/// The `hardware` section of `summary.json`: the hardware driver `fin-hw` and its device.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HardwareSection {
+    /// The device: backend, address, unit.
+    pub device: String,
+    /// `source_id` of the driver's states.
+    pub source_id: u32,
+    /// How long before each release a read starts, ns.
+    pub read_lead_ns: u64,
+    /// The driver's counters.
+    pub counters: HardwareCounters,
+    /// Every loss of the link, in order.
+    pub outages: Vec<DeviceOutage>,
+    /// Whether 0 V was written to both channels when the driver stopped.
+    pub zeroed_on_exit: bool,
+    /// Allocator activity in the driver's loop.
+    pub loop_allocations: Option<crate::rt::alloc::RtAllocStats>,
+}
+
+impl HardwareSection {
+    /// The lines `finstack run` prints about the device.
+    pub fn text(&self) -> String {
+        let c = &self.counters;
+        let mut s = format!(
+            "hardware {} (source {}): {} states from {} reads ({} timed out, {} failed), {} writes ({} timed out, {} failed)\n",
+            self.device,
+            self.source_id,
+            c.states,
+            c.reads,
+            c.timed_out_reads,
+            c.failed_reads,
+            c.writes,
+            c.timed_out_writes,
+            c.failed_writes
+        );
+        let _ = writeln!(
+            s,
+            "  device faults: {} outages, {} reconnects ({} attempts), {} rejected valve values (non-finite {}, out of range {}), {} silent-valve vents",
+            c.outages,
+            c.reconnects,
+            c.reconnect_attempts,
+            c.rejected_non_finite + c.rejected_out_of_range,
+            c.rejected_non_finite,
+            c.rejected_out_of_range,
+            c.silent_valve_vents
+        );
+        for o in self.outages.iter().take(10) {
+            let length = o.outage_ms.map_or("not restored".to_string(), |ms| format!("{ms:.1} ms"));
+            let _ = writeln!(s, "  outage: {} — {length}", o.cause);
+        }
+        if let Some(a) = self.loop_allocations {
+            let _ = writeln!(
+                s,
+                "  driver loop: {} system-allocator calls, {} frees ({} and {} inside iceoryx2 calls that connected a newly joined peer)",
+                a.rt_system_allocations, a.rt_system_frees, c.ipc_allocations, c.ipc_frees
+            );
+        }
+        s
+    }
+}
+
+/// Counters of one hardware-driver run (`hardware.json`, `summary.json`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct HardwareCounters {
+
+    /// Reads sent to the device.
+    pub reads: u64,
+    /// States published (one per completed read).
+    pub states: u64,
+    /// Reads that timed out (nothing published).
+    pub timed_out_reads: u64,
+    /// Reads that failed otherwise (exception, malformed answer, closed link).
+    pub failed_reads: u64,
+    /// Read releases that found the link down (nothing sent, nothing published).
+    pub reads_while_down: u64,
+    /// Read releases missed because the loop was late (skipped, not replayed).
+    pub skipped_reads: u64,
+    /// Valve samples received.
+    pub valve_samples: u64,
+    /// Writes sent to the device (valve samples, silence vents, exit).
+    pub writes: u64,
+    /// Writes that timed out.
+    pub timed_out_writes: u64,
+    /// Writes that failed otherwise.
+    pub failed_writes: u64,
+    /// Valve samples not written because the link was down.
+    pub writes_while_down: u64,
+    /// Valve samples with a non-finite channel: 0 V written instead.
+    pub rejected_non_finite: u64,
+    /// Valve samples with a channel outside `[0, valve.max_v]`: 0 V written instead.
+    pub rejected_out_of_range: u64,
+    /// Times the valve driver fell silent and the driver wrote 0 V.
+    pub silent_valve_vents: u64,
+    /// Times the link was lost.
+    pub outages: u64,
+    /// Times a mended link came back (after 0 V was written to both channels).
+    pub reconnects: u64,
+    /// Connection attempts of the reconnect thread.
+    pub reconnect_attempts: u64,
+    /// Times the read clock was re-phased to the controller's releases.
+    pub rephased: u64,
+    /// Failed state publishes.
+    pub publish_errors: u64,
+    /// System-allocator calls the loop made inside iceoryx2 sends and receives that connected a
+    /// peer which joined after the driver started (included in the loop's total).
+    #[serde(default)]
+    pub ipc_allocations: u64,
+    /// … and frees made there.
+    #[serde(default)]
+    pub ipc_frees: u64,
+}
+
+/// One loss of the hardware driver's link to its device.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DeviceOutage {
+    /// When the driver gave the link up, CLOCK_MONOTONIC ns.
+    pub lost_ns: u64,
+    /// When the mended link (0 V written first) was back in the loop; `None`: not before the
+    /// driver stopped.
+    pub restored_ns: Option<u64>,
+    /// `restored_ns − lost_ns`, ms.
+    pub outage_ms: Option<f64>,
+    /// Why: `unplugged (fault plan)`, or the request error that broke the link.
+    pub cause: String,
 }

@@ -14,6 +14,8 @@
 //! - valve driver restarted → time to its first applied command;
 //! - controller killed → the valve driver vents: time to its first WATCHDOG_VENTED sample;
 //! - controller restarted → time to its first command;
+//! - hardware driver killed, or its device unplugged → the controller holds;
+//! - hardware driver restarted, or its device plugged back in → control resumes;
 //! - logger killed/restarted → the samples missing between the recording's segments.
 
 use crate::data::summary::FaultReaction;
@@ -35,6 +37,11 @@ pub enum FaultAction {
     Term,
     /// Start the process again (after a kill or stop).
     Restart,
+    /// Hardware driver only: drop the link to the device and keep it down (SIGUSR1), as a
+    /// pulled cable would.
+    Unplug,
+    /// Hardware driver only: let it reconnect (SIGUSR2).
+    Replug,
 }
 
 /// One step of a fault plan: `<kill|term|restart>:<plant|valve|controller|logger>@<seconds>`,
@@ -53,7 +60,7 @@ impl FromStr for Fault {
     type Err = String;
 
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let rule = "must look like kill:plant@2.5 (actions kill, term, restart; processes plant, valve, controller, logger; seconds >= 0)";
+        let rule = "must look like kill:plant@2.5 (actions kill, term, restart, and unplug, replug of hardware; processes plant, valve, controller, logger, hardware; seconds >= 0)";
         let bad = || format!("--fault {s:?}: {rule}");
         let (action, rest) = s.split_once(':').ok_or_else(bad)?;
         let (process, at) = rest.split_once('@').ok_or_else(bad)?;
@@ -61,6 +68,8 @@ impl FromStr for Fault {
             "kill" => FaultAction::Kill,
             "term" => FaultAction::Term,
             "restart" => FaultAction::Restart,
+            "unplug" => FaultAction::Unplug,
+            "replug" => FaultAction::Replug,
             _ => return Err(bad()),
         };
         let process = match process {
@@ -68,8 +77,12 @@ impl FromStr for Fault {
             "valve" => "fin-valve",
             "controller" => "fin-controller",
             "logger" => "fin-logger",
+            "hardware" => "fin-hw",
             _ => return Err(bad()),
         };
+        if matches!(action, FaultAction::Unplug | FaultAction::Replug) && process != "fin-hw" {
+            return Err(bad());
+        }
         let at_s: f64 = at.parse().map_err(|_| bad())?;
         if !(at_s.is_finite() && at_s >= 0.0) {
             return Err(bad());
@@ -84,8 +97,11 @@ impl std::fmt::Display for Fault {
             FaultAction::Kill => "kill",
             FaultAction::Term => "term",
             FaultAction::Restart => "restart",
+            FaultAction::Unplug => "unplug",
+            FaultAction::Replug => "replug",
         };
-        write!(f, "{a}:{}@{}", self.process.trim_start_matches("fin-"), self.at_s)
+        let process = if self.process == "fin-hw" { "hardware" } else { self.process.trim_start_matches("fin-") };
+        write!(f, "{a}:{process}@{}", self.at_s)
     }
 }
 
@@ -179,6 +195,16 @@ pub fn analyse(
                     valve(valve_flags::WATCHDOG_VENTED),
                     "valve watchdog vents both channels",
                     "no watchdog vent recorded",
+                ),
+                (FaultAction::Kill | FaultAction::Term | FaultAction::Unplug, "fin-hw") => (
+                    telemetry(&|f| f & command_flags::HOLD != 0),
+                    "controller holds (no state from the device)",
+                    "controller did not hold (it follows another source, or not recorded)",
+                ),
+                (FaultAction::Restart | FaultAction::Replug, "fin-hw") => (
+                    telemetry(&|f| f & command_flags::HOLD == 0),
+                    "control resumes on the device (0 V written first, ẑ1 re-seeded from y)",
+                    "control did not resume (not recorded)",
                 ),
                 (FaultAction::Restart, "fin-controller") => (
                     rec.commands.iter().find(|t| **t >= t0).map(|t| (*t, None)),

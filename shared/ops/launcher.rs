@@ -1,8 +1,9 @@
-//! `finstack run`: starts the four processes of one fin from one config, supervises them and
+//! `finstack run`: starts the processes of one fin from one config, supervises them and
 //! stops them; [`crate::ops::merge`] then turns what they measured into `summary.json`
 //! (DESIGN.md §2, §6).
 //!
-//! Start order is logger, plant, valve driver, controller; each must print its `READY` line
+//! Start order is logger, plant (emulator and/or hardware driver, `--plant`), valve driver,
+//! controller; each must print its `READY` line
 //! before the next starts, so every port exists before the first release. An unexpected exit
 //! stops the rest (controller first, so the valves vent) and fails the run. SIGINT/SIGTERM
 //! stops everything in order — controller, valve driver (vents), plant, logger (flushes
@@ -30,6 +31,30 @@ pub const READY_TIMEOUT: Duration = Duration::from_secs(15);
 /// How long a process may take to exit after SIGTERM before it is killed.
 pub const STOP_TIMEOUT: Duration = Duration::from_secs(5);
 
+/// What provides the fin's state: `finstack run --plant`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum PlantSource {
+    /// The plant emulator `fin-plant` alone.
+    #[default]
+    Emulator,
+    /// The hardware driver `fin-hw` alone, on the device of `[hardware]`.
+    Hardware,
+    /// Both: the controller follows the emulator until `finstack swap --to <hardware.source_id>`.
+    Both,
+}
+
+impl PlantSource {
+    /// Whether the hardware driver runs.
+    pub fn has_hardware(self) -> bool {
+        self != PlantSource::Emulator
+    }
+
+    /// Whether the plant emulator runs.
+    pub fn has_emulator(self) -> bool {
+        self != PlantSource::Hardware
+    }
+}
+
 /// Why a run failed.
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
@@ -40,6 +65,22 @@ pub enum RunError {
     /// nothing was started.
     #[error("rt.require_rt = true, but {0}")]
     RtRequired(String),
+    /// The config does not fit the chosen state source (exit 2): nothing was started.
+    #[error("invalid config for --plant {plant}: {error}")]
+    Config {
+        /// `hardware` or `both`.
+        plant: &'static str,
+        /// The field, value and rule.
+        error: crate::config::FieldError,
+    },
+    /// The device of `[hardware]` does not answer: nothing was started.
+    #[error("the device {device} is unreachable: {why}; nothing was started")]
+    DeviceUnreachable {
+        /// Backend, address, unit.
+        device: String,
+        /// What failed.
+        why: crate::stack::device::DeviceError,
+    },
     /// A binary could not be started.
     #[error("cannot start {process} ({path}): {source}")]
     Spawn {
@@ -91,6 +132,8 @@ pub struct RunOptions {
     /// Keep running when a process other than the controller exits (it is reported, not
     /// fatal). Without it, any unexpected exit stops the stack and fails the run.
     pub keep_going: bool,
+    /// What provides the fin's state.
+    pub plant: PlantSource,
 }
 
 struct Proc {
@@ -106,6 +149,8 @@ struct Launch<'a> {
     config_path: PathBuf,
     claim: RawFd,
     printed: PrintedReports,
+    /// The controller's `--follow` (the emulator, when both sources run).
+    follow: Option<u32>,
 }
 
 /// `RunError::Output` for `path`: the one way the launcher and the merge name a run-directory
@@ -120,6 +165,9 @@ impl Launch<'_> {
         let mut cmd = Command::new(&self.opts.exe);
         cmd.arg("service").arg(role.word());
         cmd.arg("--config").arg(&self.config_path).arg("--out").arg(&self.opts.out);
+        if let (Role::Controller, Some(id)) = (role, self.follow) {
+            cmd.arg("--follow").arg(id.to_string());
+        }
         cmd.stdout(Stdio::piped()).stdin(Stdio::null());
         cmd.env(crate::stack::claim::CLAIM_FD_ENV, self.claim.to_string());
         // SIGTERM if the launcher dies, so that a service still shuts down cleanly; the fin's
@@ -156,7 +204,7 @@ impl Launch<'_> {
     }
 
     fn start_all(&self, procs: &mut Vec<Proc>) -> Result<(), RunError> {
-        for role in Role::START_ORDER {
+        for role in start_order(self.opts.plant) {
             procs.push(self.start_one(role)?);
         }
         Ok(())
@@ -171,6 +219,13 @@ impl Launch<'_> {
                 if let Some(p) = current {
                     p.planned_exit = true;
                     let sig = if fault.action == FaultAction::Kill { Signal::KILL } else { Signal::TERM };
+                    let _ = child::signal(&p.child, sig);
+                }
+                None
+            }
+            FaultAction::Unplug | FaultAction::Replug => {
+                if let Some(p) = current {
+                    let sig = if fault.action == FaultAction::Unplug { Signal::USR1 } else { Signal::USR2 };
                     let _ = child::signal(&p.child, sig);
                 }
                 None
@@ -272,9 +327,50 @@ fn wait_ready(p: &mut Proc, lines: &mpsc::Receiver<String>) -> Result<(), RunErr
     }
 }
 
-/// Stops the started processes in shutdown order: controller, valve, plant, logger.
+/// The processes of a run in start order: the logger first, the controller last, once every
+/// port it needs exists (the emulator before the hardware driver: both publish states).
+fn start_order(plant: PlantSource) -> Vec<Role> {
+    Role::START_ORDER
+        .into_iter()
+        .filter(|r| *r != Role::Plant || plant.has_emulator())
+        .flat_map(|r| match r {
+            Role::Valve if plant.has_hardware() => vec![Role::Hardware, Role::Valve],
+            r => vec![r],
+        })
+        .collect()
+}
+
+/// The config a run with `plant` uses: a hardware driver runs on hardware time, so the
+/// controller (and an emulator beside it) free-run; `[hardware]` must fit the loop, and in
+/// `both` the two sources need different ids.
+fn config_for(cfg: &Config, plant: PlantSource) -> Result<Config, RunError> {
+    let mut cfg = cfg.clone();
+    if !plant.has_hardware() {
+        return Ok(cfg);
+    }
+    let word = if plant == PlantSource::Both { "both" } else { "hardware" };
+    cfg.hardware.check_fits_loop(&cfg.loop_).map_err(|error| RunError::Config { plant: word, error })?;
+    if plant == PlantSource::Both && cfg.hardware.source_id == cfg.plant.source_id {
+        let error = crate::config::FieldError {
+            field: "hardware.source_id".into(),
+            value: cfg.hardware.source_id.to_string(),
+            rule: format!("must differ from plant.source_id ({}): both sources publish states", cfg.plant.source_id),
+        };
+        return Err(RunError::Config { plant: word, error });
+    }
+    if cfg.plant.mode == crate::config::PlantMode::Lockstep {
+        eprintln!(
+            "finstack: --plant {word} runs on hardware time: plant.mode = \"freerun\" for this run (config.toml records it)"
+        );
+        cfg.plant.mode = crate::config::PlantMode::Freerun;
+    }
+    Ok(cfg)
+}
+
+/// Stops the started processes in shutdown order: controller, valve, plant or hardware
+/// driver, logger.
 fn stop_all(procs: &mut [Proc]) {
-    for name in ["fin-controller", "fin-valve", "fin-plant", "fin-logger"] {
+    for name in ["fin-controller", "fin-valve", "fin-plant", "fin-hw", "fin-logger"] {
         for p in procs.iter_mut().filter(|p| p.name == name) {
             if let Stopped::Killed(_) = child::stop(&mut p.child, Target::Process, STOP_TIMEOUT) {
                 eprintln!("finstack: {} did not stop within {STOP_TIMEOUT:?}; killing it", p.name);
@@ -286,6 +382,8 @@ fn stop_all(procs: &mut [Proc]) {
 /// Runs the stack for `cfg` (already validated) and writes the run directory. Returns the
 /// summary.
 pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
+    let adjusted = config_for(cfg, opts.plant)?;
+    let cfg = &adjusted;
     // Claim the fin before anything touches its topics or the run directory: a second stack
     // on the same prefix and fin stops here.
     let claim = FinClaim::acquire(&cfg.ipc.prefix, cfg.fin.id, "finstack run")?;
@@ -296,11 +394,21 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     for w in &refused {
         eprintln!("finstack: WARNING: {w} — the stack runs, but its latency figures are not real-time figures");
     }
+    if opts.plant.has_hardware() {
+        // The device must answer before anything starts (fin-hw checks again as it starts).
+        let mut device = crate::stack::device::open(cfg);
+        let probe = crate::stack::hardware::bring_up(device.as_mut());
+        device.disconnect();
+        if let Err(why) = probe {
+            return Err(RunError::DeviceUnreachable { device: device.describe().to_string(), why });
+        }
+    }
     std::fs::create_dir_all(&opts.out).map_err(|e| output_err(&opts.out, e))?;
     let config_path = opts.out.join("config.toml");
     std::fs::write(&config_path, cfg.to_toml_string()).map_err(|e| output_err(&config_path, e))?;
     remove_previous_results(&opts.out);
-    let launch = Launch { opts, config_path, claim: claim.raw_fd(), printed: PrintedReports::default() };
+    let follow = (opts.plant == PlantSource::Both).then_some(cfg.plant.source_id);
+    let launch = Launch { opts, config_path, claim: claim.raw_fd(), printed: PrintedReports::default(), follow };
     let mut procs: Vec<Proc> = Vec::new();
     let outcome = launch.start_all(&mut procs).and_then(|()| launch.supervise(cfg, &mut procs));
     stop_all(&mut procs);

@@ -7,7 +7,9 @@ use std::io::BufReader;
 use std::path::Path;
 
 use crate::config::Config;
-use crate::data::summary::{DeadlineSection, FaultSection, PlatformSection, RecordingGap, RunSummary};
+use crate::data::summary::{
+    DeadlineSection, FaultSection, HardwareSection, PlatformSection, RecordingGap, RunSummary,
+};
 use crate::data::trajectory::read_trajectory;
 use crate::model::metrics::TrackingFigures;
 use crate::model::reference::Reference;
@@ -16,6 +18,7 @@ use crate::ops::launcher::{output_err, RunError};
 use crate::rt::latency::LatencyFigures;
 use crate::rt::platform::HostInfo;
 use crate::stack::controller::ControllerReport;
+use crate::stack::hardware::HardwareReport;
 use crate::stack::logger::{segment_file, LoggerReport, RecordedMessage};
 use crate::stack::plant::PlantReport;
 use crate::stack::valve_driver::ValveReport;
@@ -216,6 +219,10 @@ pub fn merge_results(
     missing.extend(notes);
     let plant_path = dir.join(format!("plant-{}.json", cfg.plant.source_id));
     let plant: Option<PlantReport> = read_json(&plant_path).ok();
+    // The hardware driver's report, when one ran (`--plant hardware|both`).
+    let hardware_path = dir.join("hardware.json");
+    let hardware: Option<HardwareReport> =
+        if hardware_path.exists() || printed.contains_key("hardware.json") { Some(read_report(dir, "hardware.json", printed, &mut missing)?) } else { None };
     let rows = merged_trajectory(dir, &segments)?;
     let recording = crate::stack::logger::read_run_recording(dir);
     let held = held_cycles(&recording);
@@ -224,6 +231,9 @@ pub fn merge_results(
 
     let mut latency: BTreeMap<String, LatencyFigures> = controller.latency_ns.clone();
     latency.extend(valve.latency_ns.clone());
+    if let Some(h) = &hardware {
+        latency.extend(h.latency_ns.clone());
+    }
     let deadline = DeadlineSection {
         deadline_ns: controller.deadline_ns,
         misses: controller.counters.misses + valve.counters.misses,
@@ -273,6 +283,9 @@ pub fn merge_results(
     if let Some(p) = &plant {
         processes.insert("fin-plant".to_string(), p.rt.clone());
     }
+    if let Some(h) = &hardware {
+        processes.insert("fin-hw".to_string(), h.rt.clone());
+    }
     if let Some(rt) = segments.last().and_then(|l| l.rt.as_ref()) {
         processes.insert("fin-logger".to_string(), rt.clone());
     }
@@ -291,5 +304,14 @@ pub fn merge_results(
         deadline: Some(deadline),
         faults: Some(faults),
         platform: Some(platform),
+        hardware: hardware.map(|h| HardwareSection {
+            device: h.device,
+            source_id: h.source_id,
+            read_lead_ns: h.read_lead_ns,
+            counters: h.counters,
+            outages: h.outages,
+            zeroed_on_exit: h.zeroed_on_exit,
+            loop_allocations: h.loop_allocations,
+        }),
     })
 }

@@ -151,6 +151,15 @@ pub fn termination_requested() -> bool {
     TERMINATION.load(Ordering::Relaxed)
 }
 
+/// Puts the calling thread back on SCHED_OTHER: a helper thread of a real-time process (it
+/// inherited SCHED_FIFO from its creator) that blocks on I/O and must never compete with the
+/// loop. Returns whether the scheduler agreed.
+pub fn become_normal_thread() -> bool {
+    let param = libc::sched_param { sched_priority: 0 };
+    // Stays libc, as in `setup`. SAFETY: valid sched_param for the calling thread.
+    unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) == 0 }
+}
+
 /// What a process asks of the scheduler and memory manager.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RtRequest {

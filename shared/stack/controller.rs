@@ -280,6 +280,8 @@ pub struct ControllerLoop {
     newest: Option<StateSample>,
     sources: [Option<SourceSlot>; MAX_SOURCES],
     followed: Option<u32>,
+    /// The source to follow first (`--follow`); `None`: the first that delivers.
+    initial_source: Option<u32>,
     last_ack_ns: Option<u64>,
     started_ns: u64,
     last_used_seq: Option<u64>,
@@ -321,6 +323,7 @@ impl ControllerLoop {
             newest: None,
             sources: [None; MAX_SOURCES],
             followed: None,
+            initial_source: None,
             last_ack_ns: None,
             started_ns: 0,
             last_used_seq: None,
@@ -332,6 +335,12 @@ impl ControllerLoop {
             k: 0,
             done: false,
         }
+    }
+
+    /// Follow `source` from the start (and wait for it), instead of the first source that
+    /// delivers a valid state; `None` restores that default.
+    pub fn set_initial_source(&mut self, source: Option<u32>) {
+        self.initial_source = source;
     }
 
     /// Waits (up to `timeout`) for the first state sample; returns whether one arrived.
@@ -407,8 +416,14 @@ impl ControllerLoop {
             .drain_with_origin(|publisher, s| accept_state(sources, rejected, max_abs_y, now, publisher, s))?;
         self.counters.states_received += n as u64;
         if self.followed.is_none() {
-            // Follow the first source that delivered a valid sample.
-            self.followed = self.sources.iter().flatten().next().map(|slot| slot.source_id);
+            // Follow the initial source once it delivers, else the first that delivered.
+            let initial = self.initial_source;
+            self.followed = self
+                .sources
+                .iter()
+                .flatten()
+                .find(|slot| initial.is_none_or(|id| slot.source_id == id))
+                .map(|slot| slot.source_id);
         }
         if let Some(id) = self.followed {
             if let Some(slot) = self.sources.iter().flatten().find(|slot| slot.source_id == id) {

@@ -1,8 +1,11 @@
-//! The processes of one fin's stack — controller, valve driver, plant emulator, logger — and
+//! The processes of one fin's stack — controller, valve driver, plant emulator or hardware
+//! driver (and its device backends), logger — and
 //! what they share: the command line, the readiness line, the fin's claim.
 
 pub mod claim;
 pub mod controller;
+pub mod device;
+pub mod hardware;
 pub mod logger;
 pub(crate) mod plant;
 pub mod process;

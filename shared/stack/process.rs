@@ -12,7 +12,7 @@ use crate::rt::{RtReport, RtRequest};
 /// release: `READY <process> <pid>`.
 pub const READY_PREFIX: &str = "READY";
 
-/// Command line shared by `fin-controller`, `fin-valve`, `fin-plant` and `fin-logger`.
+/// Command line shared by `fin-controller`, `fin-valve`, `fin-plant`, `fin-logger` and `fin-hw`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ProcessArgs {
     /// Config file (TOML); the embedded config/default.toml when omitted.
@@ -27,6 +27,10 @@ pub struct ProcessArgs {
     /// Override `[fin] id`.
     #[arg(long)]
     pub fin: Option<u32>,
+    /// Controller only: follow this state source from the start (waiting for it), instead of
+    /// the first one that delivers (`finstack run --plant both` starts on the emulator).
+    #[arg(long)]
+    pub follow: Option<u32>,
 }
 
 impl ProcessArgs {
@@ -114,6 +118,8 @@ pub enum Role {
     Plant,
     /// `fin-logger`: `[rt] io_core`, SCHED_OTHER.
     Logger,
+    /// `fin-hw`: the hardware driver, `[rt] io_core`, SCHED_FIFO `hardware_priority`.
+    Hardware,
 }
 
 impl Role {
@@ -127,6 +133,7 @@ impl Role {
             Role::Valve => "fin-valve",
             Role::Plant => "fin-plant",
             Role::Logger => "fin-logger",
+            Role::Hardware => "fin-hw",
         }
     }
 
@@ -137,12 +144,13 @@ impl Role {
             Role::Valve => "valve",
             Role::Plant => "plant",
             Role::Logger => "logger",
+            Role::Hardware => "hardware",
         }
     }
 
     /// The role of a process name (`fin-plant` → `Plant`).
     pub fn from_process_name(name: &str) -> Option<Role> {
-        Self::START_ORDER.into_iter().find(|r| r.process_name() == name)
+        Self::START_ORDER.into_iter().chain([Role::Hardware]).find(|r| r.process_name() == name)
     }
 
     /// The real-time request of this role under `cfg`.
@@ -153,6 +161,7 @@ impl Role {
             Role::Valve => rt_request(cfg, rt.io_core, Some(rt.valve_priority)),
             Role::Plant => rt_request(cfg, rt.io_core, Some(rt.plant_priority)),
             Role::Logger => rt_request(cfg, rt.io_core, None),
+            Role::Hardware => rt_request(cfg, rt.io_core, Some(rt.hardware_priority)),
         }
     }
 }

@@ -1,10 +1,10 @@
-//! The four stack processes as roles of one executable: `finstack service <role>` (hidden
+//! The stack processes as roles of one executable: `finstack service <role>` (hidden
 //! from the top-level help) is what `finstack run` starts, and the `fin-*` binaries are thin
 //! wrappers that run the same code for a hand-started lab set-up. One build, one version:
 //! the launcher never picks up a stale binary from an older build.
 //!
 //! Each role names its process (`prctl(PR_SET_NAME)`), so `ps`, `top` and the iceoryx2 CLI's
-//! node list show `fin-controller`, `fin-valve`, `fin-plant` and `fin-logger`.
+//! node list show `fin-controller`, `fin-valve`, `fin-plant`, `fin-logger` and `fin-hw`.
 
 use std::process::ExitCode;
 use std::time::Duration;
@@ -12,6 +12,7 @@ use std::time::Duration;
 use crate::rt::{self, alloc as rt_alloc, latency};
 use crate::stack::claim::FinClaim;
 use crate::stack::controller::{ControllerLoop, ControllerPorts, RunEpoch};
+use crate::stack::hardware::HardwareDriver;
 use crate::stack::logger::Recorder;
 use crate::stack::plant::PlantEmulator;
 use crate::stack::process::{self, ProcessArgs, Role, Started};
@@ -43,6 +44,7 @@ pub fn run(role: Role, args: &ProcessArgs, source_id: Option<u32>) -> ExitCode {
         Role::Valve => valve(args),
         Role::Plant => plant(args, source_id),
         Role::Logger => logger(args),
+        Role::Hardware => hardware(args),
     };
     result.err().unwrap_or(ExitCode::SUCCESS)
 }
@@ -63,9 +65,11 @@ fn controller(args: &ProcessArgs) -> Result<(), ExitCode> {
     }
     let ipc = Ipc::open(&cfg.ipc.prefix, &node_name, cfg.fin.id).map_err(|e| fail(&e))?;
     let mut control = ControllerLoop::new(&cfg, ControllerPorts::open(&ipc).map_err(|e| fail(&e))?);
+    control.set_initial_source(args.follow);
     process::announce_ready(NAME);
     if !control.wait_for_first_state(FIRST_STATE_TIMEOUT).map_err(|e| fail(&e))? {
-        return Err(fail(&"no state sample from a plant or driver within 10 s"));
+        let which = args.follow.map_or("a plant or driver".to_string(), |id| format!("source {id}"));
+        return Err(fail(&format!("no state sample from {which} within 10 s")));
     }
     // A restarted controller resumes the run an earlier instance began in this run directory.
     let epoch = match RunEpoch::resume(&args.out, &cfg) {
@@ -151,4 +155,30 @@ fn logger(args: &ProcessArgs) -> Result<(), ExitCode> {
     let recorder = Recorder::new(&ipc, &args.out, Some(rt_report)).map_err(|e| fail(&e))?;
     process::announce_ready(NAME);
     recorder.run().map(|_| ()).map_err(|e| fail(&e))
+}
+
+fn hardware(args: &ProcessArgs) -> Result<(), ExitCode> {
+    const NAME: &str = "fin-hw";
+    let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
+    let Started { cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, args, Role::Hardware)?;
+    if let Err(e) = cfg.hardware.check_fits_loop(&cfg.loop_) {
+        eprintln!("{NAME}: invalid config: {e}");
+        return Err(ExitCode::from(2));
+    }
+    crate::stack::hardware::install_unplug_handlers();
+    let mut device = crate::stack::device::open(&cfg);
+    if let Err(e) = crate::stack::hardware::bring_up(device.as_mut()) {
+        return Err(fail(&format!("the device {} is unreachable: {e}", device.describe())));
+    }
+    let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
+    let mut driver = HardwareDriver::new(&cfg, &ipc, device).map_err(|e| fail(&e))?;
+    process::announce_ready(NAME);
+    rt_alloc::enter_rt();
+    let result = driver.run();
+    rt_alloc::leave_rt();
+    let zeroed = driver.finish();
+    let report = driver.report(rt_report, zeroed, rt_alloc::stats());
+    let written = process::write_report(&args.out, "hardware.json", &report)
+        .and(latency::write_hgrm_files(&args.out, &[("device_io", driver.device_io().clone())]));
+    finish(NAME, args, written, result)
 }

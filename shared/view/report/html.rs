@@ -61,6 +61,7 @@ pub(super) fn html_page(run: &RunData, figures: &[FigureFile]) -> Result<String,
     body += &deadline_html(run);
     body += &figures_html(figures)?;
     body += &faults_html(run);
+    body += &hardware_html(run);
     body += &platform_html(run);
     body += &other_sections_html(run);
     Ok(format!(
@@ -261,6 +262,36 @@ fn faults_html(run: &RunData) -> String {
         .map(|(t, n)| vec![t.clone(), n.to_string(), f.lost_samples.get(t).copied().unwrap_or(0).to_string()])
         .collect();
     format!("<h2>Faults</h2>\n{}{}", kv_table(&rows), table(&["topic", "recorded", "lost"], &topics))
+}
+
+fn hardware_html(run: &RunData) -> String {
+    let Some(h) = run.summary.as_ref().and_then(|s| s.hardware.as_ref()) else { return String::new() };
+    let c = &h.counters;
+    let rows = [
+        ("device", h.device.clone()),
+        ("source_id", h.source_id.to_string()),
+        ("read lead before each release", format!("{:.1} ms", h.read_lead_ns as f64 / 1e6)),
+        ("states published / reads", format!("{} / {}", c.states, c.reads)),
+        ("timed-out reads / writes", format!("{} / {}", c.timed_out_reads, c.timed_out_writes)),
+        ("failed reads / writes", format!("{} / {}", c.failed_reads, c.failed_writes)),
+        ("outages / reconnects", format!("{} / {}", c.outages, c.reconnects)),
+        (
+            "rejected valve values (non-finite / out of range)",
+            format!("{} / {}", c.rejected_non_finite, c.rejected_out_of_range),
+        ),
+        ("silent-valve vents", c.silent_valve_vents.to_string()),
+        ("0 V written on exit", if h.zeroed_on_exit { "yes" } else { "no" }.to_string()),
+    ];
+    let outages: Vec<Vec<String>> = h
+        .outages
+        .iter()
+        .map(|o| vec![o.cause.clone(), o.outage_ms.map_or("not restored".into(), |ms| format!("{ms:.1}"))])
+        .collect();
+    let mut s = format!("<h2>Hardware</h2>\n{}", kv_table(&rows));
+    if !outages.is_empty() {
+        s += &table(&["outage cause", "length (ms)"], &outages);
+    }
+    s
 }
 
 fn platform_html(run: &RunData) -> String {

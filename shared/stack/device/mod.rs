@@ -1,0 +1,149 @@
+//! The device behind the hardware driver `fin-hw`: one small trait, in the spirit of
+//! ros2_control's `hardware_interface` and copper-rs's sources and sinks — read the position,
+//! write the two valve channels, say how the link is, (re)connect. A backend is one file
+//! behind it ([`modbus_tcp`]); [`open`] picks it from `[hardware] backend`.
+//!
+//! The driver's loop calls [`Device::read_position`] and [`Device::write_valves`] only: both
+//! block for at most the configured time-out, allocate nothing and return a `Copy` error.
+//! [`Device::connect`] runs off the real-time path (the driver's reconnect thread, or before
+//! the loop starts) and may allocate.
+//!
+//! Adding a backend: a file here with a type that implements [`Device`], a variant of
+//! [`crate::config::HardwareBackend`] (its config word), and its arm in [`open`].
+
+pub mod modbus_tcp;
+
+use crate::config::{Config, HardwareBackend};
+
+/// One position measurement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Position {
+    /// Measured position y, mm.
+    pub y_mm: f64,
+    /// The raw reading (counts of the input), as the device sent it.
+    pub raw: i32,
+    /// CLOCK_MONOTONIC time the read completed, ns.
+    pub taken_ns: u64,
+}
+
+/// How the link to the device is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Health {
+    /// Answering.
+    Up,
+    /// Connected, but the last `consecutive_timeouts` requests went unanswered.
+    Degraded {
+        /// Requests in a row that timed out.
+        consecutive_timeouts: u32,
+    },
+    /// Not connected (never, or given up on): [`Device::connect`] is next.
+    Down,
+}
+
+/// Why a device request failed. `Copy` and allocation-free: the loop counts it and goes on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum DeviceError {
+    /// No complete answer within the time-out.
+    #[error("no answer within the time-out")]
+    Timeout,
+    /// Not connected.
+    #[error("not connected")]
+    NotConnected,
+    /// The device closed the connection.
+    #[error("the device closed the connection")]
+    Closed,
+    /// A socket error.
+    #[error("I/O error: {0}")]
+    Io(std::io::ErrorKind),
+    /// The device answered with a Modbus exception (its code).
+    #[error("Modbus exception {0:#04x}")]
+    Exception(u8),
+    /// The answer was not a valid frame for the request.
+    #[error("malformed answer")]
+    Malformed,
+    /// The host name did not resolve.
+    #[error("the address does not resolve")]
+    Unresolved,
+}
+
+/// A position sensor and two valve channels behind one link.
+pub trait Device: Send {
+    /// (Re)connects, bounded by the time-out of the backend (a connect may take a few
+    /// time-outs). Off the real-time path: may allocate.
+    fn connect(&mut self) -> Result<(), DeviceError>;
+    /// Drops the link (the next request is refused until [`Device::connect`]).
+    fn disconnect(&mut self);
+    /// Reads the position; blocks at most the time-out. Allocation-free.
+    fn read_position(&mut self) -> Result<Position, DeviceError>;
+    /// Writes both valve channels, volts in `[0, max]` (the caller checks). Blocks at most the
+    /// time-out. Allocation-free.
+    fn write_valves(&mut self, lower_v: f64, upper_v: f64) -> Result<(), DeviceError>;
+    /// How the link is.
+    fn health(&self) -> Health;
+    /// What and where it is, for messages: `modbus-tcp 127.0.0.1:1502 unit 1`.
+    fn describe(&self) -> &str;
+}
+
+/// The device of `cfg.hardware`, not yet connected.
+pub fn open(cfg: &Config) -> Box<dyn Device> {
+    match cfg.hardware.backend {
+        HardwareBackend::ModbusTcp => Box::new(modbus_tcp::ModbusTcp::new(&cfg.hardware)),
+    }
+}
+
+/// Why a valve value was kept from the device.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ValueRejected {
+    /// NaN or ±inf.
+    NonFinite,
+    /// Outside `[0, max_v]`.
+    OutOfRange,
+}
+
+/// Checks a pair of channel voltages against `[0, max_v]`: only a pair that passes reaches the
+/// device (the driver vents instead).
+pub fn check_channels(lower_v: f64, upper_v: f64, max_v: f64) -> Result<(), ValueRejected> {
+    if !(lower_v.is_finite() && upper_v.is_finite()) {
+        return Err(ValueRejected::NonFinite);
+    }
+    let ok = |v: f64| (0.0..=max_v).contains(&v);
+    if ok(lower_v) && ok(upper_v) {
+        Ok(())
+    } else {
+        Err(ValueRejected::OutOfRange)
+    }
+}
+
+/// `round(volts · counts_per_volt)`, clamped to a register's `0..=65535` (a non-finite value
+/// gives 0).
+pub fn volts_to_register(volts: f64, counts_per_volt: f64) -> u16 {
+    let counts = (volts * counts_per_volt).round();
+    if counts.is_finite() {
+        counts.clamp(0.0, f64::from(u16::MAX)) as u16
+    } else {
+        0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn channels_outside_the_valve_range_are_rejected() {
+        assert_eq!(check_channels(2.5, 0.0, 10.0), Ok(()));
+        assert_eq!(check_channels(f64::NAN, 0.0, 10.0), Err(ValueRejected::NonFinite));
+        assert_eq!(check_channels(0.0, f64::INFINITY, 10.0), Err(ValueRejected::NonFinite));
+        assert_eq!(check_channels(-0.1, 0.0, 10.0), Err(ValueRejected::OutOfRange));
+        assert_eq!(check_channels(0.0, 10.5, 10.0), Err(ValueRejected::OutOfRange));
+    }
+
+    #[test]
+    fn registers_round_and_clamp() {
+        assert_eq!(volts_to_register(2.5004, 1000.0), 2500);
+        assert_eq!(volts_to_register(2.5005, 1000.0), 2501);
+        assert_eq!(volts_to_register(-1.0, 1000.0), 0);
+        assert_eq!(volts_to_register(100.0, 1000.0), 65535);
+        assert_eq!(volts_to_register(f64::NAN, 1000.0), 0);
+    }
+}

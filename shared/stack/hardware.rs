@@ -1,0 +1,542 @@
+//! `fin-hw`: the hardware driver — the plant emulator's place taken by a real device
+//! ([`crate::stack::device`]) behind the same two topics.
+//!
+//! - **Writes**: on every `fin/<id>/valve` sample it writes what the valve driver applied to the
+//!   device (the newest of a wake-up). A pair outside `[0, valve.max_v]` or not finite never
+//!   reaches the device: both channels get 0 V instead, counted by reason. When the valve
+//!   driver falls silent for [`VALVE_SILENT_PERIODS`] periods the driver writes 0 V once.
+//! - **Reads**: on its own absolute-time clock, one read per period, released
+//!   `timeout_ms` + [`HARDWARE_WAKE_MARGIN_NS`] before each controller release (the phase is
+//!   taken from the valve samples' release times), so that even a read that needs its whole
+//!   time-out has its state there for the release. Each completed read publishes a
+//!   [`StateSample`] with `z_mm = NaN`, `[hardware] source_id`, and `sample_time_ns` = when the
+//!   read completed; a read that timed out publishes nothing (the controller then holds).
+//! - **Faults**: a link the device backend reports [`Health::Down`] (a closed connection, a
+//!   socket error, time-outs in a row) is handed to the reconnect thread — SCHED_OTHER, off the
+//!   real-time path — which reconnects with bounded exponential back-off, writes 0 V to both
+//!   channels first, and hands the link back; each outage is logged with its cause and length.
+//!   SIGUSR1 "unplugs" the device (the link is dropped and not reconnected) until SIGUSR2:
+//!   the fault plan's `unplug:hardware@S` / `replug:hardware@S`.
+//!
+//! The loop allocates nothing, takes no lock and formats nothing: the link travels between the
+//! loop and the reconnect thread through two one-slot channels, used with `try_send` /
+//! `try_recv` only (the reconnect thread sleeps between looks, so the loop never wakes a
+//! waiter), and every request's round trip goes into the preallocated `device_io` histogram.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TryRecvError};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{Config, HARDWARE_WAKE_MARGIN_NS};
+use crate::data::summary::{DeviceOutage, HardwareCounters};
+use crate::rt::latency::{LatencyFigures, LatencyHistogram};
+use crate::rt::{now_ns, termination_requested, RtReport};
+use crate::stack::device::{check_channels, Device, DeviceError, Health, Position, ValueRejected};
+use crate::wire::ipc::{Ipc, IpcError, TopicPublisher, TopicSubscriber};
+use crate::wire::samples::{valve_flags, StateSample, ValveSample};
+
+/// Valve samples the driver's subscriber holds unread.
+pub const VALVE_BUFFER: usize = 64;
+/// Without a valve sample for this many periods the driver writes 0 V (once).
+pub const VALVE_SILENT_PERIODS: u64 = 3;
+/// The reconnect thread's first back-off; it doubles after every failed attempt …
+pub const RECONNECT_BACKOFF_MIN: Duration = Duration::from_millis(50);
+/// … up to this.
+pub const RECONNECT_BACKOFF_MAX: Duration = Duration::from_secs(1);
+/// How often the reconnect thread looks for a link to mend (it never blocks on the loop).
+pub const RECONNECT_POLL: Duration = Duration::from_millis(10);
+/// Outages kept with their times; more are only counted.
+pub const OUTAGE_LOG_CAPACITY: usize = 256;
+/// A valve sample whose release lies this far off the read clock's phase re-phases it, ns.
+pub const REPHASE_TOLERANCE_NS: u64 = 50_000;
+
+static UNPLUGGED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_unplug(_sig: libc::c_int) {
+    UNPLUGGED.store(true, Ordering::SeqCst);
+}
+
+extern "C" fn on_replug(_sig: libc::c_int) {
+    UNPLUGGED.store(false, Ordering::SeqCst);
+}
+
+/// Installs the fault plan's handlers: SIGUSR1 unplugs the device, SIGUSR2 plugs it back in.
+pub fn install_unplug_handlers() {
+    for (sig, handler) in [(libc::SIGUSR1, on_unplug as extern "C" fn(libc::c_int)), (libc::SIGUSR2, on_replug)] {
+        // Stays libc, as rt's termination handler. SAFETY: the handlers only store to an atomic,
+        // which is async-signal-safe.
+        unsafe {
+            let mut action: libc::sigaction = std::mem::zeroed();
+            action.sa_sigaction = handler as *const () as usize;
+            libc::sigemptyset(&mut action.sa_mask);
+            action.sa_flags = 0;
+            libc::sigaction(sig, &action, std::ptr::null_mut());
+        }
+    }
+}
+
+/// Whether the device is unplugged by the fault plan (SIGUSR1 until SIGUSR2).
+pub fn unplugged() -> bool {
+    UNPLUGGED.load(Ordering::Relaxed)
+}
+
+/// Requests [`bring_up`] tries before a time-out counts as no answer (a device's first answer
+/// after a connect may be slow).
+pub const BRING_UP_TRIES: u32 = 3;
+
+/// Brings a device up before the loop: connect, 0 V to both channels, one read (each request
+/// tried [`BRING_UP_TRIES`] times when it times out). The error names what failed; the caller
+/// names the device.
+pub fn bring_up(device: &mut dyn Device) -> Result<Position, DeviceError> {
+    device.connect()?;
+    retry_timeouts(|| device.write_valves(0.0, 0.0))?;
+    retry_timeouts(|| device.read_position())
+}
+
+fn retry_timeouts<T>(mut request: impl FnMut() -> Result<T, DeviceError>) -> Result<T, DeviceError> {
+    let mut tries = 1;
+    loop {
+        match request() {
+            Err(DeviceError::Timeout) if tries < BRING_UP_TRIES => tries += 1,
+            other => return other,
+        }
+    }
+}
+
+/// One loss of the link, as the loop logs it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Outage {
+    lost_ns: u64,
+    restored_ns: Option<u64>,
+    cause: OutageCause,
+}
+
+/// Why an outage began.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OutageCause {
+    /// The fault plan unplugged the device.
+    Unplugged,
+    /// A request failed and the link was down.
+    Request(DeviceError),
+}
+
+impl std::fmt::Display for OutageCause {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            OutageCause::Unplugged => write!(f, "unplugged (fault plan)"),
+            OutageCause::Request(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+/// What `fin-hw` writes to `hardware.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HardwareReport {
+    /// Scheduling obtained.
+    pub rt: RtReport,
+    /// The device: backend, address, unit.
+    pub device: String,
+    /// `source_id` stamped on the states.
+    pub source_id: u32,
+    /// Read lead before each release, ns (`timeout_ms` + the wake-up margin).
+    pub read_lead_ns: u64,
+    /// Counters.
+    pub counters: HardwareCounters,
+    /// `device_io`: the round trip of every completed read and write, ns.
+    pub latency_ns: std::collections::BTreeMap<String, LatencyFigures>,
+    /// Every loss of the link, in order (at most [`OUTAGE_LOG_CAPACITY`]).
+    pub outages: Vec<DeviceOutage>,
+    /// Whether 0 V was written to both channels when the driver stopped.
+    pub zeroed_on_exit: bool,
+    /// Allocator activity in the loop (`None` when `RtAllocator` is not installed).
+    pub loop_allocations: Option<crate::rt::alloc::RtAllocStats>,
+}
+
+/// Runs one iceoryx2 call and adds the system-allocator calls and frees it made on this thread
+/// to the counters: iceoryx2 0.10 connects a peer that joined since the last call inside that
+/// call (the controller and the logger subscribe after the driver started), which is where the
+/// loop's only allocations are.
+fn in_ipc<R>(counters: &mut HardwareCounters, call: impl FnOnce() -> R) -> R {
+    let (a, f) = (crate::rt::alloc::rt_system_allocations(), crate::rt::alloc::rt_system_frees());
+    let result = call();
+    counters.ipc_allocations += crate::rt::alloc::rt_system_allocations() - a;
+    counters.ipc_frees += crate::rt::alloc::rt_system_frees() - f;
+    result
+}
+
+/// What the loop and the reconnect thread share: atomics only.
+#[derive(Debug, Default)]
+struct Shared {
+    stop: AtomicBool,
+    attempts: AtomicU64,
+}
+
+/// The reconnect thread: takes a broken link, reconnects it with bounded exponential back-off
+/// (not while unplugged), writes 0 V to both channels first, and hands it back.
+fn reconnect_thread(from_loop: Receiver<Box<dyn Device>>, to_loop: SyncSender<Box<dyn Device>>, shared: Arc<Shared>) {
+    // It inherited the loop's SCHED_FIFO: a blocking connect must never compete with the loop.
+    crate::rt::become_normal_thread();
+    while !shared.stop.load(Ordering::Relaxed) {
+        let mut device = match from_loop.try_recv() {
+            Ok(d) => d,
+            Err(TryRecvError::Empty) => {
+                std::thread::sleep(RECONNECT_POLL);
+                continue;
+            }
+            Err(TryRecvError::Disconnected) => return,
+        };
+        device.disconnect();
+        let mut backoff = RECONNECT_BACKOFF_MIN;
+        loop {
+            if shared.stop.load(Ordering::Relaxed) {
+                return;
+            }
+            if unplugged() {
+                std::thread::sleep(RECONNECT_POLL);
+                continue;
+            }
+            shared.attempts.fetch_add(1, Ordering::Relaxed);
+            let mended = device.connect().and_then(|()| device.write_valves(0.0, 0.0));
+            if mended.is_ok() {
+                break;
+            }
+            device.disconnect();
+            std::thread::sleep(backoff);
+            backoff = (backoff * 2).min(RECONNECT_BACKOFF_MAX);
+        }
+        // The loop sent its only link: the slot back is free.
+        if to_loop.try_send(device).is_err() {
+            return;
+        }
+    }
+}
+
+/// The hardware driver.
+pub struct HardwareDriver {
+    device: Option<Box<dyn Device>>,
+    description: String,
+    to_mend: SyncSender<Box<dyn Device>>,
+    mended: Receiver<Box<dyn Device>>,
+    shared: Arc<Shared>,
+    helper: Option<JoinHandle<()>>,
+    valve: TopicSubscriber<ValveSample>,
+    state: TopicPublisher<StateSample>,
+    source_id: u32,
+    max_v: f64,
+    period_ns: u64,
+    lead_ns: u64,
+    silent_ns: u64,
+    next_read_ns: u64,
+    read_index: u64,
+    first_read_ns: Option<u64>,
+    seq: u64,
+    /// When the newest valve sample arrived, and whether the silence vent was written since.
+    last_valve_ns: Option<u64>,
+    silence_vented: bool,
+    /// The channels last written successfully.
+    written: (f64, f64),
+    device_io: LatencyHistogram,
+    outages: Vec<Outage>,
+    counters: HardwareCounters,
+}
+
+impl std::fmt::Debug for HardwareDriver {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("HardwareDriver").field("device", &self.description).field("counters", &self.counters).finish()
+    }
+}
+
+impl HardwareDriver {
+    /// Opens the ports on `ipc` around a device that is up ([`bring_up`]), and starts the
+    /// reconnect thread.
+    pub fn new(cfg: &Config, ipc: &Ipc, device: Box<dyn Device>) -> Result<Self, IpcError> {
+        let period_ns = cfg.loop_.period_ns();
+        let (to_mend, from_loop) = sync_channel(1);
+        let (to_loop, mended) = sync_channel(1);
+        let shared = Arc::new(Shared::default());
+        let thread_shared = Arc::clone(&shared);
+        let helper = std::thread::Builder::new()
+            .name("fin-hw-reconnect".into())
+            .spawn(move || reconnect_thread(from_loop, to_loop, thread_shared))
+            .expect("spawning the reconnect thread");
+        Ok(Self {
+            description: device.describe().to_string(),
+            device: Some(device),
+            to_mend,
+            mended,
+            shared,
+            helper: Some(helper),
+            valve: ipc.subscriber::<ValveSample>(VALVE_BUFFER)?,
+            state: ipc.publisher::<StateSample>()?,
+            source_id: cfg.hardware.source_id,
+            max_v: cfg.valve.max_v,
+            period_ns,
+            lead_ns: cfg.hardware.timeout_ns() + HARDWARE_WAKE_MARGIN_NS,
+            silent_ns: VALVE_SILENT_PERIODS * period_ns,
+            next_read_ns: now_ns() + period_ns,
+            read_index: 0,
+            first_read_ns: None,
+            seq: 0,
+            last_valve_ns: None,
+            silence_vented: true,
+            written: (0.0, 0.0),
+            device_io: LatencyHistogram::new(),
+            outages: Vec::with_capacity(OUTAGE_LOG_CAPACITY),
+            counters: HardwareCounters::default(),
+        })
+    }
+
+    /// Runs until SIGINT/SIGTERM, then writes 0 V (when the link is up) and stops the reconnect
+    /// thread.
+    pub fn run(&mut self) -> Result<(), IpcError> {
+        while !termination_requested() {
+            self.step()?;
+        }
+        Ok(())
+    }
+
+    /// One pass of the loop: take a mended link back, wait for a valve sample or the next read
+    /// release, write, read.
+    pub fn step(&mut self) -> Result<(), IpcError> {
+        self.take_mended();
+        if unplugged() && self.device.is_some() {
+            self.lose(OutageCause::Unplugged);
+        }
+        let now = now_ns();
+        if now < self.next_read_ns {
+            self.valve.wait(Duration::from_nanos(self.next_read_ns - now))?;
+        }
+        self.take_valves()?;
+        let now = now_ns();
+        if now >= self.next_read_ns {
+            self.read_and_publish();
+            self.schedule_next_read(now_ns());
+        }
+        Ok(())
+    }
+
+    /// The newest pending valve sample is written; the read clock follows the controller's
+    /// releases; a silent valve driver gets 0 V.
+    fn take_valves(&mut self) -> Result<(), IpcError> {
+        let mut newest = None;
+        let n = in_ipc(&mut self.counters, || self.valve.drain(|v| newest = Some(v)))?;
+        self.counters.valve_samples += n as u64;
+        let now = now_ns();
+        match newest {
+            Some(v) => {
+                self.last_valve_ns = Some(now);
+                self.silence_vented = false;
+                if v.flags & valve_flags::FROM_COMMAND != 0 {
+                    self.follow_release(v.release_ns, now);
+                }
+                let (lower, upper) = match check_channels(v.lower_v, v.upper_v, self.max_v) {
+                    Ok(()) => (v.lower_v, v.upper_v),
+                    Err(ValueRejected::NonFinite) => {
+                        self.counters.rejected_non_finite += 1;
+                        (0.0, 0.0)
+                    }
+                    Err(ValueRejected::OutOfRange) => {
+                        self.counters.rejected_out_of_range += 1;
+                        (0.0, 0.0)
+                    }
+                };
+                if self.device.is_none() {
+                    self.counters.writes_while_down += 1;
+                } else {
+                    self.write(lower, upper);
+                }
+            }
+            None => {
+                let silent = self.last_valve_ns.is_some_and(|t| now.saturating_sub(t) > self.silent_ns);
+                if silent && !self.silence_vented && self.device.is_some() {
+                    self.counters.silent_valve_vents += 1;
+                    self.silence_vented = true;
+                    self.write(0.0, 0.0);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Re-phases the read clock so that reads complete before each release: the next read is
+    /// at a release (`release_ns` + m·period) less the lead.
+    fn follow_release(&mut self, release_ns: u64, now: u64) {
+        let p = self.period_ns;
+        // The lead is below one period (`HardwareConfig::check_fits_loop`).
+        let want = (release_ns + p - self.lead_ns) % p;
+        let have = self.next_read_ns % p;
+        if want.abs_diff(have).min(p - want.abs_diff(have)) <= REPHASE_TOLERANCE_NS {
+            return;
+        }
+        let mut next = self.next_read_ns - have + want;
+        while next <= now {
+            next += p;
+        }
+        while next > now + p {
+            next -= p;
+        }
+        self.next_read_ns = next;
+        self.counters.rephased += 1;
+    }
+
+    fn schedule_next_read(&mut self, now: u64) {
+        self.next_read_ns += self.period_ns;
+        self.read_index += 1;
+        while self.next_read_ns <= now {
+            self.next_read_ns += self.period_ns;
+            self.read_index += 1;
+            self.counters.skipped_reads += 1;
+        }
+    }
+
+    fn write(&mut self, lower_v: f64, upper_v: f64) {
+        let Some(device) = self.device.as_mut() else { return };
+        self.counters.writes += 1;
+        let t = now_ns();
+        match device.write_valves(lower_v, upper_v) {
+            Ok(()) => {
+                self.device_io.record(now_ns() - t);
+                self.written = (lower_v, upper_v);
+            }
+            Err(e) => {
+                if e == DeviceError::Timeout {
+                    self.counters.timed_out_writes += 1;
+                } else {
+                    self.counters.failed_writes += 1;
+                }
+                if device.health() == Health::Down {
+                    self.lose(OutageCause::Request(e));
+                }
+            }
+        }
+    }
+
+    fn read_and_publish(&mut self) {
+        let Some(device) = self.device.as_mut() else {
+            self.counters.reads_while_down += 1;
+            return;
+        };
+        self.counters.reads += 1;
+        let t = now_ns();
+        match device.read_position() {
+            Ok(p) => {
+                self.device_io.record(p.taken_ns.saturating_sub(t));
+                let first = *self.first_read_ns.get_or_insert(p.taken_ns);
+                let sample = StateSample {
+                    seq: self.seq,
+                    k: self.read_index,
+                    sample_time_ns: p.taken_ns,
+                    t_s: (p.taken_ns - first) as f64 / 1e9,
+                    y_mm: p.y_mm,
+                    z_mm: f64::NAN,
+                    u_eff_v: self.written.0 - self.written.1,
+                    source_id: self.source_id,
+                    flags: 0,
+                };
+                self.seq += 1;
+                let sent = in_ipc(&mut self.counters, || self.state.publish(sample));
+                match sent {
+                    Ok(_) => self.counters.states += 1,
+                    Err(_) => self.counters.publish_errors += 1,
+                }
+            }
+            Err(e) => {
+                if e == DeviceError::Timeout {
+                    self.counters.timed_out_reads += 1;
+                } else {
+                    self.counters.failed_reads += 1;
+                }
+                if device.health() == Health::Down {
+                    self.lose(OutageCause::Request(e));
+                }
+            }
+        }
+    }
+
+    /// The link is down: log the outage and hand the device to the reconnect thread.
+    fn lose(&mut self, cause: OutageCause) {
+        let Some(device) = self.device.take() else { return };
+        self.counters.outages += 1;
+        if self.outages.len() < self.outages.capacity() {
+            self.outages.push(Outage { lost_ns: now_ns(), restored_ns: None, cause });
+        }
+        // The slot is free: the loop holds the only link. Were the thread gone, the device would
+        // come back here and be dropped; it never is before `finish`.
+        let _ = self.to_mend.try_send(device);
+    }
+
+    fn take_mended(&mut self) {
+        if self.device.is_some() {
+            return;
+        }
+        if let Ok(device) = self.mended.try_recv() {
+            self.device = Some(device);
+            self.counters.reconnects += 1;
+            let now = now_ns();
+            if let Some(o) = self.outages.last_mut().filter(|o| o.restored_ns.is_none()) {
+                o.restored_ns = Some(now);
+            }
+            // 0 V is what the mended link carries: the next valve sample is written as usual.
+            self.written = (0.0, 0.0);
+        }
+    }
+
+    /// After the loop: 0 V to both channels when the link is up, the reconnect thread stopped.
+    /// Returns whether 0 V was written.
+    pub fn finish(&mut self) -> bool {
+        self.shared.stop.store(true, Ordering::Relaxed);
+        if let Some(h) = self.helper.take() {
+            let _ = h.join();
+        }
+        self.take_mended();
+        match self.device.as_mut() {
+            Some(d) if d.health() != Health::Down => d.write_valves(0.0, 0.0).is_ok(),
+            _ => false,
+        }
+    }
+
+    /// The `device_io` histogram.
+    pub fn device_io(&self) -> &LatencyHistogram {
+        &self.device_io
+    }
+
+    /// The counters so far.
+    pub fn counters(&self) -> HardwareCounters {
+        HardwareCounters { reconnect_attempts: self.shared.attempts.load(Ordering::Relaxed), ..self.counters }
+    }
+
+    /// The report of the run so far.
+    pub fn report(
+        &self,
+        rt: RtReport,
+        zeroed_on_exit: bool,
+        loop_allocations: Option<crate::rt::alloc::RtAllocStats>,
+    ) -> HardwareReport {
+        let mut latency_ns = std::collections::BTreeMap::new();
+        latency_ns.insert("device_io".to_string(), self.device_io.figures());
+        HardwareReport {
+            rt,
+            device: self.description.clone(),
+            source_id: self.source_id,
+            read_lead_ns: self.lead_ns,
+            counters: self.counters(),
+            latency_ns,
+            outages: self
+                .outages
+                .iter()
+                .map(|o| DeviceOutage {
+                    lost_ns: o.lost_ns,
+                    restored_ns: o.restored_ns,
+                    outage_ms: o.restored_ns.map(|r| r.saturating_sub(o.lost_ns) as f64 / 1e6),
+                    cause: o.cause.to_string(),
+                })
+                .collect(),
+            zeroed_on_exit,
+            loop_allocations,
+        }
+    }
+}
