@@ -224,7 +224,9 @@ fn check_fault_plan(cfg: &Config, faults: &[crate::ops::faults::Fault]) -> Resul
                 Some(i) => {
                     stopped.remove(i);
                 }
-                None => return Err(usage_error(&format!("--fault {f}: replugs without an earlier unplug in the plan"))),
+                None => {
+                    return Err(usage_error(&format!("--fault {f}: replugs without an earlier unplug in the plan")))
+                }
             },
             FaultAction::Restart => match stopped.iter().position(|p| *p == f.process) {
                 Some(i) => {
@@ -243,7 +245,10 @@ fn check_fault_plan(cfg: &Config, faults: &[crate::ops::faults::Fault]) -> Resul
 }
 
 /// A fault plan must name only processes that the run starts.
-fn check_plant_plan(plant: crate::ops::launcher::PlantSource, faults: &[crate::ops::faults::Fault]) -> Result<(), ExitCode> {
+fn check_plant_plan(
+    plant: crate::ops::launcher::PlantSource,
+    faults: &[crate::ops::faults::Fault],
+) -> Result<(), ExitCode> {
     for f in faults {
         let missing = match f.process {
             "fin-hw" => !plant.has_hardware(),
@@ -251,10 +256,7 @@ fn check_plant_plan(plant: crate::ops::launcher::PlantSource, faults: &[crate::o
             _ => false,
         };
         if missing {
-            return Err(usage_error(&format!(
-                "--fault {f}: this run has no {} (see --plant)",
-                f.process
-            )));
+            return Err(usage_error(&format!("--fault {f}: this run has no {} (see --plant)", f.process)));
         }
     }
     Ok(())

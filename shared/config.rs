@@ -692,7 +692,11 @@ impl Config {
             v.push("rt.valve_priority", &rt.valve_priority.to_string(), "must be below rt.controller_priority");
         }
         if !(1..=99).contains(&rt.hardware_priority) {
-            v.push("rt.hardware_priority", &rt.hardware_priority.to_string(), "must be a SCHED_FIFO priority in 1..=99");
+            v.push(
+                "rt.hardware_priority",
+                &rt.hardware_priority.to_string(),
+                "must be a SCHED_FIFO priority in 1..=99",
+            );
         } else if rt.hardware_priority >= rt.valve_priority {
             v.push("rt.hardware_priority", &rt.hardware_priority.to_string(), "must be below rt.valve_priority");
         }
@@ -721,7 +725,11 @@ fn check_hardware(v: &mut Validator, h: &HardwareConfig) {
         v.push("hardware.timeout_ms", &h.timeout_ms.to_string(), "must be at most 1000 ms");
     }
     if h.position_register > u32::from(u16::MAX) {
-        v.push("hardware.position_register", &h.position_register.to_string(), "must be a register address in 0..=65535");
+        v.push(
+            "hardware.position_register",
+            &h.position_register.to_string(),
+            "must be a register address in 0..=65535",
+        );
     }
     if v.finite("hardware.position_mm_per_count", h.position_mm_per_count) && h.position_mm_per_count == 0.0 {
         v.push("hardware.position_mm_per_count", "0", "must not be 0");

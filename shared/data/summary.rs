@@ -377,7 +377,6 @@ impl HardwareSection {
 /// Counters of one hardware-driver run (`hardware.json`, `summary.json`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct HardwareCounters {
-
     /// Reads sent to the device.
     pub reads: u64,
     /// States published (one per completed read).

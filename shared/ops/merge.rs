@@ -7,9 +7,7 @@ use std::io::BufReader;
 use std::path::Path;
 
 use crate::config::Config;
-use crate::data::summary::{
-    DeadlineSection, FaultSection, HardwareSection, PlatformSection, RecordingGap, RunSummary,
-};
+use crate::data::summary::{DeadlineSection, FaultSection, HardwareSection, PlatformSection, RecordingGap, RunSummary};
 use crate::data::trajectory::read_trajectory;
 use crate::model::metrics::TrackingFigures;
 use crate::model::reference::Reference;
@@ -221,8 +219,11 @@ pub fn merge_results(
     let plant: Option<PlantReport> = read_json(&plant_path).ok();
     // The hardware driver's report, when one ran (`--plant hardware|both`).
     let hardware_path = dir.join("hardware.json");
-    let hardware: Option<HardwareReport> =
-        if hardware_path.exists() || printed.contains_key("hardware.json") { Some(read_report(dir, "hardware.json", printed, &mut missing)?) } else { None };
+    let hardware: Option<HardwareReport> = if hardware_path.exists() || printed.contains_key("hardware.json") {
+        Some(read_report(dir, "hardware.json", printed, &mut missing)?)
+    } else {
+        None
+    };
     let rows = merged_trajectory(dir, &segments)?;
     let recording = crate::stack::logger::read_run_recording(dir);
     let held = held_cycles(&recording);

@@ -14,12 +14,13 @@ pub fn remove_previous_results(dir: &Path) {
     let Ok(entries) = std::fs::read_dir(dir) else { return };
     for e in entries.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        let stale = ["controller", "valve", "plant-", "logger", "recording", "trajectory", "summary", "run-clock", "hardware"]
-            .iter()
-            .any(|p| name.starts_with(p))
-            || name.ends_with(".hgrm")
-            || name.ends_with(".hist")
-            || name.ends_with(".hlog");
+        let stale =
+            ["controller", "valve", "plant-", "logger", "recording", "trajectory", "summary", "run-clock", "hardware"]
+                .iter()
+                .any(|p| name.starts_with(p))
+                || name.ends_with(".hgrm")
+                || name.ends_with(".hist")
+                || name.ends_with(".hlog");
         if stale && e.path().is_file() {
             let _ = std::fs::remove_file(e.path());
         }

@@ -117,15 +117,17 @@ impl ModbusTcp {
             read_by(stream, deadline_ns, &mut self.answer[..6], &mut self.broken)?;
             let len = match guess_response_frame_len(&self.answer[..6], ModbusProto::TcpUdp) {
                 Ok(n) if (9..=MAX_FRAME).contains(&usize::from(n)) => usize::from(n),
-                other => {
-                    if std::env::var_os("FINSTACK_DEBUG_MODBUS").is_some() {
-                        eprintln!("DEBUG len {other:?} {:?}", &self.answer[..6]);
-                    }
+                _ => {
                     self.broken = true;
                     return Err(DeviceError::Malformed);
                 }
             };
-            read_by(stream, deadline_ns, &mut self.answer[6..len], &mut self.broken)?;
+            // The header is consumed: a time-out now leaves the rest of this answer in the
+            // stream, so the link is no longer aligned to frames.
+            if let Err(e) = read_by(stream, deadline_ns, &mut self.answer[6..len], &mut self.broken) {
+                self.broken = true;
+                return Err(e);
+            }
             if u16::from_be_bytes([self.answer[0], self.answer[1]]) == self.request.tr_id {
                 return Ok(len);
             }
@@ -139,12 +141,7 @@ impl ModbusTcp {
         if frame[7] & 0x80 != 0 {
             return Err(DeviceError::Exception(frame[8]));
         }
-        self.request.parse_slice(frame).map_err(|e| {
-            if std::env::var_os("FINSTACK_DEBUG_MODBUS").is_some() {
-                eprintln!("DEBUG read {e:?} {frame:?} tr {}", self.request.tr_id);
-            }
-            DeviceError::Malformed
-        })
+        self.request.parse_slice(frame).map_err(|_| DeviceError::Malformed)
     }
 }
 
@@ -219,7 +216,9 @@ impl Device for ModbusTcp {
 
     fn read_position(&mut self) -> Result<Position, DeviceError> {
         self.next_transaction();
-        self.request.generate_get_inputs(self.position_register, 1, &mut self.frame).map_err(|_| DeviceError::Malformed)?;
+        self.request
+            .generate_get_inputs(self.position_register, 1, &mut self.frame)
+            .map_err(|_| DeviceError::Malformed)?;
         let len = self.transact()?;
         let taken_ns = now_ns();
         let data = self.answer_data(len)?;
@@ -241,12 +240,7 @@ impl Device for ModbusTcp {
         if frame[7] & 0x80 != 0 {
             return Err(DeviceError::Exception(frame[8]));
         }
-        self.request.parse_ok(frame).map_err(|e| {
-            if std::env::var_os("FINSTACK_DEBUG_MODBUS").is_some() {
-                eprintln!("DEBUG write {e:?} {frame:?} tr {}", self.request.tr_id);
-            }
-            DeviceError::Malformed
-        })
+        self.request.parse_ok(frame).map_err(|_| DeviceError::Malformed)
     }
 
     fn health(&self) -> Health {
