@@ -99,8 +99,10 @@ fn a_short_bench_under_cpu_load_yields_well_formed_outputs() {
     let h = r.headline.expect("bench.json has a headline");
     let by = stack.by_cause.expect("a stack phase attributes its misses");
     assert_eq!((h.stack_misses, h.platform_misses), (by.stack, by.platform));
-    let resp = &r.table["response"]["stack"];
-    assert_eq!(resp.by_cause.expect("table.response.stack.by_cause").total(), resp.misses);
+    // the merged table carries the causes of the stack's misses (the phase's, summed)
+    let resp = r.table["response"]["stack"].by_cause.expect("table.response.stack.by_cause");
+    let act = r.table["actuation"]["stack"].by_cause.expect("table.actuation.stack.by_cause");
+    assert_eq!(resp.total() + act.total(), by.total());
     assert!(h.cycles as f64 >= expected * 0.99, "{h:?}");
     assert!(r.ratios[0].wake_p50 > 0.0);
     assert_eq!(r.ipc.len(), 4, "{:?}", r.ipc);

@@ -8,7 +8,9 @@ use std::path::Path;
 
 use crate::config::Config;
 use crate::data::attribution::{attribute_all, ByCause, Cause, CoreStalls};
-use crate::data::summary::{DeadlineSection, FaultSection, PlatformSection, RecordingGap, RunSummary, SentinelWatch};
+use crate::data::summary::{
+    DeadlineSection, FaultSection, HardwareSection, PlatformSection, RecordingGap, RunSummary, SentinelWatch,
+};
 use crate::data::trajectory::read_trajectory;
 use crate::model::metrics::TrackingFigures;
 use crate::model::reference::Reference;
@@ -17,6 +19,7 @@ use crate::ops::launcher::{output_err, RunError};
 use crate::rt::latency::LatencyFigures;
 use crate::rt::platform::HostInfo;
 use crate::stack::controller::ControllerReport;
+use crate::stack::hardware::HardwareReport;
 use crate::stack::logger::{segment_file, LoggerReport, RecordedMessage};
 use crate::stack::plant::PlantReport;
 use crate::stack::sentinel::{self, SentinelReport};
@@ -293,6 +296,13 @@ pub fn merge_results(
     missing.extend(notes);
     let plant_path = dir.join(format!("plant-{}.json", cfg.plant.source_id));
     let plant: Option<PlantReport> = read_json(&plant_path).ok();
+    // The hardware driver's report, when one ran (`--plant hardware|both`).
+    let hardware_path = dir.join("hardware.json");
+    let hardware: Option<HardwareReport> = if hardware_path.exists() || printed.contains_key("hardware.json") {
+        Some(read_report(dir, "hardware.json", printed, &mut missing)?)
+    } else {
+        None
+    };
     let rows = merged_trajectory(dir, &segments)?;
     let recording = crate::stack::logger::read_run_recording(dir);
     let held = held_cycles(&recording);
@@ -301,6 +311,9 @@ pub fn merge_results(
 
     let mut latency: BTreeMap<String, LatencyFigures> = controller.latency_ns.clone();
     latency.extend(valve.latency_ns.clone());
+    if let Some(h) = &hardware {
+        latency.extend(h.latency_ns.clone());
+    }
     let deadline = attributed_deadline(cfg, dir, &controller, &valve, &recording);
     let tail = unrecorded_tail(&segments, &per_topic, events, &controller, &valve, plant.as_ref());
     for (topic, n) in &tail {
@@ -345,6 +358,9 @@ pub fn merge_results(
     if let Some(p) = &plant {
         processes.insert("fin-plant".to_string(), p.rt.clone());
     }
+    if let Some(h) = &hardware {
+        processes.insert("fin-hw".to_string(), h.rt.clone());
+    }
     if let Some(rt) = segments.last().and_then(|l| l.rt.as_ref()) {
         processes.insert("fin-logger".to_string(), rt.clone());
     }
@@ -368,5 +384,14 @@ pub fn merge_results(
         deadline: Some(deadline),
         faults: Some(faults),
         platform: Some(platform),
+        hardware: hardware.map(|h| HardwareSection {
+            device: h.device,
+            source_id: h.source_id,
+            read_lead_ns: h.read_lead_ns,
+            counters: h.counters,
+            outages: h.outages,
+            zeroed_on_exit: h.zeroed_on_exit,
+            loop_allocations: h.loop_allocations,
+        }),
     })
 }
