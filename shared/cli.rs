@@ -8,7 +8,7 @@ use clap::{Parser, Subcommand};
 
 use crate::config::{Config, ConfigError};
 use crate::ops::bench::{BenchOptions, Load};
-use crate::ops::ipc_bench::Transport;
+use crate::ops::ipc_bench::{Placement, Transport};
 
 #[derive(Parser)]
 #[command(name = "finstack", version, about = "ESO + NLEF real-time control stack for a pneumatic soft bionic fin")]
@@ -110,7 +110,8 @@ enum Cmd {
         csv: bool,
     },
     /// Jitter benchmark: platform baseline (built-in timer loop and cyclictest) and the full
-    /// stack in alternating pairs, optional stress-ng load, and the IPC hop comparison.
+    /// stack in alternating pairs, optional stress-ng load, the IPC hop comparison and the IPC
+    /// ping-pong.
     Bench {
         #[command(flatten)]
         cfg: ConfigArg,
@@ -129,7 +130,8 @@ enum Cmd {
         /// Baseline/stack pairs.
         #[arg(long, default_value_t = 3)]
         pairs: u32,
-        /// Samples per transport in the IPC hop comparison (0 skips it).
+        /// Samples per transport in the IPC hop comparison, and timed round trips per placement
+        /// in the IPC ping-pong (0 skips both).
         #[arg(long, default_value_t = 2000)]
         ipc_samples: u64,
         /// Send rate of the IPC hop comparison, Hz.
@@ -165,6 +167,17 @@ enum Cmd {
         socket: PathBuf,
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Ponger side of the IPC ping-pong (started by `finstack bench`).
+    #[command(hide = true)]
+    IpcPong {
+        #[command(flatten)]
+        cfg: ConfigArg,
+        #[arg(long, value_enum)]
+        placement: Placement,
+        /// Round trips to answer, warm-up included.
+        #[arg(long)]
+        round_trips: u64,
     },
 }
 
@@ -403,6 +416,9 @@ pub fn main() -> ExitCode {
         }
         Cmd::IpcHopReceiver { cfg, transport, samples, socket, out } => load(&cfg)
             .and_then(|cfg| crate::ops::ipc_bench::receive(&cfg, transport, samples, &socket, &out).map_err(failure)),
+        Cmd::IpcPong { cfg, placement, round_trips } => {
+            load(&cfg).and_then(|cfg| crate::ops::ipc_bench::pong(&cfg, placement, round_trips).map_err(failure))
+        }
     };
     result.err().unwrap_or(ExitCode::SUCCESS)
 }

@@ -2,13 +2,15 @@
 //! (2 s phases, one pair) is checked for structure only: every `.hgrm` parses, histogram
 //! counts match rate × duration within 1 %, `bench.json` has every section, stress-ng is gone
 //! afterwards, and a machine without stress-ng/cyclictest gets a clear message instead of a
-//! failure. No latency value is judged here: that is what the bench reports.
+//! failure; the IPC ping-pong times exactly the round trips asked for in every placement, and
+//! `--ipc-samples 0` skips it. No latency value is judged here: that is what the bench reports.
 
 use std::path::Path;
 use std::process::Command;
 use std::sync::Mutex;
 
 use finstack::ops::bench::{BenchReport, Load};
+use finstack::ops::ipc_bench::{self, Placement};
 use finstack::rt::latency::parse_hgrm;
 
 mod common;
@@ -18,7 +20,13 @@ static SERIAL: Mutex<()> = Mutex::new(());
 /// `--ipc-samples`: hops timed per IPC transport.
 const IPC_SAMPLES: u64 = 300;
 
-fn bench(out: &Path, prefix: &str, load: &str, path_env: Option<&str>) -> (BenchReport, String, String) {
+fn bench(
+    out: &Path,
+    prefix: &str,
+    load: &str,
+    ipc_samples: u64,
+    path_env: Option<&str>,
+) -> (BenchReport, String, String) {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_finstack"));
     cmd.args([
         "bench",
@@ -28,7 +36,7 @@ fn bench(out: &Path, prefix: &str, load: &str, path_env: Option<&str>) -> (Bench
         "--pairs",
         "1",
         "--ipc-samples",
-        &IPC_SAMPLES.to_string(),
+        &ipc_samples.to_string(),
         "--load",
         load,
     ])
@@ -68,7 +76,7 @@ fn a_short_bench_under_cpu_load_yields_well_formed_outputs() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("bench");
-    let (r, _, stdout) = bench(&out, &format!("fb{}a_", std::process::id()), "cpu", None);
+    let (r, _, stdout) = bench(&out, &format!("fb{}a_", std::process::id()), "cpu", IPC_SAMPLES, None);
     assert!(!stress_ng_running(), "stress-ng must be stopped after the bench");
 
     // counts: 100 Hz × 2 s = 200 releases (201, k = 0..=200) within 1 %: every release is
@@ -95,6 +103,13 @@ fn a_short_bench_under_cpu_load_yields_well_formed_outputs() {
     for h in &r.ipc {
         // one value per timed hop: exactly what --ipc-samples asked for
         assert_eq!(h.latency_ns.count, IPC_SAMPLES, "{}", h.transport);
+    }
+    // the ping-pong: every placement, one value per timed round trip, in the table too
+    let placements: Vec<&str> = r.ipc_ping_pong.iter().map(|p| p.placement.as_str()).collect();
+    assert_eq!(placements, Placement::ALL.map(Placement::name), "{:?}", r.ipc_ping_pong);
+    for p in &r.ipc_ping_pong {
+        assert_eq!((p.round_trips, p.hop_ns.count), (IPC_SAMPLES, IPC_SAMPLES), "{}", p.placement);
+        assert!(stdout.contains(&format!("  {:<15} n={IPC_SAMPLES}", p.placement)), "{stdout}");
     }
     assert!(r.tools.stress_ng.contains("--cpu 2"), "{}", r.tools.stress_ng);
     assert!(r.scheduling.contains_key("baseline") && r.scheduling.contains_key("fin-controller"));
@@ -162,10 +177,53 @@ fn a_machine_without_stress_ng_or_cyclictest_is_told_so() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("bench");
-    let (r, stderr, _) = bench(&out, &format!("fb{}b_", std::process::id()), "mixed", Some("/nonexistent"));
+    let (r, stderr, stdout) = bench(&out, &format!("fb{}b_", std::process::id()), "mixed", 0, Some("/nonexistent"));
     assert!(stderr.contains("stress-ng is not installed"), "{stderr}");
     assert!(stderr.contains("cyclictest is not installed"), "{stderr}");
     assert!(r.tools.stress_ng.contains("not installed"));
     assert!(!r.tools.cyclictest_available);
     assert!(r.table["wake"].contains_key("baseline"));
+    // --ipc-samples 0 skips the IPC hop comparison and the ping-pong
+    assert!(r.ipc.is_empty() && r.ipc_ping_pong.is_empty(), "{:?} {:?}", r.ipc, r.ipc_ping_pong);
+    assert!(!stdout.contains("IPC hop") && !stdout.contains("IPC ping-pong"), "{stdout}");
+    assert!(!out.join("ipc").exists());
+}
+
+#[test]
+fn the_ping_pong_times_each_asked_round_trip_in_every_placement() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    const ROUND_TRIPS: u64 = 20;
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = finstack::Config::default();
+    cfg.ipc.prefix = format!("fb{}c_", std::process::id());
+    let config_path = dir.path().join("config.toml");
+    std::fs::write(&config_path, cfg.to_toml_string()).unwrap();
+    let out = dir.path().join("ipc");
+    let exe = Path::new(env!("CARGO_BIN_EXE_finstack"));
+    let results = ipc_bench::ping_pong(&cfg, &config_path, exe, ROUND_TRIPS, &out).unwrap();
+    let _ = finstack::wire::ipc::clean_up_domain(&cfg.ipc.prefix);
+
+    let placements: Vec<&str> = results.iter().map(|p| p.placement.as_str()).collect();
+    assert_eq!(placements, Placement::ALL.map(Placement::name));
+    for (p, placement) in results.iter().zip(Placement::ALL) {
+        let what = format!("{p:?}");
+        // exactly the asked round trips are timed; the warm-up is run and not recorded
+        assert_eq!(p.round_trips, ROUND_TRIPS, "{what}");
+        assert_eq!(p.hop_ns.count, ROUND_TRIPS, "{what}");
+        assert_eq!(p.warmup_round_trips, ipc_bench::PING_PONG_WARMUP, "{what}");
+        let h = p.hop_ns;
+        assert!(h.min > 0 && h.min <= h.p50 && h.p50 <= h.p99 && h.p99 <= h.max, "{what}");
+        // both sides spin, so both must run SCHED_OTHER, on the placement's cores
+        assert_eq!(p.policy, "SCHED_OTHER", "{what}");
+        let (pinger, ponger) = placement.cores(&cfg);
+        assert_eq!((p.pinger_core, p.ponger_core), (Some(pinger), Some(ponger)), "{what}");
+        // the histogram file holds the same values
+        let hgrm = out.join(format!("ping-pong-{}.hgrm", p.placement));
+        let parsed = parse_hgrm(&std::fs::read_to_string(&hgrm).unwrap()).unwrap();
+        assert_eq!(parsed.total_count, ROUND_TRIPS, "{}", hgrm.display());
+    }
+    let same = &results[0];
+    let cross = &results[2];
+    assert_eq!(same.pinger_core, same.ponger_core);
+    assert_ne!(cross.pinger_core, cross.ponger_core);
 }

@@ -5,7 +5,7 @@ pub(crate) mod baseline;
 pub mod bench;
 pub mod child;
 pub mod faults;
-pub(crate) mod ipc_bench;
+pub mod ipc_bench;
 pub(crate) mod launcher;
 pub(crate) mod merge;
 pub(crate) mod progress;

@@ -380,11 +380,25 @@ impl<T: TopicSample> TopicPublisher<T> {
     /// listeners. Returns the number of subscribers reached. No heap allocation while the set
     /// of peers is unchanged.
     pub fn publish(&self, value: T) -> Result<usize, IpcError> {
+        let reached = self.send(value)?;
+        self.notify()?;
+        Ok(reached)
+    }
+
+    /// The first half of [`TopicPublisher::publish`]: loans a slot, writes `value` into it and
+    /// sends it, without waking anyone (a busy-polling receiver needs no event; the IPC
+    /// ping-pong and the cycle-parts bench time the halves apart). Returns the number of
+    /// subscribers reached.
+    pub fn send(&self, value: T) -> Result<usize, IpcError> {
         let topic = self.topic;
         let sample = self.publisher.loan_uninit().map_err(|source| IpcError::Loan { topic, source })?;
-        let reached = sample.write_payload(value).send().map_err(|source| IpcError::Send { topic, source })?;
-        self.notifier.notify().map_err(|source| IpcError::Notify { topic, source })?;
-        Ok(reached)
+        sample.write_payload(value).send().map_err(|source| IpcError::Send { topic, source })
+    }
+
+    /// The second half of [`TopicPublisher::publish`]: notifies the topic's listeners (a
+    /// receiver blocked on its listener wakes up).
+    pub fn notify(&self) -> Result<(), IpcError> {
+        self.notifier.notify().map(drop).map_err(|source| IpcError::Notify { topic: self.topic, source })
     }
 
     /// Connects subscribers that appeared since the last send and delivers their history

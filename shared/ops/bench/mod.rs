@@ -6,7 +6,7 @@
 //! 3. baseline/stack **pairs** alternating, so that drift of the machine shows in both, with
 //!    stack/baseline ratios computed pair by pair;
 //! 4. optional **load** from `stress-ng`, started and stopped by the bench;
-//! 5. the **IPC hop** comparison of [`crate::ops::ipc_bench`].
+//! 5. the **IPC hop** comparison of [`crate::ops::ipc_bench`], and its busy-polling ping-pong.
 //!
 //! Every phase lasts `--duration` seconds. Outputs: one `.hgrm` per measure and phase, merged
 //! `.hgrm` per measure, `bench.json` with the side-by-side table, and the percentile plot.
@@ -29,7 +29,7 @@ pub use schema::{BenchReport, MeasureFigures, PairRatios, Phase, Tools, DEADLINE
 pub use table::bench_table;
 
 use crate::config::{Config, PlantMode};
-use crate::ops::ipc_bench::HopResult;
+use crate::ops::ipc_bench::{HopResult, PingPongResult};
 use crate::ops::progress::Progress;
 use crate::rt::latency::{write_hgrm_files, LatencyHistogram};
 use crate::rt::platform::HostInfo;
@@ -50,7 +50,8 @@ pub struct BenchOptions {
     pub load: Load,
     /// Baseline/stack pairs.
     pub pairs: u32,
-    /// Samples per transport in the IPC comparison (0 skips it).
+    /// Samples per transport in the IPC comparison, and timed round trips per placement in
+    /// the ping-pong (0 skips both).
     pub ipc_samples: u64,
     /// Send rate of the IPC comparison, Hz.
     pub ipc_rate_hz: f64,
@@ -121,10 +122,13 @@ impl<'a> Bench<'a> {
     }
 
     /// About how long the whole bench takes: two phases per pair, a few seconds of start and
-    /// stop per pair, and the IPC comparison (which sends at a quarter of the pace it could).
+    /// stop per pair, the IPC comparison (which sends at a quarter of the pace it could) and
+    /// the ping-pong.
     fn expected_s(&self) -> f64 {
         let (opts, pairs) = (self.opts, f64::from(self.opts.pairs));
-        let ipc_s = opts.ipc_samples as f64 / opts.ipc_rate_hz * 4.0 + 2.0;
+        let ipc_s = opts.ipc_samples as f64 / opts.ipc_rate_hz * 4.0
+            + 2.0
+            + crate::ops::ipc_bench::ping_pong_expected_s(opts.ipc_samples);
         opts.duration_s * 2.0 * pairs + 3.0 * pairs + ipc_s
     }
 }
@@ -158,6 +162,7 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
         stack_phase(&b, pair, &baseline_wake, &mut results)?;
     }
     let ipc = ipc_phase(&b, &config_path, &mut progress)?;
+    let ipc_ping_pong = ping_pong_phase(&b, &config_path, &mut progress)?;
     drop(load);
     if let Err(e) = crate::wire::ipc::clean_up_domain(&b.cfg.ipc.prefix) {
         eprintln!("finstack bench: warning: iceoryx2 clean-up of prefix {:?}: {e}", b.cfg.ipc.prefix);
@@ -178,6 +183,7 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
         table,
         ratios: results.ratios,
         ipc,
+        ipc_ping_pong,
         wall_time_s: wall.elapsed().as_secs_f64(),
     };
     crate::stack::process::write_report(&opts.out, "bench.json", &report).map_err(|e| out_err(&opts.out, e))?;
@@ -201,6 +207,17 @@ fn ipc_phase(b: &Bench, config_path: &Path, progress: &mut Progress) -> Result<V
         opts.ipc_rate_hz,
         &out,
     )?)
+}
+
+/// The IPC ping-pong of [`crate::ops::ipc_bench::ping_pong`], unless `--ipc-samples 0`.
+fn ping_pong_phase(b: &Bench, config_path: &Path, progress: &mut Progress) -> Result<Vec<PingPongResult>, BenchError> {
+    let opts = b.opts;
+    if opts.ipc_samples == 0 {
+        return Ok(Vec::new());
+    }
+    progress.phase("IPC ping-pong (same core, cross core)");
+    let out = opts.out.join("ipc");
+    Ok(crate::ops::ipc_bench::ping_pong(&b.cfg, config_path, &opts.finstack_exe, opts.ipc_samples, &out)?)
 }
 
 /// Writes one `<measure>-<kind>.hgrm` per merged histogram into `dir`; returns the figures as

@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use super::load::Load;
-use crate::ops::ipc_bench::HopResult;
+use crate::ops::ipc_bench::{HopResult, PingPongResult};
 use crate::rt::latency::{LatencyFigures, LatencyHistogram, Outlier};
 use crate::rt::platform::HostInfo;
 use crate::rt::RtReport;
@@ -126,6 +126,9 @@ pub struct BenchReport {
     pub ratios: Vec<PairRatios>,
     /// The IPC hop comparison.
     pub ipc: Vec<HopResult>,
+    /// The IPC ping-pong (busy-polling both sides, round trip over 2), per placement.
+    #[serde(default)]
+    pub ipc_ping_pong: Vec<PingPongResult>,
     /// Wall time of the whole bench, s.
     pub wall_time_s: f64,
 }

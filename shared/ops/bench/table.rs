@@ -1,5 +1,5 @@
 //! The side-by-side table `finstack bench` prints on stdout: the merged figures in µs, the
-//! pair ratios, the late cycles by number and the IPC hop, one line each, for a reader who
+//! pair ratios, the late cycles by number, the IPC hop and the IPC ping-pong, one line each, for a reader who
 //! wants the verdict without opening `bench.json`.
 
 use super::schema::BenchReport;
@@ -10,7 +10,7 @@ fn us(ns: u64) -> f64 {
 
 /// The side-by-side table `finstack bench` prints.
 pub fn bench_table(r: &BenchReport) -> String {
-    [header(r), figures(r), ratios(r), late_cycles(r), ipc_hop(r)].concat()
+    [header(r), figures(r), ratios(r), late_cycles(r), ipc_hop(r), ipc_ping_pong(r)].concat()
 }
 
 fn header(r: &BenchReport) -> String {
@@ -91,6 +91,25 @@ fn ipc_hop(r: &BenchReport) -> String {
         s += &format!(
             "  {:<15} n={:<6} p50 {:>8.2} µs  p99 {:>8.2} µs  max {:>9.2} µs\n",
             h.transport,
+            l.count,
+            us(l.p50),
+            us(l.p99),
+            us(l.max)
+        );
+    }
+    s
+}
+
+fn ipc_ping_pong(r: &BenchReport) -> String {
+    if r.ipc_ping_pong.is_empty() {
+        return String::new();
+    }
+    let mut s = "IPC ping-pong (both sides busy-polling, round trip / 2):\n".to_string();
+    for p in &r.ipc_ping_pong {
+        let l = p.hop_ns;
+        s += &format!(
+            "  {:<15} n={:<6} p50 {:>8.2} µs  p99 {:>8.2} µs  max {:>9.2} µs\n",
+            p.placement,
             l.count,
             us(l.p50),
             us(l.p99),
