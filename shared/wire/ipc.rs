@@ -407,17 +407,25 @@ impl<T: TopicSample> TopicPublisher<T> {
     /// of peers is unchanged.
     pub fn publish(&self, value: T) -> Result<usize, IpcError> {
         let reached = self.send(value)?;
-        self.notifier.notify().map_err(|source| IpcError::Notify { topic: self.topic, source })?;
+        self.notify()?;
         Ok(reached)
     }
 
-    /// Loans, writes and sends `value` without waking anyone: for readers that drain on a
-    /// timer of their own (the logger, `finstack top`), where a notification would only cost
-    /// the sender a cross-core wake-up. Returns the number of subscribers reached.
+    /// The first half of [`TopicPublisher::publish`]: loans a slot, writes `value` into it and
+    /// sends it, without waking anyone: for readers that drain on a timer of their own (the
+    /// logger, `finstack top`), where a notification would only cost the sender a cross-core
+    /// wake-up, and for a busy-polling receiver (the IPC ping-pong and the cycle-parts bench
+    /// time the halves apart). Returns the number of subscribers reached.
     pub fn send(&self, value: T) -> Result<usize, IpcError> {
         let topic = self.topic;
         let sample = self.publisher.loan_uninit().map_err(|source| IpcError::Loan { topic, source })?;
         sample.write_payload(value).send().map_err(|source| IpcError::Send { topic, source })
+    }
+
+    /// The second half of [`TopicPublisher::publish`]: notifies the topic's listeners (a
+    /// receiver blocked on its listener wakes up).
+    pub fn notify(&self) -> Result<(), IpcError> {
+        self.notifier.notify().map(drop).map_err(|source| IpcError::Notify { topic: self.topic, source })
     }
 
     /// Connects subscribers that appeared since the last send and delivers their history

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use super::load::Load;
 use crate::data::attribution::{ByCause, MissEvent};
-use crate::ops::ipc_bench::HopResult;
+use crate::ops::ipc_bench::{HopResult, PingPongResult};
 use crate::rt::latency::{LatencyFigures, LatencyHistogram};
 use crate::rt::platform::HostInfo;
 use crate::rt::RtReport;
@@ -146,6 +146,9 @@ pub struct BenchReport {
     pub baseline_duration_s: f64,
     /// The IPC hop comparison.
     pub ipc: Vec<HopResult>,
+    /// The IPC ping-pong (busy-polling both sides, round trip over 2), per placement.
+    #[serde(default)]
+    pub ipc_ping_pong: Vec<PingPongResult>,
     /// Wall time of the whole bench, s.
     pub wall_time_s: f64,
 }
