@@ -114,9 +114,15 @@ fn the_sentinels_stalls_reach_the_recording_and_their_histograms_standard_reader
             .filter(|s| s["core"] == core as u64)
             .map(|s| (s["release_ns"].as_u64().unwrap(), s["late_ns"].as_u64().unwrap()))
             .collect();
-        // the sentinels stop after the logger: what they saw last is in their report only
+        // the sentinels start before the logger and stop after it: what they saw before it
+        // subscribed and after it stopped is in their report only; in between, the recording
+        // holds every stall the report holds, in order
         assert!(recorded.len() <= reported.len(), "core {core}");
-        assert_eq!(recorded[..], reported[..recorded.len()], "core {core}: the recording holds the report's stalls");
+        if let Some(first) = recorded.first() {
+            let from = reported.iter().position(|s| s == first).expect("the first recorded stall is reported");
+            let window = reported.get(from..from + recorded.len()).expect("the recorded stalls lie within the report");
+            assert_eq!(recorded[..], window[..], "core {core}: the recording holds the report's stalls");
+        }
         let threshold = report["threshold_ns"].as_u64().unwrap();
         assert_eq!(threshold, cfg.sentinel.threshold_ns());
         assert!(reported.iter().all(|&(_, late)| late > threshold), "core {core}: only stalls are kept");
