@@ -218,13 +218,6 @@ pub struct DeadlineSection {
     pub steal_ns_by_core: BTreeMap<String, u64>,
 }
 
-impl DeadlineSection {
-    /// Misses that were the stack's own (response and actuation).
-    pub fn stack_misses(&self) -> u64 {
-        self.by_cause.stack
-    }
-}
-
 /// What one core's sentinel saw during a run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SentinelWatch {

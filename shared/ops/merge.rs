@@ -206,15 +206,24 @@ fn unrecorded_tail(
         .collect()
 }
 
-/// The sentinels' stalls of the cores in `cores`: each sentinel's `sentinel-<core>.json`, or,
-/// for one that left none (killed), its `host/<core>/stall` messages in the recording.
-fn sentinel_stalls(dir: &Path, cores: &[usize], recording: &[RecordedMessage]) -> (CoreStalls, Vec<SentinelWatch>) {
+/// The `sentinel-<core>.json` of each of `cores` that left one, by core: read once, for the
+/// attribution and the platform section.
+fn read_sentinel_reports(dir: &Path, cores: &[usize]) -> BTreeMap<usize, SentinelReport> {
+    cores.iter().filter_map(|&core| read_json(&dir.join(sentinel::report_file(core))).ok().map(|r| (core, r))).collect()
+}
+
+/// The sentinels' stalls of the cores in `cores`: each sentinel's report in `reports`, or, for
+/// one that left none (killed), its `host/<core>/stall` messages in the recording.
+fn sentinel_stalls(
+    reports: &BTreeMap<usize, SentinelReport>,
+    cores: &[usize],
+    recording: &[RecordedMessage],
+) -> (CoreStalls, Vec<SentinelWatch>) {
     let mut all = Vec::new();
     let mut watches = Vec::new();
     for &core in cores {
-        let report: Option<SentinelReport> = read_json(&dir.join(sentinel::report_file(core))).ok();
-        let (stalls, wakes, threshold_ns, source) = match report {
-            Some(r) => (r.stalls, r.wakes, r.threshold_ns, "report"),
+        let (stalls, wakes, threshold_ns, source) = match reports.get(&core) {
+            Some(r) => (r.stalls.clone(), r.wakes, r.threshold_ns, "report"),
             None => {
                 let recorded: Vec<StallSample> = recording
                     .iter()
@@ -246,14 +255,14 @@ fn sentinel_stalls(dir: &Path, cores: &[usize], recording: &[RecordedMessage]) -
 /// driver's core or the controller's (a late command makes a late actuation).
 fn attributed_deadline(
     cfg: &Config,
-    dir: &Path,
+    sentinel_reports: &BTreeMap<usize, SentinelReport>,
     controller: &ControllerReport,
     valve: &ValveReport,
     recording: &[RecordedMessage],
 ) -> DeadlineSection {
     let controller_core = controller.rt.core.unwrap_or(cfg.rt.controller_core) as u32;
     let valve_core = valve.rt.core.unwrap_or(cfg.rt.valve_core()) as u32;
-    let (stalls, sentinels) = sentinel_stalls(dir, &cfg.rt.stack_cores(), recording);
+    let (stalls, sentinels) = sentinel_stalls(sentinel_reports, &cfg.rt.stack_cores(), recording);
     let deadline_ns = controller.deadline_ns;
     let period_ns = cfg.loop_.period_ns();
     let miss_events = attribute_all(&controller.miss_events, deadline_ns, &[controller_core], &stalls);
@@ -314,7 +323,8 @@ pub fn merge_results(
     if let Some(h) = &hardware {
         latency.extend(h.latency_ns.clone());
     }
-    let deadline = attributed_deadline(cfg, dir, &controller, &valve, &recording);
+    let sentinel_reports = read_sentinel_reports(dir, &cfg.rt.stack_cores());
+    let deadline = attributed_deadline(cfg, &sentinel_reports, &controller, &valve, &recording);
     let tail = unrecorded_tail(&segments, &per_topic, events, &controller, &valve, plant.as_ref());
     for (topic, n) in &tail {
         per_topic.entry(topic.clone()).or_default().1 += n;
@@ -364,10 +374,8 @@ pub fn merge_results(
     if let Some(rt) = segments.last().and_then(|l| l.rt.as_ref()) {
         processes.insert("fin-logger".to_string(), rt.clone());
     }
-    for core in cfg.rt.stack_cores() {
-        if let Ok(r) = read_json::<SentinelReport>(&dir.join(sentinel::report_file(core))) {
-            processes.insert(format!("fin-sentinel-{core}"), r.rt);
-        }
+    for (core, r) in sentinel_reports {
+        processes.insert(format!("fin-sentinel-{core}"), r.rt);
     }
     let platform = PlatformSection {
         host: HostInfo::current(),

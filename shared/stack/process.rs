@@ -172,14 +172,6 @@ impl Role {
             Role::Sentinel => crate::stack::sentinel::rt_request(cfg, rt.controller_core),
         }
     }
-
-    /// The core this role runs on under `cfg` (a sentinel's is its `--core`).
-    pub fn core(self, cfg: &Config) -> Option<usize> {
-        match self {
-            Role::Sentinel => None,
-            _ => self.rt_request(cfg).core,
-        }
-    }
 }
 
 /// What a started process holds on to: its config and the real-time set-up it obtained.
