@@ -41,6 +41,10 @@ enum Cmd {
         /// Run directory (default: runs/<name>).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Number of fins (overrides `[fins] count`): fins `[fin] id` onwards, each on its
+        /// travelling-wave phase, written to `fins/<id>/trajectory.csv`.
+        #[arg(long)]
+        fins: Option<u32>,
         /// Do not write figures and report.html.
         #[arg(long)]
         no_report: bool,
@@ -53,6 +57,11 @@ enum Cmd {
         /// Run directory (default: runs/<name>).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Number of fins (overrides `[fins] count`): one controller process for all of them
+        /// (one release, N steps), one valve driver with a watchdog per fin, a plant emulator
+        /// per fin and one logger; results per fin in `fins/<id>/`.
+        #[arg(long)]
+        fins: Option<u32>,
         /// No progress output.
         #[arg(long)]
         quiet: bool,
@@ -219,6 +228,20 @@ fn load(arg: &ConfigArg) -> Result<Config, ExitCode> {
     arg.load().map_err(report_config_error)
 }
 
+/// [`load`] with `--fins N` applied before validation (a bad N is a config error naming
+/// `fins.count`).
+fn load_fins(arg: &ConfigArg, fins: Option<u32>) -> Result<Config, ExitCode> {
+    Config::load_with(arg.config.as_deref(), |cfg| {
+        if let Some(p) = &arg.ipc_prefix {
+            cfg.ipc.prefix = p.clone();
+        }
+        if let Some(n) = fins {
+            cfg.fins.count = n;
+        }
+    })
+    .map_err(report_config_error)
+}
+
 /// Creates the run directory and checks that it takes a file, before anything starts: a bad
 /// `--out` is a usage error (exit 2), not a failure halfway through a run.
 fn prepare_out_dir(out: &std::path::Path) -> Result<(), ExitCode> {
@@ -353,7 +376,7 @@ pub fn main() -> ExitCode {
             return crate::stack::service::run(role, &args, crate::stack::service::RoleArgs { source_id, core })
         }
         Cmd::Check { cfg } => check(&cfg),
-        Cmd::Sim { cfg, out, no_report } => load(&cfg).and_then(|cfg| {
+        Cmd::Sim { cfg, out, fins, no_report } => load_fins(&cfg, fins).and_then(|cfg| {
             let out = default_out(out, &cfg.name);
             prepare_out_dir(&out)?;
             let summary = crate::data::sim_dir::write(&cfg, &out, |_, _| {})
@@ -366,44 +389,47 @@ pub fn main() -> ExitCode {
             Ok(())
         }),
         Cmd::Report { dir } => report(&dir),
-        Cmd::Run { cfg, out, quiet, no_report, faults, keep_going, plant } => load(&cfg).and_then(|cfg| {
-            check_fault_plan(&cfg, &faults)?;
-            check_plant_plan(plant, &faults)?;
-            let out = default_out(out, &cfg.name);
-            prepare_out_dir(&out)?;
-            crate::rt::install_termination_handler();
-            let exe = exe();
-            let opts = crate::ops::launcher::RunOptions {
-                out,
-                exe,
-                progress: !quiet,
-                keep_going: keep_going || !faults.is_empty(),
-                faults,
-                plant,
-            };
-            let summary = crate::ops::launcher::run_stack(&cfg, &opts).map_err(|e| match e {
-                crate::ops::launcher::RunError::RtRequired(_) | crate::ops::launcher::RunError::Config { .. } => {
-                    usage_error(&e.to_string())
+        Cmd::Run { cfg, out, fins, quiet, no_report, faults, keep_going, plant } => {
+            load_fins(&cfg, fins).and_then(|cfg| {
+                check_fault_plan(&cfg, &faults)?;
+                check_plant_plan(plant, &faults)?;
+                let out = default_out(out, &cfg.name);
+                prepare_out_dir(&out)?;
+                crate::rt::install_termination_handler();
+                let exe = exe();
+                let opts = crate::ops::launcher::RunOptions {
+                    out,
+                    exe,
+                    progress: !quiet,
+                    keep_going: keep_going || !faults.is_empty(),
+                    faults,
+                    plant,
+                };
+                let summary = crate::ops::launcher::run_stack(&cfg, &opts).map_err(|e| match e {
+                    crate::ops::launcher::RunError::RtRequired(_) | crate::ops::launcher::RunError::Config { .. } => {
+                        usage_error(&e.to_string())
+                    }
+                    other => failure(other),
+                })?;
+                print!("{}", summary.table());
+                let errors = summary.recording_errors();
+                if let Some(first) = errors.first() {
+                    // Not all of the run reached the disk: the whole summary goes to stdout, and
+                    // the run fails with the one line that names the file and the disk.
+                    if !opts.out.join("summary.json").exists() {
+                        println!("{}", serde_json::to_string_pretty(&summary).expect("summary serialises"));
+                    }
+                    let more =
+                        if errors.len() > 1 { format!(" (and {} more)", errors.len() - 1) } else { String::new() };
+                    return Err(failure(format!("the run directory is incomplete: {first}{more}")));
                 }
-                other => failure(other),
-            })?;
-            print!("{}", summary.table());
-            let errors = summary.recording_errors();
-            if let Some(first) = errors.first() {
-                // Not all of the run reached the disk: the whole summary goes to stdout, and
-                // the run fails with the one line that names the file and the disk.
-                if !opts.out.join("summary.json").exists() {
-                    println!("{}", serde_json::to_string_pretty(&summary).expect("summary serialises"));
+                if !no_report {
+                    report(&opts.out)?;
                 }
-                let more = if errors.len() > 1 { format!(" (and {} more)", errors.len() - 1) } else { String::new() };
-                return Err(failure(format!("the run directory is incomplete: {first}{more}")));
-            }
-            if !no_report {
-                report(&opts.out)?;
-            }
-            println!("wrote {}", opts.out.display());
-            Ok(())
-        }),
+                println!("wrote {}", opts.out.display());
+                Ok(())
+            })
+        }
         Cmd::Bench {
             cfg,
             out,

@@ -52,8 +52,10 @@ pub struct Config {
     pub plant: PlantConfig,
     /// The valve-driver process.
     pub valve: ValveConfig,
-    /// Which fin this stack drives.
+    /// Which fin this stack drives (the first, when it drives several).
     pub fin: FinConfig,
+    /// How many fins, and the travelling wave along them.
+    pub fins: FinsConfig,
     /// iceoryx2 isolation.
     pub ipc: IpcConfig,
     /// Cores and scheduling of the processes.
@@ -331,6 +333,28 @@ pub struct FinConfig {
     pub id: u32,
 }
 
+/// Most fins one stack drives (the stingray has twelve; a stack may span several robots'
+/// worth on one machine, never more than this).
+pub const MAX_FINS: u32 = 64;
+
+/// `[fins]`: how many fins one stack drives, and the travelling wave along them. The fins
+/// are `fin.id .. fin.id + count`; fin i tracks the reference with its phase less
+/// `i · phase_step_rad` (step references are the same for every fin).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FinsConfig {
+    /// Number of fins, 1..=[`MAX_FINS`].
+    pub count: u32,
+    /// Phase lag from one fin to the next, rad.
+    pub phase_step_rad: f64,
+}
+
+impl Default for FinsConfig {
+    fn default() -> Self {
+        Self { count: 1, phase_step_rad: std::f64::consts::FRAC_PI_6 }
+    }
+}
+
 /// `[ipc]`: iceoryx2 isolation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -443,6 +467,7 @@ impl Default for Config {
             plant: PlantConfig::default(),
             valve: ValveConfig::default(),
             fin: FinConfig::default(),
+            fins: FinsConfig::default(),
             ipc: IpcConfig::default(),
             rt: RtConfig::default(),
             sentinel: SentinelConfig::default(),
@@ -628,6 +653,53 @@ impl Config {
         Ok(cfg)
     }
 
+    /// The fins this stack drives: `fin.id .. fin.id + fins.count`.
+    pub fn fin_ids(&self) -> Vec<u32> {
+        (self.fin.id..self.fin.id.saturating_add(self.fins.count)).collect()
+    }
+
+    /// Whether the stack drives more than one fin (its run directory then has `fins/<id>/`).
+    pub fn is_multi_fin(&self) -> bool {
+        self.fins.count > 1
+    }
+
+    /// The config of fin `id` alone (`[fin] id = id`, `[fins] count = 1`): what a per-fin
+    /// process (`--fin <id>`) runs on. The wave is not in it: it follows from the id
+    /// ([`Config::fin_reference`], [`Config::fin_plant`]).
+    pub fn for_fin(&self, id: u32) -> Config {
+        let mut cfg = self.clone();
+        cfg.fin.id = id;
+        cfg.fins.count = 1;
+        cfg
+    }
+
+    /// Fin `id`'s reference: the sine's phase less `id · phase_step_rad` (the travelling
+    /// wave); a step reference is the same for every fin. Fin 0 tracks `[reference]` itself.
+    ///
+    /// ```
+    /// use finstack::{Config, ReferenceConfig};
+    /// let mut cfg = Config::default();
+    /// cfg.fins.phase_step_rad = 0.25;
+    /// let ReferenceConfig::Sine { phase_rad, .. } = cfg.fin_reference(3) else { unreachable!() };
+    /// assert_eq!(phase_rad, -0.75);
+    /// assert_eq!(cfg.fin_reference(0), cfg.reference);
+    /// ```
+    pub fn fin_reference(&self, id: u32) -> ReferenceConfig {
+        let mut r = self.reference.clone();
+        if let ReferenceConfig::Sine { phase_rad, .. } = &mut r {
+            *phase_rad -= f64::from(id) * self.fins.phase_step_rad;
+        }
+        r
+    }
+
+    /// Fin `id`'s plant model: `[plant]` with the noise seed plus `id`, so that each fin's
+    /// sensor has noise of its own (fin 0's is `[plant]` itself).
+    pub fn fin_plant(&self, id: u32) -> PlantConfig {
+        let mut p = self.plant.clone();
+        p.seed = p.seed.wrapping_add(u64::from(id));
+        p
+    }
+
     /// Serialises back to TOML (what a run directory records as `config.toml`).
     pub fn to_toml_string(&self) -> String {
         toml::to_string(self).expect("config serialises")
@@ -772,6 +844,13 @@ impl Config {
             v.push("rt.hardware_priority", &rt.hardware_priority.to_string(), "must be below rt.valve_priority");
         }
         check_hardware(v, &self.hardware);
+        let f = &self.fins;
+        if !(1..=MAX_FINS).contains(&f.count) {
+            v.push("fins.count", &f.count.to_string(), &format!("must be in 1..={MAX_FINS}"));
+        } else if self.fin.id.checked_add(f.count).is_none() {
+            v.push("fins.count", &f.count.to_string(), "must keep fin.id + fins.count - 1 a valid fin id");
+        }
+        v.finite("fins.phase_step_rad", f.phase_step_rad);
     }
 }
 

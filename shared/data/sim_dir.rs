@@ -1,32 +1,67 @@
 //! The run directory of `finstack sim`: `config.toml`, `trajectory.csv` and `summary.json`,
-//! in the same formats `finstack run` leaves, so every reader takes either.
+//! in the same formats `finstack run` leaves, so every reader takes either. A several-fin
+//! config (`[fins] count > 1`) writes `fins/<id>/trajectory.csv` per fin instead, and the
+//! fins' tracking in `summary.json`'s `fins`.
 
 use crate::config::Config;
-use crate::data::summary::RunSummary;
+use crate::data::summary::{fin_trajectory_path, worst_tracking, FinSummary, RunSummary};
+use crate::model::cycle::TrajectoryRow;
 use crate::model::metrics::TrackingFigures;
 use crate::model::reference::Reference;
 
-/// Simulates `cfg` and writes the run directory `out` (`config.toml`, `trajectory.csv`,
-/// `summary.json`). Returns the summary.
-pub fn write(cfg: &Config, out: &std::path::Path, progress: impl FnMut(u64, u64)) -> std::io::Result<RunSummary> {
+fn write_rows(path: &std::path::Path, rows: &[TrajectoryRow]) -> std::io::Result<()> {
     use std::io::Write;
-    let rows = crate::model::sim::simulate(cfg, progress);
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent)?;
+    }
+    let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+    crate::data::trajectory::write_trajectory(&mut w, rows)?;
+    w.flush()
+}
+
+/// Simulates `cfg` and writes the run directory `out` (`config.toml`, `trajectory.csv` or
+/// `fins/<id>/trajectory.csv`, `summary.json`). `progress` gets (k, last_k) of the fin being
+/// simulated. Returns the summary.
+pub fn write(cfg: &Config, out: &std::path::Path, mut progress: impl FnMut(u64, u64)) -> std::io::Result<RunSummary> {
     std::fs::create_dir_all(out)?;
     std::fs::write(out.join("config.toml"), cfg.to_toml_string())?;
-    let mut w = std::io::BufWriter::new(std::fs::File::create(out.join("trajectory.csv"))?);
-    crate::data::trajectory::write_trajectory(&mut w, &rows)?;
-    w.flush()?;
     let steps = Reference::new(&cfg.reference).steps();
+    let mut fins = Vec::new();
+    let mut single = None;
+    for id in cfg.fin_ids() {
+        let rows = crate::model::sim::simulate_fin(cfg, id, &mut progress);
+        let tracking = TrackingFigures::compute(&rows, &steps);
+        if cfg.is_multi_fin() {
+            let trajectory = fin_trajectory_path(id);
+            write_rows(&out.join(&trajectory), &rows)?;
+            fins.push(FinSummary {
+                id,
+                trajectory,
+                cycles: rows.len() as u64,
+                tracking,
+                held_cycles: None,
+                misses: None,
+            });
+        } else {
+            write_rows(&out.join("trajectory.csv"), &rows)?;
+            single = Some((rows.len() as u64, tracking));
+        }
+    }
+    let (cycles, tracking) = match single {
+        Some(one) => one,
+        None => (cfg.loop_.cycles(), worst_tracking(&fins).expect("a stack has at least one fin")),
+    };
     let summary = RunSummary {
         name: cfg.name.clone(),
         kind: "sim".into(),
-        cycles: rows.len() as u64,
-        tracking: TrackingFigures::compute(&rows, &steps),
+        cycles,
+        tracking,
         latency_ns: None,
         deadline: None,
         faults: None,
         platform: None,
         hardware: None,
+        fins,
     };
     summary.write(&out.join("summary.json"))?;
     Ok(summary)

@@ -42,6 +42,43 @@ pub struct RunSummary {
     /// The hardware driver and its device (`finstack run --plant hardware|both`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub hardware: Option<HardwareSection>,
+    /// A stack of several fins (`[fins] count > 1`): each fin's tracking, in fin order; its
+    /// trajectory is `fins/<id>/trajectory.csv`. `tracking` above is then the worst fin's
+    /// (the largest max |r| after 1 s). Absent for one fin.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub fins: Vec<FinSummary>,
+}
+
+/// One fin of a several-fin stack in `summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FinSummary {
+    /// Fin id (`fin/<id>/…`).
+    pub id: u32,
+    /// The trajectory file, relative to the run directory.
+    pub trajectory: String,
+    /// Rows of the trajectory.
+    pub cycles: u64,
+    /// Tracking figures of the fin's measured cycles.
+    pub tracking: TrackingFigures,
+    /// Cycles the fin's controller held (no fresh state of its own); `None` for `sim`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub held_cycles: Option<u64>,
+    /// Cycles whose command for this fin left after the deadline; `None` for `sim`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub misses: Option<u64>,
+}
+
+/// The trajectory file of fin `id` in a several-fin run directory.
+pub fn fin_trajectory_path(id: u32) -> String {
+    format!("fins/{id}/trajectory.csv")
+}
+
+/// The worst fin's tracking (the largest max |r| after 1 s): the top-level `tracking` of a
+/// several-fin run.
+pub fn worst_tracking(fins: &[FinSummary]) -> Option<TrackingFigures> {
+    fins.iter()
+        .max_by(|a, b| a.tracking.max_abs_error_after_1s_mm.total_cmp(&b.tracking.max_abs_error_after_1s_mm))
+        .map(|f| f.tracking.clone())
 }
 
 impl RunSummary {
@@ -70,6 +107,22 @@ impl RunSummary {
                 t.max_abs_error_after_1s_mm, t.rms_error_after_1s_mm, t.max_abs_observer_error_after_1s_mm
             )
         };
+        if !self.fins.is_empty() {
+            let mut s =
+                format!("tracking of {} fins ({} cycles each), worst fin: {after_1s}\n", self.fins.len(), self.cycles);
+            for f in &self.fins {
+                let t = &f.tracking;
+                let _ = writeln!(
+                    s,
+                    "  fin {:>2}: max |r| after 1 s = {:.4} mm, rms = {:.4} mm{}",
+                    f.id,
+                    t.max_abs_error_after_1s_mm,
+                    t.rms_error_after_1s_mm,
+                    f.held_cycles.filter(|h| *h > 0).map_or(String::new(), |h| format!(", {h} cycles held"))
+                );
+            }
+            return s;
+        }
         if t.steps.is_empty() {
             return format!("tracking ({} cycles): {after_1s}\n", self.cycles);
         }

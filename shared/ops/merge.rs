@@ -401,5 +401,6 @@ pub fn merge_results(
             zeroed_on_exit: h.zeroed_on_exit,
             loop_allocations: h.loop_allocations,
         }),
+        fins: Vec::new(),
     })
 }

@@ -313,7 +313,7 @@ impl ControllerLoop {
         Self {
             settings,
             ctl: Adrc::new(&cfg.controller, cfg.loop_.period_s),
-            reference: Reference::new(&cfg.reference),
+            reference: Reference::new(&cfg.fin_reference(cfg.fin.id)),
             ports,
             hist: ControllerHistograms::default(),
             miss_events: OutlierLog::with_capacity(OUTLIER_CAPACITY),

@@ -78,7 +78,7 @@ impl PlantEmulator {
             PlantMode::Freerun => 1.0 / cfg.plant.rate_hz,
         };
         Ok(Self {
-            plant: FinPlant::new(&cfg.plant, step_s),
+            plant: FinPlant::new(&cfg.fin_plant(cfg.fin.id), step_s),
             mode: cfg.plant.mode,
             source_id: cfg.plant.source_id,
             tick_ns: (step_s * 1e9).round() as u64,

@@ -24,7 +24,7 @@ pub struct ProcessArgs {
     /// Override `[ipc] prefix` (isolates stacks and tests from each other).
     #[arg(long)]
     pub ipc_prefix: Option<String>,
-    /// Override `[fin] id`.
+    /// Drive fin <id> alone (`[fin] id = id`, `[fins] count = 1`): a per-fin process.
     #[arg(long)]
     pub fin: Option<u32>,
     /// Controller only: follow this state source from the start (waiting for it), instead of
@@ -41,7 +41,7 @@ impl ProcessArgs {
                 cfg.ipc.prefix = p.clone();
             }
             if let Some(f) = self.fin {
-                cfg.fin.id = f;
+                *cfg = cfg.for_fin(f);
             }
         })
     }
