@@ -436,6 +436,15 @@ pub struct RejectedStates {
 }
 
 impl RejectedStates {
+    /// Adds `other`'s counts to these.
+    pub fn add(&mut self, other: &RejectedStates) {
+        self.non_finite += other.non_finite;
+        self.out_of_range += other.out_of_range;
+        self.sequence_backwards += other.sequence_backwards;
+        self.from_future += other.from_future;
+        self.too_many_sources += other.too_many_sources;
+    }
+
     /// All rejections.
     pub fn total(&self) -> u64 {
         self.non_finite + self.out_of_range + self.sequence_backwards + self.from_future + self.too_many_sources

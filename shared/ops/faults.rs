@@ -9,7 +9,14 @@
 //! let hog: Fault = "hog:core1@2+50ms".parse().unwrap();
 //! assert_eq!((hog.action, hog.core, hog.duration_ms), (FaultAction::Hog, Some(1), 50.0));
 //! assert_eq!(hog.to_string(), "hog:core1@2+50ms");
+//! let one: Fault = "kill:plant/3@2".parse().unwrap();
+//! assert_eq!((one.process, one.fin), ("fin-plant", Some(3)));
+//! assert_eq!(one.to_string(), "kill:plant/3@2");
 //! ```
+//!
+//! In a several-fin run (`--fins N`) each fin has a plant emulator of its own:
+//! `kill:plant/3@2` kills fin 3's, and its reaction is read from fin 3's telemetry; a plan
+//! step without `/<fin>` acts on every fin's.
 //!
 //! The two stalls are the ground truth of the deadline proof ([`crate::data::attribution`]):
 //! - `hog:core<N>@<s>+<ms>ms`: a SCHED_FIFO spinner at the sentinels' priority takes core N
@@ -77,16 +84,24 @@ pub struct Fault {
     /// How long a hog or stall lasts, ms (0 for the others).
     #[serde(default)]
     pub duration_ms: f64,
+    /// The one fin whose process it acts on (`plant/<fin>`); `None`: every fin's.
+    #[serde(default)]
+    pub fin: Option<u32>,
 }
 
 impl FromStr for Fault {
     type Err = String;
 
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let rule = "must look like kill:plant@2.5 (actions kill, term, restart, and unplug, replug of hardware; processes plant, valve, controller, logger, hardware; seconds >= 0), hog:core1@2+50ms or stall:controller@2+30ms";
+        let rule = "must look like kill:plant@2.5 (actions kill, term, restart, and unplug, replug of hardware; processes plant, plant/<fin>, valve, controller, logger, hardware; seconds >= 0), hog:core1@2+50ms or stall:controller@2+30ms";
         let bad = || format!("--fault {s:?}: {rule}");
         let (action, rest) = s.split_once(':').ok_or_else(bad)?;
         let (target, when) = rest.split_once('@').ok_or_else(bad)?;
+        let (target, fin) = match target.split_once('/') {
+            Some(("plant", id)) => ("plant", Some(id.parse::<u32>().map_err(|_| bad())?)),
+            Some(_) => return Err(bad()),
+            None => (target, None),
+        };
         let action = match action {
             "kill" => FaultAction::Kill,
             "term" => FaultAction::Term,
@@ -129,7 +144,7 @@ impl FromStr for Fault {
         if !(at_s.is_finite() && at_s >= 0.0) {
             return Err(bad());
         }
-        Ok(Self { at_s, action, process, core, duration_ms })
+        Ok(Self { at_s, action, process, core, duration_ms, fin })
     }
 }
 
@@ -145,6 +160,10 @@ impl std::fmt::Display for Fault {
             FaultAction::Stall => "stall",
         };
         let process = if self.process == "fin-hw" { "hardware" } else { self.process.trim_start_matches("fin-") };
+        let process = match self.fin {
+            Some(id) => format!("{process}/{id}"),
+            None => process.to_string(),
+        };
         match (self.action, self.core) {
             (FaultAction::Hog, Some(core)) => write!(f, "{a}:core{core}@{}+{}ms", self.at_s, self.duration_ms),
             (FaultAction::Stall, _) => write!(f, "{a}:{process}@{}+{}ms", self.at_s, self.duration_ms),
@@ -175,9 +194,10 @@ struct Recorded {
     commands: Vec<u64>,
 }
 
-fn index_recording(recording: &[RecordedMessage]) -> Recorded {
+/// The samples of `recording` (of fin `fin` only, when given).
+fn index_recording(recording: &[RecordedMessage], fin: Option<u32>) -> Recorded {
     let mut r = Recorded::default();
-    for m in recording {
+    for m in recording.iter().filter(|m| fin.is_none() || m.fin == fin) {
         match m.topic.as_str() {
             "telemetry" => r.telemetry.push((m.u64("release_ns"), m.u64("k"), m.u64("flags") as u32)),
             "valve" => r.valve.push((m.u64("applied_ns"), m.u64("flags") as u32)),
@@ -203,15 +223,18 @@ pub fn analyse(
     recording: &[RecordedMessage],
     lost: &BTreeMap<String, u64>,
 ) -> Vec<FaultReaction> {
-    let rec = index_recording(recording);
-    let first_telemetry_after =
-        |t: u64, pred: &dyn Fn(u32) -> bool| rec.telemetry.iter().find(|(r, _, f)| *r >= t && pred(*f));
-    let k_at = |t: u64| rec.telemetry.iter().rev().find(|(r, _, _)| *r < t).map(|(_, k, _)| *k);
-    let valve_after = |t: u64, flag: u32| rec.valve.iter().find(|(v, f)| *v >= t && f & flag != 0).map(|(v, _)| *v);
+    let all = index_recording(recording, None);
     events
         .iter()
         .map(|e| {
             let fault: Fault = e.fault.parse().expect("events come from parsed faults");
+            let one_fin = fault.fin.map(|fin| index_recording(recording, Some(fin)));
+            let rec = one_fin.as_ref().unwrap_or(&all);
+            let first_telemetry_after =
+                |t: u64, pred: &dyn Fn(u32) -> bool| rec.telemetry.iter().find(|(r, _, f)| *r >= t && pred(*f));
+            let k_at = |t: u64| rec.telemetry.iter().rev().find(|(r, _, _)| *r < t).map(|(_, k, _)| *k);
+            let valve_after =
+                |t: u64, flag: u32| rec.valve.iter().find(|(v, f)| *v >= t && f & flag != 0).map(|(v, _)| *v);
             let t0 = e.at_ns;
             let telemetry = |pred: &dyn Fn(u32) -> bool| {
                 first_telemetry_after(t0, pred).map(|(r, k, _)| (*r, k_at(t0).map(|k0| k.saturating_sub(k0))))

@@ -138,6 +138,8 @@ pub struct RunOptions {
 
 struct Proc {
     name: &'static str,
+    /// The fin of a per-fin process (each fin's plant emulator in a several-fin run).
+    fin: Option<u32>,
     child: Child,
     /// Killed or stopped by the fault plan: its exit is expected.
     planned_exit: bool,
@@ -147,7 +149,11 @@ struct Proc {
 struct Launch<'a> {
     opts: &'a RunOptions,
     config_path: PathBuf,
-    claim: RawFd,
+    /// The fins' claims, handed to every process.
+    claims: Vec<RawFd>,
+    /// Several fins: each fin's plant emulator is a process of its own (`--fin <id>`, its
+    /// report in `fins/<id>/`).
+    plant_fins: Vec<u32>,
     printed: PrintedReports,
     /// The controller's `--follow` (the emulator, when both sources run).
     follow: Option<u32>,
@@ -160,21 +166,38 @@ pub(crate) fn output_err(path: &Path, e: impl std::fmt::Display) -> RunError {
 }
 
 impl Launch<'_> {
-    fn spawn(&self, role: Role, extra: &[String]) -> Result<(Proc, mpsc::Receiver<String>), RunError> {
+    fn spawn(
+        &self,
+        role: Role,
+        fin: Option<u32>,
+        extra: &[String],
+    ) -> Result<(Proc, mpsc::Receiver<String>), RunError> {
         let name = role.process_name();
         let mut cmd = Command::new(&self.opts.exe);
         cmd.arg("service").arg(role.word());
-        cmd.arg("--config").arg(&self.config_path).arg("--out").arg(&self.opts.out).args(extra);
+        let out = match fin {
+            Some(id) => self.opts.out.join("fins").join(id.to_string()),
+            None => self.opts.out.clone(),
+        };
+        cmd.arg("--config").arg(&self.config_path).arg("--out").arg(out).args(extra);
+        if let Some(id) = fin {
+            cmd.arg("--fin").arg(id.to_string());
+        }
         if let (Role::Controller, Some(id)) = (role, self.follow) {
             cmd.arg("--follow").arg(id.to_string());
         }
         cmd.stdout(Stdio::piped()).stdin(Stdio::null());
-        cmd.env(crate::stack::claim::CLAIM_FD_ENV, self.claim.to_string());
-        // SIGTERM if the launcher dies, so that a service still shuts down cleanly; the fin's
-        // claim lives on in every process of the stack.
-        let claim = self.claim;
-        let mut child = child::spawn_with(&mut cmd, Signal::TERM, move || FinClaim::keep_open_in_child(claim))
-            .map_err(|source| RunError::Spawn { process: name.into(), path: self.opts.exe.clone(), source })?;
+        let fds: Vec<String> = self.claims.iter().map(ToString::to_string).collect();
+        cmd.env(crate::stack::claim::CLAIM_FD_ENV, fds.join(","));
+        // SIGTERM if the launcher dies, so that a service still shuts down cleanly; the fins'
+        // claims live on in every process of the stack.
+        let claims = self.claims.clone();
+        let keep = move || claims.iter().try_for_each(|&fd| FinClaim::keep_open_in_child(fd));
+        let mut child = child::spawn_with(&mut cmd, Signal::TERM, keep).map_err(|source| RunError::Spawn {
+            process: name.into(),
+            path: self.opts.exe.clone(),
+            source,
+        })?;
         let stdout = child.stdout.take().expect("piped");
         let (tx, rx) = mpsc::channel();
         std::thread::spawn(move || {
@@ -184,15 +207,15 @@ impl Launch<'_> {
                 }
             }
         });
-        Ok((Proc { name, child, planned_exit: false }, rx))
+        Ok((Proc { name, fin, child, planned_exit: false }, rx))
     }
 
     fn start_one(&self, role: Role) -> Result<Proc, RunError> {
-        self.start_one_with(role, &[])
+        self.start_one_with(role, None, &[])
     }
 
-    fn start_one_with(&self, role: Role, extra: &[String]) -> Result<Proc, RunError> {
-        let (mut p, lines) = self.spawn(role, extra)?;
+    fn start_one_with(&self, role: Role, fin: Option<u32>, extra: &[String]) -> Result<Proc, RunError> {
+        let (mut p, lines) = self.spawn(role, fin, extra)?;
         let ready = wait_ready(&mut p, &lines);
         // keep draining its stdout so that the child never blocks on a full pipe, and keep a
         // report it prints because the run directory would not take it
@@ -207,16 +230,29 @@ impl Launch<'_> {
         }
     }
 
+    /// Starts `role`: one process, or for the plant of a several-fin run one per fin (only
+    /// `fin` when given).
+    fn start_role(&self, role: Role, fin: Option<u32>, procs: &mut Vec<Proc>) -> Result<(), RunError> {
+        if role == Role::Plant && !self.plant_fins.is_empty() {
+            for &id in self.plant_fins.iter().filter(|&&id| fin.is_none_or(|f| f == id)) {
+                procs.push(self.start_one_with(role, Some(id), &[])?);
+            }
+            return Ok(());
+        }
+        procs.push(self.start_one(role)?);
+        Ok(())
+    }
+
     /// Starts the sentinels (one per core the stack uses, unless `[sentinel] enabled = false`),
     /// then the fin's processes in [`start_order`].
     fn start_all(&self, cfg: &Config, procs: &mut Vec<Proc>) -> Result<(), RunError> {
         if cfg.sentinel.enabled {
             for core in cfg.rt.stack_cores() {
-                procs.push(self.start_one_with(Role::Sentinel, &["--core".to_string(), core.to_string()])?);
+                procs.push(self.start_one_with(Role::Sentinel, None, &["--core".to_string(), core.to_string()])?);
             }
         }
         for role in start_order(self.opts.plant) {
-            procs.push(self.start_one(role)?);
+            self.start_role(role, None, procs)?;
         }
         Ok(())
     }
@@ -224,32 +260,41 @@ impl Launch<'_> {
     /// Carries out one fault-plan step.
     fn inject(&self, cfg: &Config, fault: &Fault, procs: &mut Vec<Proc>) -> Result<FaultEvent, RunError> {
         let at_ns = crate::rt::now_ns();
-        let current = procs.iter_mut().rev().find(|p| p.name == fault.process && !p.planned_exit);
+        // The live processes the step is for: the newest of its name (every fin's plant, or
+        // the one fin's, in a several-fin run).
+        let targets: Vec<usize> = {
+            let live = |p: &Proc| p.name == fault.process && !p.planned_exit;
+            let matching: Vec<usize> = (0..procs.len())
+                .filter(|&i| live(&procs[i]) && fault.fin.is_none_or(|f| procs[i].fin == Some(f)))
+                .collect();
+            let fins: std::collections::BTreeSet<Option<u32>> = matching.iter().map(|&i| procs[i].fin).collect();
+            fins.into_iter().filter_map(|fin| matching.iter().rev().copied().find(|&i| procs[i].fin == fin)).collect()
+        };
+        let current = targets.first().copied();
         let pid = match fault.action {
             FaultAction::Kill | FaultAction::Term => {
-                if let Some(p) = current {
-                    p.planned_exit = true;
-                    let sig = if fault.action == FaultAction::Kill { Signal::KILL } else { Signal::TERM };
-                    let _ = child::signal(&p.child, sig);
+                let sig = if fault.action == FaultAction::Kill { Signal::KILL } else { Signal::TERM };
+                for &i in &targets {
+                    procs[i].planned_exit = true;
+                    let _ = child::signal(&procs[i].child, sig);
                 }
                 None
             }
             FaultAction::Unplug | FaultAction::Replug => {
-                if let Some(p) = current {
+                if let Some(i) = current {
                     let sig = if fault.action == FaultAction::Unplug { Signal::USR1 } else { Signal::USR2 };
-                    let _ = child::signal(&p.child, sig);
+                    let _ = child::signal(&procs[i].child, sig);
                 }
                 None
             }
             FaultAction::Restart => {
                 let role = Role::from_process_name(fault.process).expect("fault plans name stack processes");
-                let p = self.start_one(role)?;
-                let pid = p.child.id();
-                procs.push(p);
-                Some(pid)
+                let before = procs.len();
+                self.start_role(role, fault.fin, procs)?;
+                procs.get(before).map(|p| p.child.id())
             }
             FaultAction::Stall => {
-                let pid = current.map(|p| p.child.id());
+                let pid = current.map(|i| procs[i].child.id());
                 match pid.map(|pid| crate::rt::request_stall(pid, (fault.duration_ms * 1e6) as u64)) {
                     Some(Ok(())) => {}
                     Some(Err(e)) => eprintln!("finstack: fault {fault}: {e}"),
@@ -403,6 +448,14 @@ fn config_for(cfg: &Config, plant: PlantSource) -> Result<Config, RunError> {
         return Ok(cfg);
     }
     let word = if plant == PlantSource::Both { "both" } else { "hardware" };
+    if cfg.is_multi_fin() {
+        let error = crate::config::FieldError {
+            field: "fins.count".into(),
+            value: cfg.fins.count.to_string(),
+            rule: "must be 1 with a hardware driver: fin-hw drives one fin's device".into(),
+        };
+        return Err(RunError::Config { plant: word, error });
+    }
     cfg.hardware.check_fits_loop(&cfg.loop_).map_err(|error| RunError::Config { plant: word, error })?;
     if plant == PlantSource::Both && cfg.hardware.source_id == cfg.plant.source_id {
         let error = crate::config::FieldError {
@@ -438,9 +491,9 @@ fn stop_all(procs: &mut [Proc]) {
 pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
     let adjusted = config_for(cfg, opts.plant)?;
     let cfg = &adjusted;
-    // Claim the fin before anything touches its topics or the run directory: a second stack
-    // on the same prefix and fin stops here.
-    let claim = FinClaim::acquire(&cfg.ipc.prefix, cfg.fin.id, "finstack run")?;
+    // Claim the fins before anything touches their topics or the run directory: a second
+    // stack on the same prefix with any of these fins stops here.
+    let claims = FinClaim::acquire_all(&cfg.ipc.prefix, &cfg.fin_ids(), "finstack run")?;
     let top_priority = if cfg.sentinel.enabled { cfg.sentinel.priority } else { cfg.rt.controller_priority };
     let refused = crate::rt::preflight(top_priority, &cfg.rt.stack_cores());
     if cfg.rt.require_rt && !refused.is_empty() {
@@ -463,7 +516,15 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     std::fs::write(&config_path, cfg.to_toml_string()).map_err(|e| output_err(&config_path, e))?;
     remove_previous_results(&opts.out);
     let follow = (opts.plant == PlantSource::Both).then_some(cfg.plant.source_id);
-    let launch = Launch { opts, config_path, claim: claim.raw_fd(), printed: PrintedReports::default(), follow };
+    let plant_fins = if cfg.is_multi_fin() { cfg.fin_ids() } else { Vec::new() };
+    let launch = Launch {
+        opts,
+        config_path,
+        claims: claims.iter().map(FinClaim::raw_fd).collect(),
+        plant_fins,
+        printed: PrintedReports::default(),
+        follow,
+    };
     let mut procs: Vec<Proc> = Vec::new();
     let steal_before = crate::rt::platform::steal_ns_per_cpu();
     let outcome = launch.start_all(cfg, &mut procs).and_then(|()| launch.supervise(cfg, &mut procs));
@@ -474,7 +535,7 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     if let Err(e) = crate::wire::ipc::clean_up_domain(&cfg.ipc.prefix) {
         eprintln!("finstack: warning: iceoryx2 clean-up of prefix {:?}: {e}", cfg.ipc.prefix);
     }
-    drop(claim);
+    drop(claims);
     let events = outcome?;
     let mut summary = crate::ops::merge::merge_results(cfg, &opts.out, &events, &launch.printed.snapshot())?;
     if let Some(d) = summary.deadline.as_mut() {

@@ -9,7 +9,8 @@ use std::path::Path;
 use crate::config::Config;
 use crate::data::attribution::{attribute_all, ByCause, Cause, CoreStalls};
 use crate::data::summary::{
-    DeadlineSection, FaultSection, HardwareSection, PlatformSection, RecordingGap, RunSummary, SentinelWatch,
+    worst_tracking, DeadlineSection, FaultSection, FinSummary, HardwareSection, PlatformSection, RecordingGap,
+    RunSummary, SentinelWatch,
 };
 use crate::data::trajectory::read_trajectory;
 use crate::model::metrics::TrackingFigures;
@@ -137,14 +138,24 @@ fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
     Ok(MergedSegments { segments, per_topic, gaps, notes })
 }
 
-/// The trajectory rows of all logger segments, one per cycle, in k order.
+/// The trajectory rows of all logger segments, one per cycle, in k order: of the one fin, or
+/// of fin `fin` of a several-fin run.
 fn merged_trajectory(
     dir: &Path,
     segments: &[LoggerReport],
+    fin: Option<u32>,
 ) -> Result<Vec<crate::model::cycle::TrajectoryRow>, RunError> {
     let mut rows = Vec::new();
     for seg in segments {
-        let path = dir.join(&seg.trajectory);
+        let file = match fin {
+            None => seg.trajectory.clone(),
+            Some(id) => match seg.fins.iter().find(|f| f.id == id) {
+                Some(f) => f.trajectory.clone(),
+                None if seg.segment == 0 => crate::data::summary::fin_trajectory_path(id),
+                None => format!("fins/{id}/{}", segment_file("trajectory", "csv", seg.segment)),
+            },
+        };
+        let path = dir.join(&file);
         if !seg.finished && !path.is_file() {
             continue; // a logger killed before it created the file
         }
@@ -158,9 +169,13 @@ fn merged_trajectory(
 
 /// The cycles the controller held (HOLD flag in its telemetry): they had no fresh
 /// measurement.
-fn held_cycles(recording: &[RecordedMessage]) -> std::collections::BTreeSet<u64> {
+fn held_cycles(recording: &[RecordedMessage], fin: Option<u32>) -> std::collections::BTreeSet<u64> {
     let hold = u64::from(crate::wire::samples::command_flags::HOLD);
-    recording.iter().filter(|m| m.topic == "telemetry" && m.u64("flags") & hold != 0).map(|m| m.u64("k")).collect()
+    recording
+        .iter()
+        .filter(|m| m.topic == "telemetry" && m.u64("flags") & hold != 0 && (fin.is_none() || m.fin == fin))
+        .map(|m| m.u64("k"))
+        .collect()
 }
 
 /// What the producers published after the last logger's last checkpoint, per topic, when
@@ -188,7 +203,13 @@ fn unrecorded_tail(
     let mut published = Vec::new();
     if !restarted("fin-controller") {
         published.push(("command", controller.counters.commands_published));
-        published.push(("telemetry", controller.counters.cycles));
+        // one telemetry sample per cycle each fin ran
+        let telemetry = if controller.fins.is_empty() {
+            controller.counters.cycles
+        } else {
+            controller.fins.iter().map(|f| f.counters.cycles).sum()
+        };
+        published.push(("telemetry", telemetry));
     }
     if !restarted("fin-valve") {
         published.push(("valve", valve.counters.samples_published));
@@ -303,8 +324,27 @@ pub fn merge_results(
     let valve: ValveReport = read_report(dir, "valve.json", printed, &mut missing)?;
     let MergedSegments { segments, mut per_topic, gaps, notes } = merge_logger_segments(dir)?;
     missing.extend(notes);
-    let plant_path = dir.join(format!("plant-{}.json", cfg.plant.source_id));
-    let plant: Option<PlantReport> = read_json(&plant_path).ok();
+    // The plant emulators' reports: the one fin's, or each fin's in `fins/<id>/` (summed).
+    let plant_file = format!("plant-{}.json", cfg.plant.source_id);
+    let plant: Option<PlantReport> = if cfg.is_multi_fin() {
+        let reports: Vec<PlantReport> = cfg
+            .fin_ids()
+            .iter()
+            .filter_map(|id| read_json::<PlantReport>(&dir.join("fins").join(id.to_string()).join(&plant_file)).ok())
+            .collect();
+        reports.first().cloned().map(|mut sum| {
+            for r in &reports[1..] {
+                sum.counters.states += r.counters.states;
+                sum.counters.valve_samples += r.counters.valve_samples;
+                sum.counters.out_of_step += r.counters.out_of_step;
+                sum.counters.silent_valve_ticks += r.counters.silent_valve_ticks;
+                sum.counters.publish_errors += r.counters.publish_errors;
+            }
+            sum
+        })
+    } else {
+        read_json(&dir.join(&plant_file)).ok()
+    };
     // The hardware driver's report, when one ran (`--plant hardware|both`).
     let hardware_path = dir.join("hardware.json");
     let hardware: Option<HardwareReport> = if hardware_path.exists() || printed.contains_key("hardware.json") {
@@ -312,11 +352,32 @@ pub fn merge_results(
     } else {
         None
     };
-    let rows = merged_trajectory(dir, &segments)?;
     let recording = crate::stack::logger::read_run_recording(dir);
-    let held = held_cycles(&recording);
-    let tracking =
-        TrackingFigures::compute_measured(&rows, &Reference::new(&cfg.reference).steps(), |r| !held.contains(&r.k));
+    let steps = Reference::new(&cfg.reference).steps();
+    let fin_tracking = |fin: Option<u32>| -> Result<(u64, TrackingFigures), RunError> {
+        let rows = merged_trajectory(dir, &segments, fin)?;
+        let held = held_cycles(&recording, fin);
+        Ok((rows.len() as u64, TrackingFigures::compute_measured(&rows, &steps, |r| !held.contains(&r.k))))
+    };
+    let mut fins = Vec::new();
+    let (cycles, tracking) = if cfg.is_multi_fin() {
+        for id in cfg.fin_ids() {
+            let (rows, tracking) = fin_tracking(Some(id))?;
+            let report = controller.fins.iter().find(|f| f.id == id);
+            fins.push(FinSummary {
+                id,
+                trajectory: crate::data::summary::fin_trajectory_path(id),
+                cycles: rows,
+                tracking,
+                held_cycles: report.map(|f| f.counters.held_cycles),
+                misses: report.map(|f| f.counters.misses),
+            });
+        }
+        let cycles = fins.iter().map(|f| f.cycles).max().unwrap_or(0);
+        (cycles, worst_tracking(&fins).expect("a stack has at least one fin"))
+    } else {
+        fin_tracking(None)?
+    };
 
     let mut latency: BTreeMap<String, LatencyFigures> = controller.latency_ns.clone();
     latency.extend(valve.latency_ns.clone());
@@ -386,7 +447,7 @@ pub fn merge_results(
     Ok(RunSummary {
         name: cfg.name.clone(),
         kind: "run".into(),
-        cycles: rows.len() as u64,
+        cycles,
         tracking,
         latency_ns: Some(latency),
         deadline: Some(deadline),
@@ -401,6 +462,6 @@ pub fn merge_results(
             zeroed_on_exit: h.zeroed_on_exit,
             loop_allocations: h.loop_allocations,
         }),
-        fins: Vec::new(),
+        fins,
     })
 }

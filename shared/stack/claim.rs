@@ -105,7 +105,9 @@ impl FinClaim {
     /// checked to be this fin's claim file), or else — a hand-started process — its own.
     pub fn for_process(prefix: &str, fin: u32, process: &str) -> Result<FinClaim, ClaimError> {
         let path = claim_path(prefix, fin);
-        if let Some(fd) = std::env::var(CLAIM_FD_ENV).ok().and_then(|v| v.parse::<RawFd>().ok()) {
+        // The launcher passes one descriptor per fin of the stack, comma-separated.
+        let inherited = std::env::var(CLAIM_FD_ENV).unwrap_or_default();
+        for fd in inherited.split(',').filter_map(|v| v.trim().parse::<RawFd>().ok()) {
             if is_same_file(fd, &path) {
                 // Stays unsafe: taking ownership of an inherited fd has no safe API.
                 // SAFETY: the fd was inherited open from the launcher and is ours alone now.
@@ -114,6 +116,16 @@ impl FinClaim {
             }
         }
         Self::acquire(prefix, fin, process)
+    }
+
+    /// The claims of every fin in `fins` ([`FinClaim::acquire`] each): all or none.
+    pub fn acquire_all(prefix: &str, fins: &[u32], holder: &str) -> Result<Vec<FinClaim>, ClaimError> {
+        fins.iter().map(|&fin| Self::acquire(prefix, fin, holder)).collect()
+    }
+
+    /// The claims of a stack process driving `fins` ([`FinClaim::for_process`] each).
+    pub fn for_process_fins(prefix: &str, fins: &[u32], process: &str) -> Result<Vec<FinClaim>, ClaimError> {
+        fins.iter().map(|&fin| Self::for_process(prefix, fin, process)).collect()
     }
 
     /// The raw fd, for handing over to a child (see [`FinClaim::keep_open_in_child`]).

@@ -52,6 +52,34 @@ pub fn node_name(fin_id: u32) -> String {
     format!("fin-controller-{fin_id}")
 }
 
+/// The node name of a controller of the fins `ids` (consecutive, as `[fins]` gives them):
+/// `fin-controller-<id>` for one fin, `fin-controller-<first>-<last>` for several.
+pub fn node_name_of(ids: &[u32]) -> String {
+    match ids {
+        [] | [_] => node_name(ids.first().copied().unwrap_or(0)),
+        [first, .., last] => format!("fin-controller-{first}-{last}"),
+    }
+}
+
+/// Whether the node `name` is a controller that drives fin `fin` (see [`node_name_of`]).
+///
+/// ```
+/// use finstack::stack::controller::{controls_fin, node_name_of};
+/// assert!(controls_fin(&node_name_of(&[0, 1, 2, 3]), 3));
+/// assert!(!controls_fin(&node_name_of(&[0, 1, 2, 3]), 4));
+/// assert!(controls_fin("fin-controller-7", 7) && !controls_fin("fin-controller-7", 1));
+/// assert!(!controls_fin("fin-valve", 0));
+/// ```
+pub fn controls_fin(name: &str, fin: u32) -> bool {
+    let Some(ids) = name.strip_prefix("fin-controller-") else { return false };
+    let mut parts = ids.splitn(2, '-').map(str::parse::<u32>);
+    match (parts.next(), parts.next()) {
+        (Some(Ok(a)), None) => a == fin,
+        (Some(Ok(a)), Some(Ok(b))) => (a..=b).contains(&fin),
+        _ => false,
+    }
+}
+
 /// The controller's ports.
 #[derive(Debug)]
 pub struct ControllerPorts {
@@ -72,13 +100,20 @@ pub struct ControllerPorts {
 impl ControllerPorts {
     /// Opens the ports on `ipc`'s fin.
     pub fn open(ipc: &Ipc) -> Result<Self, IpcError> {
+        Self::open_fin(ipc, ipc.fin_id())
+    }
+
+    /// Opens the ports of fin `id` on `ipc`'s node. Only `state` has a listener (a lockstep
+    /// cycle waits on it); `valve` and `control` are drained at each release, never waited
+    /// on, so their producers' notifications never queue up for this process.
+    pub fn open_fin(ipc: &Ipc, id: u32) -> Result<Self, IpcError> {
         Ok(Self {
-            state: ipc.subscriber::<StateSample>(16)?,
-            command: ipc.publisher::<CommandSample>()?,
-            telemetry: ipc.publisher::<TelemetrySample>()?,
-            valve: ipc.subscriber::<ValveSample>(16)?,
-            control: ipc.subscriber::<ControlSample>(4)?,
-            control_reply: ipc.publisher::<ControlReply>()?,
+            state: ipc.subscriber_at::<StateSample>(id, 16)?,
+            command: ipc.publisher_at::<CommandSample>(id)?,
+            telemetry: ipc.publisher_at::<TelemetrySample>(id)?,
+            valve: ipc.quiet_subscriber_at::<ValveSample>(id, 16)?,
+            control: ipc.quiet_subscriber_at::<ControlSample>(id, 4)?,
+            control_reply: ipc.publisher_at::<ControlReply>(id)?,
         })
     }
 }
@@ -185,6 +220,26 @@ pub struct ControllerReport {
     pub outliers_dropped: u64,
     /// Allocator activity inside the loop (`None` when `RtAllocator` is not installed).
     pub loop_allocations: Option<crate::rt::alloc::RtAllocStats>,
+    /// Several fins: each fin's own counters, measures and misses (empty for one fin, whose
+    /// figures are the loop's).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub fins: Vec<FinControllerReport>,
+}
+
+/// One fin of a several-fin controller in `controller.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FinControllerReport {
+    /// Fin id.
+    pub id: u32,
+    /// The fin's counters (`cycles` are the cycles it ran, `misses` those whose command for
+    /// it left after the deadline).
+    pub counters: ControllerCounters,
+    /// `compute` (the fin's step), `response` (release → the fin's command sent), `state_age`.
+    pub latency_ns: BTreeMap<String, LatencyFigures>,
+    /// Cycles whose command for this fin left after the deadline.
+    pub miss_events: Vec<Outlier>,
+    /// The source the fin follows at the end.
+    pub following: Option<u32>,
 }
 
 /// The loop's fixed settings, derived from the config once (never changed by a cycle).
@@ -265,18 +320,21 @@ impl RunEpoch {
     }
 }
 
-/// The control loop: owns the controller, the ports, the clock and the histograms.
+/// One fin inside the control loop: its controller, reference, ports, state sources, mode,
+/// counters and histograms. The loop runs every fin's step at each release; the fins never
+/// interact, so a dead source on one fin holds that fin only.
 #[derive(Debug)]
-pub struct ControllerLoop {
+struct FinLoop {
+    id: u32,
     settings: LoopSettings,
     ctl: Adrc,
     reference: Reference,
     ports: ControllerPorts,
+    /// `compute` (this fin's step start → its command sent), `response` (release → its
+    /// command sent), `state_age`; `wake` stays empty (a release is the loop's).
     hist: ControllerHistograms,
     miss_events: OutlierLog,
-    skip_events: OutlierLog,
     counters: ControllerCounters,
-    clock: Option<PeriodicClock>,
     newest: Option<StateSample>,
     sources: [Option<SourceSlot>; MAX_SOURCES],
     followed: Option<u32>,
@@ -290,36 +348,58 @@ pub struct ControllerLoop {
     /// A switch happened and its SOURCE_SWITCH flag is still to be published on the next
     /// cycle's command (a lockstep stall may lie in between).
     switch_unannounced: bool,
+    /// A command was sent at this release and its event is still to be notified.
+    sent: bool,
     command_seq: u64,
     reply_seq: u64,
     k: u64,
     done: bool,
 }
 
-impl ControllerLoop {
-    /// A loop for `cfg` on `ports`; allocates everything it will ever need.
-    pub fn new(cfg: &Config, ports: ControllerPorts) -> Self {
-        let period_ns = cfg.loop_.period_ns();
-        let settings = LoopSettings {
-            period_s: cfg.loop_.period_s,
-            period_ns,
-            deadline_ns: cfg.loop_.deadline_ns(),
-            last_k: cfg.loop_.last_k(),
-            lockstep: cfg.plant.mode == PlantMode::Lockstep,
-            stale_after_ns: u64::from(cfg.controller.stale_after_periods) * period_ns,
-            stale_after_periods: u64::from(cfg.controller.stale_after_periods),
-            max_abs_y_mm: cfg.controller.max_abs_y_mm,
-        };
+/// What one fin's step at a release produced.
+#[derive(Debug, Clone, Copy)]
+enum FinStep {
+    /// A cycle ran: its command left at `publish_ns`; the telemetry is sent after every fin's
+    /// command has been notified.
+    Ran { publish_ns: u64, telemetry: TelemetrySample },
+    /// Lockstep: the fin's state was late; a hold went out and the cycle runs at the next
+    /// release.
+    Stalled,
+    /// The fin has run its last cycle.
+    Done,
+}
+
+/// The control loop: one absolute-time clock and, at each release, one step per fin — the
+/// fins of `[fins]` (one for a per-fin process). Every fin's command is sent before any is
+/// notified, so the valve driver wakes once per release for all of them.
+#[derive(Debug)]
+pub struct ControllerLoop {
+    settings: LoopSettings,
+    fins: Vec<FinLoop>,
+    /// The loop's own measures: `wake`, `compute` (wake → the last fin's command sent),
+    /// `response` (release → the last fin's command sent), `state_age` (every fin's).
+    hist: ControllerHistograms,
+    miss_events: OutlierLog,
+    skip_events: OutlierLog,
+    /// Releases run (`cycles`), misses of the last command, skipped periods, resume point.
+    counters: ControllerCounters,
+    /// Each fin's step result at the current release (allocated once).
+    steps: Vec<FinStep>,
+    clock: Option<PeriodicClock>,
+    done: bool,
+}
+
+impl FinLoop {
+    fn new(cfg: &Config, settings: LoopSettings, id: u32, ports: ControllerPorts) -> Self {
         Self {
+            id,
             settings,
             ctl: Adrc::new(&cfg.controller, cfg.loop_.period_s),
-            reference: Reference::new(&cfg.fin_reference(cfg.fin.id)),
+            reference: Reference::new(&cfg.fin_reference(id)),
             ports,
             hist: ControllerHistograms::default(),
             miss_events: OutlierLog::with_capacity(OUTLIER_CAPACITY),
-            skip_events: OutlierLog::with_capacity(OUTLIER_CAPACITY),
             counters: ControllerCounters::default(),
-            clock: None,
             newest: None,
             sources: [None; MAX_SOURCES],
             followed: None,
@@ -330,78 +410,12 @@ impl ControllerLoop {
             consecutive_stalls: 0,
             mode: Mode::Tracking,
             switch_unannounced: false,
+            sent: false,
             command_seq: 0,
             reply_seq: 0,
             k: 0,
             done: false,
         }
-    }
-
-    /// Follow `source` from the start (and wait for it), instead of the first source that
-    /// delivers a valid state; `None` restores that default.
-    pub fn set_initial_source(&mut self, source: Option<u32>) {
-        self.initial_source = source;
-    }
-
-    /// Waits (up to `timeout`) for the first state sample; returns whether one arrived.
-    pub fn wait_for_first_state(&mut self, timeout: Duration) -> Result<bool, IpcError> {
-        let end = now_ns() + timeout.as_nanos() as u64;
-        loop {
-            self.drain_states()?;
-            if self.newest.is_some() {
-                return Ok(true);
-            }
-            let now = now_ns();
-            if now >= end || termination_requested() {
-                return Ok(false);
-            }
-            self.ports.state.wait(Duration::from_nanos((end - now).min(50_000_000)))?;
-        }
-    }
-
-    /// Sets the first release t_0.
-    pub fn start(&mut self, t0_ns: u64) {
-        self.started_ns = t0_ns;
-        self.clock = Some(PeriodicClock::new(t0_ns, self.settings.period_ns));
-    }
-
-    /// Starts in the run `epoch`: at its first release when it has not begun yet, otherwise
-    /// (a restarted controller) at the next release to come, with the same reference time
-    /// and end. A resumed lockstep loop continues at the cycle of the plant's newest state.
-    pub fn start_in(&mut self, epoch: &RunEpoch) {
-        let now = now_ns();
-        if epoch.t0_ns > now {
-            return self.start(epoch.t0_ns);
-        }
-        let next = epoch.next_index_after(now);
-        self.started_ns = epoch.t0_ns + next * epoch.period_ns;
-        self.clock = Some(PeriodicClock::starting_at(epoch.t0_ns, epoch.period_ns, next));
-        self.k = if self.settings.lockstep { self.newest.map_or(next, |s| s.k) } else { next };
-        self.counters.resumed_at_k = Some(self.k);
-        self.mode = Mode::Reseed;
-    }
-
-    /// Whether the last cycle (k = round(duration/period)) has run.
-    pub fn is_done(&self) -> bool {
-        self.done
-    }
-
-    /// The counters so far.
-    pub fn counters(&self) -> ControllerCounters {
-        self.counters
-    }
-
-    /// The histograms so far.
-    pub fn histograms(&self) -> &ControllerHistograms {
-        &self.hist
-    }
-
-    /// Runs cycles until the last one, or until SIGINT/SIGTERM.
-    pub fn run(&mut self) -> Result<(), IpcError> {
-        while !self.done && !termination_requested() {
-            self.run_cycle()?;
-        }
-        Ok(())
     }
 
     /// Takes every pending state sample: validates it, keeps the newest per source, and
@@ -530,148 +544,6 @@ impl ControllerLoop {
         Ok(self.newest.is_some_and(|s| s.k >= k))
     }
 
-    /// Sleeps until the next release and runs one cycle.
-    pub fn run_cycle(&mut self) -> Result<(), IpcError> {
-        let rel = self.clock.as_mut().expect("start() before run_cycle()").wait();
-        if termination_requested() {
-            return Ok(());
-        }
-        self.run_released(rel)
-    }
-
-    /// The body of one cycle for a release that has already happened: take the state, one
-    /// ADRC step, publish command and telemetry, record. `run_cycle` is `wait` + this; the
-    /// criterion bench times this alone.
-    pub fn run_released(&mut self, rel: Release) -> Result<(), IpcError> {
-        // Fault rehearsal: a stall of the stack's own, asked for by `--fault stall:…`.
-        let stall_ns = crate::rt::take_stall_request_ns();
-        if stall_ns > 0 {
-            crate::rt::burn_until_ns(now_ns() + stall_ns);
-        }
-        self.drain_states()?;
-        // Lockstep emulation: the cycle index is the emulated sample index, one per cycle run.
-        // Freerun (hardware time): it is the release index, so skips leave gaps.
-        let k = if self.settings.lockstep { self.k } else { rel.index };
-        self.apply_control(k, rel.release_ns);
-        let mut lockstep_arrived = None;
-        if self.settings.lockstep {
-            // While holding, do not wait: the plant is gone until a state shows up by itself.
-            let wait_ns = if self.mode == Mode::Holding {
-                0
-            } else {
-                (self.settings.deadline_ns as f64 * LOCKSTEP_WAIT_FRACTION) as u64
-            };
-            let arrived = self.wait_for_lockstep_state(k, rel.release_ns + wait_ns)?;
-            if arrived {
-                self.consecutive_stalls = 0;
-            } else {
-                self.consecutive_stalls += 1;
-                if self.consecutive_stalls < self.settings.stale_after_periods {
-                    // The emulated plant is late (a host stall): run cycle k at the next
-                    // release rather than on an old state, so the trajectory stays exact; the
-                    // valves get a hold command meanwhile. From stale_after_periods on it is
-                    // a fault: hold.
-                    self.counters.lockstep_stalls += 1;
-                    self.publish_command(k, &rel, 0.0, u64::MAX, command_flags::HOLD | command_flags::LOCKSTEP_STALL);
-                    self.finish_cycle(k, &rel);
-                    return Ok(());
-                }
-            }
-            lockstep_arrived = Some(arrived);
-        }
-        let (row, flags, state) = self.compute(k, &rel, lockstep_arrived);
-        let last = k >= self.settings.last_k;
-        let no_actuation = self.actuation_missing(rel.release_ns);
-        self.counters.missing_actuation_cycles += u64::from(no_actuation);
-        let switched = std::mem::take(&mut self.switch_unannounced);
-        let flags = flags
-            | if last { command_flags::LAST } else { 0 }
-            | if switched { command_flags::SOURCE_SWITCH } else { 0 }
-            | if no_actuation { command_flags::NO_ACTUATION } else { 0 };
-        let seq = self.counters.cycles;
-        let state_seq = state.map_or(u64::MAX, |s| s.seq);
-        let publish_ns = self.publish_command(k, &rel, row.u_v, state_seq, flags);
-
-        let response = publish_ns - rel.release_ns;
-        let missed = response > self.settings.deadline_ns;
-        self.hist.wake.record(rel.wake_ns - rel.release_ns);
-        self.hist.compute.record(publish_ns - rel.wake_ns);
-        self.hist.response.record(response);
-        if let Some(s) = state {
-            self.hist.state_age.record(rel.release_ns.saturating_sub(s.sample_time_ns));
-        }
-        if missed {
-            self.counters.misses += 1;
-            self.miss_events.push(Outlier { k, release_ns: rel.release_ns, value_ns: response });
-        }
-        let telemetry = TelemetrySample {
-            seq,
-            k,
-            release_index: rel.index,
-            release_ns: rel.release_ns,
-            wake_ns: rel.wake_ns,
-            publish_ns,
-            state_seq,
-            state_sample_ns: state.map_or(0, |s| s.sample_time_ns),
-            t_s: row.t_s,
-            z_d_mm: row.z_d_mm,
-            y_mm: row.y_mm,
-            z1_hat_mm: row.z1_hat_mm,
-            z2_hat: row.z2_hat,
-            u_v: row.u_v,
-            r_mm: row.r_mm,
-            skipped_periods: self.counters.skipped_periods,
-            misses: self.counters.misses,
-            source_id: CONTROLLER_SOURCE_ID,
-            state_source_id: state.map_or(0, |s| s.source_id),
-            flags: flags | if missed { command_flags::DEADLINE_MISS } else { 0 },
-            reserved: 0,
-        };
-        // Sent without an event: the logger and `finstack top` drain on timers of their own,
-        // and a notification would cost this cycle a cross-core wake-up.
-        let sent =
-            counting_allocations(&mut self.counters.allocations_in_sends, || self.ports.telemetry.send(telemetry));
-        self.counters.publish_errors += u64::from(sent.is_err());
-        self.counters.cycles += 1;
-        self.k = k + 1;
-        self.done = last;
-        self.finish_cycle(k, &rel);
-        Ok(())
-    }
-
-    /// Loans, writes, sends and notifies one command; returns when the send returned. A
-    /// failed publish is counted, not fatal.
-    fn publish_command(&mut self, k: u64, rel: &Release, u_v: f64, state_seq: u64, flags: u32) -> u64 {
-        let command = CommandSample {
-            seq: self.command_seq,
-            k,
-            release_ns: rel.release_ns,
-            written_ns: now_ns(),
-            state_seq,
-            u_v,
-            source_id: CONTROLLER_SOURCE_ID,
-            flags,
-        };
-        let sent =
-            counting_allocations(&mut self.counters.allocations_in_sends, || self.ports.command.publish(command));
-        let publish_ns = now_ns();
-        self.command_seq += 1;
-        self.counters.commands_published += u64::from(sent.is_ok());
-        self.counters.publish_errors += u64::from(sent.is_err());
-        publish_ns
-    }
-
-    /// Ends the cycle released at `rel`: the next release is the first still to come; the
-    /// ones in between are skipped, counted and logged.
-    fn finish_cycle(&mut self, k: u64, rel: &Release) {
-        let end_ns = now_ns();
-        let skipped = self.clock.as_mut().expect("started").finish(end_ns);
-        if skipped > 0 {
-            self.counters.skipped_periods += skipped;
-            self.skip_events.push(Outlier { k, release_ns: rel.release_ns, value_ns: end_ns - rel.release_ns });
-        }
-    }
-
     /// The control decision of cycle k: a normal ADRC step on a fresh state, or hold.
     fn compute(
         &mut self,
@@ -723,22 +595,389 @@ impl ControllerLoop {
         }
     }
 
+    /// This fin's step at release `rel`: take its state, one ADRC step (or hold), send its
+    /// command (not yet notified) and record. `started_ns` is when the step began.
+    fn step(&mut self, rel: &Release, skipped_periods: u64) -> Result<FinStep, IpcError> {
+        if self.done {
+            return Ok(FinStep::Done);
+        }
+        let started_ns = now_ns();
+        self.drain_states()?;
+        // Lockstep emulation: the cycle index is the emulated sample index, one per cycle run.
+        // Freerun (hardware time): it is the release index, so skips leave gaps.
+        let k = if self.settings.lockstep { self.k } else { rel.index };
+        self.apply_control(k, rel.release_ns);
+        let mut lockstep_arrived = None;
+        if self.settings.lockstep {
+            // While holding, do not wait: the plant is gone until a state shows up by itself.
+            let wait_ns = if self.mode == Mode::Holding {
+                0
+            } else {
+                (self.settings.deadline_ns as f64 * LOCKSTEP_WAIT_FRACTION) as u64
+            };
+            let arrived = self.wait_for_lockstep_state(k, rel.release_ns + wait_ns)?;
+            if arrived {
+                self.consecutive_stalls = 0;
+            } else {
+                self.consecutive_stalls += 1;
+                if self.consecutive_stalls < self.settings.stale_after_periods {
+                    // The emulated plant is late (a host stall): run cycle k at the next
+                    // release rather than on an old state, so the trajectory stays exact; the
+                    // valves get a hold command meanwhile. From stale_after_periods on it is
+                    // a fault: hold.
+                    self.counters.lockstep_stalls += 1;
+                    self.send_command(k, rel, 0.0, u64::MAX, command_flags::HOLD | command_flags::LOCKSTEP_STALL);
+                    return Ok(FinStep::Stalled);
+                }
+            }
+            lockstep_arrived = Some(arrived);
+        }
+        let (row, flags, state) = self.compute(k, rel, lockstep_arrived);
+        let last = k >= self.settings.last_k;
+        let no_actuation = self.actuation_missing(rel.release_ns);
+        self.counters.missing_actuation_cycles += u64::from(no_actuation);
+        let switched = std::mem::take(&mut self.switch_unannounced);
+        let flags = flags
+            | if last { command_flags::LAST } else { 0 }
+            | if switched { command_flags::SOURCE_SWITCH } else { 0 }
+            | if no_actuation { command_flags::NO_ACTUATION } else { 0 };
+        let seq = self.counters.cycles;
+        let state_seq = state.map_or(u64::MAX, |s| s.seq);
+        let publish_ns = self.send_command(k, rel, row.u_v, state_seq, flags);
+
+        let response = publish_ns - rel.release_ns;
+        let missed = response > self.settings.deadline_ns;
+        self.hist.compute.record(publish_ns - started_ns);
+        self.hist.response.record(response);
+        if let Some(s) = state {
+            self.hist.state_age.record(rel.release_ns.saturating_sub(s.sample_time_ns));
+        }
+        if missed {
+            self.counters.misses += 1;
+            self.miss_events.push(Outlier { k, release_ns: rel.release_ns, value_ns: response });
+        }
+        let telemetry = TelemetrySample {
+            seq,
+            k,
+            release_index: rel.index,
+            release_ns: rel.release_ns,
+            wake_ns: rel.wake_ns,
+            publish_ns,
+            state_seq,
+            state_sample_ns: state.map_or(0, |s| s.sample_time_ns),
+            t_s: row.t_s,
+            z_d_mm: row.z_d_mm,
+            y_mm: row.y_mm,
+            z1_hat_mm: row.z1_hat_mm,
+            z2_hat: row.z2_hat,
+            u_v: row.u_v,
+            r_mm: row.r_mm,
+            skipped_periods,
+            misses: self.counters.misses,
+            source_id: CONTROLLER_SOURCE_ID,
+            state_source_id: state.map_or(0, |s| s.source_id),
+            flags: flags | if missed { command_flags::DEADLINE_MISS } else { 0 },
+            reserved: 0,
+        };
+        self.counters.cycles += 1;
+        self.k = k + 1;
+        self.done = last;
+        Ok(FinStep::Ran { publish_ns, telemetry })
+    }
+
+    /// Loans, writes and sends one command (its event is notified once every fin has sent);
+    /// returns when the send returned. A failed send is counted, not fatal.
+    fn send_command(&mut self, k: u64, rel: &Release, u_v: f64, state_seq: u64, flags: u32) -> u64 {
+        let command = CommandSample {
+            seq: self.command_seq,
+            k,
+            release_ns: rel.release_ns,
+            written_ns: now_ns(),
+            state_seq,
+            u_v,
+            source_id: CONTROLLER_SOURCE_ID,
+            flags,
+        };
+        let sent = counting_allocations(&mut self.counters.allocations_in_sends, || self.ports.command.send(command));
+        let publish_ns = now_ns();
+        self.command_seq += 1;
+        self.sent = true;
+        self.counters.commands_published += u64::from(sent.is_ok());
+        self.counters.publish_errors += u64::from(sent.is_err());
+        publish_ns
+    }
+
+    /// Wakes the valve driver for the command sent at this release, if one was.
+    fn notify_command(&mut self) {
+        if std::mem::take(&mut self.sent) {
+            let woke = counting_allocations(&mut self.counters.allocations_in_sends, || self.ports.command.notify());
+            self.counters.publish_errors += u64::from(woke.is_err());
+        }
+    }
+
+    /// Sends a cycle's telemetry, without an event: the logger and `finstack top` drain on
+    /// timers of their own, and a notification would cost the cycle a cross-core wake-up.
+    fn send_telemetry(&mut self, telemetry: TelemetrySample) {
+        let sent =
+            counting_allocations(&mut self.counters.allocations_in_sends, || self.ports.telemetry.send(telemetry));
+        self.counters.publish_errors += u64::from(sent.is_err());
+    }
+
+    fn report(&self) -> FinControllerReport {
+        let mut latency_ns = BTreeMap::new();
+        for (name, h) in
+            [("compute", &self.hist.compute), ("response", &self.hist.response), ("state_age", &self.hist.state_age)]
+        {
+            latency_ns.insert(name.to_string(), h.figures());
+        }
+        FinControllerReport {
+            id: self.id,
+            counters: self.counters,
+            latency_ns,
+            miss_events: self.miss_events.events().to_vec(),
+            following: self.followed,
+        }
+    }
+}
+
+impl ControllerLoop {
+    /// A loop for the one fin of `ports` (`cfg`'s `[fin] id`); allocates everything it will
+    /// ever need.
+    pub fn new(cfg: &Config, ports: ControllerPorts) -> Self {
+        Self::for_fins(cfg, vec![(cfg.fin.id, ports)])
+    }
+
+    /// A loop for every fin of `cfg` (`Config::fin_ids`), opening their ports on `ipc`.
+    pub fn open(cfg: &Config, ipc: &Ipc) -> Result<Self, IpcError> {
+        let ports = cfg
+            .fin_ids()
+            .into_iter()
+            .map(|id| Ok((id, ControllerPorts::open_fin(ipc, id)?)))
+            .collect::<Result<Vec<_>, IpcError>>()?;
+        Ok(Self::for_fins(cfg, ports))
+    }
+
+    /// A loop for the fins `(id, ports)`, in that order.
+    pub fn for_fins(cfg: &Config, fins: Vec<(u32, ControllerPorts)>) -> Self {
+        let period_ns = cfg.loop_.period_ns();
+        let settings = LoopSettings {
+            period_s: cfg.loop_.period_s,
+            period_ns,
+            deadline_ns: cfg.loop_.deadline_ns(),
+            last_k: cfg.loop_.last_k(),
+            lockstep: cfg.plant.mode == PlantMode::Lockstep,
+            stale_after_ns: u64::from(cfg.controller.stale_after_periods) * period_ns,
+            stale_after_periods: u64::from(cfg.controller.stale_after_periods),
+            max_abs_y_mm: cfg.controller.max_abs_y_mm,
+        };
+        let fins: Vec<FinLoop> = fins.into_iter().map(|(id, ports)| FinLoop::new(cfg, settings, id, ports)).collect();
+        Self {
+            settings,
+            steps: vec![FinStep::Done; fins.len()],
+            fins,
+            hist: ControllerHistograms::default(),
+            miss_events: OutlierLog::with_capacity(OUTLIER_CAPACITY),
+            skip_events: OutlierLog::with_capacity(OUTLIER_CAPACITY),
+            counters: ControllerCounters::default(),
+            clock: None,
+            done: false,
+        }
+    }
+
+    /// The fins this loop drives, in step order.
+    pub fn fin_ids(&self) -> Vec<u32> {
+        self.fins.iter().map(|f| f.id).collect()
+    }
+
+    /// Follow `source` from the start (and wait for it) on every fin, instead of the first
+    /// source that delivers a valid state; `None` restores that default.
+    pub fn set_initial_source(&mut self, source: Option<u32>) {
+        self.fins.iter_mut().for_each(|f| f.initial_source = source);
+    }
+
+    /// Waits (up to `timeout` in all) for the first state sample of every fin; returns the
+    /// fins that had none.
+    pub fn wait_for_first_states(&mut self, timeout: Duration) -> Result<Vec<u32>, IpcError> {
+        let end = now_ns() + timeout.as_nanos() as u64;
+        for fin in &mut self.fins {
+            loop {
+                fin.drain_states()?;
+                let now = now_ns();
+                if fin.newest.is_some() || now >= end || termination_requested() {
+                    break;
+                }
+                fin.ports.state.wait(Duration::from_nanos((end - now).min(50_000_000)))?;
+            }
+        }
+        Ok(self.fins.iter().filter(|f| f.newest.is_none()).map(|f| f.id).collect())
+    }
+
+    /// Waits (up to `timeout`) for the first state sample of every fin; returns whether each
+    /// had one.
+    pub fn wait_for_first_state(&mut self, timeout: Duration) -> Result<bool, IpcError> {
+        Ok(self.wait_for_first_states(timeout)?.is_empty())
+    }
+
+    /// Sets the first release t_0.
+    pub fn start(&mut self, t0_ns: u64) {
+        self.fins.iter_mut().for_each(|f| f.started_ns = t0_ns);
+        self.clock = Some(PeriodicClock::new(t0_ns, self.settings.period_ns));
+    }
+
+    /// Starts in the run `epoch`: at its first release when it has not begun yet, otherwise
+    /// (a restarted controller) at the next release to come, with the same reference time
+    /// and end. A resumed lockstep fin continues at the cycle of its plant's newest state.
+    pub fn start_in(&mut self, epoch: &RunEpoch) {
+        let now = now_ns();
+        if epoch.t0_ns > now {
+            return self.start(epoch.t0_ns);
+        }
+        let next = epoch.next_index_after(now);
+        let started_ns = epoch.t0_ns + next * epoch.period_ns;
+        self.clock = Some(PeriodicClock::starting_at(epoch.t0_ns, epoch.period_ns, next));
+        self.counters.resumed_at_k = Some(next);
+        let lockstep = self.settings.lockstep;
+        for f in &mut self.fins {
+            f.started_ns = started_ns;
+            f.k = if lockstep { f.newest.map_or(next, |s| s.k) } else { next };
+            f.counters.resumed_at_k = Some(f.k);
+            f.mode = Mode::Reseed;
+        }
+    }
+
+    /// Whether every fin has run its last cycle (k = round(duration/period)).
+    pub fn is_done(&self) -> bool {
+        self.done
+    }
+
+    /// The counters so far: the loop's releases, misses and skips, and the sum of its fins'
+    /// other counters.
+    pub fn counters(&self) -> ControllerCounters {
+        let mut c = ControllerCounters::default();
+        for f in &self.fins {
+            let x = &f.counters;
+            c.states_received += x.states_received;
+            c.stale_states += x.stale_states;
+            c.held_cycles += x.held_cycles;
+            c.lockstep_waits += x.lockstep_waits;
+            c.lockstep_stalls += x.lockstep_stalls;
+            c.publish_errors += x.publish_errors;
+            c.commands_published += x.commands_published;
+            c.allocations_in_sends += x.allocations_in_sends;
+            c.rejected_states.add(&x.rejected_states);
+            c.source_switches += x.source_switches;
+            c.missing_actuation_cycles += x.missing_actuation_cycles;
+            c.receive_errors += x.receive_errors;
+            c.refused_controls += x.refused_controls;
+        }
+        c.cycles = self.counters.cycles;
+        c.misses = self.counters.misses;
+        c.skipped_periods = self.counters.skipped_periods;
+        c.resumed_at_k = match self.fins.as_slice() {
+            [one] => one.counters.resumed_at_k,
+            _ => self.counters.resumed_at_k,
+        };
+        c
+    }
+
+    /// The loop's histograms so far.
+    pub fn histograms(&self) -> &ControllerHistograms {
+        &self.hist
+    }
+
+    /// Runs cycles until the last one, or until SIGINT/SIGTERM.
+    pub fn run(&mut self) -> Result<(), IpcError> {
+        while !self.done && !termination_requested() {
+            self.run_cycle()?;
+        }
+        Ok(())
+    }
+
+    /// Sleeps until the next release and runs one cycle.
+    pub fn run_cycle(&mut self) -> Result<(), IpcError> {
+        let rel = self.clock.as_mut().expect("start() before run_cycle()").wait();
+        if termination_requested() {
+            return Ok(());
+        }
+        self.run_released(rel)
+    }
+
+    /// The body of one cycle for a release that has already happened: every fin's step
+    /// (state, ADRC step, command sent), then every command notified, then every fin's
+    /// telemetry, then the loop's measures. `run_cycle` is `wait` + this; the criterion bench
+    /// times this alone.
+    pub fn run_released(&mut self, rel: Release) -> Result<(), IpcError> {
+        // Fault rehearsal: a stall of the stack's own, asked for by `--fault stall:…`.
+        let stall_ns = crate::rt::take_stall_request_ns();
+        if stall_ns > 0 {
+            crate::rt::burn_until_ns(now_ns() + stall_ns);
+        }
+        let skipped = self.counters.skipped_periods;
+        // The cycle index of this release: the emulated sample index of the first fin in
+        // lockstep, the release index in freerun.
+        let cycle_k = match self.fins.first() {
+            Some(f) if self.settings.lockstep => f.k,
+            _ => rel.index,
+        };
+        for (fin, step) in self.fins.iter_mut().zip(self.steps.iter_mut()) {
+            *step = fin.step(&rel, skipped)?;
+        }
+        self.fins.iter_mut().for_each(FinLoop::notify_command);
+        let mut last_publish_ns = None;
+        for (fin, step) in self.fins.iter_mut().zip(self.steps.iter()) {
+            if let FinStep::Ran { publish_ns, telemetry } = *step {
+                fin.send_telemetry(telemetry);
+                last_publish_ns = last_publish_ns.max(Some(publish_ns));
+                if telemetry.state_sample_ns != 0 {
+                    self.hist.state_age.record(rel.release_ns.saturating_sub(telemetry.state_sample_ns));
+                }
+            }
+        }
+        if let Some(publish_ns) = last_publish_ns {
+            let response = publish_ns - rel.release_ns;
+            self.hist.wake.record(rel.wake_ns - rel.release_ns);
+            self.hist.compute.record(publish_ns - rel.wake_ns);
+            self.hist.response.record(response);
+            if response > self.settings.deadline_ns {
+                self.counters.misses += 1;
+                self.miss_events.push(Outlier { k: cycle_k, release_ns: rel.release_ns, value_ns: response });
+            }
+            self.counters.cycles += 1;
+        }
+        self.done = self.fins.iter().all(|f| f.done);
+        self.finish_cycle(cycle_k, &rel);
+        Ok(())
+    }
+
+    /// Ends the cycle `k` released at `rel`: the next release is the first still to come;
+    /// the ones in between are skipped, counted and logged.
+    fn finish_cycle(&mut self, k: u64, rel: &Release) {
+        let end_ns = now_ns();
+        let skipped = self.clock.as_mut().expect("started").finish(end_ns);
+        if skipped > 0 {
+            self.counters.skipped_periods += skipped;
+            self.skip_events.push(Outlier { k, release_ns: rel.release_ns, value_ns: end_ns - rel.release_ns });
+        }
+    }
+
     /// The report of the run so far.
     pub fn report(&self, rt: RtReport, loop_allocations: Option<crate::rt::alloc::RtAllocStats>) -> ControllerReport {
         let mut latency_ns = BTreeMap::new();
         for (name, h) in self.named_histograms() {
             latency_ns.insert(name.to_string(), h.figures());
         }
+        let fins = if self.fins.len() > 1 { self.fins.iter().map(FinLoop::report).collect() } else { Vec::new() };
         ControllerReport {
             rt,
             period_ns: self.settings.period_ns,
             deadline_ns: self.settings.deadline_ns,
-            counters: self.counters,
+            counters: self.counters(),
             latency_ns,
             miss_events: self.miss_events.events().to_vec(),
             skip_events: self.skip_events.events().to_vec(),
             outliers_dropped: self.miss_events.dropped() + self.skip_events.dropped(),
             loop_allocations,
+            fins,
         }
     }
 

@@ -124,6 +124,25 @@ pub struct LoggerReport {
     /// report left by a killed logger says that samples after its last checkpoint are missing.
     #[serde(default)]
     pub finished: bool,
+    /// Several fins: each fin's trajectory file of this segment (`fins/<id>/trajectory.csv`,
+    /// `fins/<id>/trajectory.<n>.csv`) and its rows; `trajectory` and `trajectory_rows` above
+    /// are then the first fin's file and the rows of all. Empty for one fin.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub fins: Vec<FinTrajectoryFile>,
+}
+
+/// One fin's trajectory file of a logger segment (`logger.json`'s `fins`).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FinTrajectoryFile {
+    /// Fin id.
+    pub id: u32,
+    /// The file, relative to the run directory.
+    pub trajectory: String,
+    /// Rows written.
+    pub trajectory_rows: u64,
+    /// Telemetry rows not in the file because writing it failed.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub unwritten_trajectory_rows: u64,
 }
 
 fn is_zero(v: &u64) -> bool {
@@ -227,12 +246,27 @@ struct StealChannel {
     seq: u64,
 }
 
-/// The logger: four subscriptions, the MCAP writer and the trajectory file.
-pub struct Recorder {
+/// One fin's four subscriptions and its trajectory file.
+struct FinRecording {
+    id: u32,
     state: Channel<StateSample>,
     command: Channel<CommandSample>,
     valve: Channel<ValveSample>,
     telemetry: Channel<TelemetrySample>,
+    trajectory: CommitFile,
+    trajectory_path: PathBuf,
+    /// The file relative to the run directory.
+    trajectory_name: String,
+    rows: u64,
+    /// `rows` as of the last trajectory commit.
+    committed_rows: u64,
+    unwritten_rows: u64,
+}
+
+/// The logger: each fin's four subscriptions and trajectory file, the sentinels' stalls and
+/// the MCAP writer.
+pub struct Recorder {
+    fins: Vec<FinRecording>,
     /// One per core the stack uses: its sentinel's stalls.
     stalls: Vec<Channel<StallSample>>,
     /// One per core the stack uses: (core, MCAP channel, the steal time at the start, the
@@ -241,15 +275,11 @@ pub struct Recorder {
     mcap: mcap::Writer<SharedFile>,
     mcap_file: SharedFile,
     mcap_path: PathBuf,
-    trajectory: CommitFile,
-    trajectory_path: PathBuf,
     report_path: PathBuf,
     epoch_offset_ns: u64,
     report: LoggerReport,
     /// `report.topics` as of the last MCAP commit: what the file holds.
     committed_topics: BTreeMap<String, Vec<SourceCounts>>,
-    /// `report.trajectory_rows` as of the last trajectory commit.
-    committed_rows: u64,
     /// Whether the report could not be written (reported once).
     report_failed: bool,
 }
@@ -476,10 +506,18 @@ pub fn next_segment(dir: &Path) -> u32 {
 }
 
 impl Recorder {
-    /// Opens the four subscriptions and those of the sentinels of `cores`, and creates the
+    /// Opens the four subscriptions of each fin of `fins` (all without a listener: the
+    /// logger drains on its own timer) and those of the sentinels of `cores`, and creates the
     /// next segment's files in `dir`: `recording.mcap` and `trajectory.csv` for the first
-    /// logger of a run, `recording.<n>.mcap` and `trajectory.<n>.csv` for a restarted one.
-    pub fn new(ipc: &Ipc, dir: &Path, rt: Option<crate::rt::RtReport>, cores: &[usize]) -> Result<Self, RecorderError> {
+    /// logger of a run, `recording.<n>.mcap` and `trajectory.<n>.csv` for a restarted one;
+    /// for several fins each fin's trajectory is `fins/<id>/trajectory[.<n>].csv`.
+    pub fn new(
+        ipc: &Ipc,
+        dir: &Path,
+        rt: Option<crate::rt::RtReport>,
+        fins: &[u32],
+        cores: &[usize],
+    ) -> Result<Self, RecorderError> {
         std::fs::create_dir_all(dir).map_err(|e| write_err(dir, e))?;
         let segment = next_segment(dir);
         for n in 0..segment {
@@ -505,65 +543,110 @@ impl Recorder {
             .library("finstack")
             .create(mcap_file.clone())
             .map_err(|e| write_err(&mcap_path, e))?;
-        let fin = ipc.fin_id();
-        let channel_id = |mcap: &mut mcap::Writer<SharedFile>, path: &str, topic: &str, schema: serde_json::Value| {
-            let name = format!("finstack.{topic}");
-            let schema_id = mcap.add_schema(&name, "jsonschema", schema.to_string().as_bytes())?;
-            mcap.add_channel(schema_id, path, "json", &BTreeMap::new())
+        // One schema per topic, one channel per fin and topic.
+        let mut schemas: BTreeMap<&str, u16> = BTreeMap::new();
+        let mut open = |path: String, topic: &'static str, schema: serde_json::Value| {
+            let schema_id = match schemas.get(topic) {
+                Some(&id) => id,
+                None => {
+                    let name = format!("finstack.{topic}");
+                    let id = mcap
+                        .add_schema(&name, "jsonschema", schema.to_string().as_bytes())
+                        .map_err(|e| write_err(&mcap_path, e))?;
+                    schemas.insert(topic, id);
+                    id
+                }
+            };
+            mcap.add_channel(schema_id, &path, "json", &BTreeMap::new()).map_err(|e| write_err(&mcap_path, e))
         };
-        let mut open = |path: String, topic: &str, schema| {
-            channel_id(&mut mcap, &path, topic, schema).map_err(|e| write_err(&mcap_path, e))
-        };
-        let fin_path = |topic: &str| format!("/fin/{fin}/{topic}");
-        let state_id = open(fin_path(StateSample::TOPIC), StateSample::TOPIC, json_schema::<StateSample>("state"))?;
-        let command_id =
-            open(fin_path(CommandSample::TOPIC), CommandSample::TOPIC, json_schema::<CommandSample>("command"))?;
-        let valve_id = open(fin_path(ValveSample::TOPIC), ValveSample::TOPIC, json_schema::<ValveSample>("valve"))?;
-        let tel_id = open(
-            fin_path(TelemetrySample::TOPIC),
-            TelemetrySample::TOPIC,
-            json_schema::<TelemetrySample>("telemetry"),
-        )?;
+        let buf = MAX_SUBSCRIBER_BUFFER;
+        let several = fins.len() > 1;
+        let mut recordings = Vec::new();
+        for &fin in fins {
+            let fin_path = |topic: &str| format!("/fin/{fin}/{topic}");
+            let state = open(fin_path(StateSample::TOPIC), StateSample::TOPIC, json_schema::<StateSample>("state"))?;
+            let command =
+                open(fin_path(CommandSample::TOPIC), CommandSample::TOPIC, json_schema::<CommandSample>("command"))?;
+            let valve = open(fin_path(ValveSample::TOPIC), ValveSample::TOPIC, json_schema::<ValveSample>("valve"))?;
+            let telemetry = open(
+                fin_path(TelemetrySample::TOPIC),
+                TelemetrySample::TOPIC,
+                json_schema::<TelemetrySample>("telemetry"),
+            )?;
+            let name = segment_file("trajectory", "csv", segment);
+            let trajectory_name = if several { format!("fins/{fin}/{name}") } else { name };
+            let trajectory_path = dir.join(&trajectory_name);
+            if let Some(parent) = trajectory_path.parent() {
+                std::fs::create_dir_all(parent).map_err(|e| write_err(parent, e))?;
+            }
+            let mut trajectory =
+                CommitFile::create(&trajectory_path, Vec::new()).map_err(|e| write_err(&trajectory_path, e))?;
+            writeln!(trajectory, "{TRAJECTORY_HEADER}").map_err(|e| write_err(&trajectory_path, e))?;
+            recordings.push(FinRecording {
+                id: fin,
+                state: Channel { sub: ipc.quiet_subscriber_at(fin, buf)?, id: state },
+                command: Channel { sub: ipc.quiet_subscriber_at(fin, buf)?, id: command },
+                valve: Channel { sub: ipc.quiet_subscriber_at(fin, buf)?, id: valve },
+                telemetry: Channel { sub: ipc.quiet_subscriber_at(fin, buf)?, id: telemetry },
+                trajectory,
+                trajectory_path,
+                trajectory_name,
+                rows: 0,
+                committed_rows: 0,
+                unwritten_rows: 0,
+            });
+        }
         let steal_now = crate::rt::platform::steal_ns_per_cpu();
         let mut stalls = Vec::new();
         let mut steal = Vec::new();
         for &core in cores {
             let id = open(format!("/host/{core}/stall"), "stall", json_schema::<StallSample>("stall"))?;
-            stalls.push(Channel { sub: ipc.subscriber_at(core as u32, MAX_SUBSCRIBER_BUFFER)?, id });
+            stalls.push(Channel { sub: ipc.quiet_subscriber_at(core as u32, MAX_SUBSCRIBER_BUFFER)?, id });
             let id = open(format!("/host/{core}/steal"), "steal", json_schema::<StealSample>("steal"))?;
             let start_ns = steal_now.get(&core).copied().unwrap_or(0);
             steal.push(StealChannel { core, id, start_ns, last_ns: start_ns, seq: 0 });
         }
-        let trajectory_path = dir.join(segment_file("trajectory", "csv", segment));
-        let mut trajectory =
-            CommitFile::create(&trajectory_path, Vec::new()).map_err(|e| write_err(&trajectory_path, e))?;
-        writeln!(trajectory, "{TRAJECTORY_HEADER}").map_err(|e| write_err(&trajectory_path, e))?;
-        let buf = MAX_SUBSCRIBER_BUFFER;
-        Ok(Self {
-            state: Channel { sub: ipc.subscriber(buf)?, id: state_id },
-            command: Channel { sub: ipc.subscriber(buf)?, id: command_id },
-            valve: Channel { sub: ipc.subscriber(buf)?, id: valve_id },
-            telemetry: Channel { sub: ipc.subscriber(buf)?, id: tel_id },
+        let trajectory = recordings.first().map(|r| r.trajectory_name.clone()).unwrap_or_default();
+        let mut recorder = Self {
+            fins: recordings,
             stalls,
             steal,
             mcap,
             mcap_file,
             mcap_path,
-            trajectory,
-            trajectory_path,
             report_path: dir.join(segment_file("logger", "json", segment)),
             epoch_offset_ns: epoch_offset_ns(),
             report: LoggerReport {
                 rt,
                 segment,
                 recording: segment_file("recording", "mcap", segment),
-                trajectory: segment_file("trajectory", "csv", segment),
+                trajectory,
                 ..LoggerReport::default()
             },
             committed_topics: BTreeMap::new(),
-            committed_rows: 0,
             report_failed: false,
-        })
+        };
+        recorder.sync_trajectory_report();
+        Ok(recorder)
+    }
+
+    /// Copies each fin's trajectory counts into the report.
+    fn sync_trajectory_report(&mut self) {
+        let r = &mut self.report;
+        r.trajectory_rows = self.fins.iter().map(|f| f.rows).sum();
+        r.unwritten_trajectory_rows = self.fins.iter().map(|f| f.unwritten_rows).sum();
+        if self.fins.len() > 1 {
+            r.fins = self
+                .fins
+                .iter()
+                .map(|f| FinTrajectoryFile {
+                    id: f.id,
+                    trajectory: f.trajectory_name.clone(),
+                    trajectory_rows: f.rows,
+                    unwritten_trajectory_rows: f.unwritten_rows,
+                })
+                .collect();
+        }
     }
 
     /// Records until SIGINT/SIGTERM, then drains once more, closes the files and writes the
@@ -624,19 +707,22 @@ impl Recorder {
     }
 
     fn commit_trajectory(&mut self, last: bool) {
-        if self.trajectory.failed().is_some() {
-            return;
-        }
-        let r = if last { self.trajectory.commit_final() } else { self.trajectory.commit() };
-        match r {
-            Ok(()) => self.committed_rows = self.report.trajectory_rows,
-            Err(e) => {
-                report_write_error(&self.trajectory_path, &e.to_string());
-                self.report.unwritten_trajectory_rows += self.report.trajectory_rows - self.committed_rows;
-                self.report.trajectory_rows = self.committed_rows;
-                self.report.write_errors.push(format!("{}: {e}", self.report.trajectory));
+        for f in &mut self.fins {
+            if f.trajectory.failed().is_some() {
+                continue;
+            }
+            let r = if last { f.trajectory.commit_final() } else { f.trajectory.commit() };
+            match r {
+                Ok(()) => f.committed_rows = f.rows,
+                Err(e) => {
+                    report_write_error(&f.trajectory_path, &e.to_string());
+                    f.unwritten_rows += f.rows - f.committed_rows;
+                    f.rows = f.committed_rows;
+                    self.report.write_errors.push(format!("{}: {e}", f.trajectory_name));
+                }
             }
         }
+        self.sync_trajectory_report();
     }
 
     fn write_report_or_warn(&mut self) {
@@ -720,40 +806,32 @@ impl Recorder {
         Ok(())
     }
 
-    /// Drains every topic once.
+    /// Drains every topic of every fin once, and the sentinels' stalls.
     pub fn drain_all(&mut self) -> Result<(), RecorderError> {
-        for clear in [
-            self.state.sub.clear_events(),
-            self.command.sub.clear_events(),
-            self.valve.sub.clear_events(),
-            self.telemetry.sub.clear_events(),
-        ] {
-            clear?;
-        }
         let offset = self.epoch_offset_ns;
         let writing = !self.mcap_failed();
-        let writing_rows = self.trajectory.failed().is_none();
-        let Self { state, command, valve, telemetry, stalls, mcap, mcap_path, trajectory, report, .. } = self;
+        let Self { fins, stalls, mcap, mcap_path, report, .. } = self;
         let mut out = Sink { mcap, mcap_path, report, epoch_offset_ns: offset, writing };
         for stall in stalls.iter_mut() {
             drain_channel(stall, &mut out, |_| {})?;
         }
-        drain_channel(state, &mut out, |_| {})?;
-        drain_channel(command, &mut out, |_| {})?;
-        drain_channel(valve, &mut out, |_| {})?;
-        let mut rows = 0u64;
-        let mut unwritten_rows = 0u64;
-        drain_channel(telemetry, &mut out, |t: &TelemetrySample| {
-            if writing_rows {
-                // in memory until the commit: cannot fail
-                let _ = t.trajectory_row().write_csv(trajectory);
-                rows += 1;
-            } else {
-                unwritten_rows += 1;
-            }
-        })?;
-        self.report.trajectory_rows += rows;
-        self.report.unwritten_trajectory_rows += unwritten_rows;
+        for f in fins.iter_mut() {
+            drain_channel(&mut f.state, &mut out, |_| {})?;
+            drain_channel(&mut f.command, &mut out, |_| {})?;
+            drain_channel(&mut f.valve, &mut out, |_| {})?;
+            let writing_rows = f.trajectory.failed().is_none();
+            let (trajectory, rows, unwritten) = (&mut f.trajectory, &mut f.rows, &mut f.unwritten_rows);
+            drain_channel(&mut f.telemetry, &mut out, |t: &TelemetrySample| {
+                if writing_rows {
+                    // in memory until the commit: cannot fail
+                    let _ = t.trajectory_row().write_csv(trajectory);
+                    *rows += 1;
+                } else {
+                    *unwritten += 1;
+                }
+            })?;
+        }
+        self.sync_trajectory_report();
         Ok(())
     }
 
@@ -873,6 +951,8 @@ fn drain_channel<T: Recordable>(
 pub struct RecordedMessage {
     /// `state`, `command`, `valve` or `telemetry`.
     pub topic: String,
+    /// The fin of a `/fin/<id>/<topic>` channel (`None` for the host's channels).
+    pub fin: Option<u32>,
     /// The sample as recorded.
     pub value: serde_json::Value,
 }
@@ -893,9 +973,11 @@ pub fn read_recording(path: &Path) -> Vec<RecordedMessage> {
     stream
         .map_while(Result::ok)
         .filter_map(|msg| {
-            let topic = msg.channel.topic.rsplit('/').next().unwrap_or_default().to_string();
+            let channel = &msg.channel.topic;
+            let topic = channel.rsplit('/').next().unwrap_or_default().to_string();
+            let fin = channel.strip_prefix("/fin/").and_then(|r| r.split('/').next()).and_then(|id| id.parse().ok());
             let value = serde_json::from_slice(&msg.data).ok()?;
-            Some(RecordedMessage { topic, value })
+            Some(RecordedMessage { topic, fin, value })
         })
         .collect()
 }

@@ -11,13 +11,13 @@ use std::time::Duration;
 
 use crate::rt::{self, alloc as rt_alloc, latency};
 use crate::stack::claim::FinClaim;
-use crate::stack::controller::{ControllerLoop, ControllerPorts, RunEpoch};
+use crate::stack::controller::{ControllerLoop, RunEpoch};
 use crate::stack::hardware::HardwareDriver;
 use crate::stack::logger::Recorder;
 use crate::stack::plant::PlantEmulator;
 use crate::stack::process::{self, ProcessArgs, Role, Started};
 use crate::stack::sentinel::Sentinel;
-use crate::stack::valve_driver::ValveDriver;
+use crate::stack::valve_driver::ValveDrivers;
 use crate::wire::ipc::Ipc;
 
 /// How long a controller waits for the first state sample.
@@ -64,24 +64,29 @@ fn controller(args: &ProcessArgs) -> Result<(), ExitCode> {
     const NAME: &str = "fin-controller";
     let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
     let Started { cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, args, Role::Controller)?;
-    // One stack per fin: a launched controller holds its stack's claim (inherited), a
-    // hand-started one takes it; either way a fin owned by another stack is refused here.
-    let _claim = FinClaim::for_process(&cfg.ipc.prefix, cfg.fin.id, NAME).map_err(|e| fail(&e))?;
-    // One controller per fin: refuse to start beside a live one.
-    let node_name = crate::stack::controller::node_name(cfg.fin.id);
-    let owners = crate::wire::ipc::live_nodes_named(&cfg.ipc.prefix, &node_name).map_err(|e| fail(&e))?;
-    if let Some(pid) = owners.first() {
-        let msg = format!("fin {} is already controlled by {NAME} (pid {pid}); stop it first", cfg.fin.id);
-        return Err(fail(&msg));
+    // One stack per fin: a launched controller holds its stack's claims (inherited), a
+    // hand-started one takes them; either way a fin owned by another stack is refused here.
+    let fins = cfg.fin_ids();
+    let _claims = FinClaim::for_process_fins(&cfg.ipc.prefix, &fins, NAME).map_err(|e| fail(&e))?;
+    // One controller per fin: refuse to start beside a live one of any of these fins.
+    let owners = crate::wire::ipc::live_nodes_where(&cfg.ipc.prefix, |name| {
+        fins.iter().any(|&fin| crate::stack::controller::controls_fin(name, fin))
+    })
+    .map_err(|e| fail(&e))?;
+    if let Some((name, pid)) = owners.first() {
+        let fin = fins.iter().find(|&&f| crate::stack::controller::controls_fin(name, f)).expect("it matched");
+        return Err(fail(&format!("fin {fin} is already controlled by {name} (pid {pid}); stop it first")));
     }
+    let node_name = crate::stack::controller::node_name_of(&fins);
     let ipc = Ipc::open(&cfg.ipc.prefix, &node_name, cfg.fin.id).map_err(|e| fail(&e))?;
     rt::install_stall_injection();
-    let mut control = ControllerLoop::new(&cfg, ControllerPorts::open(&ipc).map_err(|e| fail(&e))?);
+    let mut control = ControllerLoop::open(&cfg, &ipc).map_err(|e| fail(&e))?;
     control.set_initial_source(args.follow);
     process::announce_ready(NAME);
-    if !control.wait_for_first_state(FIRST_STATE_TIMEOUT).map_err(|e| fail(&e))? {
+    let silent = control.wait_for_first_states(FIRST_STATE_TIMEOUT).map_err(|e| fail(&e))?;
+    if !silent.is_empty() {
         let which = args.follow.map_or("a plant or driver".to_string(), |id| format!("source {id}"));
-        return Err(fail(&format!("no state sample from {which} within 10 s")));
+        return Err(fail(&format!("no state sample from {which} within 10 s for fin(s) {silent:?}")));
     }
     // A restarted controller resumes the run an earlier instance began in this run directory.
     let epoch = match RunEpoch::resume(&args.out, &cfg) {
@@ -137,7 +142,7 @@ fn valve(args: &ProcessArgs) -> Result<(), ExitCode> {
     let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
     let Started { cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, args, Role::Valve)?;
     let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
-    let mut driver = ValveDriver::new(&cfg, &ipc).map_err(|e| fail(&e))?;
+    let mut driver = ValveDrivers::new(&cfg, &ipc).map_err(|e| fail(&e))?;
     process::announce_ready(NAME);
     let result = driver.run();
     let written = process::write_report(&args.out, "valve.json", &driver.report(rt_report))
@@ -184,7 +189,8 @@ fn logger(args: &ProcessArgs) -> Result<(), ExitCode> {
     let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
     let Started { cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, args, Role::Logger)?;
     let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
-    let recorder = Recorder::new(&ipc, &args.out, Some(rt_report), &cfg.rt.stack_cores()).map_err(|e| fail(&e))?;
+    let recorder =
+        Recorder::new(&ipc, &args.out, Some(rt_report), &cfg.fin_ids(), &cfg.rt.stack_cores()).map_err(|e| fail(&e))?;
     process::announce_ready(NAME);
     recorder.run().map(|_| ()).map_err(|e| fail(&e))
 }

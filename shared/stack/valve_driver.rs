@@ -32,7 +32,8 @@ pub struct ValveCounters {
     /// Non-finite commands rejected.
     pub rejected: u64,
     /// Commands from a publisher that is not this fin's controller (`finstack`'s node
-    /// `fin-controller-<id>`): counted, never applied, and they do not feed the watchdog.
+    /// `fin-controller-<id>`, or `fin-controller-<first>-<last>` of several fins with this
+    /// one among them): counted, never applied, and they do not feed the watchdog.
     pub foreign_publisher: u64,
     /// Commands clamped to the valve range.
     pub clamped: u64,
@@ -57,6 +58,25 @@ pub struct ValveReport {
     pub vented_on_exit: bool,
     /// Commands whose `actuation` exceeded the deadline (k, release, actuation).
     pub miss_events: Vec<Outlier>,
+    /// Several fins: each fin's own report (empty for one fin). The driver's `actuation`
+    /// above is then per wake-up: the latest of the fins' outputs applied in it.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub fins: Vec<FinValveReport>,
+}
+
+/// One fin of a several-fin valve driver in `valve.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FinValveReport {
+    /// Fin id.
+    pub id: u32,
+    /// The fin's counters.
+    pub counters: ValveCounters,
+    /// The fin's `actuation`.
+    pub latency_ns: std::collections::BTreeMap<String, LatencyFigures>,
+    /// Whether both of the fin's channels were vented when the driver stopped.
+    pub vented_on_exit: bool,
+    /// The fin's commands whose `actuation` exceeded the deadline.
+    pub miss_events: Vec<Outlier>,
 }
 
 /// Command publishers whose owner was looked up (a new publisher is looked up once).
@@ -65,7 +85,7 @@ pub const KNOWN_PUBLISHERS: usize = 8;
 /// The publishers of `fin/<id>/command` seen so far and whether each is the fin's controller.
 #[derive(Debug)]
 struct Publishers {
-    controller_node: String,
+    fin: u32,
     known: [Option<(PublisherId, bool)>; KNOWN_PUBLISHERS],
     next: usize,
 }
@@ -80,21 +100,24 @@ impl Publishers {
         }
         // A publisher already gone is remembered as foreign too: its queued samples must not
         // cost one registry look-up each.
-        let ok = commands.publisher_node_name(&id).is_some_and(|name| name == self.controller_node);
+        let ok = commands
+            .publisher_node_name(&id)
+            .is_some_and(|name| crate::stack::controller::controls_fin(&name, self.fin));
         self.known[self.next % KNOWN_PUBLISHERS] = Some((id, ok));
         self.next += 1;
         ok
     }
 }
 
-/// The valve driver.
+/// The valve driver of one fin (the driver process runs one per fin of its stack, see
+/// [`ValveDrivers`]).
 #[derive(Debug)]
 pub struct ValveDriver {
+    fin: u32,
     commands: TopicSubscriber<CommandSample>,
     publishers: Publishers,
     output: TopicPublisher<ValveSample>,
     max_v: f64,
-    period_ns: u64,
     deadline_ns: u64,
     source_id: u32,
     watchdog: Watchdog,
@@ -108,19 +131,21 @@ pub struct ValveDriver {
 }
 
 impl ValveDriver {
-    /// Opens the ports on `ipc` and sets up the driver for `cfg`.
-    pub fn new(cfg: &Config, ipc: &Ipc) -> Result<Self, IpcError> {
+    /// The driver of fin `id` on `ipc`'s node; `listening`: its command subscriber has a
+    /// listener (the one fin of a group the process waits on).
+    pub fn for_fin(cfg: &Config, ipc: &Ipc, id: u32, listening: bool) -> Result<Self, IpcError> {
         let period_ns = cfg.loop_.period_ns();
+        let commands = if listening {
+            ipc.subscriber_at::<CommandSample>(id, 64)?
+        } else {
+            ipc.quiet_subscriber_at::<CommandSample>(id, 64)?
+        };
         Ok(Self {
-            commands: ipc.subscriber::<CommandSample>(64)?,
-            publishers: Publishers {
-                controller_node: crate::stack::controller::node_name(ipc.fin_id()),
-                known: [None; KNOWN_PUBLISHERS],
-                next: 0,
-            },
-            output: ipc.publisher::<ValveSample>()?,
+            fin: id,
+            commands,
+            publishers: Publishers { fin: id, known: [None; KNOWN_PUBLISHERS], next: 0 },
+            output: ipc.publisher_at::<ValveSample>(id)?,
             max_v: cfg.valve.max_v,
-            period_ns,
             deadline_ns: cfg.loop_.deadline_ns(),
             source_id: cfg.valve.source_id,
             watchdog: Watchdog::new(u64::from(cfg.valve.watchdog_periods) * period_ns),
@@ -134,24 +159,10 @@ impl ValveDriver {
         })
     }
 
-    /// Runs until SIGINT/SIGTERM, then vents.
-    pub fn run(&mut self) -> Result<(), IpcError> {
-        while !termination_requested() {
-            let now = now_ns();
-            let wait_ns = match self.watchdog.deadline_ns() {
-                Some(d) if !self.tripped => d.saturating_sub(now).clamp(100_000, self.period_ns),
-                _ => self.period_ns,
-            };
-            self.commands.wait(Duration::from_nanos(wait_ns))?;
-            self.step()?;
-        }
-        self.vent(valve_flags::SHUTDOWN_VENTED);
-        Ok(())
-    }
-
     /// Applies the newest pending command of the fin's controller, or runs the watchdog when
-    /// there is none. Commands of any other publisher are counted and dropped.
-    pub fn step(&mut self) -> Result<(), IpcError> {
+    /// there is none. Commands of any other publisher are counted and dropped. Returns the
+    /// `actuation` of the command applied, if one was (and it was a cycle's, not a stand-in).
+    pub fn step(&mut self) -> Result<Option<u64>, IpcError> {
         // The newest command wins, except that a lockstep-stall hold never supersedes a real
         // command of the same wake-up: it only stands in while no cycle could run, and the
         // lockstep plant steps on the real one.
@@ -176,7 +187,7 @@ impl ValveDriver {
         match newest {
             Some(c) => {
                 self.counters.superseded += n - 1;
-                self.apply(c);
+                return Ok(self.apply(c));
             }
             None if self.watchdog.expired(now_ns()) => {
                 if !self.tripped {
@@ -188,10 +199,15 @@ impl ValveDriver {
             }
             None => {}
         }
-        Ok(())
+        Ok(None)
     }
 
-    fn apply(&mut self, c: CommandSample) {
+    /// When the watchdog next needs a look, ns (`None`: it has tripped, or no command came yet).
+    fn watchdog_due_ns(&self) -> Option<u64> {
+        self.watchdog.deadline_ns().filter(|_| !self.tripped)
+    }
+
+    fn apply(&mut self, c: CommandSample) -> Option<u64> {
         let mut flags = valve_flags::FROM_COMMAND;
         if c.flags & crate::wire::samples::command_flags::LOCKSTEP_STALL != 0 {
             flags |= valve_flags::LOCKSTEP_STALL;
@@ -212,7 +228,7 @@ impl ValveDriver {
         self.counters.applied += 1;
         if flags & valve_flags::LOCKSTEP_STALL != 0 {
             // A stand-in for a cycle that could not run yet: `actuation` is measured per cycle.
-            return;
+            return None;
         }
         let actuation = applied_ns.saturating_sub(c.release_ns);
         self.actuation.record(actuation);
@@ -220,6 +236,7 @@ impl ValveDriver {
             self.counters.misses += 1;
             self.miss_events.push(Outlier { k: c.k, release_ns: c.release_ns, value_ns: actuation });
         }
+        Some(actuation)
     }
 
     /// Both channels to 0 V, published with `flag`.
@@ -257,14 +274,138 @@ impl ValveDriver {
 
     /// The report of the run so far.
     pub fn report(&self, rt: RtReport) -> ValveReport {
-        let mut latency_ns = std::collections::BTreeMap::new();
-        latency_ns.insert("actuation".to_string(), self.actuation.figures());
+        let f = self.fin_report();
         ValveReport {
             rt,
+            counters: f.counters,
+            latency_ns: f.latency_ns,
+            vented_on_exit: f.vented_on_exit,
+            miss_events: f.miss_events,
+            fins: Vec::new(),
+        }
+    }
+
+    fn fin_report(&self) -> FinValveReport {
+        let mut latency_ns = std::collections::BTreeMap::new();
+        latency_ns.insert("actuation".to_string(), self.actuation.figures());
+        FinValveReport {
+            id: self.fin,
             counters: self.counters,
             latency_ns,
             vented_on_exit: self.channels == ValveChannels::VENTED,
             miss_events: self.miss_events.events().to_vec(),
+        }
+    }
+}
+
+/// `fin-valve` for the fins of its stack: one [`ValveDriver`] per fin, each with its own
+/// watchdog, in one process that blocks on its first fin's command event (the controller
+/// sends every fin's command before it notifies any), so that it wakes once per release.
+#[derive(Debug)]
+pub struct ValveDrivers {
+    fins: Vec<ValveDriver>,
+    period_ns: u64,
+    deadline_ns: u64,
+    /// Per wake-up with applied commands: the latest `actuation` among them.
+    actuation: LatencyHistogram,
+    miss_events: OutlierLog,
+    misses: u64,
+}
+
+impl ValveDrivers {
+    /// The drivers of every fin of `cfg` on `ipc`'s node.
+    pub fn new(cfg: &Config, ipc: &Ipc) -> Result<Self, IpcError> {
+        let fins = cfg
+            .fin_ids()
+            .into_iter()
+            .enumerate()
+            .map(|(i, id)| ValveDriver::for_fin(cfg, ipc, id, i == 0))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            fins,
+            period_ns: cfg.loop_.period_ns(),
+            deadline_ns: cfg.loop_.deadline_ns(),
+            actuation: LatencyHistogram::new(),
+            miss_events: OutlierLog::with_capacity(4096),
+            misses: 0,
+        })
+    }
+
+    /// Runs until SIGINT/SIGTERM, then vents every fin.
+    pub fn run(&mut self) -> Result<(), IpcError> {
+        while !termination_requested() {
+            let now = now_ns();
+            let due = self.fins.iter().filter_map(ValveDriver::watchdog_due_ns).min();
+            let wait_ns = due.map_or(self.period_ns, |d| d.saturating_sub(now).clamp(100_000, self.period_ns));
+            self.fins[0].commands.wait(Duration::from_nanos(wait_ns))?;
+            self.step()?;
+        }
+        for f in &mut self.fins {
+            f.vent(valve_flags::SHUTDOWN_VENTED);
+        }
+        Ok(())
+    }
+
+    /// One wake-up: every fin's step.
+    pub fn step(&mut self) -> Result<(), IpcError> {
+        let mut latest: Option<(u64, CommandSample)> = None;
+        for f in &mut self.fins {
+            if let Some(a) = f.step()? {
+                let c = f.last.expect("a command was applied");
+                if latest.is_none_or(|(l, _)| a > l) {
+                    latest = Some((a, c));
+                }
+            }
+        }
+        if let Some((a, c)) = latest {
+            self.actuation.record(a);
+            if a > self.deadline_ns {
+                self.misses += 1;
+                self.miss_events.push(Outlier { k: c.k, release_ns: c.release_ns, value_ns: a });
+            }
+        }
+        Ok(())
+    }
+
+    /// The `actuation` histogram: the fin's for one fin, per wake-up for several.
+    pub fn actuation(&self) -> &LatencyHistogram {
+        match self.fins.as_slice() {
+            [one] => one.actuation(),
+            _ => &self.actuation,
+        }
+    }
+
+    /// The report of the run so far: for one fin its own, for several the sum of their
+    /// counters (misses per wake-up) with each fin's report in `fins`.
+    pub fn report(&self, rt: RtReport) -> ValveReport {
+        if let [one] = self.fins.as_slice() {
+            return one.report(rt);
+        }
+        let fins: Vec<FinValveReport> = self.fins.iter().map(ValveDriver::fin_report).collect();
+        let mut counters = ValveCounters::default();
+        for f in &fins {
+            let c = &f.counters;
+            counters.commands += c.commands;
+            counters.applied += c.applied;
+            counters.superseded += c.superseded;
+            counters.watchdog_trips += c.watchdog_trips;
+            counters.watchdog_vent_samples += c.watchdog_vent_samples;
+            counters.rejected += c.rejected;
+            counters.foreign_publisher += c.foreign_publisher;
+            counters.clamped += c.clamped;
+            counters.publish_errors += c.publish_errors;
+            counters.samples_published += c.samples_published;
+        }
+        counters.misses = self.misses;
+        let mut latency_ns = std::collections::BTreeMap::new();
+        latency_ns.insert("actuation".to_string(), self.actuation.figures());
+        ValveReport {
+            rt,
+            counters,
+            latency_ns,
+            vented_on_exit: fins.iter().all(|f| f.vented_on_exit),
+            miss_events: self.miss_events.events().to_vec(),
+            fins,
         }
     }
 }

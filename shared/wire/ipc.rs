@@ -383,7 +383,22 @@ impl Ipc {
             .listener_builder()
             .create()
             .map_err(|source| IpcError::Listener { service: s.service.clone(), source })?;
-        Ok(TopicSubscriber { subscriber, listener, topic: T::TOPIC, pubsub: s.pubsub })
+        Ok(TopicSubscriber { subscriber, listener: Some(listener), topic: T::TOPIC, pubsub: s.pubsub })
+    }
+
+    /// A subscriber for `T`'s topic of `id` without a listener, for a reader that drains at
+    /// times of its own and never waits on this topic (a fin of a group whose process waits
+    /// on its first fin's event, or a port only drained at each release): no notification
+    /// queues up for it. [`TopicSubscriber::wait`] on it only sleeps.
+    pub fn quiet_subscriber_at<T: TopicSample>(&self, id: u32, buffer: usize) -> Result<TopicSubscriber<T>, IpcError> {
+        let s = self.services::<T>(id)?;
+        let subscriber = s
+            .pubsub
+            .subscriber_builder()
+            .buffer_size(buffer.clamp(1, MAX_SUBSCRIBER_BUFFER))
+            .create()
+            .map_err(|source| IpcError::Subscriber { service: s.service.clone(), source })?;
+        Ok(TopicSubscriber { subscriber, listener: None, topic: T::TOPIC, pubsub: s.pubsub })
     }
 }
 
@@ -439,7 +454,8 @@ impl<T: TopicSample> TopicPublisher<T> {
 /// Receives samples of one topic; blocks on the paired event instead of polling.
 pub struct TopicSubscriber<T: TopicSample> {
     subscriber: Subscriber<ipc::Service, T, ()>,
-    listener: Listener<ipc::Service>,
+    /// `None` for a quiet subscriber ([`Ipc::quiet_subscriber_at`]).
+    listener: Option<Listener<ipc::Service>>,
     topic: &'static str,
     pubsub: iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
 }
@@ -513,7 +529,11 @@ impl<T: TopicSample> TopicSubscriber<T> {
     /// Blocks until a publisher notifies or `timeout` passes, consuming the pending events.
     /// Returns whether an event arrived. Call [`TopicSubscriber::drain`] afterwards.
     pub fn wait(&self, timeout: Duration) -> Result<bool, IpcError> {
-        match self.listener.timed_wait(|_| {}, timeout) {
+        let Some(listener) = &self.listener else {
+            std::thread::sleep(timeout);
+            return Ok(false);
+        };
+        match listener.timed_wait(|_| {}, timeout) {
             Ok(n) => Ok(n > 0),
             // A signal (e.g. SIGTERM) interrupted the wait: the caller looks at its flags.
             Err(ListenerWaitError::InterruptSignal) => Ok(false),
@@ -523,15 +543,16 @@ impl<T: TopicSample> TopicSubscriber<T> {
 
     /// Consumes pending events without blocking.
     pub fn clear_events(&self) -> Result<(), IpcError> {
-        match self.listener.try_wait(|_| {}) {
+        let Some(listener) = &self.listener else { return Ok(()) };
+        match listener.try_wait(|_| {}) {
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
             Err(source) => Err(IpcError::Wait { topic: self.topic, source }),
         }
     }
 
-    /// The listener, to attach to a WaitSet.
-    pub fn listener(&self) -> &Listener<ipc::Service> {
-        &self.listener
+    /// The listener, to attach to a WaitSet (`None` for a quiet subscriber).
+    pub fn listener(&self) -> Option<&Listener<ipc::Service>> {
+        self.listener.as_ref()
     }
 }
 
@@ -628,21 +649,27 @@ pub fn remove_dead_nodes(prefix: &str) -> Result<u64, IpcError> {
 
 /// Process ids of the live nodes named `node_name` under `prefix` (other than this process).
 pub fn live_nodes_named(prefix: &str, node_name: &str) -> Result<Vec<u32>, IpcError> {
+    live_nodes_where(prefix, |name| name == node_name).map(|v| v.into_iter().map(|(_, pid)| pid).collect())
+}
+
+/// The names and process ids of the live nodes under `prefix` (other than this process)
+/// whose name satisfies `wanted`.
+pub fn live_nodes_where(prefix: &str, wanted: impl Fn(&str) -> bool) -> Result<Vec<(String, u32)>, IpcError> {
     init_iceoryx2_logging();
     let cfg = iceoryx2_config(prefix)?;
     let me = std::process::id();
-    let mut pids = Vec::new();
+    let mut nodes = Vec::new();
     Node::<ipc::Service>::list(&cfg, |state| {
         if let NodeState::Alive(view) = state {
             if let Some(d) = iceoryx2::node::NodeView::details(&view) {
                 let pid = d.process_id().value() as u32;
-                if d.name().as_str() == node_name && pid != me {
-                    pids.push(pid);
+                if wanted(d.name().as_str()) && pid != me {
+                    nodes.push((d.name().as_str().to_string(), pid));
                 }
             }
         }
         CallbackProgression::Continue
     })
     .map_err(|source| IpcError::NodeList { prefix: prefix.into(), source })?;
-    Ok(pids)
+    Ok(nodes)
 }
