@@ -1,5 +1,5 @@
-//! Figures (DESIGN.md §7): time-series panels, HdrHistogram percentile distributions and
-//! per-cycle timelines, each written as an SVG and a PNG that look the same and show readable
+//! Figures (DESIGN.md §7): time-series panels, HdrHistogram percentile distributions,
+//! per-cycle timelines, small multiples (one panel per fin) and heat maps (fin × time), each written as an SVG and a PNG that look the same and show readable
 //! text on a machine with no fonts installed.
 //!
 //! Text never depends on the viewer: DejaVu Sans (Bitstream Vera licence,
@@ -35,10 +35,18 @@ use crate::rt::latency::Hgrm;
 
 mod draw;
 mod format;
+mod heat_map;
 mod output;
+mod small_multiples;
 
 use draw::{render, Curve, PanelSpec, XAxis, XySpec};
 pub use format::{format_number, format_us, percentile_label, xml_escape};
+pub use heat_map::{
+    heat_map_plot, wave_color, HeatCell, HeatMapPlot, HeatRow, MAX_HEAT_COLUMNS, NO_DATA_COLOR, WAVE_COLOR_STOPS,
+};
+pub use small_multiples::{
+    small_multiples_plot, SmallMultiplesPlot, SmallPanel, MAX_SMALL_MULTIPLE_COLUMNS, SMALL_PANEL_HEIGHT_PX,
+};
 
 /// The embedded font: DejaVu Sans (Bitstream Vera licence, see `assets/fonts/`).
 pub const FONT_TTF: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");

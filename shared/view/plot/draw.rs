@@ -24,7 +24,7 @@ const LEGEND_ROW_PX: i32 = 27;
 /// plotters measures text (with the registered embedded font) taking its size as the line
 /// height, but writes it into the SVG as the em size: DejaVu Sans' line height (ascent −
 /// descent) is 2384 of its 2048 units per em, so the drawn text is this much wider than measured.
-const DRAWN_PER_MEASURED_WIDTH: f64 = 2384.0 / 2048.0;
+pub(super) const DRAWN_PER_MEASURED_WIDTH: f64 = 2384.0 / 2048.0;
 const LINE_WIDTH_PX: u32 = 2;
 
 pub(super) struct Curve {
@@ -68,7 +68,7 @@ pub(super) struct XySpec {
 
 type DrawResult = Result<(), String>;
 
-fn err(e: impl std::fmt::Display) -> String {
+pub(super) fn err(e: impl std::fmt::Display) -> String {
     e.to_string()
 }
 
@@ -213,7 +213,7 @@ fn y_range(panel: &PanelSpec) -> (f64, f64) {
 }
 
 /// `[lo, hi]` widened by `frac` of its span on each side (±1 around a single value).
-fn pad_range(lo: f64, hi: f64, frac: f64) -> (f64, f64) {
+pub(super) fn pad_range(lo: f64, hi: f64, frac: f64) -> (f64, f64) {
     if !lo.is_finite() || !hi.is_finite() {
         return (0.0, 1.0);
     }

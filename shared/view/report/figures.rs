@@ -1,6 +1,7 @@
 //! The report's figures: the paper's Figs. 9–12 and u with ±u_max from the trajectory, the
 //! latency percentile distribution from the `.hgrm` files and the per-cycle response from the
-//! recording. Each is named, titled and written through [`draw_figure`], so that every figure
+//! recording; for a several-fin directory also the tracking error of every fin as small
+//! multiples and the travelling wave as a fin × time heat map of z. Each is named, titled and written through [`draw_figure`], so that every figure
 //! lands in the same place with the same two files.
 
 use std::path::Path;
@@ -11,8 +12,9 @@ use crate::data::attribution::Cause;
 use crate::model::cycle::TrajectoryRow;
 use crate::rt::latency::Hgrm;
 use crate::view::plot::{
-    format_us, percentile_panels_plot, time_series_plot, timeline_plot, Panel, PercentilePanel, PlotError, RefLine,
-    Series, TimeSeriesPlot, TimelineMarks, TimelinePlot, TimelineSeries,
+    format_us, heat_map_plot, percentile_panels_plot, small_multiples_plot, time_series_plot, timeline_plot, HeatCell,
+    HeatMapPlot, HeatRow, Panel, PercentilePanel, PlotError, RefLine, Series, SmallMultiplesPlot, SmallPanel,
+    TimeSeriesPlot, TimelineMarks, TimelinePlot, TimelineSeries, MAX_HEAT_COLUMNS,
 };
 
 /// Measures that no deadline applies to, drawn in a panel of their own: `state_age` is about
@@ -27,6 +29,10 @@ pub(super) fn draw_all(run: &RunData, dir: &Path) -> Result<Vec<FigureFile>, Rep
         figures.push(tracking_figure(run, rows, dir)?);
         figures.push(observer_figure(run, rows, dir)?);
         figures.push(command_figure(run, rows, dir)?);
+    }
+    if run.fins.len() > 1 {
+        figures.push(fin_errors_figure(run, dir)?);
+        figures.push(wave_figure(run, dir)?);
     }
     if !run.hgrms.is_empty() {
         figures.push(latency_figure(run, dir)?);
@@ -90,6 +96,15 @@ fn trajectory_figure(
     })
 }
 
+/// Whose trajectory the paper's figures show: the run's name, and in a several-fin directory
+/// also the fin (the one with the largest max |r| after 1 s).
+fn subject(run: &RunData) -> String {
+    match run.focus_fin {
+        Some(id) => format!("{}, fin {id} (largest max |r| of {} fins)", run.name, run.fins.len()),
+        None => run.name.clone(),
+    }
+}
+
 /// A pair of lines at ±`y` that share `label` (and so one legend entry).
 fn plus_minus(label: &str, y: f64) -> Vec<RefLine<'_>> {
     vec![RefLine { label, y }, RefLine { label, y: -y }]
@@ -98,7 +113,7 @@ fn plus_minus(label: &str, y: f64) -> Vec<RefLine<'_>> {
 /// Paper Fig. 9 (sine) / Fig. 11 (steps): z_d and z against t, and the error r below.
 fn tracking_figure(run: &RunData, rows: &[TrajectoryRow], dir: &Path) -> Result<FigureFile, ReportError> {
     let fig_no = if run.is_step() { 11 } else { 9 };
-    let title = format!("{}: tracking z_d, z and error r (paper Fig. {fig_no})", run.name);
+    let title = format!("{}: tracking z_d, z and error r (paper Fig. {fig_no})", subject(run));
     let bound_label = format!("±{PAPER_ERROR_BOUND_MM} mm (paper's bound after 1 s)");
     // the paper's bound is a claim about the sine only
     let bounds = if run.is_step() { vec![] } else { plus_minus(&bound_label, PAPER_ERROR_BOUND_MM) };
@@ -116,7 +131,7 @@ fn tracking_figure(run: &RunData, rows: &[TrajectoryRow], dir: &Path) -> Result<
 /// Paper Fig. 10 / Fig. 12: the ESO estimate ẑ1 against the output z, and ẑ2 below.
 fn observer_figure(run: &RunData, rows: &[TrajectoryRow], dir: &Path) -> Result<FigureFile, ReportError> {
     let fig_no = if run.is_step() { 12 } else { 10 };
-    let title = format!("{}: ESO estimates ẑ1 against z, and ẑ2 (paper Fig. {fig_no})", run.name);
+    let title = format!("{}: ESO estimates ẑ1 against z, and ẑ2 (paper Fig. {fig_no})", subject(run));
     let panels = vec![
         TrajectoryPanel {
             y_label: "position (mm)",
@@ -135,13 +150,66 @@ fn observer_figure(run: &RunData, rows: &[TrajectoryRow], dir: &Path) -> Result<
 /// The command u(t) with the saturation limits ±u_max_v of `[controller]` (none without
 /// `config.toml`).
 fn command_figure(run: &RunData, rows: &[TrajectoryRow], dir: &Path) -> Result<FigureFile, ReportError> {
-    let title = format!("{}: control input u and saturation limits ±u_max", run.name);
+    let title = format!("{}: control input u and saturation limits ±u_max", subject(run));
     let u_max = run.config.as_ref().map(|c| c.u_max_v);
     let label = u_max.map(|m| format!("±u_max = {m} V")).unwrap_or_default();
     let limits = u_max.map_or(vec![], |m| plus_minus(&label, m));
     let panels =
         vec![TrajectoryPanel { y_label: "u (V)", series: vec![("u (command)", |r| r.u_v)], ref_lines: limits }];
     trajectory_figure(dir, "command", title, rows, panels)
+}
+
+/// The tracking error r of every fin, one small panel each on shared axes, with the paper's
+/// ±5 mm bound for a sine.
+fn fin_errors_figure(run: &RunData, dir: &Path) -> Result<FigureFile, ReportError> {
+    let title = format!("{}: tracking error r per fin ({} fins, shared axes)", run.name, run.fins.len());
+    let columns: Vec<(String, Vec<f64>, Vec<f64>)> = run
+        .fins
+        .iter()
+        .map(|f| {
+            (format!("fin {}", f.id), f.rows.iter().map(|r| r.t_s).collect(), f.rows.iter().map(|r| r.r_mm).collect())
+        })
+        .collect();
+    let bound_label = format!("±{PAPER_ERROR_BOUND_MM} mm (paper's bound after 1 s)");
+    let bounds = if run.is_step() { vec![] } else { plus_minus(&bound_label, PAPER_ERROR_BOUND_MM) };
+    draw_figure(dir, "fin_errors", title, |title, svg, png| {
+        let plot = SmallMultiplesPlot {
+            title,
+            x_label: "t (s)",
+            y_label: "r (mm)",
+            series_label: "r = z_d − z",
+            panels: columns.iter().map(|(caption, x, y)| SmallPanel { caption, x, y }).collect(),
+            ref_lines: bounds.clone(),
+        };
+        small_multiples_plot(&plot, svg, png)
+    })
+}
+
+/// The travelling wave: z of every fin against t as a heat map, fin 0 on top, each cell the
+/// mean z of its cycles.
+fn wave_figure(run: &RunData, dir: &Path) -> Result<FigureFile, ReportError> {
+    let period_s = |rows: &[TrajectoryRow]| {
+        run.config.as_ref().map(|c| c.period_s).or_else(|| Some(rows.get(1)?.t_s - rows.first()?.t_s)).unwrap_or(0.0)
+    };
+    let cells: Vec<Vec<HeatCell>> = run
+        .fins
+        .iter()
+        .map(|f| {
+            let t: Vec<f64> = f.rows.iter().map(|r| r.t_s).collect();
+            let z: Vec<f64> = f.rows.iter().map(|r| r.y_mm).collect();
+            HeatCell::binned(&t, &z, period_s(&f.rows), MAX_HEAT_COLUMNS)
+        })
+        .collect();
+    let wave = match &run.config {
+        Some(c) if !c.steps => format!(", phase step {:.1}° per fin", c.phase_step_rad.to_degrees()),
+        _ => String::new(),
+    };
+    let title = format!("{}: travelling wave, z per fin against t{wave}", run.name);
+    draw_figure(dir, "wave", title, |title, svg, png| {
+        let rows = run.fins.iter().zip(&cells).map(|(f, cells)| HeatRow { label: f.id.to_string(), cells }).collect();
+        let plot = HeatMapPlot { title, x_label: "t (s)", y_label: "fin", value_label: "z (mm)", rows };
+        heat_map_plot(&plot, svg, png)
+    })
 }
 
 /// A labelled percentile distribution.

@@ -111,16 +111,28 @@ fn tracking_html(s: &RunSummary, run: &RunData) -> String {
     let t = &s.tracking;
     let figure = |v: f64| if t.no_data_after_1s() { "no data (run shorter than 1 s)".to_string() } else { mm(v) };
     let mut rows = vec![
-        ("max |r| after 1 s", figure(t.max_abs_error_after_1s_mm)),
-        ("RMS r after 1 s", figure(t.rms_error_after_1s_mm)),
-        ("max |ẑ1 − z| after 1 s", figure(t.max_abs_observer_error_after_1s_mm)),
+        ("max |r| after 1 s".to_string(), figure(t.max_abs_error_after_1s_mm)),
+        ("RMS r after 1 s".to_string(), figure(t.rms_error_after_1s_mm)),
+        ("max |ẑ1 − z| after 1 s".to_string(), figure(t.max_abs_observer_error_after_1s_mm)),
     ];
     if let (Some(cfg), Some(traj)) = (&run.config, &run.trajectory) {
         let m = cfg.u_max_v;
         let sat = traj.iter().filter(|r| r.u_v.abs() >= m - 1e-9).count();
-        rows.push(("cycles with u at ±u_max", format!("{sat} of {}", traj.len())));
+        let label = match run.focus_fin {
+            Some(id) => format!("cycles with u at ±u_max (fin {id})"),
+            None => "cycles with u at ±u_max".to_string(),
+        };
+        rows.push((label, format!("{sat} of {}", traj.len())));
     }
     let mut html = "<h2>Tracking</h2>\n".to_string();
+    if let Some(id) = run.focus_fin.filter(|_| !s.fins.is_empty()) {
+        let _ = writeln!(
+            html,
+            "<p class=\"meta\">{} fins: the figures in this table are the worst fin's (fin {id}, the largest max |r| \
+             after 1 s); each fin's are in the table below.</p>",
+            s.fins.len()
+        );
+    }
     if !t.steps.is_empty() {
         // A step reference is judged by its steps; max |r| there is mostly the step size.
         let steps: Vec<Vec<String>> = t
@@ -144,8 +156,47 @@ fn tracking_html(s: &RunSummary, run: &RunData) -> String {
         html += "<h3>Whole run</h3>\n<p class=\"meta\">r jumps by the step size at every step, so max |r| is \
                  mostly the largest step.</p>\n";
     }
+    let rows: Vec<(&str, String)> = rows.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
     html += &kv_table(&rows);
+    html += &fins_html(s);
     html
+}
+
+/// The tracking of each fin of a several-fin run (`summary.json` `fins`); empty for one fin.
+fn fins_html(s: &RunSummary) -> String {
+    if s.fins.is_empty() {
+        return String::new();
+    }
+    let opt = |v: Option<u64>| v.map_or("—".to_string(), |v| v.to_string());
+    let rows: Vec<Vec<String>> = s
+        .fins
+        .iter()
+        .map(|f| {
+            let t = &f.tracking;
+            let mm = |v: f64| if t.no_data_after_1s() { "no data".to_string() } else { format!("{v:.4}") };
+            vec![
+                f.id.to_string(),
+                f.cycles.to_string(),
+                mm(t.max_abs_error_after_1s_mm),
+                mm(t.rms_error_after_1s_mm),
+                mm(t.max_abs_observer_error_after_1s_mm),
+                opt(f.held_cycles),
+                opt(f.misses),
+                f.trajectory.clone(),
+            ]
+        })
+        .collect();
+    let headers = [
+        "fin",
+        "cycles",
+        "max |r| after 1 s (mm)",
+        "RMS r after 1 s (mm)",
+        "max |ẑ1 − z| after 1 s (mm)",
+        "held cycles",
+        "misses",
+        "trajectory",
+    ];
+    format!("<h3 id=\"fins\">Tracking per fin</h3>\n{}", table(&headers, &rows))
 }
 
 /// Latency per measure: from `summary.json`, else from the `.hgrm` files themselves.

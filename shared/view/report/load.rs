@@ -48,6 +48,8 @@ pub(super) struct ConfigFacts {
     pub(super) steps: bool,
     /// `[controller] discretization`.
     pub(super) discretization: String,
+    /// `[fins] phase_step_rad`: the travelling wave's phase lag from one fin to the next, rad.
+    pub(super) phase_step_rad: f64,
 }
 
 impl ConfigFacts {
@@ -60,6 +62,7 @@ impl ConfigFacts {
             u_max_v: c.controller.u_max_v,
             steps: matches!(c.reference, crate::config::ReferenceConfig::Steps { .. }),
             discretization: format!("{:?}", c.controller.discretization).to_lowercase(),
+            phase_step_rad: c.fins.phase_step_rad,
         }
     }
 
@@ -84,6 +87,7 @@ impl ConfigFacts {
             u_max_v: num("controller", "u_max_v").unwrap_or(d.u_max_v),
             steps: text_of("reference", "kind").is_some_and(|k| k == "steps"),
             discretization: text_of("controller", "discretization").unwrap_or(d.discretization),
+            phase_step_rad: num("fins", "phase_step_rad").unwrap_or(d.phase_step_rad),
         })
     }
 }
@@ -101,12 +105,24 @@ fn read_config(path: &Path) -> Result<(ConfigFacts, Option<String>), ReportError
     }
 }
 
+/// One fin of a several-fin run directory: `fins/<id>/trajectory.csv` (and its segments).
+pub(super) struct FinTrajectory {
+    pub(super) id: u32,
+    pub(super) rows: Vec<TrajectoryRow>,
+}
+
 /// Everything found in a run directory; `None` / empty for what is absent.
 pub(super) struct RunData {
     pub(super) dir: PathBuf,
     pub(super) name: String,
     pub(super) config: Option<ConfigFacts>,
+    /// `trajectory.csv`; in a several-fin directory, the rows of [`RunData::focus_fin`].
     pub(super) trajectory: Option<Vec<TrajectoryRow>>,
+    /// A several-fin directory: every fin's trajectory, in fin order (empty for one fin).
+    pub(super) fins: Vec<FinTrajectory>,
+    /// A several-fin directory: the fin whose rows are `trajectory` (the paper's figures):
+    /// the one with the largest max |r| after 1 s in `summary.json`, else the first.
+    pub(super) focus_fin: Option<u32>,
     pub(super) summary: Option<RunSummary>,
     pub(super) hgrms: Vec<(String, Hgrm)>,
     /// Telemetry topic → cycles, from `recording.mcap`.
@@ -126,26 +142,13 @@ impl RunData {
             notes.extend(note);
             facts
         });
-        // trajectory.csv plus the segments of restarted loggers (trajectory.1.csv, …), one row
-        // per cycle
-        let mut trajectory: Option<Vec<TrajectoryRow>> = None;
-        for n in 0.. {
-            let name = crate::stack::logger::segment_file("trajectory", "csv", n);
-            let Some(rows) = optional(dir, &name, |p| {
-                let file =
-                    std::fs::File::open(p).map_err(|source| ReportError::Read { path: p.to_path_buf(), source })?;
-                read_trajectory(BufReader::new(file)).map_err(|e| parse_err(p, e))
-            })?
-            else {
-                break;
-            };
-            trajectory.get_or_insert_with(Vec::new).extend(rows);
-        }
-        if let Some(rows) = &mut trajectory {
-            rows.sort_by_key(|r| r.k);
-            rows.dedup_by_key(|r| r.k);
-        }
+        let mut trajectory = read_trajectory_segments(dir)?;
         let summary = optional(dir, "summary.json", |p| RunSummary::read(p).map_err(|e| parse_err(p, e)))?;
+        let fins = read_fins(dir, summary.as_ref())?;
+        let focus_fin = focus_fin(&fins, summary.as_ref());
+        if trajectory.is_none() {
+            trajectory = focus_fin.and_then(|id| fins.iter().find(|f| f.id == id)).map(|f| f.rows.clone());
+        }
         let bench: Option<serde_json::Value> =
             optional(dir, "bench.json", |p| serde_json::from_str(&read_text(p)?).map_err(|e| parse_err(p, e)))?;
         let mut telemetry: BTreeMap<String, Vec<CycleResponse>> = BTreeMap::new();
@@ -174,7 +177,19 @@ impl RunData {
             .or_else(|| config.as_ref().map(|c| c.name.clone()))
             .or_else(|| bench.as_ref().and_then(|b| b.get("config")?.as_str().map(String::from)))
             .unwrap_or_else(|| dir.file_name().map_or("run".into(), |n| n.to_string_lossy().into_owned()));
-        Ok(Self { dir: dir.to_path_buf(), name, config, trajectory, summary, hgrms, telemetry, bench, notes })
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            name,
+            config,
+            trajectory,
+            fins,
+            focus_fin,
+            summary,
+            hgrms,
+            telemetry,
+            bench,
+            notes,
+        })
     }
 
     /// True for a step reference (Figs. 11–12), false for a sine (Figs. 9–10).
@@ -192,6 +207,75 @@ impl RunData {
         let from_config = || self.config.as_ref().map(|c| (c.deadline_s * 1e9).round() as u64);
         from_summary.or_else(from_bench).or_else(from_config).map(|ns| ns as f64 / 1000.0)
     }
+}
+
+/// `trajectory.csv` of `dir` plus the segments of restarted loggers (`trajectory.1.csv`, …),
+/// one row per cycle; `None` when there is no `trajectory.csv`.
+fn read_trajectory_segments(dir: &Path) -> Result<Option<Vec<TrajectoryRow>>, ReportError> {
+    let mut trajectory: Option<Vec<TrajectoryRow>> = None;
+    for n in 0.. {
+        let name = crate::stack::logger::segment_file("trajectory", "csv", n);
+        let Some(rows) = optional(dir, &name, |p| {
+            let file = std::fs::File::open(p).map_err(|source| ReportError::Read { path: p.to_path_buf(), source })?;
+            read_trajectory(BufReader::new(file)).map_err(|e| parse_err(p, e))
+        })?
+        else {
+            break;
+        };
+        trajectory.get_or_insert_with(Vec::new).extend(rows);
+    }
+    if let Some(rows) = &mut trajectory {
+        rows.sort_by_key(|r| r.k);
+        rows.dedup_by_key(|r| r.k);
+    }
+    Ok(trajectory)
+}
+
+/// The fins of a several-fin directory, in fin order: those `summary.json` lists (its
+/// `fins[].trajectory`), else every `fins/<id>/` holding a `trajectory.csv`. A fin listed
+/// in the summary whose trajectory is missing is an error naming the file.
+fn read_fins(dir: &Path, summary: Option<&RunSummary>) -> Result<Vec<FinTrajectory>, ReportError> {
+    let listed: Vec<(u32, PathBuf)> = match summary.filter(|s| !s.fins.is_empty()) {
+        Some(s) => s.fins.iter().map(|f| (f.id, dir.join(&f.trajectory))).collect(),
+        None => {
+            let fins_dir = dir.join("fins");
+            let Ok(rd) = std::fs::read_dir(&fins_dir) else { return Ok(Vec::new()) };
+            let mut found = Vec::new();
+            for entry in rd {
+                let entry = entry.map_err(|source| ReportError::Read { path: fins_dir.clone(), source })?;
+                let id = entry.file_name().to_str().and_then(|n| n.parse::<u32>().ok());
+                let path = entry.path().join("trajectory.csv");
+                if let (Some(id), true) = (id, path.is_file()) {
+                    found.push((id, path));
+                }
+            }
+            found
+        }
+    };
+    let mut fins = Vec::with_capacity(listed.len());
+    for (id, path) in listed {
+        let fin_dir = path.parent().unwrap_or(dir);
+        let rows = read_trajectory_segments(fin_dir)?.ok_or_else(|| ReportError::Read {
+            path: path.clone(),
+            source: std::io::Error::new(std::io::ErrorKind::NotFound, "summary.json lists it, but it is absent"),
+        })?;
+        fins.push(FinTrajectory { id, rows });
+    }
+    fins.sort_by_key(|f| f.id);
+    Ok(fins)
+}
+
+/// The fin the paper's figures show in a several-fin directory: the largest max |r| after
+/// 1 s of `summary.json` (the fin behind its top-level `tracking`), else the first fin.
+fn focus_fin(fins: &[FinTrajectory], summary: Option<&RunSummary>) -> Option<u32> {
+    let worst = summary.and_then(|s| {
+        s.fins
+            .iter()
+            .filter(|f| fins.iter().any(|t| t.id == f.id))
+            .max_by(|a, b| a.tracking.max_abs_error_after_1s_mm.total_cmp(&b.tracking.max_abs_error_after_1s_mm))
+            .map(|f| f.id)
+    });
+    worst.or_else(|| fins.first().map(|f| f.id))
 }
 
 /// `f(dir/name)` if that file exists, else `None`.

@@ -49,8 +49,8 @@ pub enum ReportError {
         /// The path given.
         path: PathBuf,
     },
-    /// Neither `trajectory.csv` nor any `.hgrm` file is there.
-    #[error("{dir}: nothing to report (no trajectory.csv and no .hgrm file)")]
+    /// Neither `trajectory.csv`, nor `fins/<id>/trajectory.csv`, nor any `.hgrm` file is there.
+    #[error("{dir}: nothing to report (no trajectory.csv, no fins/<id>/trajectory.csv and no .hgrm file)")]
     NothingToReport {
         /// The run directory.
         dir: PathBuf,
