@@ -112,7 +112,9 @@ enum Cmd {
     Top {
         #[command(flatten)]
         cfg: ConfigArg,
-        /// Fins to show, e.g. `--fins 0,1,2` (default: the config's `[fin] id`).
+        /// Fins to show, e.g. `--fins 0,1,2` (default: the config's fins, `[fin] id` onwards,
+        /// `[fins] count` of them). Several fins are shown as a row each (mode, r, response
+        /// p99, misses, a sparkline of r) beside a fin × time heat map of z.
         #[arg(long, value_delimiter = ',')]
         fins: Vec<u32>,
         /// Screen refresh interval, ms.
@@ -494,7 +496,7 @@ pub fn main() -> ExitCode {
             Ok(())
         }),
         Cmd::Top { cfg, fins, refresh_ms } => load(&cfg).and_then(|cfg| {
-            let fins = if fins.is_empty() { vec![cfg.fin.id] } else { fins };
+            let fins = if fins.is_empty() { cfg.fin_ids() } else { fins };
             let refresh = std::time::Duration::from_millis(refresh_ms);
             let (core, deadline) = (cfg.rt.controller_core, cfg.loop_.deadline_ns());
             crate::view::top::run_top(&cfg.ipc.prefix, &fins, refresh, core, deadline).map_err(|e| {

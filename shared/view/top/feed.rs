@@ -7,14 +7,34 @@ use crate::wire::ipc::{Ipc, TopicSubscriber, MAX_SUBSCRIBER_BUFFER};
 use crate::wire::samples::{StallSample, TelemetrySample};
 
 /// One fin's subscription. Declared before the node so that it is dropped first.
-pub(super) struct Feed {
+struct Feed {
     subscriber: TopicSubscriber<TelemetrySample>,
     /// The first feed's: `host/<controller core>/stall`.
     stalls: Option<TopicSubscriber<StallSample>>,
     ipc: Ipc,
 }
 
-pub(super) fn open_feeds(prefix: &str, fins: &[u32], controller_core: u32) -> Result<Vec<Feed>, TopError> {
+/// What `finstack top` subscribes to: `fin/<id>/telemetry` of each fin (one iceoryx2 node
+/// each, named [`NODE_NAME`]) and `host/<controller core>/stall`. Usable without a terminal:
+/// open, then [`TopFeeds::drain`] into a [`TopState`] and render it headless.
+pub struct TopFeeds {
+    feeds: Vec<Feed>,
+}
+
+impl TopFeeds {
+    /// Subscribes to the telemetry of `fins` under the iceoryx2 `prefix`, and to the stalls of
+    /// the sentinel of `controller_core`.
+    pub fn open(prefix: &str, fins: &[u32], controller_core: u32) -> Result<Self, TopError> {
+        open_feeds(prefix, fins, controller_core).map(|feeds| Self { feeds })
+    }
+
+    /// Drains every feed into `state`, the stalls first; returns the telemetry samples taken.
+    pub fn drain(&self, state: &mut TopState) -> Result<usize, TopError> {
+        drain_feeds(&self.feeds, state)
+    }
+}
+
+fn open_feeds(prefix: &str, fins: &[u32], controller_core: u32) -> Result<Vec<Feed>, TopError> {
     fins.iter()
         .enumerate()
         .map(|(i, &fin)| {
@@ -30,8 +50,7 @@ pub(super) fn open_feeds(prefix: &str, fins: &[u32], controller_core: u32) -> Re
         .collect()
 }
 
-/// Drains every feed into `state`, the stalls first; returns the telemetry samples taken.
-pub(super) fn drain_feeds(feeds: &[Feed], state: &mut TopState) -> Result<usize, TopError> {
+fn drain_feeds(feeds: &[Feed], state: &mut TopState) -> Result<usize, TopError> {
     for stalls in feeds.iter().filter_map(|f| f.stalls.as_ref()) {
         stalls.drain(|s| state.observe_stall(&s))?;
     }

@@ -6,8 +6,11 @@
 //!
 //! - the model, [`TopState`] (`model`): pure, fed with
 //!   [`TelemetrySample`](crate::wire::samples::TelemetrySample)s and a clock, no IPC;
-//! - the view, [`render`] (and [`render_to_string`] for headless use) (`view`);
-//! - the terminal loop, [`run_top`]: subscribes (`feed`), drains, redraws every `refresh`,
+//! - the view, [`render`] (and [`render_to_string`] / [`render_to_buffer`] for headless use)
+//!   (`view`): one fin's panel, or for several fins a row per fin beside a fin × time heat
+//!   map of z (`rows`);
+//! - the feeds, [`TopFeeds`]: the iceoryx2 subscriptions, drained into the model (`feed`);
+//! - the terminal loop, [`run_top`]: subscribes, drains, redraws every `refresh`,
 //!   quits on q, Esc or Ctrl-C and restores the terminal on every way out (`terminal`).
 //!
 //! ```
@@ -33,11 +36,14 @@ use crate::wire::ipc::IpcError;
 
 mod feed;
 mod model;
+mod rows;
 mod terminal;
 mod view;
 
+pub use feed::TopFeeds;
 pub use model::{FinView, Mode, TopState, WindowFigures, HISTORY_POINTS, HISTORY_STEP_NS, WINDOW_NS};
-pub use view::{header_line, render, render_to_string, sparkline_levels, QUIT_HINT, SPARK_BARS};
+pub use rows::{focus_fin, heat_cells, HEAT_COLUMN_NS};
+pub use view::{header_line, render, render_to_buffer, render_to_string, sparkline_levels, QUIT_HINT, SPARK_BARS};
 
 /// Shortest accepted refresh interval.
 pub const MIN_REFRESH: Duration = Duration::from_millis(10);
@@ -82,12 +88,12 @@ fn terminal_err(op: &'static str) -> impl FnOnce(std::io::Error) -> TopError {
 
 fn event_loop(
     tui: &mut Terminal<CrosstermBackend<Stdout>>,
-    feeds: &[feed::Feed],
+    feeds: &TopFeeds,
     state: &mut TopState,
     refresh: Duration,
 ) -> Result<(), TopError> {
     loop {
-        feed::drain_feeds(feeds, state)?;
+        feeds.drain(state)?;
         state.advance(crate::rt::now_ns());
         tui.draw(|frame| render(frame, state)).map_err(terminal_err("draw"))?;
         if terminal::wait_for_quit(refresh)? || crate::rt::termination_requested() {
@@ -131,7 +137,7 @@ pub fn run_top(
 
 /// Opens the feeds and runs the view until the user quits; the nodes are dropped on return.
 fn watch(prefix: &str, fins: &[u32], refresh: Duration, state: &mut TopState) -> Result<(), TopError> {
-    let feeds = feed::open_feeds(prefix, fins, state.controller_core())?;
+    let feeds = TopFeeds::open(prefix, fins, state.controller_core())?;
     crate::rt::install_termination_handler();
     let _screen = terminal::Screen::enter()?;
     let mut tui = Terminal::new(CrosstermBackend::new(std::io::stdout())).map_err(terminal_err("open the terminal"))?;

@@ -76,6 +76,10 @@ pub struct FinView {
     history_step: Option<u64>,
     r_mm: VecDeque<f64>,
     u_v: VecDeque<f64>,
+    /// The measured position y (z) of each sparkline point: its newest cycle's, mm.
+    z_mm: VecDeque<f64>,
+    /// `release_ns / HISTORY_STEP_NS` of each sparkline point (the time axis of the heat map).
+    steps: VecDeque<u64>,
     /// The response misses `top` received, by cause.
     seen_misses: ByCause,
 }
@@ -97,6 +101,8 @@ impl FinView {
             history_step: None,
             r_mm: VecDeque::with_capacity(HISTORY_POINTS),
             u_v: VecDeque::with_capacity(HISTORY_POINTS),
+            z_mm: VecDeque::with_capacity(HISTORY_POINTS),
+            steps: VecDeque::with_capacity(HISTORY_POINTS),
             seen_misses: ByCause::default(),
         }
     }
@@ -126,10 +132,18 @@ impl FinView {
         if self.history_step == Some(step) {
             keep_peak(self.r_mm.back_mut(), s.r_mm);
             keep_peak(self.u_v.back_mut(), s.u_v);
+            if let Some(z) = self.z_mm.back_mut() {
+                *z = s.y_mm;
+            }
         } else {
             self.history_step = Some(step);
             push_bounded(&mut self.r_mm, s.r_mm);
             push_bounded(&mut self.u_v, s.u_v);
+            push_bounded(&mut self.z_mm, s.y_mm);
+            if self.steps.len() == HISTORY_POINTS {
+                self.steps.pop_front();
+            }
+            self.steps.push_back(step);
         }
     }
 
@@ -210,6 +224,34 @@ impl FinView {
     /// The command u for the sparkline, like [`FinView::r_history_mm`], V.
     pub fn u_history_v(&self) -> &VecDeque<f64> {
         &self.u_v
+    }
+
+    /// The measured position z (y) per sparkline point (the newest cycle's of each
+    /// [`HISTORY_STEP_NS`]), aligned with [`FinView::history_steps`], mm.
+    pub fn z_history_mm(&self) -> &VecDeque<f64> {
+        &self.z_mm
+    }
+
+    /// The time of each sparkline point, as `release_ns / HISTORY_STEP_NS`: the same step
+    /// is the same time for every fin, which lines up the fins' rows in the heat map.
+    pub fn history_steps(&self) -> &VecDeque<u64> {
+        &self.steps
+    }
+
+    /// The mean z of the points in the steps `from..to` ([`FinView::history_steps`]); `None`
+    /// when there is none (no telemetry then).
+    pub fn mean_z_mm(&self, from: u64, to: u64) -> Option<f64> {
+        let (mut sum, mut n) = (0.0, 0u32);
+        for (step, z) in self.steps.iter().zip(&self.z_mm).rev() {
+            if *step < from {
+                break;
+            }
+            if *step < to && z.is_finite() {
+                sum += z;
+                n += 1;
+            }
+        }
+        (n > 0).then(|| sum / f64::from(n))
     }
 
     /// The response misses received since `top` started, by cause (the platform's when the
@@ -340,6 +382,11 @@ impl TopState {
     /// The fins, in display order.
     pub fn fins(&self) -> &[FinView] {
         &self.fins
+    }
+
+    /// The clock of the last [`TopState::advance`], CLOCK_MONOTONIC ns.
+    pub fn now_ns(&self) -> u64 {
+        self.fins.first().map_or(0, |f| f.now_ns)
     }
 
     /// One fin, by id.

@@ -1,8 +1,10 @@
-//! Drawing a frame with ratatui: a header line, then one panel per fin.
+//! Drawing a frame with ratatui: a header line, then the panel of the one fin, or for several
+//! fins a row each beside the heat map of z (`rows`).
 
 use std::collections::VecDeque;
 
 use ratatui::backend::TestBackend;
+use ratatui::buffer::Buffer;
 use ratatui::layout::{Constraint, Layout, Rect};
 use ratatui::style::{Color, Modifier, Style};
 use ratatui::text::{Line, Span};
@@ -13,11 +15,11 @@ use super::model::{FinView, Mode, TopState};
 use crate::rt::latency::LatencyFigures;
 
 /// Rows of one fin's panel: 2 border rows and 5 lines of figures.
-const PANEL_HEIGHT: u16 = 7;
+pub(super) const PANEL_HEIGHT: u16 = 7;
 /// Width of the label in front of a sparkline, characters.
 const SPARK_LABEL_WIDTH: u16 = 24;
 /// Sparkline levels span 0..=SPARK_SCALE.
-const SPARK_SCALE: u64 = 1000;
+pub(super) const SPARK_SCALE: u64 = 1000;
 
 /// The sparkline's bars: ratatui's nine levels, except that the lowest level (the most
 /// negative value shown, e.g. u = −u_max) draws the lowest bar `▁` instead of a blank, so that
@@ -38,12 +40,17 @@ pub fn sparkline_levels(values: impl IntoIterator<Item = f64> + Clone) -> Vec<u6
         .collect()
 }
 
-/// Draws the whole view: a header line, then one panel per fin (in as many columns as the
-/// height requires).
+/// Draws the whole view: a header line, then the fin's panel; for several fins, a row per fin
+/// beside the fin × time heat map of z, the colour scale, and the panel of one fin when
+/// there is room (see `rows`).
 pub fn render(frame: &mut Frame, state: &TopState) {
     let [header, body] = Layout::vertical([Constraint::Length(1), Constraint::Min(0)]).areas(frame.area());
     let header_text = header_line(state, usize::from(header.width));
     frame.render_widget(Paragraph::new(header_text).style(Style::new().add_modifier(Modifier::BOLD)), header);
+    if state.fins().len() > 1 {
+        super::rows::render_rows(frame, body, state);
+        return;
+    }
     for (fin, area) in state.fins().iter().zip(panel_areas(body, state.fins().len())) {
         render_fin(frame, area, fin);
     }
@@ -88,7 +95,7 @@ fn panel_areas(area: Rect, n: usize) -> Vec<Rect> {
     row_areas.iter().flat_map(|&row| Layout::horizontal(column_constraints.clone()).split(row).to_vec()).collect()
 }
 
-fn render_fin(frame: &mut Frame, area: Rect, fin: &FinView) {
+pub(super) fn render_fin(frame: &mut Frame, area: Rect, fin: &FinView) {
     let mode = fin.mode();
     let title = Line::from(vec![
         Span::raw(format!(" fin {} ", fin.fin_id())),
@@ -138,6 +145,14 @@ fn latency_line(label: &str, f: &LatencyFigures) -> String {
     format!("response {label}  p50 {}  p99 {}  max {}", us(f.p50), us(f.p99), us(f.max))
 }
 
+/// Renders `state` into a `width` × `height` cell buffer (ratatui's `TestBackend`): the
+/// symbols and the colours, for headless checks of the heat map.
+pub fn render_to_buffer(state: &TopState, width: u16, height: u16) -> Buffer {
+    let mut terminal = Terminal::new(TestBackend::new(width, height)).expect("the test backend never fails");
+    terminal.draw(|frame| render(frame, state)).expect("the test backend never fails");
+    terminal.backend().buffer().clone()
+}
+
 fn render_history(frame: &mut Frame, area: Rect, label: String, history: &VecDeque<f64>, color: Color) {
     let [label_area, spark_area] =
         Layout::horizontal([Constraint::Length(SPARK_LABEL_WIDTH), Constraint::Min(0)]).areas(area);
@@ -152,9 +167,7 @@ fn render_history(frame: &mut Frame, area: Rect, label: String, history: &VecDeq
 /// Renders `state` into a `width` × `height` character grid (ratatui's `TestBackend`) and
 /// returns it as text: one line per row, trailing spaces removed.
 pub fn render_to_string(state: &TopState, width: u16, height: u16) -> String {
-    let mut terminal = Terminal::new(TestBackend::new(width, height)).expect("the test backend never fails");
-    terminal.draw(|frame| render(frame, state)).expect("the test backend never fails");
-    let buffer = terminal.backend().buffer();
+    let buffer = render_to_buffer(state, width, height);
     let mut text = String::new();
     for y in 0..buffer.area.height {
         let row: String = (0..buffer.area.width).map(|x| buffer[(x, y)].symbol()).collect();
@@ -164,7 +177,7 @@ pub fn render_to_string(state: &TopState, width: u16, height: u16) -> String {
     text
 }
 
-fn mode_color(mode: Mode) -> Color {
+pub(super) fn mode_color(mode: Mode) -> Color {
     match mode {
         Mode::Run => Color::Green,
         Mode::Hold => Color::Yellow,
