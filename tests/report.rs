@@ -99,7 +99,9 @@ fn sim_sine_report_draws_paper_figs_9_and_10_and_u_with_limits() {
     assert!(files.figure("observer").unwrap().title.contains("Fig. 10"));
     let command = svg_text(&files.figure("command").unwrap().svg);
     assert!(command.contains("±u_max = 10 V"), "the saturation limits are drawn and named");
+    assert!(files.figure("tracking").unwrap().title.starts_with("paper-sine: tracking"), "one fin: no fin named");
     let html = check_html(&files);
+    assert!(!html.contains("Tracking per fin"), "one fin: no per-fin table");
     let summary = RunSummary::read(&dir.path().join("summary.json")).unwrap();
     let max_r = format!("{:.4} mm", summary.tracking.max_abs_error_after_1s_mm);
     assert!(html.contains(&max_r), "the tracking table shows max |r| = {max_r}");
@@ -265,5 +267,121 @@ fn run_report_adds_latency_percentiles_and_the_response_timeline() {
     let html = check_html(&files);
     for section in ["<h2>Latency</h2>", "<h2>Deadline</h2>", "<h2>Faults</h2>", "<h2>Platform</h2>"] {
         assert!(html.contains(section), "report.html lacks {section}");
+    }
+}
+
+/// An axis-aligned filled rectangle of an SVG (`<path d="M x0 y0 L x1 y0 L x1 y1 L x0 y1 Z">`,
+/// as usvg writes plotters' rectangles): (x0, x1, y0, y1, fill rgb).
+type FilledRect = (f64, f64, f64, f64, [u8; 3]);
+
+fn filled_rects(svg: &Path) -> Vec<FilledRect> {
+    let doc = std::fs::read_to_string(svg).unwrap();
+    let xml = roxmltree::Document::parse(&doc).unwrap();
+    let mut out = Vec::new();
+    for n in xml.descendants().filter(|n| n.has_tag_name("path")) {
+        let (Some(fill), Some(d)) = (n.attribute("fill"), n.attribute("d")) else { continue };
+        let Some(hex) = fill.strip_prefix('#').filter(|h| h.len() == 6) else { continue };
+        let rgb = [0, 2, 4].map(|i| u8::from_str_radix(&hex[i..i + 2], 16).unwrap());
+        let t: Vec<&str> = d.split_whitespace().collect();
+        if t.len() != 13 || t[0] != "M" || t[3] != "L" || t[6] != "L" || t[9] != "L" || t[12] != "Z" {
+            continue;
+        }
+        let v: Vec<f64> = [1, 2, 4, 5, 7, 8, 10, 11].iter().map(|&i| t[i].parse().unwrap()).collect();
+        let (xs, ys) = ([v[0], v[2], v[4], v[6]], [v[1], v[3], v[5], v[7]]);
+        let axis_aligned = v[1] == v[3] && v[2] == v[4] && v[5] == v[7] && v[6] == v[0];
+        if axis_aligned {
+            let min = |a: [f64; 4]| a.iter().copied().fold(f64::INFINITY, f64::min);
+            let max = |a: [f64; 4]| a.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            out.push((min(xs), max(xs), min(ys), max(ys), rgb));
+        }
+    }
+    out
+}
+
+/// Cells per heat-map row at least: a row of a 10 s run has far more (up to 250).
+const MIN_CELLS_PER_ROW: usize = 20;
+/// A cell's colour is checked against the sign of the fin's reference only where
+/// |sin| > this: a cell averages 40 ms of z (≤ 0.05 rad of the 0.2 Hz phase), z lags z_d by
+/// at most 5 mm of the 70 mm amplitude (≈ 0.07) after 1 s, and pixel rounding moves a cell's
+/// time by < 0.02 s; 0.3 leaves room for all three.
+const SIGN_MARGIN: f64 = 0.3;
+
+/// `finstack sim --fins N` (the stingray's twelve): the report adds the tracking error r of
+/// every fin as small multiples (a panel per fin, captioned with its id, one r curve each)
+/// and the travelling wave as a fin × time heat map of z with a colour bar: N rows of cells,
+/// fin 0 on top, each cell red where z > 0 and blue where z < 0 — and those signs follow each
+/// fin's sine phase, `phase_rad − id · phase_step_rad` of the config. The page has a tracking
+/// row per fin of summary.json's `fins`.
+#[test]
+fn a_twelve_fin_sim_report_has_r_per_fin_and_the_travelling_wave_as_a_heat_map() {
+    let dir = tempfile::tempdir().unwrap();
+    run_ok(finstack(&["sim", "--fins", "12", "--config"]).arg(config("paper-sine.toml")).arg("--out").arg(dir.path()));
+    let cfg =
+        finstack::Config::from_toml_str(&std::fs::read_to_string(dir.path().join("config.toml")).unwrap()).unwrap();
+    let ids = cfg.fin_ids();
+    assert!(cfg.is_multi_fin() && ids.len() == 12, "the config of the run drives {} fins", ids.len());
+    let summary = RunSummary::read(&dir.path().join("summary.json")).unwrap();
+    assert_eq!(summary.fins.iter().map(|f| f.id).collect::<Vec<_>>(), ids);
+    let files = write_report(dir.path()).unwrap();
+    assert_eq!(names(&files), ["tracking", "observer", "command", "fin_errors", "wave"]);
+    files.figures.iter().for_each(check_figure);
+    let worst =
+        summary.fins.iter().find(|f| f.tracking == summary.tracking).expect("the top-level tracking is one fin's");
+    assert!(files.figure("tracking").unwrap().title.contains(&format!("fin {} ", worst.id)), "the worst fin's");
+
+    // small multiples: one caption per fin, and one r curve per panel (+ its legend swatch)
+    let fig = files.figure("fin_errors").unwrap();
+    let text = svg_text(&fig.svg);
+    let captions: Vec<&str> = text.lines().filter(|l| l.starts_with("fin ")).collect();
+    let want: Vec<String> = ids.iter().map(|id| format!("fin {id}")).collect();
+    assert_eq!(captions, want, "a panel per fin, in order");
+    assert!(text.contains("±5 mm (paper's bound after 1 s)"));
+    let doc = std::fs::read_to_string(&fig.svg).unwrap();
+    let xml = roxmltree::Document::parse(&doc).unwrap();
+    let curve_colour = "#1f77b4";
+    let curves = xml.descendants().filter(|n| n.has_tag_name("path") && n.attribute("stroke") == Some(curve_colour));
+    assert_eq!(curves.count(), ids.len() + 1, "one r curve per panel and the legend's swatch");
+
+    // heat map: N rows of cells (grouped by their vertical extent), fin 0 on top
+    let fig = files.figure("wave").unwrap();
+    assert!(svg_text(&fig.svg).lines().any(|l| l == "z (mm)"), "the colour bar names z and its unit");
+    let mut rows: std::collections::BTreeMap<(i64, i64), Vec<FilledRect>> = Default::default();
+    for r in filled_rects(&fig.svg) {
+        rows.entry(((r.2 * 100.0) as i64, (r.3 * 100.0) as i64)).or_default().push(r);
+    }
+    rows.retain(|_, cells| cells.len() >= MIN_CELLS_PER_ROW);
+    assert_eq!(rows.len(), ids.len(), "one row of cells per fin");
+    let finstack::ReferenceConfig::Sine { amplitude_mm, frequency_hz, phase_rad, offset_mm } = cfg.reference else {
+        panic!("paper-sine is a sine")
+    };
+    assert!(offset_mm == 0.0 && amplitude_mm > 0.0, "the colour scale is centred on z = 0");
+    for (cells, (&id, fin)) in rows.values_mut().zip(ids.iter().zip(&summary.fins)) {
+        cells.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let (x0, x1) = (cells[0].0, cells.last().unwrap().1);
+        let span_s = fin.cycles as f64 * cfg.loop_.period_s;
+        let (mut checked, mut agree) = (0, 0);
+        for c in cells.iter() {
+            let t = ((c.0 + c.1) / 2.0 - x0) / (x1 - x0) * span_s;
+            let phase =
+                2.0 * std::f64::consts::PI * frequency_hz * t + phase_rad - f64::from(id) * cfg.fins.phase_step_rad;
+            if t < 1.0 || phase.sin().abs() < SIGN_MARGIN {
+                continue;
+            }
+            let [r, _, b] = c.4;
+            checked += 1;
+            agree += usize::from((r > b) == (phase.sin() > 0.0));
+        }
+        assert!(checked > cells.len() / 2, "fin {id}: only {checked} of {} cells checked", cells.len());
+        assert_eq!(agree, checked, "fin {id}: cells whose colour's sign follows the fin's phase");
+    }
+
+    let html = check_html(&files);
+    assert!(html.contains("Tracking per fin"));
+    for f in &summary.fins {
+        let row = format!(
+            "<tr><td>{}</td><td>{}</td><td>{:.4}</td><td>{:.4}</td>",
+            f.id, f.cycles, f.tracking.max_abs_error_after_1s_mm, f.tracking.rms_error_after_1s_mm
+        );
+        assert!(html.contains(&row), "per-fin row {row}");
     }
 }

@@ -12,8 +12,11 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use finstack::view::top::{render_to_string, sparkline_levels, Mode, TopError, TopState, QUIT_HINT, WINDOW_NS};
-use finstack::wire::ipc::{Ipc, MAX_SUBSCRIBER_BUFFER};
+use finstack::view::top::{
+    render_to_buffer, render_to_string, sparkline_levels, Mode, TopError, TopFeeds, TopState, HEAT_COLUMN_NS,
+    HISTORY_STEP_NS, QUIT_HINT, WINDOW_NS,
+};
+use finstack::wire::ipc::{Ipc, TopicPublisher, MAX_SUBSCRIBER_BUFFER};
 use finstack::wire::samples::{command_flags, TelemetrySample};
 
 mod common;
@@ -141,20 +144,42 @@ fn number_after(frame: &str, label: &str) -> u64 {
 }
 
 #[test]
-fn render_shows_every_fin_with_its_figures() {
-    let mut top = TopState::new(&[3, 11]).unwrap();
+fn render_shows_the_fin_with_its_figures() {
+    let mut top = TopState::new(&[3]).unwrap();
     for k in 0..300 {
         top.observe(3, &cycle(k, 40_000));
     }
     top.advance(T0_NS + 299 * PERIOD_NS);
     let frame = render_to_string(&top, 100, 16);
     assert!(frame.contains("fin 3 run"), "{frame}");
-    assert!(frame.contains("fin 11 waiting"), "{frame}");
     assert_eq!(number_after(&frame, "cycles "), 300);
     assert_eq!(number_after(&frame, "recv "), 300);
     assert!(frame.contains("100.0 Hz"), "{frame}");
     assert!(frame.contains("p50 40.0 µs"), "{frame}");
     assert!(frame.contains("state src 2"), "{frame}");
+}
+
+/// The row of fin `id` in a several-fin frame: the line whose table cell starts with the id.
+fn fin_row(frame: &str, id: u32) -> Option<(usize, &str)> {
+    let start = format!("│{id:>3} ");
+    frame.lines().enumerate().find(|(_, l)| l.starts_with(&start))
+}
+
+/// Several fins: a row each (mode, r) and, below, the detail panel of the fin that is not
+/// running.
+#[test]
+fn render_shows_a_row_per_fin_and_the_panel_of_the_fin_not_running() {
+    let mut top = TopState::new(&[3, 11]).unwrap();
+    for k in 0..300 {
+        top.observe(3, &cycle(k, 40_000));
+    }
+    top.advance(T0_NS + 299 * PERIOD_NS);
+    let frame = render_to_string(&top, 100, 16);
+    let (_, row3) = fin_row(&frame, 3).unwrap_or_else(|| panic!("no row of fin 3:\n{frame}"));
+    assert!(row3.contains("run") && row3.contains(&format!("{:.2}", cycle(299, 0).r_mm)), "{row3}");
+    let (_, row11) = fin_row(&frame, 11).unwrap_or_else(|| panic!("no row of fin 11:\n{frame}"));
+    assert!(row11.contains("waiting"), "{row11}");
+    assert!(frame.contains("fin 11 waiting"), "the panel of the fin not running:\n{frame}");
 }
 
 /// At 80 columns (and narrower) the header still ends in the whole quit hint, with the title
@@ -276,4 +301,130 @@ fn live_stack_frame_shows_the_cycles_received() {
     assert_eq!(total, platform.loop_allocations_in_sends, "every loop allocation was made connecting the monitor");
     finstack::wire::ipc::remove_unused_domain(&prefix).unwrap();
     assert_eq!(shm_left(&prefix), Vec::<String>::new());
+}
+
+/// Cycles published per fin before `top`'s feeds are drained: well inside the subscriber's
+/// buffer, so that nothing is lost.
+const BATCH: usize = 100;
+/// A heat-map cell is checked against the sign of its fin's reference only where |sin| > this:
+/// a cell spans 250 ms (±0.16 rad of the 0.2 Hz phase about its middle) and z lags z_d by at
+/// most 5 mm of 70 (≈ 0.07) after 1 s; 0.35 leaves room for both.
+const SIGN_MARGIN: f64 = 0.35;
+
+/// Twelve fins (`[fins] count = 12` on the paper's sine) publish a run's telemetry over
+/// iceoryx2 — each fin its own trajectory from the model, on the travelling wave — and
+/// `finstack top`'s own feeds ([`TopFeeds`]) take it in. The 80 × 24 headless frame has a row
+/// per fin id with what it received, and a heat map whose cells are red where the fin's
+/// reference (`phase_rad − id · phase_step_rad` of the config) is positive, blue where negative.
+#[test]
+fn twelve_fins_fit_80x24_with_a_row_each_and_the_wave_as_a_heat_map() {
+    let _serial = serial();
+    let text = std::fs::read_to_string(common::config("paper-sine.toml")).unwrap();
+    let cfg = finstack::Config::from_toml_str(&format!("{text}\n[fins]\ncount = 12\n")).unwrap();
+    let ids = cfg.fin_ids();
+    let prefix = format!("tw{}_", std::process::id());
+    // each fin's trajectory as `finstack sim --fins N` computes it
+    let dir = tempfile::tempdir().unwrap();
+    let cfg_path = dir.path().join("wave.toml");
+    std::fs::write(&cfg_path, cfg.to_toml_string()).unwrap();
+    let sim = dir.path().join("sim");
+    common::run_ok(common::finstack(&["sim", "--no-report", "--config"]).arg(&cfg_path).arg("--out").arg(&sim));
+    let trajectories: Vec<Vec<_>> = ids
+        .iter()
+        .map(|id| {
+            let file = std::fs::File::open(sim.join(format!("fins/{id}/trajectory.csv"))).unwrap();
+            finstack::read_trajectory(std::io::BufReader::new(file)).unwrap()
+        })
+        .collect();
+    let n = trajectories[0].len();
+    let period_ns = cfg.loop_.period_ns();
+    let t0_ns = finstack::rt::now_ns();
+    let mut top = TopState::new(&ids).unwrap().with_timing(cfg.rt.controller_core, cfg.loop_.deadline_ns());
+    {
+        let publishers: Vec<(TopicPublisher<TelemetrySample>, Ipc)> = ids
+            .iter()
+            .map(|&id| {
+                let ipc = Ipc::open(&prefix, "top-wave-test", id).unwrap();
+                (ipc.publisher::<TelemetrySample>().unwrap(), ipc)
+            })
+            .collect();
+        let feeds = TopFeeds::open(&prefix, &ids, cfg.rt.controller_core as u32).unwrap();
+        for from in (0..n).step_by(BATCH) {
+            for ((publisher, _), rows) in publishers.iter().zip(&trajectories) {
+                for row in &rows[from..(from + BATCH).min(n)] {
+                    let release_ns = t0_ns + row.k * period_ns;
+                    let sample = TelemetrySample {
+                        seq: row.k,
+                        k: row.k,
+                        release_index: row.k,
+                        release_ns,
+                        wake_ns: release_ns + 1_000,
+                        publish_ns: release_ns + 40_000,
+                        t_s: row.t_s,
+                        z_d_mm: row.z_d_mm,
+                        y_mm: row.y_mm,
+                        z1_hat_mm: row.z1_hat_mm,
+                        z2_hat: row.z2_hat,
+                        u_v: row.u_v,
+                        r_mm: row.r_mm,
+                        source_id: 1,
+                        state_source_id: 2,
+                        ..Default::default()
+                    };
+                    publisher.send(sample).unwrap();
+                }
+            }
+            feeds.drain(&mut top).unwrap();
+        }
+    } // the nodes are gone before the domain is cleaned
+    finstack::wire::ipc::remove_unused_domain(&prefix).unwrap();
+    assert_eq!(shm_left(&prefix), Vec::<String>::new());
+    let last_release_ns = t0_ns + (n as u64 - 1) * period_ns;
+    top.advance(last_release_ns);
+    for &id in &ids {
+        let fin = top.fin(id).unwrap();
+        assert_eq!((fin.received(), fin.lost(), fin.mode()), (n as u64, 0, Mode::Run), "fin {id}");
+    }
+
+    let (width, height) = (80u16, 24u16);
+    let frame = render_to_string(&top, width, height);
+    let buffer = render_to_buffer(&top, width, height);
+    let finstack::ReferenceConfig::Sine { frequency_hz, phase_rad, .. } = cfg.reference else { panic!("a sine") };
+    let end_step = last_release_ns / HISTORY_STEP_NS + 1;
+    let steps_per_column = HEAT_COLUMN_NS / HISTORY_STEP_NS;
+    let mut rows_seen = Vec::new();
+    for (i, &id) in ids.iter().enumerate() {
+        let (y, row) = fin_row(&frame, id).unwrap_or_else(|| panic!("no row of fin {id}:\n{frame}"));
+        rows_seen.push(y);
+        let r_now = trajectories[i].last().unwrap().r_mm;
+        assert!(row.contains("run") && row.contains(&format!("{r_now:.2}")), "fin {id}: {row}");
+        // the heat map's cells of this row: those with a colour behind them
+        let cells: Vec<(u16, (u8, u8, u8))> = (0..width)
+            .filter_map(|x| match buffer[(x, y as u16)].bg {
+                ratatui::style::Color::Rgb(r, g, b) => Some((x, (r, g, b))),
+                _ => None,
+            })
+            .collect();
+        assert!(cells.len() >= 20, "fin {id}: {} heat-map cells in\n{row}", cells.len());
+        let columns = cells.len() as u64;
+        let (mut checked, mut agree) = (0, 0);
+        for (c, (_, (r, _, b))) in cells.iter().enumerate() {
+            // column c spans the steps [end − (columns − c)·m, end − (columns − c − 1)·m)
+            let mid_step =
+                end_step as f64 - (columns - c as u64) as f64 * steps_per_column as f64 + steps_per_column as f64 / 2.0;
+            let t = (mid_step * HISTORY_STEP_NS as f64 - t0_ns as f64) / 1e9;
+            let phase =
+                2.0 * std::f64::consts::PI * frequency_hz * t + phase_rad - f64::from(id) * cfg.fins.phase_step_rad;
+            if t < 1.0 || phase.sin().abs() < SIGN_MARGIN {
+                continue;
+            }
+            checked += 1;
+            agree += usize::from((r > b) == (phase.sin() > 0.0));
+        }
+        assert!(checked > cells.len() / 3, "fin {id}: {checked} of {} cells checked", cells.len());
+        assert_eq!(agree, checked, "fin {id}: heat-map colours follow the fin's phase\n{frame}");
+    }
+    assert!(rows_seen.windows(2).all(|w| w[1] == w[0] + 1), "the fins' rows in order, one under the other");
+    assert!(frame.contains("z (mm)") && frame.contains("1 column = 250 ms"), "the heat map and its scale\n{frame}");
+    assert_eq!(number_after(&frame, "cycles "), n as u64, "the detail panel of the first fin\n{frame}");
 }
