@@ -262,6 +262,14 @@ fn check_fault_plan(cfg: &Config, faults: &[crate::ops::faults::Fault]) -> Resul
     plan.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
     let mut stopped: Vec<&str> = Vec::new();
     for f in &plan {
+        let fins = cfg.fin_ids();
+        if let Some(fin) = f.fin.filter(|id| !fins.contains(id)) {
+            return Err(usage_error(&format!(
+                "--fault {f}: fin {fin} is not one of this stack's fins {}..={}",
+                fins[0],
+                fins[fins.len() - 1]
+            )));
+        }
         if f.at_s > cfg.loop_.duration_s {
             return Err(usage_error(&format!(
                 "--fault {f}: at {} s lies beyond the run (loop.duration_s = {} s)",
