@@ -62,6 +62,11 @@ enum Cmd {
         /// per fin and one logger; results per fin in `fins/<id>/`.
         #[arg(long)]
         fins: Option<u32>,
+        /// With several fins: one process set per fin instead (controller, valve driver, plant
+        /// emulator and logger each for one fin, results in `fins/<id>/`), as a lab starts them
+        /// by hand with `--fin <id>`; the bench's reference layout.
+        #[arg(long)]
+        per_fin_processes: bool,
         /// No progress output.
         #[arg(long)]
         quiet: bool,
@@ -399,7 +404,7 @@ pub fn main() -> ExitCode {
             Ok(())
         }),
         Cmd::Report { dir } => report(&dir),
-        Cmd::Run { cfg, out, fins, quiet, no_report, faults, keep_going, plant } => {
+        Cmd::Run { cfg, out, fins, per_fin_processes, quiet, no_report, faults, keep_going, plant } => {
             load_fins(&cfg, fins).and_then(|cfg| {
                 check_fault_plan(&cfg, &faults)?;
                 check_plant_plan(plant, &faults)?;
@@ -414,6 +419,7 @@ pub fn main() -> ExitCode {
                     keep_going: keep_going || !faults.is_empty(),
                     faults,
                     plant,
+                    per_fin_processes,
                 };
                 let summary = crate::ops::launcher::run_stack(&cfg, &opts).map_err(|e| match e {
                     crate::ops::launcher::RunError::RtRequired(_) | crate::ops::launcher::RunError::Config { .. } => {

@@ -125,7 +125,8 @@ fn each_fin_tracks_its_own_phase_of_the_travelling_wave() {
         let shift = (lag_s / cfg.loop_.period_s).round() as usize;
         let (best, _) = (0..fin0.len() / 2)
             .map(|s| {
-                let err: f64 = r[s..].iter().zip(&fin0).filter(|(a, _)| a.1 >= 1.0).map(|(a, b)| (a.3 - b.3).powi(2)).sum();
+                let err: f64 =
+                    r[s..].iter().zip(&fin0).filter(|(a, _)| a.1 >= 1.0).map(|(a, b)| (a.3 - b.3).powi(2)).sum();
                 (s, err / (r.len() - s) as f64)
             })
             .min_by(|a, b| a.1.total_cmp(&b.1))
@@ -225,10 +226,15 @@ fn a_swap_on_one_fin_moves_that_fin_only() {
 fn a_fault_on_a_fin_the_stack_does_not_drive_is_a_usage_error() {
     let dir = tempfile::tempdir().unwrap();
     let cfg_path = write_cfg(dir.path(), "nofin", "[fins]\ncount = 2\n");
-    let res = finstack(&["run", "--quiet", "--config"]).arg(&cfg_path).args(["--fault", "kill:plant/5@1"]).output().unwrap();
+    let res =
+        finstack(&["run", "--quiet", "--config"]).arg(&cfg_path).args(["--fault", "kill:plant/5@1"]).output().unwrap();
     assert_eq!(res.status.code(), Some(2), "{}", String::from_utf8_lossy(&res.stderr));
     assert!(String::from_utf8_lossy(&res.stderr).contains("fins 0..=1"), "{}", String::from_utf8_lossy(&res.stderr));
     let res = finstack(&["run", "--quiet", "--fins", "0"]).output().unwrap();
     assert_eq!(res.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&res.stderr).contains("fins.count = 0"), "{}", String::from_utf8_lossy(&res.stderr));
+    assert!(
+        String::from_utf8_lossy(&res.stderr).contains("fins.count = 0"),
+        "{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
 }

@@ -134,6 +134,10 @@ pub struct RunOptions {
     pub keep_going: bool,
     /// What provides the fin's state.
     pub plant: PlantSource,
+    /// Several fins: one process set per fin (controller, valve driver, plant emulator and
+    /// logger each `--fin <id>`, results in `fins/<id>/`) instead of one controller, valve
+    /// driver and logger for all — the lab's hand-started layout, and the bench's reference.
+    pub per_fin_processes: bool,
 }
 
 struct Proc {
@@ -151,9 +155,11 @@ struct Launch<'a> {
     config_path: PathBuf,
     /// The fins' claims, handed to every process.
     claims: Vec<RawFd>,
-    /// Several fins: each fin's plant emulator is a process of its own (`--fin <id>`, its
-    /// report in `fins/<id>/`).
-    plant_fins: Vec<u32>,
+    /// Several fins: the fins of the roles in `per_fin_roles`, each of which runs as one
+    /// process per fin (`--fin <id>`, its results in `fins/<id>/`).
+    per_fin: Vec<u32>,
+    /// The plant emulator always; with [`RunOptions::per_fin_processes`] every fin role.
+    per_fin_roles: Vec<Role>,
     printed: PrintedReports,
     /// The controller's `--follow` (the emulator, when both sources run).
     follow: Option<u32>,
@@ -233,8 +239,8 @@ impl Launch<'_> {
     /// Starts `role`: one process, or for the plant of a several-fin run one per fin (only
     /// `fin` when given).
     fn start_role(&self, role: Role, fin: Option<u32>, procs: &mut Vec<Proc>) -> Result<(), RunError> {
-        if role == Role::Plant && !self.plant_fins.is_empty() {
-            for &id in self.plant_fins.iter().filter(|&&id| fin.is_none_or(|f| f == id)) {
+        if self.per_fin_roles.contains(&role) && !self.per_fin.is_empty() {
+            for &id in self.per_fin.iter().filter(|&&id| fin.is_none_or(|f| f == id)) {
                 procs.push(self.start_one_with(role, Some(id), &[])?);
             }
             return Ok(());
@@ -354,9 +360,13 @@ impl Launch<'_> {
             }
             // A controller that ran to the end but could not write its results printed its
             // report instead: the run is over, its summary says what is missing.
+            let out = match p.fin {
+                Some(id) => self.opts.out.join("fins").join(id.to_string()),
+                None => self.opts.out.clone(),
+            };
             if p.name == "fin-controller"
                 && (status.success()
-                    || self.opts.out.join("controller.json").is_file()
+                    || out.join("controller.json").is_file()
                     || self.printed.await_report("controller.json"))
             {
                 finished = true;
@@ -516,12 +526,18 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     std::fs::write(&config_path, cfg.to_toml_string()).map_err(|e| output_err(&config_path, e))?;
     remove_previous_results(&opts.out);
     let follow = (opts.plant == PlantSource::Both).then_some(cfg.plant.source_id);
-    let plant_fins = if cfg.is_multi_fin() { cfg.fin_ids() } else { Vec::new() };
+    let per_fin = if cfg.is_multi_fin() { cfg.fin_ids() } else { Vec::new() };
+    let per_fin_roles = if opts.per_fin_processes {
+        vec![Role::Plant, Role::Valve, Role::Controller, Role::Logger]
+    } else {
+        vec![Role::Plant]
+    };
     let launch = Launch {
         opts,
         config_path,
         claims: claims.iter().map(FinClaim::raw_fd).collect(),
-        plant_fins,
+        per_fin,
+        per_fin_roles,
         printed: PrintedReports::default(),
         follow,
     };
@@ -537,7 +553,12 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     }
     drop(claims);
     let events = outcome?;
-    let mut summary = crate::ops::merge::merge_results(cfg, &opts.out, &events, &launch.printed.snapshot())?;
+    let printed = launch.printed.snapshot();
+    let mut summary = if opts.per_fin_processes && cfg.is_multi_fin() {
+        crate::ops::merge::merge_per_fin_results(cfg, &opts.out, &events, &printed)?
+    } else {
+        crate::ops::merge::merge_results(cfg, &opts.out, &events, &printed)?
+    };
     if let Some(d) = summary.deadline.as_mut() {
         let cores: Vec<String> = cfg.rt.stack_cores().iter().map(ToString::to_string).collect();
         d.steal_ns_by_core = steal.into_iter().filter(|(cpu, _)| cores.contains(cpu)).collect();

@@ -319,6 +319,102 @@ pub fn merge_results(
     events: &[FaultEvent],
     printed: &BTreeMap<String, String>,
 ) -> Result<RunSummary, RunError> {
+    merge_in(cfg, dir, dir, events, printed)
+}
+
+/// [`merge_results`] of the fins of a run with one process set per fin
+/// (`RunOptions::per_fin_processes`): each fin's directory `fins/<id>/` merged as a one-fin
+/// run (its `summary.json` written there), with the run's sentinels in `dir`; then the run's
+/// summary: each fin's tracking in `fins`, the latency figures of every fin's histograms
+/// added up (one sample per fin and cycle), and the fins' misses and faults summed.
+pub fn merge_per_fin_results(
+    cfg: &Config,
+    dir: &Path,
+    events: &[FaultEvent],
+    printed: &BTreeMap<String, String>,
+) -> Result<RunSummary, RunError> {
+    let mut fins = Vec::new();
+    let mut summaries = Vec::new();
+    for id in cfg.fin_ids() {
+        let fin_dir = dir.join("fins").join(id.to_string());
+        let mine: Vec<FaultEvent> = events
+            .iter()
+            .filter(|e| e.fault.parse::<Fault>().is_ok_and(|f| f.fin.is_none_or(|f| f == id)))
+            .cloned()
+            .collect();
+        let s = merge_in(&cfg.for_fin(id), &fin_dir, dir, &mine, printed)?;
+        let path = fin_dir.join("summary.json");
+        s.write(&path).map_err(|e| output_err(&path, e))?;
+        fins.push(FinSummary {
+            id,
+            trajectory: crate::data::summary::fin_trajectory_path(id),
+            cycles: s.cycles,
+            tracking: s.tracking.clone(),
+            held_cycles: s.faults.as_ref().map(|f| f.held_cycles),
+            misses: s.deadline.as_ref().map(|d| d.response_misses),
+        });
+        summaries.push(s);
+    }
+    let mut summary = summaries.first().cloned().expect("a stack has at least one fin");
+    // every measure over every fin: the fins' histograms added up
+    let mut latency = BTreeMap::new();
+    for name in ["wake", "compute", "response", "actuation", "state_age"] {
+        let mut sum = crate::rt::latency::LatencyHistogram::new();
+        for id in cfg.fin_ids() {
+            let path = dir.join("fins").join(id.to_string()).join(format!("{name}.hist"));
+            if let Ok(h) = crate::rt::latency::read_hist_file(&path) {
+                sum.add(&h);
+            }
+        }
+        latency.insert(name.to_string(), sum.figures());
+        let named = [(name, sum)];
+        crate::rt::latency::write_hgrm_files(dir, &named).map_err(|e| output_err(dir, e))?;
+    }
+    summary.latency_ns = Some(latency);
+    if let Some(d) = summary.deadline.as_mut() {
+        for other in summaries.iter().skip(1).filter_map(|s| s.deadline.as_ref()) {
+            d.misses += other.misses;
+            d.response_misses += other.response_misses;
+            d.actuation_misses += other.actuation_misses;
+            d.by_cause.merge(&other.by_cause);
+            d.skipped_periods += other.skipped_periods;
+            d.skips_by_cause.merge(&other.skips_by_cause);
+            d.miss_events.extend(other.miss_events.iter().cloned());
+            d.actuation_miss_events.extend(other.actuation_miss_events.iter().cloned());
+            d.skip_events.extend(other.skip_events.iter().cloned());
+        }
+    }
+    if let Some(f) = summary.faults.as_mut() {
+        for other in summaries.iter().skip(1).filter_map(|s| s.faults.as_ref()) {
+            f.held_cycles += other.held_cycles;
+            f.stale_states += other.stale_states;
+            f.watchdog_trips += other.watchdog_trips;
+            f.missing_actuation_cycles += other.missing_actuation_cycles;
+            for (t, n) in &other.recorded_samples {
+                *f.recorded_samples.entry(t.clone()).or_default() += n;
+            }
+            for (t, n) in &other.lost_samples {
+                *f.lost_samples.entry(t.clone()).or_default() += n;
+            }
+            f.recording_errors.extend(other.recording_errors.iter().cloned());
+        }
+    }
+    summary.name = cfg.name.clone();
+    summary.cycles = fins.iter().map(|f| f.cycles).max().unwrap_or(0);
+    summary.tracking = worst_tracking(&fins).expect("a stack has at least one fin");
+    summary.fins = fins;
+    Ok(summary)
+}
+
+/// [`merge_results`] of the processes' reports in `dir`, with the sentinels' reports in
+/// `sentinel_dir` (the run directory; `dir` itself for a one-fin run).
+fn merge_in(
+    cfg: &Config,
+    dir: &Path,
+    sentinel_dir: &Path,
+    events: &[FaultEvent],
+    printed: &BTreeMap<String, String>,
+) -> Result<RunSummary, RunError> {
     let mut missing = Vec::new();
     let controller: ControllerReport = read_report(dir, "controller.json", printed, &mut missing)?;
     let valve: ValveReport = read_report(dir, "valve.json", printed, &mut missing)?;
@@ -384,7 +480,7 @@ pub fn merge_results(
     if let Some(h) = &hardware {
         latency.extend(h.latency_ns.clone());
     }
-    let sentinel_reports = read_sentinel_reports(dir, &cfg.rt.stack_cores());
+    let sentinel_reports = read_sentinel_reports(sentinel_dir, &cfg.rt.stack_cores());
     let deadline = attributed_deadline(cfg, &sentinel_reports, &controller, &valve, &recording);
     let tail = unrecorded_tail(&segments, &per_topic, events, &controller, &valve, plant.as_ref());
     for (topic, n) in &tail {
