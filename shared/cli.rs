@@ -170,6 +170,11 @@ enum Cmd {
         /// Send rate of the IPC hop comparison, Hz.
         #[arg(long, default_value_t = 1000.0)]
         ipc_rate: f64,
+        /// Cost growth with fins, e.g. `--fins 1,4,12`: per pair the platform baseline, then
+        /// each fin count twice — one controller process for every fin (`fins-<N>`), and a
+        /// process set per fin (`fins-<N>-per-fin`) — the two alternating which goes first.
+        #[arg(long, value_delimiter = ',')]
+        fins: Vec<u32>,
         /// No progress output.
         #[arg(long)]
         quiet: bool,
@@ -457,8 +462,15 @@ pub fn main() -> ExitCode {
             pairs,
             ipc_samples,
             ipc_rate,
+            fins,
             quiet,
         } => load(&cfg).and_then(|cfg| {
+            if let Some(n) = fins.iter().find(|&&n| n == 0 || n > crate::config::MAX_FINS) {
+                return Err(usage_error(&format!("--fins {n}: each count must be in 1..={}", crate::config::MAX_FINS)));
+            }
+            if !fins.is_empty() && compare.is_some() {
+                return Err(usage_error("--fins and --compare: choose one"));
+            }
             if !(duration.is_finite() && duration > 0.0) {
                 return Err(usage_error(&format!("--duration = {duration}: must be > 0 seconds")));
             }
@@ -488,6 +500,7 @@ pub fn main() -> ExitCode {
                 ipc_rate_hz: ipc_rate,
                 finstack_exe: exe(),
                 progress: !quiet,
+                fins,
             };
             let report = crate::ops::bench::run_bench(&cfg, &opts).map_err(failure)?;
             print!("{}", crate::ops::bench::bench_table(&report));

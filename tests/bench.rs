@@ -269,3 +269,61 @@ fn the_ping_pong_times_each_asked_round_trip_in_every_placement() {
     assert_eq!(same.pinger_core, same.ponger_core);
     assert_ne!(cross.pinger_core, cross.ponger_core);
 }
+
+#[test]
+fn the_fins_bench_runs_both_layouts_of_each_fin_count_and_draws_the_growth() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bench");
+    let pfx = format!("fb{}f_", std::process::id());
+    let (fins, rate, duration) = ([1u32, 3], 200.0, 1.0);
+    let list = fins.map(|n| n.to_string()).join(",");
+    let res = Command::new(env!("CARGO_BIN_EXE_finstack"))
+        .args(["bench", "--quiet", "--pairs", "2", "--ipc-samples", "0", "--baseline-duration", "0.5"])
+        .args(["--fins", &list, "--rate", &rate.to_string(), "--duration", &duration.to_string()])
+        .args(["--ipc-prefix", &pfx, "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let r: BenchReport = serde_json::from_str(&std::fs::read_to_string(out.join("bench.json")).unwrap()).unwrap();
+    // per pair: the baseline, then each fin count in both layouts, alternating which goes first
+    let stacks: Vec<(u32, &str)> =
+        r.phases.iter().filter(|p| p.kind.starts_with("fins-")).map(|p| (p.pair, p.kind.as_str())).collect();
+    assert_eq!(
+        stacks,
+        [
+            (1, "fins-1"),
+            (1, "fins-1-per-fin"),
+            (1, "fins-3"),
+            (1, "fins-3-per-fin"),
+            (2, "fins-1-per-fin"),
+            (2, "fins-1"),
+            (2, "fins-3-per-fin"),
+            (2, "fins-3")
+        ]
+    );
+    assert!(r.phases.iter().filter(|p| p.kind == "baseline").count() == 2);
+    // one row per fin count and layout, in fin order
+    let rows: Vec<(u32, &str)> = r.fins_growth.iter().map(|g| (g.fins, g.layout.as_str())).collect();
+    assert_eq!(rows, [(1, "one-controller"), (1, "per-fin"), (3, "one-controller"), (3, "per-fin")]);
+    let cycles = (rate * duration) as u64 + 1;
+    for g in &r.fins_growth {
+        // one controller: a response per cycle; per fin: one per fin and cycle (both pairs)
+        let per_cycle = if g.layout == "per-fin" { u64::from(g.fins) } else { 1 };
+        let want = 2 * cycles * per_cycle;
+        let got = g.response.count;
+        assert!(got.abs_diff(want) * 100 <= want, "{}: {got} responses, about {want} expected", g.kind);
+        assert!(g.compute_per_fin_p50_ns > 0.0, "{}", g.kind);
+        for p in ["fin-controller", "fin-valve", "fin-plant", "fin-logger"] {
+            assert!(g.cpu_ms_per_s.get(p).is_some_and(|ms| *ms > 0.0), "{}: CPU of {p}: {:?}", g.kind, g.cpu_ms_per_s);
+        }
+    }
+    // the per-fin layout ran a controller per fin, each in its own directory
+    let per_fin = r.phases.iter().find(|p| p.kind == "fins-3-per-fin").unwrap();
+    for id in 0..3 {
+        assert!(Path::new(&per_fin.dir).join(format!("fins/{id}/controller.json")).is_file());
+    }
+    let svg = std::fs::read_to_string(out.join("fins-growth.svg")).unwrap();
+    assert!(svg.contains("response p99, one controller for all fins") && svg.contains("a process set per fin"));
+}

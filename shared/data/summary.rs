@@ -401,6 +401,11 @@ pub struct PlatformSection {
     /// them there.
     #[serde(default)]
     pub loop_allocations_in_sends: u64,
+    /// CPU time (user + system) of each process name per second of the run, ms/s, summed
+    /// over its instances (each fin's plant emulator, say), read from `/proc/<pid>/stat` just
+    /// before the stack stops.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub cpu_ms_per_s: BTreeMap<String, f64>,
 }
 
 /// A gap in the recording between two logger segments.

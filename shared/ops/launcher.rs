@@ -484,6 +484,30 @@ fn config_for(cfg: &Config, plant: PlantSource) -> Result<Config, RunError> {
     Ok(cfg)
 }
 
+/// CPU time (user + system) of a live process so far, ms, from `/proc/<pid>/stat`.
+fn cpu_ms(pid: u32) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // the fields after the command name, which is in parentheses and may hold spaces
+    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    let ticks: u64 = fields.get(11)?.parse::<u64>().ok()? + fields.get(12)?.parse::<u64>().ok()?;
+    let hz = rustix::param::clock_ticks_per_second() as f64;
+    Some(ticks as f64 * 1000.0 / hz)
+}
+
+/// Each process name's CPU ms per second of `wall`, summed over its live instances.
+fn cpu_use(procs: &mut [Proc], wall: Duration) -> std::collections::BTreeMap<String, f64> {
+    let mut by_name = std::collections::BTreeMap::new();
+    for p in procs.iter_mut() {
+        if !matches!(p.child.try_wait(), Ok(None)) {
+            continue;
+        }
+        if let Some(ms) = cpu_ms(p.child.id()) {
+            *by_name.entry(p.name.to_string()).or_insert(0.0) += ms / wall.as_secs_f64().max(1e-3);
+        }
+    }
+    by_name
+}
+
 /// Stops the started processes in shutdown order: controller, valve, plant or hardware
 /// driver, logger, and the sentinels last, so that they watch the whole run.
 fn stop_all(procs: &mut [Proc]) {
@@ -543,7 +567,9 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     };
     let mut procs: Vec<Proc> = Vec::new();
     let steal_before = crate::rt::platform::steal_ns_per_cpu();
+    let started = Instant::now();
     let outcome = launch.start_all(cfg, &mut procs).and_then(|()| launch.supervise(cfg, &mut procs));
+    let cpu = cpu_use(&mut procs, started.elapsed());
     stop_all(&mut procs);
     let steal = crate::rt::platform::steal_delta(&steal_before, &crate::rt::platform::steal_ns_per_cpu());
     // iceoryx2's per-prefix management segment goes only if finstack created it: with the
@@ -559,6 +585,9 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     } else {
         crate::ops::merge::merge_results(cfg, &opts.out, &events, &printed)?
     };
+    if let Some(p) = summary.platform.as_mut() {
+        p.cpu_ms_per_s = cpu;
+    }
     if let Some(d) = summary.deadline.as_mut() {
         let cores: Vec<String> = cfg.rt.stack_cores().iter().map(ToString::to_string).collect();
         d.steal_ns_by_core = steal.into_iter().filter(|(cpu, _)| cores.contains(cpu)).collect();

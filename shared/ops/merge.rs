@@ -358,7 +358,7 @@ pub fn merge_per_fin_results(
     let mut summary = summaries.first().cloned().expect("a stack has at least one fin");
     // every measure over every fin: the fins' histograms added up
     let mut latency = BTreeMap::new();
-    for name in ["wake", "compute", "response", "actuation", "state_age"] {
+    for name in ["wake", "compute", "response", "actuation", "state_age", "wake_co", "response_co"] {
         let mut sum = crate::rt::latency::LatencyHistogram::new();
         for id in cfg.fin_ids() {
             let path = dir.join("fins").join(id.to_string()).join(format!("{name}.hist"));
@@ -366,7 +366,9 @@ pub fn merge_per_fin_results(
                 sum.add(&h);
             }
         }
-        latency.insert(name.to_string(), sum.figures());
+        if !name.ends_with("_co") {
+            latency.insert(name.to_string(), sum.figures());
+        }
         let named = [(name, sum)];
         crate::rt::latency::write_hgrm_files(dir, &named).map_err(|e| output_err(dir, e))?;
     }
@@ -539,6 +541,7 @@ fn merge_in(
         processes,
         loop_allocations: controller.loop_allocations,
         loop_allocations_in_sends: controller.counters.allocations_in_sends,
+        cpu_ms_per_s: BTreeMap::new(),
     };
     Ok(RunSummary {
         name: cfg.name.clone(),

@@ -18,6 +18,7 @@
 //! the stack's own misses per million cycles — and the percentile plot.
 
 mod cyclictest;
+mod fins;
 mod load;
 mod phases;
 mod plot;
@@ -31,7 +32,7 @@ use std::time::{Duration, Instant};
 
 pub use cyclictest::read_cyclictest_json;
 pub use load::Load;
-pub use schema::{BenchReport, Headline, MeasureFigures, PairRatios, Phase, Tools, DEADLINE_MEASURES};
+pub use schema::{BenchReport, GrowthRow, Headline, MeasureFigures, PairRatios, Phase, Tools, DEADLINE_MEASURES};
 pub use table::bench_table;
 
 use crate::config::{Config, PlantMode};
@@ -68,36 +69,51 @@ impl Compare {
     fn variants(self) -> [StackVariant; 2] {
         match self {
             Compare::Sentinel => [
-                StackVariant { kind: "stack", sentinel: true, valve_on_controller_core: false },
-                StackVariant { kind: "stack-no-sentinel", sentinel: false, valve_on_controller_core: false },
+                StackVariant::named("stack"),
+                StackVariant { sentinel: false, ..StackVariant::named("stack-no-sentinel") },
             ],
             Compare::ValvePlacement => [
-                StackVariant { kind: "stack-valve-io-core", sentinel: true, valve_on_controller_core: false },
-                StackVariant { kind: "stack-valve-same-core", sentinel: true, valve_on_controller_core: true },
+                StackVariant::named("stack-valve-io-core"),
+                StackVariant { valve_on_controller_core: true, ..StackVariant::named("stack-valve-same-core") },
             ],
         }
     }
 }
 
 /// How one stack phase sets up the stack.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub(crate) struct StackVariant {
     /// The phase kind in `bench.json` and its directory name.
-    pub kind: &'static str,
+    pub kind: String,
     /// Run the sentinels.
     pub sentinel: bool,
     /// Put the valve driver on the controller's core.
     pub valve_on_controller_core: bool,
+    /// Fins driven (`[fins] count`).
+    pub fins: u32,
+    /// One process set per fin instead of one controller for all.
+    pub per_fin_processes: bool,
 }
 
 impl StackVariant {
-    /// The bench's default stack phase.
-    const STACK: StackVariant = StackVariant { kind: "stack", sentinel: true, valve_on_controller_core: false };
+    /// The bench's default stack phase, of the config's fins.
+    fn named(kind: &str) -> StackVariant {
+        StackVariant {
+            kind: kind.to_string(),
+            sentinel: true,
+            valve_on_controller_core: false,
+            fins: 0,
+            per_fin_processes: false,
+        }
+    }
 
     fn apply(&self, cfg: &mut Config) {
         cfg.sentinel.enabled = self.sentinel;
         if self.valve_on_controller_core {
             cfg.rt.valve_core = Some(cfg.rt.controller_core);
+        }
+        if self.fins > 0 {
+            cfg.fins.count = self.fins;
         }
     }
 }
@@ -128,6 +144,9 @@ pub struct BenchOptions {
     pub finstack_exe: PathBuf,
     /// Show progress.
     pub progress: bool,
+    /// Instead of one stack phase per pair, each of these fin counts in both layouts (one
+    /// controller for all fins, a process set per fin): the cost growth.
+    pub fins: Vec<u32>,
 }
 
 impl BenchOptions {
@@ -206,7 +225,10 @@ impl<'a> Bench<'a> {
         let ipc_s = opts.ipc_samples as f64 / opts.ipc_rate_hz * 4.0
             + 2.0
             + crate::ops::ipc_bench::ping_pong_expected_s(opts.ipc_samples);
-        let pair_s = if opts.compare.is_some() {
+        let pair_s = if !opts.fins.is_empty() {
+            let platform = if cyclictest::available() { 2.0 } else { 1.0 };
+            2.0 * opts.fins.len() as f64 * (opts.duration_s + 4.0) + platform * opts.baseline_duration_s()
+        } else if opts.compare.is_some() {
             2.0 * (opts.duration_s + 3.0)
         } else {
             let platform = if cyclictest::available() { 2.0 } else { 1.0 };
@@ -251,6 +273,21 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
             }
             continue;
         }
+        if !opts.fins.is_empty() {
+            progress.phase(&format!("pair {pair}/{}: platform baseline", opts.pairs));
+            baseline_phase(&b, pair, &mut results)?;
+            if cyclictest_available {
+                progress.phase(&format!("pair {pair}/{}: cyclictest", opts.pairs));
+                cyclictest_phase(&b, pair, &mut results)?;
+            }
+            for &n in &opts.fins {
+                for v in fins::variants(n, pair) {
+                    progress.phase(&format!("pair {pair}/{}: {} at {} Hz", opts.pairs, v.kind, opts.rate_hz));
+                    stack_phase(&b, pair, &v, None, &mut results)?;
+                }
+            }
+            continue;
+        }
         progress.phase(&format!("pair {pair}/{}: platform baseline", opts.pairs));
         let baseline_wake = baseline_phase(&b, pair, &mut results)?;
         if cyclictest_available {
@@ -258,7 +295,7 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
             cyclictest_phase(&b, pair, &mut results)?;
         }
         progress.phase(&format!("pair {pair}/{}: full stack at {} Hz", opts.pairs, opts.rate_hz));
-        stack_phase(&b, pair, &StackVariant::STACK, Some(&baseline_wake), &mut results)?;
+        stack_phase(&b, pair, &StackVariant::named("stack"), Some(&baseline_wake), &mut results)?;
     }
     let ipc = ipc_phase(&b, &config_path, &mut progress)?;
     let ipc_ping_pong = ping_pong_phase(&b, &config_path, &mut progress)?;
@@ -274,6 +311,7 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
         }
     }
     let headline = headline(&results, &table);
+    let fins_growth = fins::growth_rows(&opts.fins, &results.merged, &results.by_cause, &results.growth);
     let report = BenchReport {
         config: b.cfg.name.clone(),
         rate_hz: opts.rate_hz,
@@ -293,9 +331,11 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
         ipc,
         ipc_ping_pong,
         wall_time_s: wall.elapsed().as_secs_f64(),
+        fins_growth,
     };
     crate::stack::process::write_report(&opts.out, "bench.json", &report).map_err(|e| out_err(&opts.out, e))?;
     plot::write_percentile_plot(&opts.out, &report)?;
+    fins::write_growth_plot(&opts.out, &report)?;
     Ok(report)
 }
 

@@ -36,6 +36,8 @@ pub(super) struct Results {
     pub stack_cycles: u64,
     /// …
     pub stack_skips: u64,
+    /// `--fins`: per stack kind, what the growth table needs beside the histograms.
+    pub growth: BTreeMap<String, super::fins::GrowthAcc>,
 }
 
 impl Results {
@@ -129,14 +131,22 @@ pub(super) fn stack_phase(
     baseline_wake: Option<&LatencyFigures>,
     results: &mut Results,
 ) -> Result<(), BenchError> {
-    let kind = variant.kind;
+    let kind = variant.kind.as_str();
     let dir = b.opts.out.join(format!("pair-{pair}-{kind}"));
     let mut cfg = b.cfg.clone();
     cfg.name = format!("{}-bench-{pair}", b.cfg.name);
     variant.apply(&mut cfg);
-    let run_opts =
-        RunOptions { out: dir.clone(), exe: b.opts.finstack_exe.clone(), progress: false, ..RunOptions::default() };
+    let run_opts = RunOptions {
+        out: dir.clone(),
+        exe: b.opts.finstack_exe.clone(),
+        progress: false,
+        per_fin_processes: variant.per_fin_processes,
+        ..RunOptions::default()
+    };
     let summary = run_stack(&cfg, &run_opts).map_err(|source| BenchError::Stack { pair, source })?;
+    if !b.opts.fins.is_empty() {
+        results.growth.entry(kind.to_string()).or_default().add_phase(&dir, variant, &summary)?;
+    }
     let cycles = summary.cycles;
     let mut measures = read_stack_measures(&dir, kind, b.deadline_ns, results)?;
     write_stack_interval_logs(&dir, pair)?;
@@ -162,7 +172,7 @@ pub(super) fn stack_phase(
         }
         results.by_cause.entry((kind.to_string(), measure.to_string())).or_default().merge(&by);
     }
-    if kind == "stack" || b.opts.compare.is_some() {
+    if kind == "stack" || b.opts.compare.is_some() || !b.opts.fins.is_empty() {
         results.stack_cycles += cycles;
         results.stack_skips += deadline.skips_by_cause.stack;
     }

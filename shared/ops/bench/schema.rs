@@ -151,6 +151,37 @@ pub struct BenchReport {
     pub ipc_ping_pong: Vec<PingPongResult>,
     /// Wall time of the whole bench, s.
     pub wall_time_s: f64,
+    /// `--fins`: how the cost grows with fins, one row per fin count and layout.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub fins_growth: Vec<GrowthRow>,
+}
+
+/// One fin count and layout of `finstack bench --fins`, over all its phases.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GrowthRow {
+    /// Fins driven.
+    pub fins: u32,
+    /// `one-controller` (one process for every fin) or `per-fin` (a process set per fin).
+    pub layout: String,
+    /// The phases' kind in `phases` and `table`.
+    pub kind: String,
+    /// Release → command sent: per cycle the last fin's (one controller), per fin and cycle
+    /// (per-fin).
+    pub response: LatencyFigures,
+    /// Release → valve output applied, likewise.
+    pub actuation: LatencyFigures,
+    /// Wake → command sent, per cycle: all fins' steps (one controller), one fin's (per-fin).
+    pub compute: LatencyFigures,
+    /// Compute p50 per fin, ns: the mean of the fins' own steps' p50 (one controller), the
+    /// per-fin controllers' p50 (per-fin).
+    pub compute_per_fin_p50_ns: f64,
+    /// CPU time per second of run of each process name (instances summed), ms/s, the mean of
+    /// the phases.
+    pub cpu_ms_per_s: BTreeMap<String, f64>,
+    /// Response misses by cause.
+    pub response_by_cause: ByCause,
+    /// Actuation misses by cause.
+    pub actuation_by_cause: ByCause,
 }
 
 /// The headline of `bench.json`: the stack's own misses per million cycles, with what the

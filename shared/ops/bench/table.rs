@@ -10,7 +10,8 @@ fn us(ns: u64) -> f64 {
 
 /// The side-by-side table `finstack bench` prints.
 pub fn bench_table(r: &BenchReport) -> String {
-    [header(r), figures(r), ratios(r), late_cycles(r), ipc_hop(r), ipc_ping_pong(r)].concat()
+    [header(r), figures(r), ratios(r), late_cycles(r), super::fins::growth_table(r), ipc_hop(r), ipc_ping_pong(r)]
+        .concat()
 }
 
 fn header(r: &BenchReport) -> String {
