@@ -43,14 +43,6 @@ fn rows(csv: &[u8]) -> Vec<(u64, f64, f64, f64)> {
         .collect()
 }
 
-fn wait_until(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
-    let end = Instant::now() + timeout;
-    while !ok() {
-        assert!(Instant::now() < end, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
 #[test]
 fn twelve_fins_in_lockstep_each_equal_to_sim_byte_for_byte() {
     let _g = serial();

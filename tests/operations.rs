@@ -59,14 +59,6 @@ fn second_emulator(cfg: &Path, out: &Path, pfx: &str) -> Guard {
     )
 }
 
-fn wait_until(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
-    let end = Instant::now() + timeout;
-    while !ok() {
-        assert!(Instant::now() < end, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
 #[test]
 fn the_launcher_runs_every_service_from_its_own_executable_alone() {
     let _g = serial();

@@ -371,19 +371,7 @@ impl Ipc {
     /// A subscriber for `T`'s topic of `id` (a core for the host's topics), as
     /// [`Ipc::subscriber`].
     pub fn subscriber_at<T: TopicSample>(&self, id: u32, buffer: usize) -> Result<TopicSubscriber<T>, IpcError> {
-        let s = self.services::<T>(id)?;
-        let subscriber = s
-            .pubsub
-            .subscriber_builder()
-            .buffer_size(buffer.clamp(1, MAX_SUBSCRIBER_BUFFER))
-            .create()
-            .map_err(|source| IpcError::Subscriber { service: s.service.clone(), source })?;
-        let listener = s
-            .event
-            .listener_builder()
-            .create()
-            .map_err(|source| IpcError::Listener { service: s.service.clone(), source })?;
-        Ok(TopicSubscriber { subscriber, listener: Some(listener), topic: T::TOPIC, pubsub: s.pubsub })
+        self.subscriber_with(id, buffer, true)
     }
 
     /// A subscriber for `T`'s topic of `id` without a listener, for a reader that drains at
@@ -391,6 +379,15 @@ impl Ipc {
     /// on its first fin's event, or a port only drained at each release): no notification
     /// queues up for it. [`TopicSubscriber::wait`] on it only sleeps.
     pub fn quiet_subscriber_at<T: TopicSample>(&self, id: u32, buffer: usize) -> Result<TopicSubscriber<T>, IpcError> {
+        self.subscriber_with(id, buffer, false)
+    }
+
+    fn subscriber_with<T: TopicSample>(
+        &self,
+        id: u32,
+        buffer: usize,
+        listening: bool,
+    ) -> Result<TopicSubscriber<T>, IpcError> {
         let s = self.services::<T>(id)?;
         let subscriber = s
             .pubsub
@@ -398,7 +395,13 @@ impl Ipc {
             .buffer_size(buffer.clamp(1, MAX_SUBSCRIBER_BUFFER))
             .create()
             .map_err(|source| IpcError::Subscriber { service: s.service.clone(), source })?;
-        Ok(TopicSubscriber { subscriber, listener: None, topic: T::TOPIC, pubsub: s.pubsub })
+        let listener = if listening {
+            let l = s.event.listener_builder().create();
+            Some(l.map_err(|source| IpcError::Listener { service: s.service.clone(), source })?)
+        } else {
+            None
+        };
+        Ok(TopicSubscriber { subscriber, listener, topic: T::TOPIC, pubsub: s.pubsub })
     }
 }
 

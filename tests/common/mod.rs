@@ -219,3 +219,12 @@ for path in sys.argv[1:]:
     out[path] = {"intervals": n, "count": count, "max": mx, "start_time": reader.get_start_time_sec()}
 print(json.dumps(out))
 "#;
+
+/// Polls `ok` every 20 ms until it holds, failing the test after `timeout`.
+pub fn wait_until(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
+    let end = Instant::now() + timeout;
+    while !ok() {
+        assert!(Instant::now() < end, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
