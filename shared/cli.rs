@@ -85,6 +85,8 @@ enum Cmd {
         /// `finstack swap --to <hardware.source_id>`). `hardware` and `both` run freerun.
         #[arg(long, value_enum, default_value_t = crate::ops::launcher::PlantSource::Emulator)]
         plant: crate::ops::launcher::PlantSource,
+        #[command(flatten)]
+        bridge: crate::stack::bridge::RunBridgeArgs,
     },
     /// Make a fin's controller follow another state source (hot swap), at a cycle boundary.
     /// Refused (exit 1, with the reason) when that source is not delivering valid, fresh
@@ -101,6 +103,9 @@ enum Cmd {
         /// How long to wait for the controller's answer, ms.
         #[arg(long, default_value_t = 2000)]
         timeout_ms: u64,
+        /// Swap on a remote stack through its bridge (started with --bridge-allow-control).
+        #[command(flatten)]
+        remote: crate::ops::remote::RemoteArgs,
     },
     /// Figures (SVG + PNG) and a self-contained report.html for a run directory (sim, run or
     /// bench).
@@ -118,6 +123,32 @@ enum Cmd {
         /// Screen refresh interval, ms.
         #[arg(long, default_value_t = 250)]
         refresh_ms: u64,
+        /// Show a remote stack through its bridge (`finstack run --bridge …` there).
+        #[command(flatten)]
+        remote: crate::ops::remote::RemoteArgs,
+        /// With --connect: no terminal; collect for this many seconds, then print one frame.
+        #[arg(long, value_name = "SECONDS", requires = "connect")]
+        snapshot_after: Option<f64>,
+    },
+    /// Record a remote stack through its bridge: the same recording.mcap and trajectory.csv
+    /// as the stack's own logger writes (plus remote.json with the counts and latencies).
+    Record {
+        #[command(flatten)]
+        cfg: ConfigArg,
+        #[command(flatten)]
+        remote: crate::ops::remote::RemoteArgs,
+        /// The directory to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// The fins to record (default: the config's, `[fin] id` and `[fins] count`).
+        #[arg(long, value_delimiter = ',')]
+        fins: Vec<u32>,
+        /// Stop after this many seconds (default: at SIGINT/SIGTERM).
+        #[arg(long, value_name = "SECONDS")]
+        duration: Option<f64>,
+        /// Stop by itself half a second after every fin's last cycle.
+        #[arg(long)]
+        until_last: bool,
     },
     /// Export a run directory's recording for other tools.
     Export {
@@ -182,6 +213,8 @@ enum Cmd {
         /// Sentinel only: the core to watch (required).
         #[arg(long)]
         core: Option<usize>,
+        #[command(flatten)]
+        bridge: crate::stack::bridge::BridgeArgs,
     },
     /// Receiver side of the IPC hop comparison (started by `finstack bench`).
     #[command(hide = true)]
@@ -372,7 +405,10 @@ fn exe() -> PathBuf {
 /// Parses the command line and runs the command.
 pub fn main() -> ExitCode {
     let result = match Cli::parse().command {
-        Cmd::Service { role, args, source_id, core } => {
+        Cmd::Service { role: crate::stack::process::Role::Bridge, args, bridge, .. } => {
+            return crate::stack::service::run_bridge(&args, &bridge)
+        }
+        Cmd::Service { role, args, source_id, core, .. } => {
             return crate::stack::service::run(role, &args, crate::stack::service::RoleArgs { source_id, core })
         }
         Cmd::Check { cfg } => check(&cfg),
@@ -389,10 +425,14 @@ pub fn main() -> ExitCode {
             Ok(())
         }),
         Cmd::Report { dir } => report(&dir),
-        Cmd::Run { cfg, out, fins, quiet, no_report, faults, keep_going, plant } => {
+        Cmd::Run { cfg, out, fins, quiet, no_report, faults, keep_going, plant, bridge } => {
             load_fins(&cfg, fins).and_then(|cfg| {
                 check_fault_plan(&cfg, &faults)?;
                 check_plant_plan(plant, &faults)?;
+                let bridge = bridge.bridge_args().map_err(|e| usage_error(&e.to_string()))?;
+                if let Some(f) = faults.iter().find(|f| f.process == "fin-bridge" && bridge.is_none()) {
+                    return Err(usage_error(&format!("--fault {f}: this run has no fin-bridge (see --bridge)")));
+                }
                 let out = default_out(out, &cfg.name);
                 prepare_out_dir(&out)?;
                 crate::rt::install_termination_handler();
@@ -404,6 +444,7 @@ pub fn main() -> ExitCode {
                     keep_going: keep_going || !faults.is_empty(),
                     faults,
                     plant,
+                    bridge,
                 };
                 let summary = crate::ops::launcher::run_stack(&cfg, &opts).map_err(|e| match e {
                     crate::ops::launcher::RunError::RtRequired(_) | crate::ops::launcher::RunError::Config { .. } => {
@@ -478,12 +519,16 @@ pub fn main() -> ExitCode {
             println!("wrote {}", opts.out.display());
             Ok(())
         }),
-        Cmd::Swap { cfg, fin, to, timeout_ms } => load(&cfg).and_then(|mut cfg| {
+        Cmd::Swap { cfg, fin, to, timeout_ms, remote } => load(&cfg).and_then(|mut cfg| {
             cfg.fin.id = fin.unwrap_or(cfg.fin.id);
             use crate::ops::swap::SwapOutcome;
-            match crate::ops::swap::swap_source(&cfg, to, std::time::Duration::from_millis(timeout_ms))
-                .map_err(failure)?
-            {
+            let timeout = std::time::Duration::from_millis(timeout_ms);
+            let outcome = if remote.connect.is_some() {
+                crate::ops::remote::swap(&remote, &cfg, cfg.fin.id, to, timeout).map_err(failure)?
+            } else {
+                crate::ops::swap::swap_source(&cfg, to, timeout).map_err(failure)?
+            };
+            match outcome {
                 SwapOutcome::Switched { k } => {
                     println!("fin {} now follows source {to} (from cycle k = {k})", cfg.fin.id)
                 }
@@ -493,11 +538,26 @@ pub fn main() -> ExitCode {
             }
             Ok(())
         }),
-        Cmd::Top { cfg, fins, refresh_ms } => load(&cfg).and_then(|cfg| {
+        Cmd::Top { cfg, fins, refresh_ms, remote, snapshot_after } => load(&cfg).and_then(|cfg| {
             let fins = if fins.is_empty() { vec![cfg.fin.id] } else { fins };
             let refresh = std::time::Duration::from_millis(refresh_ms);
             let (core, deadline) = (cfg.rt.controller_core, cfg.loop_.deadline_ns());
-            crate::view::top::run_top(&cfg.ipc.prefix, &fins, refresh, core, deadline).map_err(|e| {
+            let shown = if remote.connect.is_some() {
+                let snapshot = match snapshot_after {
+                    Some(s) if !(s.is_finite() && s > 0.0 && s <= 3600.0) => {
+                        return Err(usage_error(&format!("--snapshot-after = {s}: must satisfy 0 < s <= 3600")))
+                    }
+                    Some(s) => Some((std::time::Duration::from_secs_f64(s), 120, 14)),
+                    None => None,
+                };
+                crate::view::top::TopState::new(&fins).and_then(|state| {
+                    let state = state.with_timing(core, deadline);
+                    crate::ops::remote::top(&remote, state, refresh, snapshot)
+                })
+            } else {
+                crate::view::top::run_top(&cfg.ipc.prefix, &fins, refresh, core, deadline)
+            };
+            shown.map_err(|e| {
                 use crate::view::top::TopError;
                 match e {
                     TopError::NoFins | TopError::DuplicateFin(_) | TopError::InvalidRefresh(_) => {
@@ -506,6 +566,29 @@ pub fn main() -> ExitCode {
                     other => failure(other),
                 }
             })
+        }),
+        Cmd::Record { cfg, remote, out, fins, duration, until_last } => load(&cfg).and_then(|cfg| {
+            if remote.connect.is_none() {
+                return Err(usage_error(
+                    "finstack record: --connect <endpoint> is required (the bridge of the stack to record)",
+                ));
+            }
+            if let Some(d) = duration.filter(|d| !(d.is_finite() && *d > 0.0)) {
+                return Err(usage_error(&format!("--duration = {d}: must be > 0 seconds")));
+            }
+            let fins = if fins.is_empty() { cfg.fin_ids() } else { fins };
+            prepare_out_dir(&out)?;
+            let report = crate::ops::remote::record(
+                &remote,
+                &fins,
+                &out,
+                duration.map(std::time::Duration::from_secs_f64),
+                until_last,
+            )
+            .map_err(failure)?;
+            let total: u64 = report.recorded.values().sum();
+            println!("recorded {total} messages from {} into {}", report.endpoint, out.display());
+            Ok(())
         }),
         Cmd::Export { dir, csv } => {
             if !csv {

@@ -120,6 +120,7 @@ impl FromStr for Fault {
             (_, "controller") => ("fin-controller", None),
             (_, "logger") => ("fin-logger", None),
             (_, "hardware") => ("fin-hw", None),
+            (_, "bridge") => ("fin-bridge", None),
             _ => return Err(bad()),
         };
         if matches!(action, FaultAction::Unplug | FaultAction::Replug) && process != "fin-hw" {
@@ -264,6 +265,15 @@ pub fn analyse(
                     "control resumes on the device (0 V written first, ẑ1 re-seeded from y)",
                     "control did not resume (not recorded)",
                 ),
+                (_, "fin-bridge") => {
+                    return FaultReaction {
+                        fault: e.fault.clone(),
+                        reaction: "the loop does not wait on the bridge; remote subscribers miss what it did not forward (bridge.json counts)".into(),
+                        latency_ms: None,
+                        cycles: None,
+                        causes: None,
+                    };
+                }
                 (FaultAction::Restart, "fin-controller") => (
                     rec.commands.iter().find(|t| **t >= t0).map(|t| (*t, None)),
                     "restarted controller commands again",

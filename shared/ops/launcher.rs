@@ -134,6 +134,9 @@ pub struct RunOptions {
     pub keep_going: bool,
     /// What provides the fin's state.
     pub plant: PlantSource,
+    /// `--bridge …`: start `fin-bridge` with these options (it is not needed by the loop: its
+    /// exit is reported, never fatal).
+    pub bridge: Option<crate::stack::bridge::BridgeArgs>,
 }
 
 struct Proc {
@@ -167,6 +170,9 @@ impl Launch<'_> {
         cmd.arg("--config").arg(&self.config_path).arg("--out").arg(&self.opts.out).args(extra);
         if let (Role::Controller, Some(id)) = (role, self.follow) {
             cmd.arg("--follow").arg(id.to_string());
+        }
+        if let (Role::Bridge, Some(b)) = (role, &self.opts.bridge) {
+            cmd.args(b.to_args());
         }
         cmd.stdout(Stdio::piped()).stdin(Stdio::null());
         cmd.env(crate::stack::claim::CLAIM_FD_ENV, self.claim.to_string());
@@ -214,6 +220,9 @@ impl Launch<'_> {
             for core in cfg.rt.stack_cores() {
                 procs.push(self.start_one_with(Role::Sentinel, &["--core".to_string(), core.to_string()])?);
             }
+        }
+        if self.opts.bridge.is_some() {
+            procs.push(self.start_one(Role::Bridge)?);
         }
         for role in start_order(self.opts.plant) {
             procs.push(self.start_one(role)?);
@@ -325,6 +334,10 @@ impl Launch<'_> {
                 // controlled to the end of the run. The summary lists the loss.
                 eprintln!("finstack: fin-logger exited ({status}); the stack runs on without a recording");
                 p.planned_exit = true;
+            } else if p.name == "fin-bridge" {
+                // Only remote viewers lose their feed; the loop never waits on the bridge.
+                eprintln!("finstack: fin-bridge exited ({status}); the stack runs on without it");
+                p.planned_exit = true;
             } else if self.opts.keep_going && p.name != "fin-controller" {
                 eprintln!("finstack: {} exited ({status}); keeping the stack running (--keep-going)", p.name);
                 p.planned_exit = true;
@@ -424,7 +437,7 @@ fn config_for(cfg: &Config, plant: PlantSource) -> Result<Config, RunError> {
 /// Stops the started processes in shutdown order: controller, valve, plant or hardware
 /// driver, logger, and the sentinels last, so that they watch the whole run.
 fn stop_all(procs: &mut [Proc]) {
-    for name in ["fin-controller", "fin-valve", "fin-plant", "fin-hw", "fin-logger", "fin-sentinel"] {
+    for name in ["fin-controller", "fin-valve", "fin-plant", "fin-hw", "fin-logger", "fin-bridge", "fin-sentinel"] {
         for p in procs.iter_mut().filter(|p| p.name == name) {
             if let Stopped::Killed(_) = child::stop(&mut p.child, Target::Process, STOP_TIMEOUT) {
                 eprintln!("finstack: {} did not stop within {STOP_TIMEOUT:?}; killing it", p.name);

@@ -9,5 +9,6 @@ pub mod ipc_bench;
 pub(crate) mod launcher;
 pub(crate) mod merge;
 pub(crate) mod progress;
+pub mod remote;
 pub(crate) mod run_dir;
 pub(crate) mod swap;

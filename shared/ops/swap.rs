@@ -105,15 +105,21 @@ pub fn swap_source(cfg: &Config, to: u32, timeout: Duration) -> Result<SwapOutco
             }
         })?;
         if let Some(r) = answer {
-            return match r.status {
-                control_status::SWITCHED => Ok(SwapOutcome::Switched { k: r.k }),
-                control_status::ALREADY_FOLLOWING => Ok(SwapOutcome::AlreadyFollowing { k: r.k }),
-                _ => {
-                    let stale_after_ms = f64::from(cfg.controller.stale_after_periods) * cfg.loop_.period_s * 1e3;
-                    Err(SwapError::Refused { fin, to, following: r.following, why: refusal_reason(&r, stale_after_ms) })
-                }
-            };
+            return outcome(cfg, fin, to, &r);
         }
     }
     Err(SwapError::NoAnswer { fin, timeout })
+}
+
+/// What the controller of `fin` answered to a request to follow `to` (here or through the
+/// bridge, `finstack swap --connect`).
+pub fn outcome(cfg: &Config, fin: u32, to: u32, r: &ControlReply) -> Result<SwapOutcome, SwapError> {
+    match r.status {
+        control_status::SWITCHED => Ok(SwapOutcome::Switched { k: r.k }),
+        control_status::ALREADY_FOLLOWING => Ok(SwapOutcome::AlreadyFollowing { k: r.k }),
+        _ => {
+            let stale_after_ms = f64::from(cfg.controller.stale_after_periods) * cfg.loop_.period_s * 1e3;
+            Err(SwapError::Refused { fin, to, following: r.following, why: refusal_reason(r, stale_after_ms) })
+        }
+    }
 }

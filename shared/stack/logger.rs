@@ -197,6 +197,17 @@ pub struct StealSample {
 /// How often the steal time is sampled.
 pub const STEAL_INTERVAL: Duration = Duration::from_secs(1);
 
+/// The payload of `sample`'s MCAP message: its JSON (serde field names; a non-finite float
+/// is `null`). The bridge publishes the same bytes on Zenoh.
+pub fn encode_message<T: Serialize>(sample: &T) -> Vec<u8> {
+    serde_json::to_vec(sample).expect("samples serialise")
+}
+
+/// The MCAP channel (topic) of a fin's topic: `/fin/<id>/<topic>`.
+pub fn fin_channel(fin: u32, topic: &str) -> String {
+    format!("/fin/{fin}/{topic}")
+}
+
 /// A JSON schema for `T`, derived from the fields of its serialised default (integers and
 /// numbers), titled with the topic.
 pub fn json_schema<T: Serialize + Default>(topic: &str) -> serde_json::Value {
@@ -514,7 +525,7 @@ impl Recorder {
         let mut open = |path: String, topic: &str, schema| {
             channel_id(&mut mcap, &path, topic, schema).map_err(|e| write_err(&mcap_path, e))
         };
-        let fin_path = |topic: &str| format!("/fin/{fin}/{topic}");
+        let fin_path = |topic: &str| fin_channel(fin, topic);
         let state_id = open(fin_path(StateSample::TOPIC), StateSample::TOPIC, json_schema::<StateSample>("state"))?;
         let command_id =
             open(fin_path(CommandSample::TOPIC), CommandSample::TOPIC, json_schema::<CommandSample>("command"))?;
@@ -691,7 +702,7 @@ impl Recorder {
                 log_time: stamp + self.epoch_offset_ns,
                 publish_time: stamp + self.epoch_offset_ns,
             };
-            let data = serde_json::to_vec(&sample).expect("samples serialise");
+            let data = encode_message(&sample);
             self.mcap.write_to_known_channel(&header, &data).map_err(|e| write_err(&self.mcap_path, e))?;
             // counted like a topic, so that logger.json says what the file holds
             let counts = self.report.topics.entry("steal".to_string()).or_default();
@@ -853,7 +864,7 @@ fn drain_channel<T: Recordable>(
             log_time: now_ns() + *epoch_offset_ns,
             publish_time: sample.stamp_ns() + *epoch_offset_ns,
         };
-        let data = serde_json::to_vec(&sample).expect("samples serialise");
+        let data = encode_message(&sample);
         // in memory until the checkpoint (the sink only fails at a commit)
         result = mcap.write_to_known_channel(&header, &data).map_err(|e| write_err(mcap_path, e));
         if result.is_ok() {

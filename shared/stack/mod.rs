@@ -1,7 +1,8 @@
 //! The processes of one fin's stack — controller, valve driver, plant emulator or hardware
-//! driver (and its device backends), logger — and
+//! driver (and its device backends), logger, the Zenoh bridge — and
 //! what they share: the command line, the readiness line, the fin's claim.
 
+pub mod bridge;
 pub mod claim;
 pub mod controller;
 pub mod device;

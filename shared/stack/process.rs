@@ -123,6 +123,8 @@ pub enum Role {
     Sentinel,
     /// `fin-hw`: the hardware driver, `[rt] io_core`, SCHED_FIFO `hardware_priority`.
     Hardware,
+    /// `fin-bridge`: the stack on Zenoh, `[rt] io_core`, SCHED_OTHER (`finstack run --bridge`).
+    Bridge,
 }
 
 impl Role {
@@ -139,6 +141,7 @@ impl Role {
             Role::Logger => "fin-logger",
             Role::Sentinel => "fin-sentinel",
             Role::Hardware => "fin-hw",
+            Role::Bridge => "fin-bridge",
         }
     }
 
@@ -151,12 +154,13 @@ impl Role {
             Role::Logger => "logger",
             Role::Sentinel => "sentinel",
             Role::Hardware => "hardware",
+            Role::Bridge => "bridge",
         }
     }
 
     /// The role of a process name (`fin-plant` → `Plant`).
     pub fn from_process_name(name: &str) -> Option<Role> {
-        Self::START_ORDER.into_iter().chain([Role::Hardware]).find(|r| r.process_name() == name)
+        Self::START_ORDER.into_iter().chain([Role::Hardware, Role::Bridge]).find(|r| r.process_name() == name)
     }
 
     /// The real-time request of this role under `cfg` (a sentinel's: the one on the
@@ -170,6 +174,10 @@ impl Role {
             Role::Logger => rt_request(cfg, rt.io_core, None),
             Role::Hardware => rt_request(cfg, rt.io_core, Some(rt.hardware_priority)),
             Role::Sentinel => crate::stack::sentinel::rt_request(cfg, rt.controller_core),
+            // An ordinary process: no FIFO, no memory lock (Zenoh's runtime maps as it goes).
+            Role::Bridge => {
+                RtRequest { lock_memory: false, prefault_stack_bytes: 0, ..rt_request(cfg, rt.io_core, None) }
+            }
         }
     }
 }

@@ -56,6 +56,7 @@ pub fn run(role: Role, args: &ProcessArgs, extra: RoleArgs) -> ExitCode {
         Role::Logger => logger(args),
         Role::Sentinel => sentinel(args, extra.core),
         Role::Hardware => hardware(args),
+        Role::Bridge => bridge(args, &crate::stack::bridge::BridgeArgs::default()),
     };
     result.err().unwrap_or(ExitCode::SUCCESS)
 }
@@ -213,4 +214,28 @@ fn hardware(args: &ProcessArgs) -> Result<(), ExitCode> {
     let written = process::write_report(&args.out, "hardware.json", &report)
         .and(latency::write_hgrm_files(&args.out, &[("device_io", driver.device_io().clone())]));
     finish(NAME, args, written, result)
+}
+
+/// Runs `finstack service bridge` / `fin-bridge` with its own options, returning its exit code.
+pub fn run_bridge(args: &ProcessArgs, bridge_args: &crate::stack::bridge::BridgeArgs) -> ExitCode {
+    set_process_name(Role::Bridge.process_name());
+    bridge(args, bridge_args).err().unwrap_or(ExitCode::SUCCESS)
+}
+
+fn bridge(args: &ProcessArgs, bridge_args: &crate::stack::bridge::BridgeArgs) -> Result<(), ExitCode> {
+    const NAME: &str = "fin-bridge";
+    let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
+    if bridge_args.listen.is_none() {
+        eprintln!("{NAME}: --listen is required: the Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447");
+        return Err(ExitCode::from(2));
+    }
+    if let Err(e) = bridge_args.keys() {
+        eprintln!("{NAME}: {e}");
+        return Err(ExitCode::from(2));
+    }
+    // Pinned before Zenoh starts its threads: they inherit the io core.
+    let Started { cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, args, Role::Bridge)?;
+    let bridge = crate::stack::bridge::Bridge::new(&cfg, bridge_args).map_err(|e| fail(&e))?;
+    process::announce_ready(NAME);
+    bridge.run(&args.out, Some(rt_report)).map(drop).map_err(|e| fail(&e))
 }

@@ -1,5 +1,6 @@
 //! What crosses a process boundary: the fixed-size sample types and the iceoryx2 services
-//! that carry them.
+//! that carry them, and the Zenoh keys that carry them across machines.
 
 pub mod ipc;
 pub mod samples;
+pub mod zenoh;

@@ -75,7 +75,7 @@ pub mod valve_flags {
 }
 
 /// `fin/<id>/state`: one measurement of the fin, from the plant emulator or a hardware driver.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, serde::Deserialize)]
 #[type_name("finstack.StateSample.v1")]
 #[repr(C)]
 pub struct StateSample {
@@ -86,12 +86,16 @@ pub struct StateSample {
     /// CLOCK_MONOTONIC time the measurement was taken, ns.
     pub sample_time_ns: u64,
     /// Model time t_k, s.
+    #[serde(deserialize_with = "f64_or_null")]
     pub t_s: f64,
     /// Measured position y, mm.
+    #[serde(deserialize_with = "f64_or_null")]
     pub y_mm: f64,
     /// True position z (emulator only; NaN from hardware), mm.
+    #[serde(deserialize_with = "f64_or_null")]
     pub z_mm: f64,
     /// Effective input the fin saw, V.
+    #[serde(deserialize_with = "f64_or_null")]
     pub u_eff_v: f64,
     /// Producer id.
     pub source_id: u32,
@@ -117,7 +121,7 @@ impl StateSample {
 }
 
 /// `fin/<id>/command`: the controller's output for cycle k.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, serde::Deserialize)]
 #[type_name("finstack.CommandSample.v2")]
 #[repr(C)]
 pub struct CommandSample {
@@ -134,6 +138,7 @@ pub struct CommandSample {
     /// `seq` of the state sample used.
     pub state_seq: u64,
     /// Command u_k, V.
+    #[serde(deserialize_with = "f64_or_null")]
     pub u_v: f64,
     /// Controller id.
     pub source_id: u32,
@@ -142,7 +147,7 @@ pub struct CommandSample {
 }
 
 /// `fin/<id>/valve`: what the valve driver applied.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, serde::Deserialize)]
 #[type_name("finstack.ValveSample.v1")]
 #[repr(C)]
 pub struct ValveSample {
@@ -155,10 +160,13 @@ pub struct ValveSample {
     /// When the output was applied, CLOCK_MONOTONIC ns.
     pub applied_ns: u64,
     /// Lower-chamber channel, V.
+    #[serde(deserialize_with = "f64_or_null")]
     pub lower_v: f64,
     /// Upper-chamber channel, V.
+    #[serde(deserialize_with = "f64_or_null")]
     pub upper_v: f64,
     /// The command as received, V.
+    #[serde(deserialize_with = "f64_or_null")]
     pub u_cmd_v: f64,
     /// Driver id.
     pub source_id: u32,
@@ -173,7 +181,7 @@ pub struct ValveSample {
 /// `#[repr(C)]` layout is what the stock `iox2` CLI and the recording's JSON schema show
 /// field by field, and it keeps the pure model free of wire derives;
 /// [`TelemetrySample::trajectory_row`] is the one place that maps between them.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, serde::Deserialize)]
 #[type_name("finstack.TelemetrySample.v1")]
 #[repr(C)]
 pub struct TelemetrySample {
@@ -194,19 +202,26 @@ pub struct TelemetrySample {
     /// `sample_time_ns` of the state used.
     pub state_sample_ns: u64,
     /// t_k = k·period, s.
+    #[serde(deserialize_with = "f64_or_null")]
     pub t_s: f64,
     /// z_d(t_k), mm.
+    #[serde(deserialize_with = "f64_or_null")]
     pub z_d_mm: f64,
     /// y_k, mm (recorded as `z_mm`, the trajectory.csv column).
     #[serde(rename = "z_mm")]
+    #[serde(deserialize_with = "f64_or_null")]
     pub y_mm: f64,
     /// ẑ1_k, mm.
+    #[serde(deserialize_with = "f64_or_null")]
     pub z1_hat_mm: f64,
     /// ẑ2_k, mm/s.
+    #[serde(deserialize_with = "f64_or_null")]
     pub z2_hat: f64,
     /// u_k, V.
+    #[serde(deserialize_with = "f64_or_null")]
     pub u_v: f64,
     /// r_k, mm.
+    #[serde(deserialize_with = "f64_or_null")]
     pub r_mm: f64,
     /// Total releases skipped so far.
     pub skipped_periods: u64,
@@ -240,7 +255,7 @@ impl TelemetrySample {
 
 /// `fin/<id>/control`: operator commands to the controller (e.g. `finstack swap`), applied at
 /// the next cycle boundary.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, serde::Deserialize)]
 #[type_name("finstack.ControlSample.v2")]
 #[repr(C)]
 pub struct ControlSample {
@@ -259,7 +274,7 @@ pub struct ControlSample {
 
 /// `fin/<id>/control_reply`: the controller's answer to a [`ControlSample`] — what it did, at
 /// which cycle, or why it refused.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, serde::Deserialize)]
 #[type_name("finstack.ControlReply.v1")]
 #[repr(C)]
 pub struct ControlReply {
@@ -307,4 +322,10 @@ impl StallSample {
     pub fn overlaps(&self, from_ns: u64, to_ns: u64) -> bool {
         self.release_ns <= to_ns && self.release_ns + self.late_ns >= from_ns
     }
+}
+
+/// Reads an `f64` field of a sample's JSON: serde_json writes a non-finite float (a hardware
+/// state's `z_mm`, a held cycle's `r_mm`) as `null`, which reads back as NaN.
+fn f64_or_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(<Option<f64> as serde::Deserialize>::deserialize(d)?.unwrap_or(f64::NAN))
 }

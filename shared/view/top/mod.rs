@@ -63,6 +63,9 @@ pub enum TopError {
     /// Standard output is not a terminal (use [`render_to_string`] for headless output).
     #[error("`finstack top` needs a terminal on standard output")]
     NotATerminal,
+    /// The remote feed (`finstack top --connect`) failed.
+    #[error("{0}")]
+    Remote(String),
     /// Opening the node or a subscription, or receiving, failed.
     #[error(transparent)]
     Ipc(#[from] IpcError),
@@ -82,12 +85,12 @@ fn terminal_err(op: &'static str) -> impl FnOnce(std::io::Error) -> TopError {
 
 fn event_loop(
     tui: &mut Terminal<CrosstermBackend<Stdout>>,
-    feeds: &[feed::Feed],
+    drain: &mut dyn FnMut(&mut TopState) -> Result<usize, TopError>,
     state: &mut TopState,
     refresh: Duration,
 ) -> Result<(), TopError> {
     loop {
-        feed::drain_feeds(feeds, state)?;
+        drain(state)?;
         state.advance(crate::rt::now_ns());
         tui.draw(|frame| render(frame, state)).map_err(terminal_err("draw"))?;
         if terminal::wait_for_quit(refresh)? || crate::rt::termination_requested() {
@@ -132,9 +135,26 @@ pub fn run_top(
 /// Opens the feeds and runs the view until the user quits; the nodes are dropped on return.
 fn watch(prefix: &str, fins: &[u32], refresh: Duration, state: &mut TopState) -> Result<(), TopError> {
     let feeds = feed::open_feeds(prefix, fins, state.controller_core())?;
+    show(&mut |state: &mut TopState| feed::drain_feeds(&feeds, state), state, refresh)
+}
+
+/// The terminal part of `finstack top` with any feed: `drain` moves what arrived into the
+/// state each frame (the iceoryx2 feeds here; `finstack top --connect`'s Zenoh subscription in
+/// [`crate::ops::remote`]). Redraws every `refresh` until q, Esc, Ctrl-C or SIGINT/SIGTERM.
+pub fn show(
+    drain: &mut dyn FnMut(&mut TopState) -> Result<usize, TopError>,
+    state: &mut TopState,
+    refresh: Duration,
+) -> Result<(), TopError> {
+    if !(MIN_REFRESH..=MAX_REFRESH).contains(&refresh) {
+        return Err(TopError::InvalidRefresh(refresh));
+    }
+    if !std::io::stdout().is_terminal() {
+        return Err(TopError::NotATerminal);
+    }
     crate::rt::install_termination_handler();
     let _screen = terminal::Screen::enter()?;
     let mut tui = Terminal::new(CrosstermBackend::new(std::io::stdout())).map_err(terminal_err("open the terminal"))?;
     tui.clear().map_err(terminal_err("clear"))?;
-    event_loop(&mut tui, &feeds, state, refresh)
+    event_loop(&mut tui, drain, state, refresh)
 }
