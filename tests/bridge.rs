@@ -127,18 +127,21 @@ fn sim_trajectory(cfg: &Path, dir: &Path) -> Vec<u8> {
     std::fs::read(out.join("trajectory.csv")).unwrap()
 }
 
-/// (topic, source, seq) → message, for the compared topics.
+/// (topic, source, seq) → message, for the compared topics. The sentinels run before the
+/// bridge starts and after it stops: their stalls count only within the run's cycles.
 fn by_identity(messages: &[RecordedMessage]) -> BTreeMap<(String, u64, u64), serde_json::Value> {
+    let releases: Vec<u64> = messages.iter().filter(|m| m.topic == "telemetry").map(|m| m.u64("release_ns")).collect();
+    let (first, last) = (releases.iter().min().copied().unwrap_or(0), releases.iter().max().copied().unwrap_or(0));
     messages
         .iter()
         .filter(|m| TOPICS.contains(&m.topic.as_str()))
+        .filter(|m| m.topic != "stall" || (first..=last).contains(&m.u64("release_ns")))
         .map(|m| ((m.topic.clone(), m.u64("source_id"), m.u64("seq")), m.value.clone()))
         .collect()
 }
 
 /// Every remote message equals the local one of the same identity (none corrupted, none
-/// invented), and the remote recording holds at least 99 % of each topic's local messages
-/// within `k_range` of the telemetry's cycle (all cycles when `None`). Returns the counts per topic.
+/// invented). Returns (local, remote) counts per topic.
 fn compare_recordings(local: &[RecordedMessage], remote: &[RecordedMessage]) -> BTreeMap<String, (usize, usize)> {
     let local = by_identity(local);
     let remote = by_identity(remote);

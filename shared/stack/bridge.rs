@@ -313,6 +313,8 @@ impl Bridge {
                 .declare_publisher(k.key.clone())
                 .congestion_control(zenoh::qos::CongestionControl::Block)
                 .express(true)
+                // never back to the bridge's own control subscriber (its `control` key is one)
+                .allowed_destination(zenoh::sample::Locality::Remote)
                 .wait()
                 .map_err(session_err("declare a publisher"))?;
             publishers.push(p);
@@ -320,12 +322,18 @@ impl Bridge {
         let status =
             session.declare_publisher(key_space.status()).wait().map_err(session_err("declare a publisher"))?;
         let control_key = key_space.every_fin(ControlSample::TOPIC);
+        // Requests come from elsewhere only: the bridge republishes the stack's own control
+        // samples under the same key.
         let queryable = session
             .declare_queryable(control_key.clone())
+            .allowed_origin(zenoh::sample::Locality::Remote)
             .wait()
             .map_err(session_err("declare the control queryable"))?;
-        let control_puts =
-            session.declare_subscriber(control_key).wait().map_err(session_err("declare the control subscriber"))?;
+        let control_puts = session
+            .declare_subscriber(control_key)
+            .allowed_origin(zenoh::sample::Locality::Remote)
+            .wait()
+            .map_err(session_err("declare the control subscriber"))?;
         let queue =
             Arc::new(Queue { items: Mutex::new(VecDeque::new()), ready: Condvar::new(), stop: AtomicBool::new(false) });
         let counters: Vec<Arc<AtomicU64>> = keys.iter().map(|k| k.forwarded.clone()).collect();
@@ -445,7 +453,8 @@ impl Bridge {
         for (fin, reply) in replies {
             if let Some(i) = self.pending.iter().position(|p| p.fin == fin && p.request_id == reply.request_id) {
                 let p = self.pending.swap_remove(i);
-                let key = self.key_space.fin(fin, ControlReply::TOPIC);
+                // a reply must carry the query's own key (the request's `…/control`)
+                let key = p.query.key_expr().clone();
                 if p.query.reply(key, encode_message(&reply)).wait().is_ok() {
                     self.report.control.answered += 1;
                 }
