@@ -166,7 +166,7 @@ fn percentile(v: &mut [u64], p: f64) -> u64 {
     v[((v.len() - 1) as f64 * p).round() as usize]
 }
 
-/// A stack in A with a bridge, and in B: `finstack record --connect`, `finstack top
+/// A stack in A with a hand-started bridge (the lab set-up), and in B: `finstack record --connect`, `finstack top
 /// --connect`, the official Python client, and a remote swap that the bridge refuses.
 #[test]
 fn across_the_veth_remote_record_top_python_client_and_refused_swap() {
@@ -181,13 +181,28 @@ fn across_the_veth_remote_record_top_python_client_and_refused_swap() {
     let cfg_s = cfg_path.to_str().unwrap();
     let exe = finstack_exe();
 
-    // B records first: it keeps trying to connect until the bridge is there.
-    let record =
+    // The lab set-up: in A the bridge on its own (`fin-bridge`), then, once B's recorder is
+    // connected to it, the stack, so that B records it from its first cycle.
+    let bridge_out = dir.path().join("a-bridge");
+    let go = dir.path().join("go");
+    let script = format!(
+        "{bridge} --config {cfg} --out {bo} --listen {ep} & B=$!; while [ ! -e {go} ]; do sleep 0.05; done; \
+         {exe} run --quiet --no-report --config {cfg} --out {a}; S=$?; kill -TERM $B; wait $B || S=1; exit $S",
+        bridge = bin("fin-bridge").display(),
+        cfg = cfg_s,
+        bo = bridge_out.display(),
+        go = go.display(),
+        exe = exe.display(),
+        a = a_out.display(),
+    );
+    let stack = spawn(hosts.in_a(Path::new("/bin/sh"), &["-c", &script]));
+    let mut record =
         spawn(hosts.in_b(&exe, &["record", "--connect", &ep, "--out", b_out.to_str().unwrap(), "--until-last"]));
-    let stack = spawn(hosts.in_a(
-        &exe,
-        &["run", "--quiet", "--no-report", "--config", cfg_s, "--out", a_out.to_str().unwrap(), "--bridge", &ep],
-    ));
+    let mut line = String::new();
+    let mut lines = std::io::BufReader::new(record.0.stdout.take().unwrap());
+    std::io::BufRead::read_line(&mut lines, &mut line).unwrap();
+    assert!(line.starts_with("connected to "), "{line:?}");
+    std::fs::write(&go, b"").unwrap();
     wait_for_rows(&a_out.join("trajectory.csv"), 100, Duration::from_secs(40));
 
     // While it runs: top and the Python client in B, then a remote swap.
@@ -198,7 +213,7 @@ fn across_the_veth_remote_record_top_python_client_and_refused_swap() {
     let py = finish(py, "the Python client", Duration::from_secs(30));
     let swap = hosts.in_b(&exe, &["swap", "--connect", &ep, "--to", "1"]).output().unwrap();
 
-    finish(stack, "finstack run --bridge", Duration::from_secs(60));
+    finish(stack, "fin-bridge and finstack run in A", Duration::from_secs(60));
     finish(record, "finstack record --connect", Duration::from_secs(30));
 
     // top rendered the remote stack's telemetry
@@ -224,7 +239,7 @@ fn across_the_veth_remote_record_top_python_client_and_refused_swap() {
     let stderr = String::from_utf8_lossy(&swap.stderr);
     assert_eq!(swap.status.code(), Some(1), "{stderr}");
     assert!(stderr.contains("refused") && stderr.contains("--bridge-allow-control"), "{stderr}");
-    let bridge = json(&a_out.join("bridge.json"));
+    let bridge = json(&bridge_out.join("bridge.json"));
     assert_eq!(bridge["control"]["refused"].as_u64(), Some(1), "{bridge}");
     assert_eq!(bridge["control"]["forwarded"].as_u64(), Some(0), "{bridge}");
     assert_eq!(bridge["finished"].as_bool(), Some(true), "{bridge}");

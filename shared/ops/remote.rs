@@ -180,8 +180,9 @@ struct FinTrajectory {
 /// `finstack record --connect <endpoint> --out DIR`: writes `recording.mcap` (the logger's
 /// channels and schemas, every message's payload as received: the recording's bytes) and
 /// `trajectory.csv` (`fins/<id>/trajectory.csv` for each fin when `fins` has more than one),
-/// plus `remote.json` and two latency `.hgrm`s. Runs until SIGINT/SIGTERM, `duration`, or
-/// with `until_last` half a second after every fin's last command.
+/// plus `remote.json` and two latency `.hgrm`s. Prints `connected to <endpoint>` once the
+/// bridge is reached. Runs until SIGINT/SIGTERM, `duration`, or with `until_last` half a
+/// second after every fin's last command.
 pub fn record(
     remote: &RemoteArgs,
     fins: &[u32],
@@ -232,7 +233,16 @@ pub fn record(
     let started = Instant::now();
     let mut last_seen: BTreeMap<u32, Instant> = BTreeMap::new();
     crate::rt::install_termination_handler();
+    let mut connected = false;
     loop {
+        if !connected && session.info().peers_zid().wait().next().is_some() {
+            // Give the subscription a moment to reach the bridge, then say so (scripts and
+            // tests start the stack on this line to record it from its first cycle).
+            std::thread::sleep(Duration::from_millis(200));
+            println!("connected to {ep}");
+            let _ = std::io::stdout().flush();
+            connected = true;
+        }
         if termination_requested() || duration.is_some_and(|d| started.elapsed() >= d) {
             break;
         }
