@@ -62,6 +62,11 @@ enum Cmd {
         /// per fin and one logger; results per fin in `fins/<id>/`.
         #[arg(long)]
         fins: Option<u32>,
+        /// With several fins: one process set per fin instead (controller, valve driver, plant
+        /// emulator and logger each for one fin, results in `fins/<id>/`), as a lab starts them
+        /// by hand with `--fin <id>`; the bench's reference layout.
+        #[arg(long)]
+        per_fin_processes: bool,
         /// No progress output.
         #[arg(long)]
         quiet: bool,
@@ -117,7 +122,9 @@ enum Cmd {
     Top {
         #[command(flatten)]
         cfg: ConfigArg,
-        /// Fins to show, e.g. `--fins 0,1,2` (default: the config's `[fin] id`).
+        /// Fins to show, e.g. `--fins 0,1,2` (default: the config's fins, `[fin] id` onwards,
+        /// `[fins] count` of them). Several fins are shown as a row each (mode, r, response
+        /// p99, misses, a sparkline of r) beside a fin × time heat map of z.
         #[arg(long, value_delimiter = ',')]
         fins: Vec<u32>,
         /// Screen refresh interval, ms.
@@ -293,6 +300,14 @@ fn check_fault_plan(cfg: &Config, faults: &[crate::ops::faults::Fault]) -> Resul
     plan.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
     let mut stopped: Vec<&str> = Vec::new();
     for f in &plan {
+        let fins = cfg.fin_ids();
+        if let Some(fin) = f.fin.filter(|id| !fins.contains(id)) {
+            return Err(usage_error(&format!(
+                "--fault {f}: fin {fin} is not one of this stack's fins {}..={}",
+                fins[0],
+                fins[fins.len() - 1]
+            )));
+        }
         if f.at_s > cfg.loop_.duration_s {
             return Err(usage_error(&format!(
                 "--fault {f}: at {} s lies beyond the run (loop.duration_s = {} s)",
@@ -425,7 +440,7 @@ pub fn main() -> ExitCode {
             Ok(())
         }),
         Cmd::Report { dir } => report(&dir),
-        Cmd::Run { cfg, out, fins, quiet, no_report, faults, keep_going, plant, bridge } => {
+        Cmd::Run { cfg, out, fins, per_fin_processes, quiet, no_report, faults, keep_going, plant, bridge } => {
             load_fins(&cfg, fins).and_then(|cfg| {
                 check_fault_plan(&cfg, &faults)?;
                 check_plant_plan(plant, &faults)?;
@@ -444,6 +459,7 @@ pub fn main() -> ExitCode {
                     keep_going: keep_going || !faults.is_empty(),
                     faults,
                     plant,
+                    per_fin_processes,
                     bridge,
                 };
                 let summary = crate::ops::launcher::run_stack(&cfg, &opts).map_err(|e| match e {
@@ -539,7 +555,7 @@ pub fn main() -> ExitCode {
             Ok(())
         }),
         Cmd::Top { cfg, fins, refresh_ms, remote, snapshot_after } => load(&cfg).and_then(|cfg| {
-            let fins = if fins.is_empty() { vec![cfg.fin.id] } else { fins };
+            let fins = if fins.is_empty() { cfg.fin_ids() } else { fins };
             let refresh = std::time::Duration::from_millis(refresh_ms);
             let (core, deadline) = (cfg.rt.controller_core, cfg.loop_.deadline_ns());
             let shown = if remote.connect.is_some() {

@@ -9,7 +9,8 @@ use std::path::Path;
 use crate::config::Config;
 use crate::data::attribution::{attribute_all, ByCause, Cause, CoreStalls};
 use crate::data::summary::{
-    DeadlineSection, FaultSection, HardwareSection, PlatformSection, RecordingGap, RunSummary, SentinelWatch,
+    worst_tracking, DeadlineSection, FaultSection, FinSummary, HardwareSection, PlatformSection, RecordingGap,
+    RunSummary, SentinelWatch,
 };
 use crate::data::trajectory::read_trajectory;
 use crate::model::metrics::TrackingFigures;
@@ -137,14 +138,24 @@ fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
     Ok(MergedSegments { segments, per_topic, gaps, notes })
 }
 
-/// The trajectory rows of all logger segments, one per cycle, in k order.
+/// The trajectory rows of all logger segments, one per cycle, in k order: of the one fin, or
+/// of fin `fin` of a several-fin run.
 fn merged_trajectory(
     dir: &Path,
     segments: &[LoggerReport],
+    fin: Option<u32>,
 ) -> Result<Vec<crate::model::cycle::TrajectoryRow>, RunError> {
     let mut rows = Vec::new();
     for seg in segments {
-        let path = dir.join(&seg.trajectory);
+        let file = match fin {
+            None => seg.trajectory.clone(),
+            Some(id) => match seg.fins.iter().find(|f| f.id == id) {
+                Some(f) => f.trajectory.clone(),
+                None if seg.segment == 0 => crate::data::summary::fin_trajectory_path(id),
+                None => format!("fins/{id}/{}", segment_file("trajectory", "csv", seg.segment)),
+            },
+        };
+        let path = dir.join(&file);
         if !seg.finished && !path.is_file() {
             continue; // a logger killed before it created the file
         }
@@ -158,9 +169,13 @@ fn merged_trajectory(
 
 /// The cycles the controller held (HOLD flag in its telemetry): they had no fresh
 /// measurement.
-fn held_cycles(recording: &[RecordedMessage]) -> std::collections::BTreeSet<u64> {
+fn held_cycles(recording: &[RecordedMessage], fin: Option<u32>) -> std::collections::BTreeSet<u64> {
     let hold = u64::from(crate::wire::samples::command_flags::HOLD);
-    recording.iter().filter(|m| m.topic == "telemetry" && m.u64("flags") & hold != 0).map(|m| m.u64("k")).collect()
+    recording
+        .iter()
+        .filter(|m| m.topic == "telemetry" && m.u64("flags") & hold != 0 && (fin.is_none() || m.fin == fin))
+        .map(|m| m.u64("k"))
+        .collect()
 }
 
 /// What the producers published after the last logger's last checkpoint, per topic, when
@@ -188,7 +203,13 @@ fn unrecorded_tail(
     let mut published = Vec::new();
     if !restarted("fin-controller") {
         published.push(("command", controller.counters.commands_published));
-        published.push(("telemetry", controller.counters.cycles));
+        // one telemetry sample per cycle each fin ran
+        let telemetry = if controller.fins.is_empty() {
+            controller.counters.cycles
+        } else {
+            controller.fins.iter().map(|f| f.counters.cycles).sum()
+        };
+        published.push(("telemetry", telemetry));
     }
     if !restarted("fin-valve") {
         published.push(("valve", valve.counters.samples_published));
@@ -298,13 +319,128 @@ pub fn merge_results(
     events: &[FaultEvent],
     printed: &BTreeMap<String, String>,
 ) -> Result<RunSummary, RunError> {
+    merge_in(cfg, dir, dir, events, printed)
+}
+
+/// [`merge_results`] of the fins of a run with one process set per fin
+/// (`RunOptions::per_fin_processes`): each fin's directory `fins/<id>/` merged as a one-fin
+/// run (its `summary.json` written there), with the run's sentinels in `dir`; then the run's
+/// summary: each fin's tracking in `fins`, the latency figures of every fin's histograms
+/// added up (one sample per fin and cycle), and the fins' misses and faults summed.
+pub fn merge_per_fin_results(
+    cfg: &Config,
+    dir: &Path,
+    events: &[FaultEvent],
+    printed: &BTreeMap<String, String>,
+) -> Result<RunSummary, RunError> {
+    let mut fins = Vec::new();
+    let mut summaries = Vec::new();
+    for id in cfg.fin_ids() {
+        let fin_dir = dir.join("fins").join(id.to_string());
+        let mine: Vec<FaultEvent> = events
+            .iter()
+            .filter(|e| e.fault.parse::<Fault>().is_ok_and(|f| f.fin.is_none_or(|f| f == id)))
+            .cloned()
+            .collect();
+        let s = merge_in(&cfg.for_fin(id), &fin_dir, dir, &mine, printed)?;
+        let path = fin_dir.join("summary.json");
+        s.write(&path).map_err(|e| output_err(&path, e))?;
+        fins.push(FinSummary {
+            id,
+            trajectory: crate::data::summary::fin_trajectory_path(id),
+            cycles: s.cycles,
+            tracking: s.tracking.clone(),
+            held_cycles: s.faults.as_ref().map(|f| f.held_cycles),
+            misses: s.deadline.as_ref().map(|d| d.response_misses),
+        });
+        summaries.push(s);
+    }
+    let mut summary = summaries.first().cloned().expect("a stack has at least one fin");
+    // every measure over every fin: the fins' histograms added up
+    let mut latency = BTreeMap::new();
+    for name in ["wake", "compute", "response", "actuation", "state_age"] {
+        let mut sum = crate::rt::latency::LatencyHistogram::new();
+        for id in cfg.fin_ids() {
+            let path = dir.join("fins").join(id.to_string()).join(format!("{name}.hist"));
+            if let Ok(h) = crate::rt::latency::read_hist_file(&path) {
+                sum.add(&h);
+            }
+        }
+        latency.insert(name.to_string(), sum.figures());
+        let named = [(name, sum)];
+        crate::rt::latency::write_hgrm_files(dir, &named).map_err(|e| output_err(dir, e))?;
+    }
+    summary.latency_ns = Some(latency);
+    if let Some(d) = summary.deadline.as_mut() {
+        for other in summaries.iter().skip(1).filter_map(|s| s.deadline.as_ref()) {
+            d.misses += other.misses;
+            d.response_misses += other.response_misses;
+            d.actuation_misses += other.actuation_misses;
+            d.by_cause.merge(&other.by_cause);
+            d.skipped_periods += other.skipped_periods;
+            d.skips_by_cause.merge(&other.skips_by_cause);
+            d.miss_events.extend(other.miss_events.iter().cloned());
+            d.actuation_miss_events.extend(other.actuation_miss_events.iter().cloned());
+            d.skip_events.extend(other.skip_events.iter().cloned());
+        }
+    }
+    if let Some(f) = summary.faults.as_mut() {
+        for other in summaries.iter().skip(1).filter_map(|s| s.faults.as_ref()) {
+            f.held_cycles += other.held_cycles;
+            f.stale_states += other.stale_states;
+            f.watchdog_trips += other.watchdog_trips;
+            f.missing_actuation_cycles += other.missing_actuation_cycles;
+            for (t, n) in &other.recorded_samples {
+                *f.recorded_samples.entry(t.clone()).or_default() += n;
+            }
+            for (t, n) in &other.lost_samples {
+                *f.lost_samples.entry(t.clone()).or_default() += n;
+            }
+            f.recording_errors.extend(other.recording_errors.iter().cloned());
+        }
+    }
+    summary.name = cfg.name.clone();
+    summary.cycles = fins.iter().map(|f| f.cycles).max().unwrap_or(0);
+    summary.tracking = worst_tracking(&fins).expect("a stack has at least one fin");
+    summary.fins = fins;
+    Ok(summary)
+}
+
+/// [`merge_results`] of the processes' reports in `dir`, with the sentinels' reports in
+/// `sentinel_dir` (the run directory; `dir` itself for a one-fin run).
+fn merge_in(
+    cfg: &Config,
+    dir: &Path,
+    sentinel_dir: &Path,
+    events: &[FaultEvent],
+    printed: &BTreeMap<String, String>,
+) -> Result<RunSummary, RunError> {
     let mut missing = Vec::new();
     let controller: ControllerReport = read_report(dir, "controller.json", printed, &mut missing)?;
     let valve: ValveReport = read_report(dir, "valve.json", printed, &mut missing)?;
     let MergedSegments { segments, mut per_topic, gaps, notes } = merge_logger_segments(dir)?;
     missing.extend(notes);
-    let plant_path = dir.join(format!("plant-{}.json", cfg.plant.source_id));
-    let plant: Option<PlantReport> = read_json(&plant_path).ok();
+    // The plant emulators' reports: the one fin's, or each fin's in `fins/<id>/` (summed).
+    let plant_file = format!("plant-{}.json", cfg.plant.source_id);
+    let plant: Option<PlantReport> = if cfg.is_multi_fin() {
+        let reports: Vec<PlantReport> = cfg
+            .fin_ids()
+            .iter()
+            .filter_map(|id| read_json::<PlantReport>(&dir.join("fins").join(id.to_string()).join(&plant_file)).ok())
+            .collect();
+        reports.first().cloned().map(|mut sum| {
+            for r in &reports[1..] {
+                sum.counters.states += r.counters.states;
+                sum.counters.valve_samples += r.counters.valve_samples;
+                sum.counters.out_of_step += r.counters.out_of_step;
+                sum.counters.silent_valve_ticks += r.counters.silent_valve_ticks;
+                sum.counters.publish_errors += r.counters.publish_errors;
+            }
+            sum
+        })
+    } else {
+        read_json(&dir.join(&plant_file)).ok()
+    };
     // The hardware driver's report, when one ran (`--plant hardware|both`).
     let hardware_path = dir.join("hardware.json");
     let hardware: Option<HardwareReport> = if hardware_path.exists() || printed.contains_key("hardware.json") {
@@ -312,18 +448,39 @@ pub fn merge_results(
     } else {
         None
     };
-    let rows = merged_trajectory(dir, &segments)?;
     let recording = crate::stack::logger::read_run_recording(dir);
-    let held = held_cycles(&recording);
-    let tracking =
-        TrackingFigures::compute_measured(&rows, &Reference::new(&cfg.reference).steps(), |r| !held.contains(&r.k));
+    let steps = Reference::new(&cfg.reference).steps();
+    let fin_tracking = |fin: Option<u32>| -> Result<(u64, TrackingFigures), RunError> {
+        let rows = merged_trajectory(dir, &segments, fin)?;
+        let held = held_cycles(&recording, fin);
+        Ok((rows.len() as u64, TrackingFigures::compute_measured(&rows, &steps, |r| !held.contains(&r.k))))
+    };
+    let mut fins = Vec::new();
+    let (cycles, tracking) = if cfg.is_multi_fin() {
+        for id in cfg.fin_ids() {
+            let (rows, tracking) = fin_tracking(Some(id))?;
+            let report = controller.fins.iter().find(|f| f.id == id);
+            fins.push(FinSummary {
+                id,
+                trajectory: crate::data::summary::fin_trajectory_path(id),
+                cycles: rows,
+                tracking,
+                held_cycles: report.map(|f| f.counters.held_cycles),
+                misses: report.map(|f| f.counters.misses),
+            });
+        }
+        let cycles = fins.iter().map(|f| f.cycles).max().unwrap_or(0);
+        (cycles, worst_tracking(&fins).expect("a stack has at least one fin"))
+    } else {
+        fin_tracking(None)?
+    };
 
     let mut latency: BTreeMap<String, LatencyFigures> = controller.latency_ns.clone();
     latency.extend(valve.latency_ns.clone());
     if let Some(h) = &hardware {
         latency.extend(h.latency_ns.clone());
     }
-    let sentinel_reports = read_sentinel_reports(dir, &cfg.rt.stack_cores());
+    let sentinel_reports = read_sentinel_reports(sentinel_dir, &cfg.rt.stack_cores());
     let deadline = attributed_deadline(cfg, &sentinel_reports, &controller, &valve, &recording);
     let tail = unrecorded_tail(&segments, &per_topic, events, &controller, &valve, plant.as_ref());
     for (topic, n) in &tail {
@@ -386,7 +543,7 @@ pub fn merge_results(
     Ok(RunSummary {
         name: cfg.name.clone(),
         kind: "run".into(),
-        cycles: rows.len() as u64,
+        cycles,
         tracking,
         latency_ns: Some(latency),
         deadline: Some(deadline),
@@ -401,6 +558,6 @@ pub fn merge_results(
             zeroed_on_exit: h.zeroed_on_exit,
             loop_allocations: h.loop_allocations,
         }),
-        fins: Vec::new(),
+        fins,
     })
 }
