@@ -211,7 +211,9 @@ fn across_the_veth_remote_record_top_python_client_and_refused_swap() {
     let py = spawn(hosts.in_b(Path::new(&python()), &[script.to_str().unwrap(), &ep, "1.5"]));
     let frame = String::from_utf8(finish(top, "finstack top --connect", Duration::from_secs(20)).stdout).unwrap();
     let py = finish(py, "the Python client", Duration::from_secs(30));
-    let swap = hosts.in_b(&exe, &["swap", "--connect", &ep, "--to", "1"]).output().unwrap();
+    let asked = Instant::now();
+    let swap = hosts.in_b(&exe, &["swap", "--connect", &ep, "--to", "1", "--timeout-ms", "5000"]).output().unwrap();
+    eprintln!("remote swap answered in {:?}", asked.elapsed());
 
     finish(stack, "fin-bridge and finstack run in A", Duration::from_secs(60));
     finish(record, "finstack record --connect", Duration::from_secs(30));
