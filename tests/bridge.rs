@@ -386,3 +386,147 @@ fn bridge_killed_and_restarted_mid_run_remote_record_resumes_and_allowed_swap_wo
     assert_eq!(gap, 0, "nothing can arrive while the bridge is dead");
     eprintln!("remote telemetry resumed at k = {resumed} (bridge restarted at k ≈ {restart_k})");
 }
+
+/// Runs `openssl` with `args` in `dir`.
+fn openssl(dir: &Path, args: &[&str]) {
+    let out = Command::new("openssl").args(args).current_dir(dir).output().expect("openssl (Debian's openssl package)");
+    assert!(out.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// A test CA, and a server and a client certificate it signed, for `ip` (subjectAltName).
+fn certificates(dir: &Path, ip: &str) {
+    openssl(
+        dir,
+        &[
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            "ca.key",
+            "-out",
+            "ca.pem",
+            "-days",
+            "2",
+            "-subj",
+            "/CN=finstack test CA",
+        ],
+    );
+    std::fs::write(dir.join("san.ext"), format!("subjectAltName=IP:{ip}\n")).unwrap();
+    for n in ["server", "client"] {
+        let (key, csr, pem) = (format!("{n}.key"), format!("{n}.csr"), format!("{n}.pem"));
+        openssl(
+            dir,
+            &["req", "-newkey", "rsa:2048", "-nodes", "-keyout", &key, "-out", &csr, "-subj", &format!("/CN={n}")],
+        );
+        openssl(
+            dir,
+            &[
+                "x509",
+                "-req",
+                "-in",
+                &csr,
+                "-CA",
+                "ca.pem",
+                "-CAkey",
+                "ca.key",
+                "-CAcreateserial",
+                "-out",
+                &pem,
+                "-days",
+                "2",
+                "-extfile",
+                "san.ext",
+            ],
+        );
+    }
+}
+
+/// mTLS across the veth: a recorder with a client certificate the stack's CA signed records
+/// the run (every message equal to the stack's); one without a client certificate is refused
+/// by the bridge and records nothing.
+#[test]
+fn mutual_tls_endpoint_admits_the_certified_client_only() {
+    let _g = serial();
+    let hosts = Hosts::up();
+    let dir = tempfile::tempdir().unwrap();
+    let certs = dir.path().join("certs");
+    std::fs::create_dir(&certs).unwrap();
+    certificates(&certs, &hosts.addr_a);
+    let c = |f: &str| certs.join(f).display().to_string();
+    let bridge_cfg = dir.path().join("bridge.json5");
+    std::fs::write(
+        &bridge_cfg,
+        format!(
+            "{{ transport: {{ link: {{ tls: {{ root_ca_certificate: {:?}, listen_private_key: {:?}, listen_certificate: {:?}, enable_mtls: true }} }} }} }}",
+            c("ca.pem"), c("server.key"), c("server.pem")
+        ),
+    )
+    .unwrap();
+    let client_cfg = dir.path().join("client.json5");
+    std::fs::write(
+        &client_cfg,
+        format!(
+            "{{ transport: {{ link: {{ tls: {{ root_ca_certificate: {:?}, connect_private_key: {:?}, connect_certificate: {:?}, enable_mtls: true }} }} }} }}",
+            c("ca.pem"), c("client.key"), c("client.pem")
+        ),
+    )
+    .unwrap();
+    let stranger_cfg = dir.path().join("stranger.json5");
+    std::fs::write(
+        &stranger_cfg,
+        format!("{{ transport: {{ link: {{ tls: {{ root_ca_certificate: {:?} }} }} }} }}", c("ca.pem")),
+    )
+    .unwrap();
+    let cfg_path = write_cfg(dir.path(), "bridgetls", "[loop]\nduration_s = 3.0\n");
+    let ep = format!("tls/{}:7447", hosts.addr_a);
+    let exe = finstack_exe();
+    let (a_out, b_out, s_out) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("stranger"));
+    let rec = |out: &Path, zcfg: &Path, extra: &str| {
+        spawn(hosts.in_b(
+            &exe,
+            &[
+                "record",
+                "--connect",
+                &ep,
+                "--zenoh-config",
+                zcfg.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+                extra,
+                "--duration",
+                "12",
+            ],
+        ))
+    };
+    let record = rec(&b_out, &client_cfg, "--until-last");
+    let stranger = rec(&s_out, &stranger_cfg, "--fins=0");
+    let stack = spawn(hosts.in_a(
+        &exe,
+        &[
+            "run",
+            "--quiet",
+            "--no-report",
+            "--config",
+            cfg_path.to_str().unwrap(),
+            "--out",
+            a_out.to_str().unwrap(),
+            "--bridge",
+            &ep,
+            "--bridge-zenoh-config",
+            bridge_cfg.to_str().unwrap(),
+        ],
+    ));
+    finish(stack, "finstack run --bridge tls/…", Duration::from_secs(60));
+    finish(record, "finstack record over mTLS", Duration::from_secs(30));
+    finish(stranger, "finstack record without a client certificate", Duration::from_secs(30));
+    let local = read_run_recording(&a_out);
+    let remote = read_recording(&b_out.join("recording.mcap"));
+    let counts = compare_recordings(&local, &remote);
+    assert!(counts["telemetry"].1 > 0, "the certified client recorded nothing over TLS: {counts:?}");
+    let report = json(&b_out.join("remote.json"));
+    assert_eq!(report["saw_last"].as_bool(), Some(true), "it saw the run to its end: {report}");
+    let refused = read_recording(&s_out.join("recording.mcap"));
+    assert!(refused.is_empty(), "a client without a certificate received {} messages", refused.len());
+}

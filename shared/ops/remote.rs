@@ -111,7 +111,7 @@ pub fn top(
         .wait()
         .map_err(|e| TopError::Remote(session_err("subscribe")(e).to_string()))?;
     let stalls = session
-        .declare_subscriber(keys.host(state.controller_core() as u32, StallSample::TOPIC))
+        .declare_subscriber(keys.host(state.controller_core(), StallSample::TOPIC))
         .with(zenoh::handlers::FifoChannel::new(RECEIVE_QUEUE))
         .wait()
         .map_err(|e| TopError::Remote(session_err("subscribe")(e).to_string()))?;
@@ -327,7 +327,7 @@ pub fn record(
         traj.file.flush().map_err(|e| werr(&path)(&e))?;
         report.trajectory_rows.insert(fin, traj.rows);
     }
-    if release_hist.histogram().len() > 0 {
+    if !release_hist.histogram().is_empty() {
         report.release_to_receive_ns = Some(release_hist.figures());
         report.publish_to_receive_ns = Some(publish_hist.figures());
     }
