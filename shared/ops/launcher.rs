@@ -138,6 +138,9 @@ pub struct RunOptions {
     /// logger each `--fin <id>`, results in `fins/<id>/`) instead of one controller, valve
     /// driver and logger for all — the lab's hand-started layout, and the bench's reference.
     pub per_fin_processes: bool,
+    /// `--bridge …`: start `fin-bridge` with these options (it is not needed by the loop: its
+    /// exit is reported, never fatal).
+    pub bridge: Option<crate::stack::bridge::BridgeArgs>,
 }
 
 struct Proc {
@@ -191,6 +194,9 @@ impl Launch<'_> {
         }
         if let (Role::Controller, Some(id)) = (role, self.follow) {
             cmd.arg("--follow").arg(id.to_string());
+        }
+        if let (Role::Bridge, Some(b)) = (role, &self.opts.bridge) {
+            cmd.args(b.to_args());
         }
         cmd.stdout(Stdio::piped()).stdin(Stdio::null());
         let fds: Vec<String> = self.claims.iter().map(ToString::to_string).collect();
@@ -256,6 +262,9 @@ impl Launch<'_> {
             for core in cfg.rt.stack_cores() {
                 procs.push(self.start_one_with(Role::Sentinel, None, &["--core".to_string(), core.to_string()])?);
             }
+        }
+        if self.opts.bridge.is_some() {
+            procs.push(self.start_one(Role::Bridge)?);
         }
         for role in start_order(self.opts.plant) {
             self.start_role(role, None, procs)?;
@@ -379,6 +388,10 @@ impl Launch<'_> {
                 // The recording failed (its own stderr line says why); the fin stays
                 // controlled to the end of the run. The summary lists the loss.
                 eprintln!("finstack: fin-logger exited ({status}); the stack runs on without a recording");
+                p.planned_exit = true;
+            } else if p.name == "fin-bridge" {
+                // Only remote viewers lose their feed; the loop never waits on the bridge.
+                eprintln!("finstack: fin-bridge exited ({status}); the stack runs on without it");
                 p.planned_exit = true;
             } else if self.opts.keep_going && p.name != "fin-controller" {
                 eprintln!("finstack: {} exited ({status}); keeping the stack running (--keep-going)", p.name);
@@ -511,7 +524,7 @@ fn cpu_use(procs: &mut [Proc], wall: Duration) -> std::collections::BTreeMap<Str
 /// Stops the started processes in shutdown order: controller, valve, plant or hardware
 /// driver, logger, and the sentinels last, so that they watch the whole run.
 fn stop_all(procs: &mut [Proc]) {
-    for name in ["fin-controller", "fin-valve", "fin-plant", "fin-hw", "fin-logger", "fin-sentinel"] {
+    for name in ["fin-controller", "fin-valve", "fin-plant", "fin-hw", "fin-logger", "fin-bridge", "fin-sentinel"] {
         for p in procs.iter_mut().filter(|p| p.name == name) {
             if let Stopped::Killed(_) = child::stop(&mut p.child, Target::Process, STOP_TIMEOUT) {
                 eprintln!("finstack: {} did not stop within {STOP_TIMEOUT:?}; killing it", p.name);
