@@ -39,8 +39,11 @@ pub fn run_timer_baseline(
                 let mut events = OutlierLog::with_capacity(4096);
                 let mut samples = Vec::with_capacity(usize::try_from(cycles).unwrap_or(usize::MAX));
                 let mut clock = PeriodicClock::new(now_ns() + period_ns, period_ns);
-                for k in 0..cycles {
+                // Releases 0..cycles: a skipped release is counted, not replaced by a later one,
+                // so measured + skipped = cycles, as in the controller's loop.
+                while clock.next_index() < cycles {
                     let r = clock.wait();
+                    let k = r.index;
                     if termination_requested() {
                         break;
                     }
@@ -56,7 +59,8 @@ pub fn run_timer_baseline(
                 }
                 Ok(BaselineResult {
                     wake,
-                    skipped_periods: clock.skipped_total(),
+                    // not the releases an overrun at the end skipped past the last one
+                    skipped_periods: clock.skipped_total() - clock.next_index().saturating_sub(cycles),
                     miss_events: events.events().to_vec(),
                     rt: rt_report,
                     samples,

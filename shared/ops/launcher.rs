@@ -150,6 +150,8 @@ struct Proc {
     child: Child,
     /// Killed or stopped by the fault plan: its exit is expected.
     planned_exit: bool,
+    /// Its CPU time at the last reading, s (see [`cpu_use`]).
+    cpu_s: Option<f64>,
 }
 
 /// What every start of a process needs, from the launch to the last fault-plan restart.
@@ -219,7 +221,7 @@ impl Launch<'_> {
                 }
             }
         });
-        Ok((Proc { name, fin, child, planned_exit: false }, rx))
+        Ok((Proc { name, fin, child, planned_exit: false, cpu_s: None }, rx))
     }
 
     fn start_one(&self, role: Role) -> Result<Proc, RunError> {
@@ -335,7 +337,12 @@ impl Launch<'_> {
         plan.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
         let mut plan = plan.into_iter().peekable();
         let mut events = Vec::new();
+        let mut cpu_read = Instant::now();
         loop {
+            if cpu_read.elapsed() >= CPU_SAMPLE_EVERY {
+                sample_cpu(procs);
+                cpu_read = Instant::now();
+            }
             if termination_requested() {
                 eprintln!("finstack: stop requested; stopping the stack");
                 return Ok(events);
@@ -497,28 +504,32 @@ fn config_for(cfg: &Config, plant: PlantSource) -> Result<Config, RunError> {
     Ok(cfg)
 }
 
-/// CPU time (user + system) of a live process so far, ms, from `/proc/<pid>/stat`.
-fn cpu_ms(pid: u32) -> Option<f64> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    // the fields after the command name, which is in parentheses and may hold spaces
-    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
-    let ticks: u64 = fields.get(11)?.parse::<u64>().ok()? + fields.get(12)?.parse::<u64>().ok()?;
-    let hz = rustix::param::clock_ticks_per_second() as f64;
-    Some(ticks as f64 * 1000.0 / hz)
-}
-
-/// Each process name's CPU ms per second of `wall`, summed over its live instances.
+/// Each process name's CPU ms per second of `wall`, summed over its instances: the live
+/// ones read now, the ones that exited (the controller at the end of its run) at their last
+/// reading, which [`sample_cpu`] takes every [`CPU_SAMPLE_EVERY`] while the stack runs.
 fn cpu_use(procs: &mut [Proc], wall: Duration) -> std::collections::BTreeMap<String, f64> {
+    sample_cpu(procs);
     let mut by_name = std::collections::BTreeMap::new();
-    for p in procs.iter_mut() {
-        if !matches!(p.child.try_wait(), Ok(None)) {
-            continue;
-        }
-        if let Some(ms) = cpu_ms(p.child.id()) {
-            *by_name.entry(p.name.to_string()).or_insert(0.0) += ms / wall.as_secs_f64().max(1e-3);
+    for p in procs.iter() {
+        if let Some(s) = p.cpu_s {
+            *by_name.entry(p.name.to_string()).or_insert(0.0) += s * 1000.0 / wall.as_secs_f64().max(1e-3);
         }
     }
     by_name
+}
+
+/// How often the supervisor reads its processes' CPU time.
+const CPU_SAMPLE_EVERY: Duration = Duration::from_millis(100);
+
+/// Reads the CPU time of every process still running.
+fn sample_cpu(procs: &mut [Proc]) {
+    for p in procs.iter_mut() {
+        if matches!(p.child.try_wait(), Ok(None)) {
+            if let Some(s) = crate::rt::platform::cpu_time_s(Some(p.child.id())) {
+                p.cpu_s = Some(s);
+            }
+        }
+    }
 }
 
 /// Stops the started processes in shutdown order: controller, valve, plant or hardware

@@ -118,6 +118,11 @@ impl PeriodicClock {
         skipped
     }
 
+    /// The index of the release [`PeriodicClock::wait`] sleeps until next.
+    pub fn next_index(&self) -> u64 {
+        self.next
+    }
+
     /// Releases skipped since the start.
     pub fn skipped_total(&self) -> u64 {
         self.skipped_total

@@ -99,6 +99,19 @@ fn parse_steal(text: &str, ticks_per_s: u64) -> std::collections::BTreeMap<usize
         .collect()
 }
 
+/// CPU time (user + system, all threads) a process has used so far, s, from the `utime` and
+/// `stime` of `/proc/<pid>/stat` (`None`: this process), in clock ticks (10 ms resolution).
+/// `None` once the process is gone.
+pub fn cpu_time_s(pid: Option<u32>) -> Option<f64> {
+    let path = pid.map_or_else(|| "/proc/self/stat".to_string(), |p| format!("/proc/{p}/stat"));
+    let stat = std::fs::read_to_string(path).ok()?;
+    // the fields after the command name, which is in parentheses and may hold spaces:
+    // utime and stime are fields 14 and 15 of the line, 12 and 13 after the name
+    let f: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    let ticks = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
+    Some(ticks as f64 / rustix::param::clock_ticks_per_second().max(1) as f64)
+}
+
 /// The steal time each CPU gained from `before` to `after` (two [`steal_ns_per_cpu`]), by
 /// CPU number as a string (the JSON key).
 pub fn steal_delta(

@@ -253,17 +253,6 @@ fn add_key(keys: &mut Vec<KeyState>, key: String) -> usize {
     keys.len() - 1
 }
 
-/// CPU time of this process (all threads), s, from `/proc/self/stat` (clock-tick resolution).
-pub fn process_cpu_s() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else { return 0.0 };
-    // the fields after the command name (which may hold spaces) in parentheses
-    let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r) else { return 0.0 };
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    // utime and stime are fields 14 and 15 of the line, 12 and 13 after the name
-    let ticks: u64 = [11, 12].iter().filter_map(|&i| f.get(i)?.parse::<u64>().ok()).sum();
-    ticks as f64 / rustix::param::clock_ticks_per_second() as f64
-}
-
 impl Bridge {
     /// Opens every subscription (and, with `--allow-control`, each fin's control publisher),
     /// the Zenoh session listening on `args.listen`, its publishers, the control queryable,
@@ -542,7 +531,7 @@ impl Bridge {
         }
         self.report.total = total;
         self.report.queue_high_water = self.high_water;
-        self.report.cpu_s = process_cpu_s();
+        self.report.cpu_s = crate::rt::platform::cpu_time_s(None).unwrap_or(0.0);
         self.report.wall_s = self.started.elapsed().as_secs_f64();
     }
 
