@@ -450,7 +450,25 @@ fn merge_in(
     } else {
         None
     };
-    let recording = crate::stack::logger::read_run_recording(dir);
+    // What the merge reads of the recording: the stalls, the held cycles and, for a fault
+    // plan's reactions, everything. Without a plan only those messages are kept: a long run of
+    // many fins records tens of millions of samples.
+    let recording = if events.is_empty() {
+        let hold = u64::from(crate::wire::samples::command_flags::HOLD);
+        let mut kept = Vec::new();
+        crate::stack::logger::for_each_recorded(
+            dir,
+            |channel| channel.ends_with("/stall") || channel.ends_with("/telemetry"),
+            |m| {
+                if m.topic == "stall" || m.u64("flags") & hold != 0 {
+                    kept.push(m);
+                }
+            },
+        );
+        kept
+    } else {
+        crate::stack::logger::read_run_recording(dir)
+    };
     let steps = Reference::new(&cfg.reference).steps();
     let fin_tracking = |fin: Option<u32>| -> Result<(u64, TrackingFigures), RunError> {
         let rows = merged_trajectory(dir, &segments, fin)?;

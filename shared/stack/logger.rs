@@ -979,18 +979,32 @@ impl RecordedMessage {
 /// unreadable record (the partial chunk of a logger killed during a checkpoint's write). A
 /// missing or unreadable file gives nothing.
 pub fn read_recording(path: &Path) -> Vec<RecordedMessage> {
-    let Ok(bytes) = std::fs::read(path) else { return Vec::new() };
-    let Ok(stream) = mcap::MessageStream::new(&bytes) else { return Vec::new() };
-    stream
-        .map_while(Result::ok)
-        .filter_map(|msg| {
-            let channel = &msg.channel.topic;
-            let topic = channel.rsplit('/').next().unwrap_or_default().to_string();
-            let fin = channel.strip_prefix("/fin/").and_then(|r| r.split('/').next()).and_then(|id| id.parse().ok());
-            let value = serde_json::from_slice(&msg.data).ok()?;
-            Some(RecordedMessage { topic, fin, value })
-        })
-        .collect()
+    let mut all = Vec::new();
+    for_each_message(path, &|_| true, &mut |m| all.push(m));
+    all
+}
+
+/// Calls `f` with each message of the MCAP file at `path` whose channel topic `keep` admits,
+/// in file order, as [`read_recording`] reads them. The file is mapped, not read into memory,
+/// and a payload is parsed only for a channel `keep` admits: a long run's recording of many
+/// fins (GBs) is scanned in the memory of what `f` keeps.
+fn for_each_message(path: &Path, keep: &dyn Fn(&str) -> bool, f: &mut dyn FnMut(RecordedMessage)) {
+    let Ok(file) = std::fs::File::open(path) else { return };
+    // SAFETY: a recording is read after its logger has stopped writing it (the run's merge,
+    // the bench, the tests); a file truncated while mapped would fault, not be misread.
+    let Ok(bytes) = (unsafe { memmap2::Mmap::map(&file) }) else { return };
+    let Ok(stream) = mcap::MessageStream::new(&bytes) else { return };
+    for msg in stream.map_while(Result::ok) {
+        let channel = &msg.channel.topic;
+        if !keep(channel) {
+            continue;
+        }
+        let topic = channel.rsplit('/').next().unwrap_or_default().to_string();
+        let fin = channel.strip_prefix("/fin/").and_then(|r| r.split('/').next()).and_then(|id| id.parse().ok());
+        if let Ok(value) = serde_json::from_slice(&msg.data) {
+            f(RecordedMessage { topic, fin, value });
+        }
+    }
 }
 
 /// The recording files of a run directory, segment 0 first: `recording.mcap`,
@@ -1003,5 +1017,16 @@ pub fn recording_segments(dir: &Path) -> Vec<PathBuf> {
 /// sample that two segments both hold (a restarted logger is handed the last sample of
 /// each topic again) appears twice.
 pub fn read_run_recording(dir: &Path) -> Vec<RecordedMessage> {
-    recording_segments(dir).iter().flat_map(|p| read_recording(p)).collect()
+    let mut all = Vec::new();
+    for_each_recorded(dir, |_| true, |m| all.push(m));
+    all
+}
+
+/// Calls `f` with every message of the run in `dir` (every segment, in the order of
+/// [`read_run_recording`]) on a channel whose MCAP topic (`/fin/<id>/<topic>`,
+/// `/host/<core>/<topic>`) `keep` admits; the others are skipped unparsed.
+pub fn for_each_recorded(dir: &Path, keep: impl Fn(&str) -> bool, mut f: impl FnMut(RecordedMessage)) {
+    for path in recording_segments(dir) {
+        for_each_message(&path, &keep, &mut f);
+    }
 }

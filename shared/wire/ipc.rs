@@ -47,6 +47,23 @@ pub const MAX_PUBLISHERS: usize = 2;
 pub const MAX_SUBSCRIBERS: usize = 8;
 /// Nodes per service.
 pub const MAX_NODES: usize = 20;
+/// Subscribers per host topic (`host/<core>/stall`): one logger per fin in the per-fin layout
+/// (`--per-fin-processes`, or fins started by hand with `--fin`), up to [`MAX_FINS`] of them,
+/// besides the usual readers.
+///
+/// [`MAX_FINS`]: crate::config::MAX_FINS
+pub const MAX_HOST_SUBSCRIBERS: usize = crate::config::MAX_FINS as usize + MAX_SUBSCRIBERS;
+/// Largest subscriber buffer of a host topic: a stall is rare, and the logger drains every
+/// 10 ms, so a small buffer keeps the sentinel's segment small for all those subscribers.
+pub const MAX_HOST_SUBSCRIBER_BUFFER: usize = 128;
+
+/// A service's limits: (largest subscriber buffer, subscribers, nodes) of `scope`'s topics.
+fn limits(scope: &str) -> (usize, usize, usize) {
+    match scope {
+        "host" => (MAX_HOST_SUBSCRIBER_BUFFER, MAX_HOST_SUBSCRIBERS, MAX_HOST_SUBSCRIBERS + MAX_NODES),
+        _ => (MAX_SUBSCRIBER_BUFFER, MAX_SUBSCRIBERS, MAX_NODES),
+    }
+}
 /// Event id sent to listeners when a dead notifier of the topic is cleaned up.
 pub const NOTIFIER_DEAD_EVENT: usize = 254;
 
@@ -308,16 +325,17 @@ impl Ipc {
         let service = topic_service_name::<T>(id);
         let name = ServiceName::new(&service)
             .map_err(|source| IpcError::InvalidServiceName { name: service.clone(), source })?;
+        let (max_buffer, max_subscribers, max_nodes) = limits(T::SCOPE);
         let pubsub = self
             .node
             .service_builder(&name)
             .publish_subscribe::<T>()
             .history_size(HISTORY_SIZE)
-            .subscriber_max_buffer_size(MAX_SUBSCRIBER_BUFFER)
+            .subscriber_max_buffer_size(max_buffer)
             .subscriber_max_borrowed_samples(2)
             .max_publishers(MAX_PUBLISHERS)
-            .max_subscribers(MAX_SUBSCRIBERS)
-            .max_nodes(MAX_NODES)
+            .max_subscribers(max_subscribers)
+            .max_nodes(max_nodes)
             .enable_safe_overflow(true)
             .open_or_create()
             .map_err(|source| IpcError::PubSubService { service: service.clone(), source })?;
@@ -326,8 +344,8 @@ impl Ipc {
             .service_builder(&name)
             .event()
             .max_notifiers(2 * MAX_PUBLISHERS)
-            .max_listeners(MAX_SUBSCRIBERS)
-            .max_nodes(MAX_NODES)
+            .max_listeners(max_subscribers)
+            .max_nodes(max_nodes)
             .notifier_dead_event(EventId::new(NOTIFIER_DEAD_EVENT))
             .open_or_create()
             .map_err(|source| IpcError::EventService { service: service.clone(), source })?;
@@ -392,7 +410,7 @@ impl Ipc {
         let subscriber = s
             .pubsub
             .subscriber_builder()
-            .buffer_size(buffer.clamp(1, MAX_SUBSCRIBER_BUFFER))
+            .buffer_size(buffer.clamp(1, limits(T::SCOPE).0))
             .create()
             .map_err(|source| IpcError::Subscriber { service: s.service.clone(), source })?;
         let listener = if listening {
