@@ -315,6 +315,15 @@ fn the_fins_bench_runs_both_layouts_of_each_fin_count_and_draws_the_growth() {
         let got = g.response.count;
         assert!(got.abs_diff(want) * 100 <= want, "{}: {got} responses, about {want} expected", g.kind);
         assert!(g.compute_per_fin_p50_ns > 0.0, "{}", g.kind);
+        // the growth per added fin is against the fewest fins of the same layout
+        let fewest = r.fins_growth.iter().find(|f| f.layout == g.layout).unwrap();
+        match g.compute_added_per_fin_p50_ns {
+            None => assert_eq!(g.fins, fewest.fins, "{}", g.kind),
+            Some(ns) => {
+                let want = (g.compute.p50 as f64 - fewest.compute.p50 as f64) / f64::from(g.fins - fewest.fins);
+                assert!((ns - want).abs() < 1e-6, "{}: {ns} ns per added fin, {want} from the rows", g.kind);
+            }
+        }
         for p in ["fin-controller", "fin-valve", "fin-plant", "fin-logger"] {
             assert!(g.cpu_ms_per_s.get(p).is_some_and(|ms| *ms > 0.0), "{}: CPU of {p}: {:?}", g.kind, g.cpu_ms_per_s);
         }

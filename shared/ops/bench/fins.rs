@@ -98,7 +98,19 @@ pub(super) fn growth_rows(
                 }),
                 response_by_cause: cause("response"),
                 actuation_by_cause: cause("actuation"),
+                compute_added_per_fin_p50_ns: None,
             });
+        }
+    }
+    // What each fin beyond the fewest adds to the cycle's compute p50, layout by layout.
+    let fewest: BTreeMap<String, (u32, u64)> = rows.iter().fold(BTreeMap::new(), |mut m, g| {
+        m.entry(g.layout.clone()).or_insert((g.fins, g.compute.p50));
+        m
+    });
+    for g in &mut rows {
+        let (n0, c0) = fewest[&g.layout];
+        if g.fins > n0 {
+            g.compute_added_per_fin_p50_ns = Some((g.compute.p50 as f64 - c0 as f64) / f64::from(g.fins - n0));
         }
     }
     rows
@@ -153,7 +165,7 @@ pub(super) fn growth_table(r: &BenchReport) -> String {
     }
     let us = |v: u64| v as f64 / 1000.0;
     let mut s = format!(
-        "\ncost growth with fins at {} Hz ({} pair(s) × {:.0} s per phase):\n{:>4} {:<15} {:>8} {:>8} {:>9} {:>8} {:>8} {:>9} {:>8} {:>9} {:>11} {:>13}   (µs; CPU ms/s)\n",
+        "\ncost growth with fins at {} Hz ({} pair(s) × {:.0} s per phase):\n{:>4} {:<15} {:>8} {:>8} {:>9} {:>8} {:>8} {:>9} {:>8} {:>9} {:>9} {:>11} {:>13}   (µs; CPU ms/s)\n",
         r.rate_hz,
         r.pairs,
         r.phase_duration_s,
@@ -167,6 +179,7 @@ pub(super) fn growth_table(r: &BenchReport) -> String {
         "act max",
         "comp p50",
         "comp/fin",
+        "+comp/fin",
         "CPU ms/s",
         "misses st/pl",
     );
@@ -176,7 +189,7 @@ pub(super) fn growth_table(r: &BenchReport) -> String {
         let platform = g.response_by_cause.platform + g.actuation_by_cause.platform;
         let _ = writeln!(
             s,
-            "{:>4} {:<15} {:>8.1} {:>8.1} {:>9.1} {:>8.1} {:>8.1} {:>9.1} {:>8.1} {:>9.2} {:>11.1} {:>13}",
+            "{:>4} {:<15} {:>8.1} {:>8.1} {:>9.1} {:>8.1} {:>8.1} {:>9.1} {:>8.1} {:>9.2} {:>9} {:>11.1} {:>13}",
             g.fins,
             g.layout,
             us(g.response.p50),
@@ -187,6 +200,7 @@ pub(super) fn growth_table(r: &BenchReport) -> String {
             us(g.actuation.max),
             us(g.compute.p50),
             g.compute_per_fin_p50_ns / 1000.0,
+            g.compute_added_per_fin_p50_ns.map_or_else(|| "-".to_string(), |ns| format!("{:.2}", ns / 1000.0)),
             cpu,
             format!("{stack}/{platform}"),
         );

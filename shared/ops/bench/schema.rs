@@ -182,6 +182,10 @@ pub struct GrowthRow {
     pub response_by_cause: ByCause,
     /// Actuation misses by cause.
     pub actuation_by_cause: ByCause,
+    /// What each fin beyond the fewest fins of this layout adds to `compute` p50, ns:
+    /// (p50 − p50 of the fewest) / (fins − the fewest). `None` on the fewest's own row.
+    #[serde(default)]
+    pub compute_added_per_fin_p50_ns: Option<f64>,
 }
 
 /// The headline of `bench.json`: the stack's own misses per million cycles, with what the
