@@ -13,7 +13,7 @@ use std::time::Duration;
 use common::*;
 use finstack::config::Config;
 use finstack::wire::ipc::Ipc;
-use finstack::wire::samples::CommandSample;
+use finstack::wire::samples::{CommandSample, TelemetrySample};
 
 fn sim_trajectory(cfg: &Path, dir: &Path) -> Vec<u8> {
     let out = dir.join("sim");
@@ -133,7 +133,7 @@ fn a_second_stack_on_the_same_fin_is_refused_before_anything_joins() {
 }
 
 #[test]
-fn commands_of_a_foreign_publisher_never_reach_the_valves() {
+fn samples_of_a_foreign_publisher_never_reach_the_valves_or_the_trajectory() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
     let cfg_path = write_cfg(dir.path(), "foreign", "[loop]\nduration_s = 3.0\n");
@@ -142,16 +142,21 @@ fn commands_of_a_foreign_publisher_never_reach_the_valves() {
     let mut stack = Guard(run_cmd(&cfg_path, &out, &pfx).stdout(Stdio::null()).spawn().unwrap());
     wait_for_file(&out.join("trajectory.csv"), 2000, Duration::from_secs(30));
 
-    // A stranger on the fin's command topic: full-scale commands at 1 kHz for 0.3 s.
+    // A stranger on the fin's command topic: full-scale commands at 1 kHz for 0.3 s; and on
+    // its telemetry, rows that would put the fin at 999 mm (a second controller elsewhere,
+    // relayed by a tunnel, looks the same).
     let stranger = Ipc::open(&pfx, "stranger", 0).unwrap();
     let publisher = stranger.publisher::<CommandSample>().unwrap();
+    let telemetry = stranger.publisher::<TelemetrySample>().unwrap();
     let sent = 300u64;
     for i in 0..sent {
         let c = CommandSample { seq: i, k: i, u_v: 10.0, source_id: 1, ..Default::default() };
         publisher.publish(c).unwrap();
+        let t = TelemetrySample { seq: i, k: i, y_mm: 999.0, source_id: 1, ..Default::default() };
+        telemetry.publish(t).unwrap();
         std::thread::sleep(Duration::from_millis(1));
     }
-    drop(publisher);
+    drop((publisher, telemetry));
     drop(stranger);
     assert!(wait_exit(&mut stack.0, Duration::from_secs(60)).success());
 
@@ -161,8 +166,14 @@ fn commands_of_a_foreign_publisher_never_reach_the_valves() {
     assert_eq!(
         std::fs::read(out.join("trajectory.csv")).unwrap(),
         sim_trajectory(&cfg_path, dir.path()),
-        "no foreign command reached the valves"
+        "no foreign command reached the valves, no foreign telemetry the trajectory"
     );
+    // the logger recorded the stranger's telemetry as its own publisher's and counted it
+    let logger = json(&out.join("logger.json"));
+    let foreign_rows = logger["foreign_telemetry"].as_u64().unwrap_or(0);
+    assert!(foreign_rows > 0 && foreign_rows <= sent, "foreign telemetry counted: {foreign_rows} of {sent}");
+    let publishers = logger["topics"]["telemetry"].as_array().map_or(0, Vec::len);
+    assert_eq!(publishers, 2, "the recording keeps both publishers' telemetry apart: {}", logger["topics"]);
     // Foreign commands never feed the watchdog, and they never trip it either. The watchdog
     // trips when the *controller* is silent for `watchdog_periods`; on this VM the host can
     // deschedule the controller's vCPU that long, and then the controller's own counters show

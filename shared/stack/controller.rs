@@ -29,7 +29,7 @@ use crate::model::fin_model::sample_time_s;
 use crate::model::reference::Reference;
 use crate::rt::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
 use crate::rt::{now_ns, termination_requested, PeriodicClock, Release, RtReport};
-use crate::wire::ipc::{Ipc, IpcError, PublisherId, TopicPublisher, TopicSubscriber};
+use crate::wire::ipc::{Ipc, IpcError, PublisherId, TopicPublisher, TopicSample, TopicSubscriber};
 use crate::wire::samples::{
     command_flags, control_commands, control_status, valve_flags, CommandSample, ControlReply, ControlSample,
     StateSample, TelemetrySample, ValveSample,
@@ -77,6 +77,42 @@ pub fn controls_fin(name: &str, fin: u32) -> bool {
         (Some(Ok(a)), None) => a == fin,
         (Some(Ok(a)), Some(Ok(b))) => (a..=b).contains(&fin),
         _ => false,
+    }
+}
+
+/// Publishers whose owner was looked up (a new publisher is looked up once).
+pub const KNOWN_PUBLISHERS: usize = 8;
+
+/// The publishers of one of a fin's topics seen so far, and whether each is the fin's own
+/// controller: the valve driver takes commands, and the logger trajectory rows, from that
+/// controller only (a stranger's samples are counted, and recorded as what they are).
+#[derive(Debug)]
+pub struct FinControllerPublishers {
+    fin: u32,
+    known: [Option<(PublisherId, bool)>; KNOWN_PUBLISHERS],
+    next: usize,
+}
+
+impl FinControllerPublishers {
+    /// Nothing known yet, for `fin`.
+    pub fn new(fin: u32) -> Self {
+        Self { fin, known: [None; KNOWN_PUBLISHERS], next: 0 }
+    }
+
+    /// Whether publisher `id` of `sub`'s topic belongs to the fin's controller (a node that
+    /// [`controls_fin`]). A publisher seen for the first time is looked up in iceoryx2's
+    /// registry (a peer change, like a restart or a stranger joining — not a per-cycle cost);
+    /// the answer is remembered.
+    pub fn is_controller<T: TopicSample>(&mut self, id: PublisherId, sub: &TopicSubscriber<T>) -> bool {
+        if let Some((_, ok)) = self.known.iter().flatten().find(|(p, _)| *p == id) {
+            return *ok;
+        }
+        // A publisher already gone is remembered as foreign too: its queued samples must not
+        // cost one registry look-up each.
+        let ok = sub.publisher_node_name(&id).is_some_and(|name| controls_fin(&name, self.fin));
+        self.known[self.next % KNOWN_PUBLISHERS] = Some((id, ok));
+        self.next += 1;
+        ok
     }
 }
 

@@ -46,7 +46,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::trajectory::TRAJECTORY_HEADER;
 use crate::rt::{now_ns, termination_requested};
-use crate::wire::ipc::{Ipc, IpcError, TopicSample, TopicSubscriber, MAX_SUBSCRIBER_BUFFER};
+use crate::wire::ipc::{Ipc, IpcError, PublisherId, TopicSample, TopicSubscriber, MAX_SUBSCRIBER_BUFFER};
 use crate::wire::samples::{CommandSample, StallSample, StateSample, TelemetrySample, ValveSample};
 
 /// Longest time between two drains.
@@ -117,6 +117,11 @@ pub struct LoggerReport {
     /// Telemetry rows not in the trajectory file because writing it failed.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub unwritten_trajectory_rows: u64,
+    /// Telemetry samples of a publisher other than the fin's own controller (a stranger, or a
+    /// controller elsewhere whose samples a tunnel relays): recorded in the MCAP under that
+    /// publisher's counts, never rows of the trajectory.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub foreign_telemetry: u64,
     /// The write errors, one line per file (empty when all went well).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub write_errors: Vec<String>,
@@ -272,6 +277,10 @@ struct FinRecording {
     /// `rows` as of the last trajectory commit.
     committed_rows: u64,
     unwritten_rows: u64,
+    /// Which telemetry publishers are the fin's controller: only theirs become rows.
+    controllers: crate::stack::controller::FinControllerPublishers,
+    /// Telemetry samples of any other publisher.
+    foreign_telemetry: u64,
 }
 
 /// The logger: each fin's four subscriptions and trajectory file, the sentinels' stalls and
@@ -605,6 +614,8 @@ impl Recorder {
                 rows: 0,
                 committed_rows: 0,
                 unwritten_rows: 0,
+                controllers: crate::stack::controller::FinControllerPublishers::new(fin),
+                foreign_telemetry: 0,
             });
         }
         let steal_now = crate::rt::platform::steal_ns_per_cpu();
@@ -646,6 +657,7 @@ impl Recorder {
         let r = &mut self.report;
         r.trajectory_rows = self.fins.iter().map(|f| f.rows).sum();
         r.unwritten_trajectory_rows = self.fins.iter().map(|f| f.unwritten_rows).sum();
+        r.foreign_telemetry = self.fins.iter().map(|f| f.foreign_telemetry).sum();
         if self.fins.len() > 1 {
             r.fins = self
                 .fins
@@ -824,16 +836,19 @@ impl Recorder {
         let Self { fins, stalls, mcap, mcap_path, report, .. } = self;
         let mut out = Sink { mcap, mcap_path, report, epoch_offset_ns: offset, writing };
         for stall in stalls.iter_mut() {
-            drain_channel(stall, &mut out, |_| {})?;
+            drain_channel(stall, &mut out, |_, _, _| {})?;
         }
         for f in fins.iter_mut() {
-            drain_channel(&mut f.state, &mut out, |_| {})?;
-            drain_channel(&mut f.command, &mut out, |_| {})?;
-            drain_channel(&mut f.valve, &mut out, |_| {})?;
+            drain_channel(&mut f.state, &mut out, |_, _, _| {})?;
+            drain_channel(&mut f.command, &mut out, |_, _, _| {})?;
+            drain_channel(&mut f.valve, &mut out, |_, _, _| {})?;
             let writing_rows = f.trajectory.failed().is_none();
             let (trajectory, rows, unwritten) = (&mut f.trajectory, &mut f.rows, &mut f.unwritten_rows);
-            drain_channel(&mut f.telemetry, &mut out, |t: &TelemetrySample| {
-                if writing_rows {
+            let (controllers, foreign) = (&mut f.controllers, &mut f.foreign_telemetry);
+            drain_channel(&mut f.telemetry, &mut out, |sub, origin, t: &TelemetrySample| {
+                if !controllers.is_controller(origin, sub) {
+                    *foreign += 1;
+                } else if writing_rows {
                     // in memory until the commit: cannot fail
                     let _ = t.trajectory_row().write_csv(trajectory);
                     *rows += 1;
@@ -892,18 +907,21 @@ struct Sink<'a> {
     writing: bool,
 }
 
+/// Records every sample waiting on `ch`, and hands each recorded one to `also` with its
+/// subscriber and publisher.
 fn drain_channel<T: Recordable>(
     ch: &mut Channel<T>,
     out: &mut Sink<'_>,
-    mut also: impl FnMut(&T),
+    mut also: impl FnMut(&TopicSubscriber<T>, PublisherId, &T),
 ) -> Result<(), RecorderError> {
     let mut result = Ok(());
     let Sink { mcap, mcap_path, report, epoch_offset_ns, writing } = out;
     if !*writing {
         let mut n = 0u64;
-        ch.sub.drain_with_origin(|_, sample| {
+        let sub = &ch.sub;
+        sub.drain_with_origin(|publisher, sample| {
             n += 1;
-            also(&sample);
+            also(sub, publisher, &sample);
         })?;
         if n > 0 {
             *report.unwritten.entry(T::TOPIC.to_string()).or_default() += n;
@@ -911,11 +929,12 @@ fn drain_channel<T: Recordable>(
         return Ok(());
     }
     let topic_counts = report.topics.entry(T::TOPIC.to_string()).or_default();
-    ch.sub.drain_with_origin(|publisher, sample| {
+    let sub = &ch.sub;
+    sub.drain_with_origin(|origin, sample| {
         if result.is_err() {
             return;
         }
-        let publisher = publisher.to_string();
+        let publisher = origin.to_string();
         let idx = match topic_counts.iter().position(|c| c.publisher == publisher) {
             Some(i) => i,
             None => {
@@ -946,7 +965,7 @@ fn drain_channel<T: Recordable>(
         // in memory until the checkpoint (the sink only fails at a commit)
         result = mcap.write_to_known_channel(&header, &data).map_err(|e| write_err(mcap_path, e));
         if result.is_ok() {
-            also(&sample);
+            also(sub, origin, &sample);
         }
     })?;
     // a topic that has had no sample (a core without a sentinel) is not in the report

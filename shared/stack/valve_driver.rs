@@ -11,7 +11,8 @@ use crate::config::Config;
 use crate::model::valve_channels::{ValveChannels, Watchdog};
 use crate::rt::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
 use crate::rt::{now_ns, termination_requested, RtReport};
-use crate::wire::ipc::{Ipc, IpcError, PublisherId, TopicPublisher, TopicSubscriber};
+use crate::stack::controller::FinControllerPublishers;
+use crate::wire::ipc::{Ipc, IpcError, TopicPublisher, TopicSubscriber};
 use crate::wire::samples::{valve_flags, CommandSample, ValveSample};
 
 /// Counters of one valve-driver run.
@@ -79,43 +80,13 @@ pub struct FinValveReport {
     pub miss_events: Vec<Outlier>,
 }
 
-/// Command publishers whose owner was looked up (a new publisher is looked up once).
-pub const KNOWN_PUBLISHERS: usize = 8;
-
-/// The publishers of `fin/<id>/command` seen so far and whether each is the fin's controller.
-#[derive(Debug)]
-struct Publishers {
-    fin: u32,
-    known: [Option<(PublisherId, bool)>; KNOWN_PUBLISHERS],
-    next: usize,
-}
-
-impl Publishers {
-    /// Whether publisher `id` belongs to the fin's controller. A publisher seen for the first
-    /// time is looked up in iceoryx2's registry (a peer change, like a restart or a stranger
-    /// joining — not a per-cycle cost); the answer is remembered.
-    fn is_controller(&mut self, id: PublisherId, commands: &TopicSubscriber<CommandSample>) -> bool {
-        if let Some((_, ok)) = self.known.iter().flatten().find(|(p, _)| *p == id) {
-            return *ok;
-        }
-        // A publisher already gone is remembered as foreign too: its queued samples must not
-        // cost one registry look-up each.
-        let ok = commands
-            .publisher_node_name(&id)
-            .is_some_and(|name| crate::stack::controller::controls_fin(&name, self.fin));
-        self.known[self.next % KNOWN_PUBLISHERS] = Some((id, ok));
-        self.next += 1;
-        ok
-    }
-}
-
 /// The valve driver of one fin (the driver process runs one per fin of its stack, see
 /// [`ValveDrivers`]).
 #[derive(Debug)]
 pub struct ValveDriver {
     fin: u32,
     commands: TopicSubscriber<CommandSample>,
-    publishers: Publishers,
+    publishers: FinControllerPublishers,
     output: TopicPublisher<ValveSample>,
     max_v: f64,
     deadline_ns: u64,
@@ -143,7 +114,7 @@ impl ValveDriver {
         Ok(Self {
             fin: id,
             commands,
-            publishers: Publishers { fin: id, known: [None; KNOWN_PUBLISHERS], next: 0 },
+            publishers: FinControllerPublishers::new(id),
             output: ipc.publisher_at::<ValveSample>(id)?,
             max_v: cfg.valve.max_v,
             deadline_ns: cfg.loop_.deadline_ns(),
