@@ -88,7 +88,9 @@ fn a_hog_of_the_core_is_the_platform_s_and_a_stall_of_the_controller_the_stack_s
     );
     // the run table shows the causes
     let table = summary.table();
-    assert!(table.contains("[platform: core") && table.contains("[stack]"), "{table}");
+    // (a stack miss says "[stack]", or "[stack: its core stalled only …]" when the noisy host
+    // stalled the core a little at the same time)
+    assert!(table.contains("[platform: core") && table.contains("[stack"), "{table}");
 }
 
 #[test]
