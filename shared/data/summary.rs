@@ -73,6 +73,13 @@ pub fn fin_trajectory_path(id: u32) -> String {
     format!("fins/{id}/trajectory.csv")
 }
 
+/// The directory of fin `id`'s own files in the several-fin run directory `run_dir`:
+/// `fins/<id>/` (its trajectory, its plant emulator's report; in the per-fin layout every
+/// process's results).
+pub fn fin_dir(run_dir: &std::path::Path, id: u32) -> std::path::PathBuf {
+    run_dir.join("fins").join(id.to_string())
+}
+
 /// The worst fin's tracking (the largest max |r| after 1 s): the top-level `tracking` of a
 /// several-fin run.
 pub fn worst_tracking(fins: &[FinSummary]) -> Option<TrackingFigures> {

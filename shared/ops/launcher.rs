@@ -177,6 +177,12 @@ pub(crate) fn output_err(path: &Path, e: impl std::fmt::Display) -> RunError {
 }
 
 impl Launch<'_> {
+    /// Where a process writes its results: the run directory, or a per-fin process's
+    /// `fins/<id>/`.
+    fn out_dir(&self, fin: Option<u32>) -> PathBuf {
+        fin.map_or_else(|| self.opts.out.clone(), |id| crate::data::summary::fin_dir(&self.opts.out, id))
+    }
+
     fn spawn(
         &self,
         role: Role,
@@ -186,10 +192,7 @@ impl Launch<'_> {
         let name = role.process_name();
         let mut cmd = Command::new(&self.opts.exe);
         cmd.arg("service").arg(role.word());
-        let out = match fin {
-            Some(id) => self.opts.out.join("fins").join(id.to_string()),
-            None => self.opts.out.clone(),
-        };
+        let out = self.out_dir(fin);
         cmd.arg("--config").arg(&self.config_path).arg("--out").arg(out).args(extra);
         if let Some(id) = fin {
             cmd.arg("--fin").arg(id.to_string());
@@ -376,10 +379,7 @@ impl Launch<'_> {
             }
             // A controller that ran to the end but could not write its results printed its
             // report instead: the run is over, its summary says what is missing.
-            let out = match p.fin {
-                Some(id) => self.opts.out.join("fins").join(id.to_string()),
-                None => self.opts.out.clone(),
-            };
+            let out = self.out_dir(p.fin);
             if p.name == "fin-controller"
                 && (status.success()
                     || out.join("controller.json").is_file()

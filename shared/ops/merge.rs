@@ -336,7 +336,7 @@ pub fn merge_per_fin_results(
     let mut fins = Vec::new();
     let mut summaries = Vec::new();
     for id in cfg.fin_ids() {
-        let fin_dir = dir.join("fins").join(id.to_string());
+        let fin_dir = crate::data::summary::fin_dir(dir, id);
         let mine: Vec<FaultEvent> = events
             .iter()
             .filter(|e| e.fault.parse::<Fault>().is_ok_and(|f| f.fin.is_none_or(|f| f == id)))
@@ -361,7 +361,7 @@ pub fn merge_per_fin_results(
     for name in ["wake", "compute", "response", "actuation", "state_age", "wake_co", "response_co"] {
         let mut sum = crate::rt::latency::LatencyHistogram::new();
         for id in cfg.fin_ids() {
-            let path = dir.join("fins").join(id.to_string()).join(format!("{name}.hist"));
+            let path = crate::data::summary::fin_dir(dir, id).join(format!("{name}.hist"));
             if let Ok(h) = crate::rt::latency::read_hist_file(&path) {
                 sum.add(&h);
             }
@@ -428,7 +428,7 @@ fn merge_in(
         let reports: Vec<PlantReport> = cfg
             .fin_ids()
             .iter()
-            .filter_map(|id| read_json::<PlantReport>(&dir.join("fins").join(id.to_string()).join(&plant_file)).ok())
+            .filter_map(|id| read_json::<PlantReport>(&crate::data::summary::fin_dir(dir, *id).join(&plant_file)).ok())
             .collect();
         reports.first().cloned().map(|mut sum| {
             for r in &reports[1..] {

@@ -213,7 +213,7 @@ pub fn record(
         let path = if fins.len() == 1 {
             out.join("trajectory.csv")
         } else {
-            let dir = out.join("fins").join(fin.to_string());
+            let dir = crate::data::summary::fin_dir(out, fin);
             std::fs::create_dir_all(&dir).map_err(|e| werr(&dir)(&e))?;
             dir.join("trajectory.csv")
         };
