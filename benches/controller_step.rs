@@ -6,8 +6,8 @@ use finstack::{Adrc, Config, FinModel};
 
 fn controller_and_model(c: &mut Criterion) {
     let cfg = Config::default();
-    let model = FinModel::new(&cfg.plant);
-    let mut ctl = Adrc::new(&cfg.controller, cfg.loop_.period_s);
+    let model = FinModel::new(&cfg.plant.params());
+    let mut ctl = Adrc::new(&cfg.controller.gains(), cfg.loop_.period_s);
     let mut group = c.benchmark_group("cycle_compute");
     let mut k = 0u64;
     group.bench_function("adrc_step+fin_model_z", |b| {
@@ -19,7 +19,7 @@ fn controller_and_model(c: &mut Criterion) {
         })
     });
     let mut zoh = Adrc::new(
-        &finstack::ControllerConfig { discretization: finstack::Discretization::Zoh, ..cfg.controller.clone() },
+        &finstack::AdrcGains { discretization: finstack::Discretization::Zoh, ..cfg.controller.gains() },
         cfg.loop_.period_s,
     );
     group.bench_function("adrc_step_zoh", |b| b.iter(|| black_box(zoh.step(black_box(10.0), black_box(40.0)))));

@@ -179,8 +179,8 @@ fn cycle_parts(c: &mut Criterion) {
             });
         }
 
-        let mut ctl = Adrc::new(&cfg.controller, cfg.loop_.period_s);
-        let reference = Reference::new(&cfg.reference);
+        let mut ctl = Adrc::new(&cfg.controller.gains(), cfg.loop_.period_s);
+        let reference = Reference::from(&cfg.reference);
         let mut k = 0u64;
         let mut step = || {
             k += 1;

@@ -5,30 +5,27 @@
 //! ([`FinModel`]). `finstack sim` closes the loop in one process ([`simulate`]); `finstack run`
 //! runs the controller, valve driver, plant emulator and logger as separate processes.
 //!
-//! Every process links this one library, and each concept lives in one module. The folders
-//! are the layers, each using only those before it (`tests/layers.rs` checks it):
+//! This crate is a facade: each layer is a crate of its own under `shared/` (ARCHITECTURE.md),
+//! depending only on the layers before it, so an upward import does not compile. It re-exports
+//! them under their layer names:
 //!
-//! - [`model`] — the fin, the controller and one cycle as pure math;
+//! - [`model`] — the fin, the controller and one cycle as pure math, with its own parameters;
+//! - [`config`] — the TOML configuration, its sections and rules;
 //! - [`rt`] — clock, absolute-time releases, scheduling, the RT allocator, histograms;
 //! - [`wire`] — the sample types and the iceoryx2 services that carry them;
-//! - [`data`] — `summary.json` and the run directory every reader agrees on;
+//! - [`data`] — `summary.json`, the recording's reader and the run directory every reader agrees on;
 //! - [`stack`] — the processes of one fin;
 //! - [`view`] — figures, the HTML report, the live view, CSV export;
 //! - [`ops`] — running, supervising, faulting, swapping and benchmarking a stack.
-//!
-//! What is public is what the processes, the tests and a lab's own tools use: the model's
-//! types at the top level, and per layer the modules a caller needs; the rest is
-//! `pub(crate)`.
 
-pub mod cli;
-pub mod config;
-pub mod data;
-pub mod model;
-pub mod ops;
-pub mod rt;
-pub mod stack;
-pub mod view;
-pub mod wire;
+pub use finstack_config as config;
+pub use finstack_data as data;
+pub use finstack_model as model;
+pub use finstack_ops as ops;
+pub use finstack_rt as rt;
+pub use finstack_stack as stack;
+pub use finstack_view as view;
+pub use finstack_wire as wire;
 
 pub use config::{
     Config, ConfigError, ControllerConfig, Discretization, FieldError, FnSpec, PlantConfig, PlantMode, ReferenceConfig,
@@ -40,6 +37,7 @@ pub use model::adrc::{fal, Adrc, AdrcStep, Eso, Fal, Nlef};
 pub use model::cycle::control_cycle;
 pub use model::fin_model::{sample_time_s, FinModel, FinPlant, PlantOutput};
 pub use model::metrics::{StepFigures, TrackingFigures};
+pub use model::params::{AdrcGains, FinParams};
 pub use model::reference::{Reference, Step};
-pub use model::sim::simulate;
+pub use model::sim::{simulate, SimSetup};
 pub use model::valve_channels::{ValveChannels, Watchdog};

@@ -42,12 +42,12 @@ fn fal_is_odd() {
 #[test]
 fn control_law_matches_eq_20_and_saturates() {
     let cfg = ControllerConfig::default();
-    let mut ctl = Adrc::new(&cfg, 0.01);
+    let mut ctl = Adrc::new(&cfg.gains(), 0.01);
     let s = ctl.step(10.0, 26.0); // r = 16, fal = 8, ẑ2 = 0
     assert!((s.u_v - cfg.k * 8.0 / cfg.b0).abs() < EPS);
     assert_eq!(s.r_mm, 16.0);
     let tiny = ControllerConfig { u_max_v: 0.01, ..cfg };
-    let mut ctl = Adrc::new(&tiny, 0.01);
+    let mut ctl = Adrc::new(&tiny.gains(), 0.01);
     assert_eq!(ctl.step(0.0, 1000.0).u_v, 0.01);
     assert_eq!(ctl.step(0.0, -1000.0).u_v, -0.01);
 }
@@ -56,7 +56,7 @@ fn control_law_matches_eq_20_and_saturates() {
 fn euler_update_matches_eq_9_and_uses_the_clamped_u() {
     let cfg = ControllerConfig { u_max_v: 0.1, ..ControllerConfig::default() };
     let h = 0.01;
-    let mut ctl = Adrc::new(&cfg, h);
+    let mut ctl = Adrc::new(&cfg.gains(), h);
     let s = ctl.step(2.0, 1000.0); // saturates at 0.1 V
     assert_eq!(s.u_v, 0.1);
     let e = 0.0 - 2.0;
@@ -73,7 +73,7 @@ fn zoh_matrices_are_the_matrix_exponential() {
     // so 1e-8 is a safe bound for Ad and (scaled by |B| = 8000) for Bd.
     let cfg = ControllerConfig::default();
     let h = 1e-6;
-    let (ad, bd) = zoh_matrices(&cfg, h);
+    let (ad, bd) = zoh_matrices(&cfg.gains(), h);
     let a = Matrix2::new(-cfg.xi1, 1.0, -cfg.xi2, 0.0);
     let b = Matrix2::new(cfg.b0, cfg.xi1, 0.0, cfg.xi2);
     let i = Matrix2::identity();
@@ -82,15 +82,15 @@ fn zoh_matrices_are_the_matrix_exponential() {
     assert!((ad - ad_expected).abs().max() < 1e-8, "Ad {ad} vs {ad_expected}");
     assert!((bd - bd_expected).abs().max() < 1e-8 * cfg.b0 * h, "Bd {bd} vs {bd_expected}");
     // and the semigroup property on the homogeneous part: exp(2h) = exp(h)²
-    let (ad2, _) = zoh_matrices(&cfg, 2e-3);
-    let (ad1, _) = zoh_matrices(&cfg, 1e-3);
+    let (ad2, _) = zoh_matrices(&cfg.gains(), 2e-3);
+    let (ad1, _) = zoh_matrices(&cfg.gains(), 1e-3);
     assert!((ad2 - ad1 * ad1).abs().max() < 1e-12);
 }
 
 /// Runs the observer alone over 1 s of smooth inputs with period h, returns (ẑ1, ẑ2) at t = 1.
 fn observe(d: Discretization, h: f64) -> (f64, f64) {
     let cfg = ControllerConfig { discretization: d, ..ControllerConfig::default() };
-    let mut eso = Eso::new(&cfg, h);
+    let mut eso = Eso::new(&cfg.gains(), h);
     let n = (1.0 / h).round() as u64;
     for i in 0..n {
         let t = i as f64 * h;

@@ -19,7 +19,7 @@ fn cfg_with(theta_deg: f64, psi_deg: f64, s1: f64, s2: f64, s_mm: f64) -> PlantC
 
 #[test]
 fn no_input_gives_the_disturbance_alone() {
-    let m = FinModel::new(&PlantConfig::default());
+    let m = FinModel::new(&PlantConfig::default().params());
     for i in 0..50 {
         let t = i as f64 * 0.2;
         assert_eq!(m.z_mm(0.0, t), m.f_mm(t));
@@ -30,7 +30,7 @@ fn no_input_gives_the_disturbance_alone() {
 
 #[test]
 fn reversing_u_mirrors_the_deflection_about_f() {
-    let m = FinModel::new(&PlantConfig::default());
+    let m = FinModel::new(&PlantConfig::default().params());
     for i in 1..100 {
         let u = i as f64 * 0.05;
         let t = i as f64 * 0.1;
@@ -49,7 +49,7 @@ fn reversing_u_mirrors_the_deflection_about_f() {
 #[test]
 fn positive_u_bends_toward_plus_z_rising_to_a_peak_beyond_the_paper_sine() {
     let cfg = Config::default();
-    let m = FinModel::new(&cfg.plant);
+    let m = FinModel::new(&cfg.plant.params());
     let ReferenceConfig::Sine { amplitude_mm, offset_mm, .. } = cfg.reference else {
         panic!("the default config is the paper's sine");
     };
@@ -75,7 +75,7 @@ fn positive_u_bends_toward_plus_z_rising_to_a_peak_beyond_the_paper_sine() {
 fn a_straight_fin_bent_to_90_degrees_reaches_height_s() {
     // θ = 90°, ψ = 180° (no kink), no rod contraction: every branch gives z̄ = s.
     for s in [10.0, 17.5, 35.0, 52.5, 70.0, 90.0, 105.0] {
-        let m = FinModel::new(&cfg_with(90.0, 0.0, 0.0, 0.0, s));
+        let m = FinModel::new(&cfg_with(90.0, 0.0, 0.0, 0.0, s).params());
         assert!((m.z_mm(1.0, 0.0) - (4.0 + s)).abs() < EPS_MM, "s={s}");
     }
 }
@@ -91,18 +91,18 @@ fn a_hand_worked_point_on_each_branch() {
         (105.0, (35.0 - 2.0) * sin30 + (105.0 - 35.0 + 3.0) * sin130),
     ];
     for (s, z_bar) in cases {
-        let m = FinModel::new(&cfg_with(60.0, -40.0, -4.0, 6.0, s));
+        let m = FinModel::new(&cfg_with(60.0, -40.0, -4.0, 6.0, s).params());
         assert!((m.z_mm(0.5, 0.0) - (4.0 + z_bar)).abs() < EPS_MM, "s={s}");
         assert!((m.z_mm(-0.5, 0.0) - (4.0 - z_bar)).abs() < EPS_MM, "s={s}");
     }
     // 105 mm: 16.5 + 73·0.766044… = 72.4212…
-    let m = FinModel::new(&cfg_with(60.0, -40.0, -4.0, 6.0, 105.0));
+    let m = FinModel::new(&cfg_with(60.0, -40.0, -4.0, 6.0, 105.0).params());
     assert!((m.z_mm(0.5, 0.0) - 76.42122).abs() < 1e-4);
 }
 
 #[test]
 fn z_is_continuous_where_the_branches_meet() {
-    let m = FinModel::new(&cfg_with(40.0, -20.0, -3.5, -3.5, 105.0));
+    let m = FinModel::new(&cfg_with(40.0, -20.0, -3.5, -3.5, 105.0).params());
     for s_join in [35.0, 70.0] {
         for u in [0.3, 0.8, 1.4, -0.9] {
             let below = m.z_mm_at(s_join - 1e-9, u, 0.0);
@@ -123,7 +123,7 @@ fn actuator_lag_is_the_exact_first_order_response() {
     let tau = 0.02;
     let h = 0.01;
     let cfg = PlantConfig { actuator_lag_s: tau, ..PlantConfig::default() };
-    let mut plant = FinPlant::new(&cfg, h);
+    let mut plant = FinPlant::new(&cfg.params(), h);
     let mut expected = 0.0;
     for _ in 0..20 {
         let out = plant.advance(1.0);
@@ -137,7 +137,7 @@ fn actuator_lag_is_the_exact_first_order_response() {
 
 #[test]
 fn the_static_plant_outputs_z_of_the_previous_input() {
-    let mut plant = FinPlant::new(&PlantConfig::default(), 0.01);
+    let mut plant = FinPlant::new(&PlantConfig::default().params(), 0.01);
     assert_eq!(plant.output().z_mm, plant.model().f_mm(0.0));
     let out = plant.advance(0.7);
     assert_eq!((out.k, out.u_eff_v), (1, 0.7));
@@ -148,7 +148,7 @@ fn the_static_plant_outputs_z_of_the_previous_input() {
 fn noise_is_seeded_and_has_the_configured_spread() {
     let cfg = PlantConfig { noise_std_mm: 0.5, seed: 42, ..PlantConfig::default() };
     let draw = |cfg: &PlantConfig| {
-        let mut p = FinPlant::new(cfg, 0.01);
+        let mut p = FinPlant::new(&cfg.params(), 0.01);
         (0..4000).map(|_| p.advance(0.0)).map(|o| o.y_mm - o.z_mm).collect::<Vec<_>>()
     };
     let a = draw(&cfg);

@@ -340,7 +340,7 @@ fn an_independent_fins_client_and_finstack_agree_on_the_plc_memory() {
     assert!((i64::from(ours.raw) - theirs).abs() <= ROUNDING_COUNTS, "finstack read {}, the client {theirs}", ours.raw);
     // The model's z for u = lower − upper = −2.5 V (paper-sine's functions are constant in time),
     // to within one count of the AD input.
-    let z = finstack::FinModel::new(&cfg.plant).z_mm(-2.5, 0.0);
+    let z = finstack::FinModel::new(&cfg.plant.params()).z_mm(-2.5, 0.0);
     let mm_per_count = c.position_mm_per_volt / AnalogScale::new(c.ad_range, c.ad_resolution).counts_per_volt;
     assert!((ours.y_mm - z).abs() <= mm_per_count, "y = {} mm, the model's z = {z} mm", ours.y_mm);
     device.write_valves(&[[0.0, 0.0]]).unwrap();

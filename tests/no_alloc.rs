@@ -263,7 +263,7 @@ fn lockstep_plant(
         let ipc = Ipc::open(&cfg.ipc.prefix, "no-alloc-plant", 0).unwrap();
         let state = ipc.publisher::<StateSample>().unwrap();
         let commands = ipc.subscriber::<CommandSample>(64).unwrap();
-        let mut plant = FinPlant::new(&cfg.plant, cfg.loop_.period_s);
+        let mut plant = FinPlant::new(&cfg.plant.params(), cfg.loop_.period_s);
         let mut seq = 0;
         let mut publish = |out: finstack::PlantOutput| {
             let s = StateSample::measured(&out, seq, 1, 0);

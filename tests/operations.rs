@@ -246,7 +246,7 @@ fn a_restarted_controller_resumes_the_run_instead_of_starting_again() {
         finstack::read_trajectory(std::io::BufReader::new(std::fs::File::open(out.join("trajectory.csv")).unwrap()))
             .unwrap();
     assert_eq!(rows.last().unwrap().k, last_k, "the run ends at its own end");
-    let reference = finstack::Reference::new(&cfg.reference);
+    let reference = finstack::Reference::from(&cfg.reference);
     for r in &rows {
         assert_eq!(
             r.z_d_mm,

@@ -100,7 +100,7 @@ fn an_invalid_config_exits_2_and_writes_nothing() {
 #[test]
 fn cycles_without_a_measurement_never_make_the_tracking_figures_nan() {
     let cfg = finstack::Config::default();
-    let mut rows = finstack::simulate(&cfg, |_, _| {});
+    let mut rows = finstack::simulate(&cfg.sim_setup(cfg.fin.id), |_, _| {});
     let after_1s = rows.iter().filter(|r| r.t_s >= 1.0).count() as u64;
     let clean = finstack::TrackingFigures::compute(&rows, &[]);
     // a held stretch with no state at all: y and r are NaN there

@@ -8,7 +8,7 @@
 //! written) are served by one `fin-hw` ([`HardwareConfig::devices`]).
 //!
 //! ```
-//! use finstack::Config;
+//! use finstack_config::Config;
 //! let cfg = Config::from_toml_str(
 //!     "[fins]\ncount = 3\n[[hardware.fins]]\nfin = 2\naddress = \"10.0.0.7:502\"\n\
 //!      position_register = 0\nvalve_registers = [0, 1]\n",
@@ -22,8 +22,22 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{FieldError, LoopConfig, Validator};
-use crate::stack::device::FinChannels;
+use crate::validate::Validator;
+use crate::{FieldError, LoopConfig};
+
+/// The channels of one fin on its device: the position input and the two valve outputs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FinChannels {
+    /// Input register of the position.
+    pub position_register: u16,
+    /// Holding registers of the lower and the upper valve channel (adjacent, either order).
+    pub valve_registers: [u16; 2],
+}
+
+/// The highest special I/O unit number of a CJ1 (CIO 2950–2959).
+pub const OMRON_MAX_UNIT: u32 = 95;
+/// Outputs of a CJ1W-DA08V, inputs of a CJ1W-AD081-V1.
+pub const OMRON_CHANNELS_PER_UNIT: u32 = 8;
 
 /// The device backends of the hardware driver.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -377,7 +391,7 @@ fn check_registers(v: &mut Validator, prefix: &str, position: u32, valves: [u32;
 }
 
 /// Every `[hardware]` key, and the map of `fin_ids` (empty when `[fins]` is itself invalid).
-pub(super) fn check(v: &mut Validator, h: &HardwareConfig, fin_ids: Vec<u32>) {
+pub(crate) fn check(v: &mut Validator, h: &HardwareConfig, fin_ids: Vec<u32>) {
     check_address(v, "hardware.address", &h.address);
     check_unit(v, "hardware.unit_id", h.unit_id);
     if h.source_id == 0 {
@@ -483,7 +497,7 @@ fn check_map(v: &mut Validator, h: &HardwareConfig, fin_ids: &[u32]) {
 }
 
 /// `[hardware.omron_fins]`'s rules; `fins` is how many fins the stack drives.
-pub(super) fn check_omron_fins(v: &mut Validator, h: &HardwareConfig, valve_max_v: f64, fins: u32) {
+pub(crate) fn check_omron_fins(v: &mut Validator, h: &HardwareConfig, valve_max_v: f64, fins: u32) {
     const T: &str = "hardware.omron_fins";
     let c = &h.omron_fins;
     if c.local_port > u32::from(u16::MAX) {
@@ -506,7 +520,7 @@ pub(super) fn check_omron_fins(v: &mut Validator, h: &HardwareConfig, valve_max_
     if c.pc_node == c.plc_node && c.pc_network == c.plc_network {
         v.push(&format!("{T}.pc_node"), &c.pc_node.to_string(), "must differ from plc_node on the same network");
     }
-    let max_unit = crate::stack::device::omron_fins::MAX_UNIT;
+    let max_unit = OMRON_MAX_UNIT;
     for (name, value) in [("da_unit", c.da_unit), ("ad_unit", c.ad_unit)] {
         if value > max_unit {
             v.push(
@@ -519,7 +533,7 @@ pub(super) fn check_omron_fins(v: &mut Validator, h: &HardwareConfig, valve_max_
     if c.da_unit == c.ad_unit {
         v.push(&format!("{T}.ad_unit"), &c.ad_unit.to_string(), "must differ from da_unit (each unit has its words)");
     }
-    let channels = 1..=crate::stack::device::omron_fins::CHANNELS_PER_UNIT;
+    let channels = 1..=OMRON_CHANNELS_PER_UNIT;
     let [lower, upper] = c.valve_outputs;
     let text = format!("[{lower}, {upper}]");
     if !channels.contains(&lower) || !channels.contains(&upper) {
@@ -563,7 +577,7 @@ mod tests {
     fn errors(toml: &str) -> Vec<String> {
         match Config::from_toml_str(toml).and_then(|c| c.validate()) {
             Ok(()) => Vec::new(),
-            Err(crate::config::ConfigError::Invalid(e)) => e.iter().map(ToString::to_string).collect(),
+            Err(crate::ConfigError::Invalid(e)) => e.iter().map(ToString::to_string).collect(),
             Err(other) => vec![other.to_string()],
         }
     }

@@ -1,13 +1,13 @@
 //! Whose was each miss: the stack's, or the platform's. A miss is the platform's when a
-//! sentinel ([`crate::stack::sentinel`]) — a timer loop above every stack process on the
+//! sentinel ([`finstack_stack::sentinel`]) — a timer loop above every stack process on the
 //! same core — was itself held off for at least as long as the stack overran, at a moment
 //! inside the miss: then nothing of the stack's could have run on that core either. Every
 //! other miss is the stack's own, including those on a core no sentinel watched.
 //!
 //! ```
-//! use finstack::data::attribution::{attribute, Cause, CoreStalls};
-//! use finstack::rt::latency::Outlier;
-//! use finstack::wire::samples::StallSample;
+//! use finstack_data::attribution::{attribute, Cause, CoreStalls};
+//! use finstack_rt::latency::Outlier;
+//! use finstack_wire::samples::StallSample;
 //! // A 14 ms response at a 10 ms deadline: overran by 4 ms.
 //! let miss = Outlier { k: 7, release_ns: 1_000_000_000, value_ns: 14_000_000 };
 //! let stall = StallSample { seq: 0, release_ns: 1_002_000_000, late_ns: 11_000_000, core: 1, source_id: 1 };
@@ -21,8 +21,8 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::rt::latency::Outlier;
-use crate::wire::samples::StallSample;
+use finstack_rt::latency::Outlier;
+use finstack_wire::samples::StallSample;
 
 /// Whose a miss was.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]

@@ -11,8 +11,8 @@ use std::thread::JoinHandle;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::Config;
-use crate::rt::now_ns;
+use finstack_config::Config;
+use finstack_rt::now_ns;
 
 /// The run's clock, shared by every controller instance of one run: written to
 /// `run-clock.json` in the run directory by the first instance, read by a restarted one, so
@@ -146,7 +146,7 @@ impl FollowedShare {
         let (share, dir) = (Arc::clone(self), dir.to_path_buf());
         std::thread::Builder::new().name("fin-ctl-follow".into()).spawn(move || {
             // It inherited the loop's SCHED_FIFO and core: file I/O must never compete with it.
-            crate::rt::become_normal_thread();
+            finstack_rt::become_normal_thread();
             let _ = core_affinity::set_for_current(core_affinity::CoreId { id: core });
             let mut written = FollowedSources::default();
             loop {

@@ -3,11 +3,11 @@
 //! config (`[fins] count > 1`) writes `fins/<id>/trajectory.csv` per fin instead, and the
 //! fins' tracking in `summary.json`'s `fins`.
 
-use crate::config::Config;
-use crate::data::summary::{fin_trajectory_path, worst_tracking, FinSummary, RunSummary};
-use crate::model::cycle::TrajectoryRow;
-use crate::model::metrics::TrackingFigures;
-use crate::model::reference::Reference;
+use crate::summary::{fin_trajectory_path, worst_tracking, FinSummary, RunSummary};
+use finstack_config::Config;
+use finstack_model::cycle::TrajectoryRow;
+use finstack_model::metrics::TrackingFigures;
+use finstack_model::reference::Reference;
 
 fn write_rows(path: &std::path::Path, rows: &[TrajectoryRow]) -> std::io::Result<()> {
     use std::io::Write;
@@ -15,7 +15,7 @@ fn write_rows(path: &std::path::Path, rows: &[TrajectoryRow]) -> std::io::Result
         std::fs::create_dir_all(parent)?;
     }
     let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
-    crate::data::trajectory::write_trajectory(&mut w, rows)?;
+    crate::trajectory::write_trajectory(&mut w, rows)?;
     w.flush()
 }
 
@@ -25,11 +25,11 @@ fn write_rows(path: &std::path::Path, rows: &[TrajectoryRow]) -> std::io::Result
 pub fn write(cfg: &Config, out: &std::path::Path, mut progress: impl FnMut(u64, u64)) -> std::io::Result<RunSummary> {
     std::fs::create_dir_all(out)?;
     std::fs::write(out.join("config.toml"), cfg.to_toml_string())?;
-    let steps = Reference::new(&cfg.reference).steps();
+    let steps = Reference::from(&cfg.reference).steps();
     let mut fins = Vec::new();
     let mut single = None;
     for id in cfg.fin_ids() {
-        let rows = crate::model::sim::simulate_fin(cfg, id, &mut progress);
+        let rows = finstack_model::sim::simulate(&cfg.sim_setup(id), &mut progress);
         let tracking = TrackingFigures::compute(&rows, &steps);
         if cfg.is_multi_fin() {
             let trajectory = fin_trajectory_path(id);

@@ -6,11 +6,11 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::data::attribution::{ByCause, MissEvent};
-use crate::model::metrics::TrackingFigures;
-use crate::rt::latency::LatencyFigures;
-use crate::rt::platform::HostInfo;
-use crate::rt::RtReport;
+use crate::attribution::{ByCause, MissEvent};
+use finstack_model::metrics::TrackingFigures;
+use finstack_rt::latency::LatencyFigures;
+use finstack_rt::platform::HostInfo;
+use finstack_rt::RtReport;
 
 /// The top level of `summary.json`: one definition that the launcher writes and the bench,
 /// the report and the tests read. `sim` fills `tracking`; `run` adds the latency, deadline,
@@ -270,7 +270,7 @@ pub struct DeadlineSection {
     pub response_misses: u64,
     /// … of which by `actuation` (valve driver).
     pub actuation_misses: u64,
-    /// `misses` by cause ([`crate::data::attribution`]); adds up to `misses` (a miss beyond
+    /// `misses` by cause ([`crate::attribution`]); adds up to `misses` (a miss beyond
     /// the events kept counts as the stack's).
     #[serde(default)]
     pub by_cause: ByCause,
@@ -317,15 +317,15 @@ pub struct SentinelWatch {
 /// One event as the run table lists it: `k=750 13.60 ms [platform: core 1 stalled 13.6 ms]`.
 fn event_text(e: &MissEvent) -> String {
     let why = match e.cause {
-        crate::data::attribution::Cause::Platform => format!(
+        crate::attribution::Cause::Platform => format!(
             "platform: core {} stalled {:.1} ms",
             e.core.map_or("?".to_string(), |c| c.to_string()),
             e.core_stall_ns as f64 / 1e6
         ),
-        crate::data::attribution::Cause::Stack if e.core_stall_ns > 0 => {
+        crate::attribution::Cause::Stack if e.core_stall_ns > 0 => {
             format!("stack: its core stalled only {:.2} ms", e.core_stall_ns as f64 / 1e6)
         }
-        crate::data::attribution::Cause::Stack => "stack".to_string(),
+        crate::attribution::Cause::Stack => "stack".to_string(),
     };
     format!("k={} {:.2} ms [{why}]", e.k, e.value_ns as f64 / 1e6)
 }
@@ -378,7 +378,7 @@ pub struct FaultSection {
     /// State samples the controller rejected, by reason.
     pub rejected_states: RejectedStates,
     /// Samples every hop refused because their publisher was not the sender that hop takes
-    /// them from (`crate::stack::origin`), by `<topic>/<reader>`: `command/fin-valve`,
+    /// them from (`finstack_stack::origin`), by `<topic>/<reader>`: `command/fin-valve`,
     /// `valve/fin-plant`, `valve/fin-hw`, `valve/fin-controller`, `state/fin-controller`.
     #[serde(default)]
     pub foreign_publisher: BTreeMap<String, u64>,
@@ -427,7 +427,7 @@ pub struct PlatformSection {
     /// What each process obtained (policy, priority, core, mlock).
     pub processes: BTreeMap<String, RtReport>,
     /// Allocator activity in the controller's loop.
-    pub loop_allocations: Option<crate::rt::alloc::RtAllocStats>,
+    pub loop_allocations: Option<finstack_rt::alloc::RtAllocStats>,
     /// … of which made inside sends that connected a subscriber which joined the running
     /// stack (a monitor: `finstack top`, `iox2 service subscribe`); iceoryx2 0.10 makes
     /// them there.
@@ -448,23 +448,23 @@ pub struct PlatformSection {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct LoopAllocations {
     /// Everything the loop's thread called: its own calls and the peer-connect ones.
-    pub total: crate::rt::alloc::SystemCalls,
+    pub total: finstack_rt::alloc::SystemCalls,
     /// The documented iceoryx2 peer-connect cost inside it: a send that connected a newly
     /// joined subscriber, the look-up of a newly joined publisher's node.
-    pub peer_connect: crate::rt::alloc::SystemCalls,
+    pub peer_connect: finstack_rt::alloc::SystemCalls,
 }
 
 impl LoopAllocations {
     /// From a loop's allocator figures and the peer-connect part of them.
-    pub fn new(stats: crate::rt::alloc::RtAllocStats, peer_connect: crate::rt::alloc::SystemCalls) -> Self {
+    pub fn new(stats: finstack_rt::alloc::RtAllocStats, peer_connect: finstack_rt::alloc::SystemCalls) -> Self {
         let total =
-            crate::rt::alloc::SystemCalls { allocations: stats.rt_system_allocations, frees: stats.rt_system_frees };
+            finstack_rt::alloc::SystemCalls { allocations: stats.rt_system_allocations, frees: stats.rt_system_frees };
         Self { total, peer_connect }
     }
 
     /// The loop's own calls: the total less the peer-connect ones. The claim: 0.
-    pub fn own(&self) -> crate::rt::alloc::SystemCalls {
-        crate::rt::alloc::SystemCalls {
+    pub fn own(&self) -> finstack_rt::alloc::SystemCalls {
+        finstack_rt::alloc::SystemCalls {
             allocations: self.total.allocations.saturating_sub(self.peer_connect.allocations),
             frees: self.total.frees.saturating_sub(self.peer_connect.frees),
         }
@@ -499,7 +499,7 @@ pub struct RejectedStates {
     pub sequence_backwards: u64,
     /// The sample time lay in the future.
     pub from_future: u64,
-    /// More sources than [`crate::stack::controller::MAX_SOURCES`] at once.
+    /// More sources than [`finstack_stack::controller::MAX_SOURCES`] at once.
     pub too_many_sources: u64,
     /// From a publisher that is not one of the fin's state sources (its node is not the
     /// fin's plant emulator or hardware driver, nor a registered `controller.state_nodes`).
@@ -567,7 +567,7 @@ pub struct HardwareSection {
     /// Whether 0 V was written to every fin's channels when the drivers stopped.
     pub zeroed_on_exit: bool,
     /// Allocator activity in the drivers' loops, added up.
-    pub loop_allocations: Option<crate::rt::alloc::RtAllocStats>,
+    pub loop_allocations: Option<finstack_rt::alloc::RtAllocStats>,
     /// Each device: one `fin-hw`.
     #[serde(default)]
     pub devices: Vec<HardwareDevice>,
@@ -591,7 +591,7 @@ pub struct HardwareDevice {
     /// Whether 0 V was written to its fins' channels when the driver stopped.
     pub zeroed_on_exit: bool,
     /// Allocator activity in its driver's loop.
-    pub loop_allocations: Option<crate::rt::alloc::RtAllocStats>,
+    pub loop_allocations: Option<finstack_rt::alloc::RtAllocStats>,
 }
 
 impl HardwareSection {

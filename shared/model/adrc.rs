@@ -15,8 +15,9 @@
 //! ẑ2 in mm/s.
 //!
 //! ```
-//! use finstack::{Adrc, ControllerConfig};
-//! let mut ctl = Adrc::new(&ControllerConfig::default(), 0.01);
+//! use finstack_model::adrc::Adrc;
+//! use finstack_model::params::AdrcGains;
+//! let mut ctl = Adrc::new(&AdrcGains::default(), 0.01);
 //! let step = ctl.step(0.0, 35.0); // at rest, 35 mm asked for
 //! assert!(step.u_v > 0.0);        // inflate the lower chamber
 //! assert_eq!(step.z1_hat_mm, 0.0); // estimates as used in this cycle, before the update
@@ -24,8 +25,8 @@
 
 use nalgebra::{Matrix2, Matrix4, Vector2};
 
-use crate::config::{ControllerConfig, Discretization};
-use crate::model::fin_model::sign;
+use crate::fin_model::sign;
+use crate::params::{AdrcGains, Discretization};
 
 /// Han's nonlinear gain (eq. 21):
 /// `fal(r, α, δ) = r / δ^(1−α)` for |r| ≤ δ, else `|r|^α · sign(r)`.
@@ -76,7 +77,7 @@ pub struct Eso {
 
 impl Eso {
     /// An observer at ẑ1 = ẑ2 = 0 with gains ξ1, ξ2, input gain b0, period `h_s`.
-    pub fn new(cfg: &ControllerConfig, h_s: f64) -> Self {
+    pub fn new(cfg: &AdrcGains, h_s: f64) -> Self {
         let zoh = (cfg.discretization == Discretization::Zoh).then(|| zoh_matrices(cfg, h_s));
         Self { z1_hat_mm: 0.0, z2_hat: 0.0, h: h_s, xi1: cfg.xi1, xi2: cfg.xi2, b0: cfg.b0, zoh }
     }
@@ -120,7 +121,7 @@ impl Eso {
 /// The exact zero-order-hold discretisation of `ż = A·z + B·[u y]` with
 /// `A = [[−ξ1, 1], [−ξ2, 0]]`, `B = [[b0, ξ1], [0, ξ2]]`: the top blocks of
 /// `exp([[A, B], [0, 0]]·h) = [[Ad, Bd], [0, I]]`.
-pub fn zoh_matrices(cfg: &ControllerConfig, h_s: f64) -> (Matrix2<f64>, Matrix2<f64>) {
+pub fn zoh_matrices(cfg: &AdrcGains, h_s: f64) -> (Matrix2<f64>, Matrix2<f64>) {
     #[rustfmt::skip]
     let m = Matrix4::new(
         -cfg.xi1, 1.0, cfg.b0, cfg.xi1,
@@ -143,7 +144,7 @@ pub struct Nlef {
 
 impl Nlef {
     /// The law with gain k, fal(α, δ), input gain b0 and limit u_max.
-    pub fn new(cfg: &ControllerConfig) -> Self {
+    pub fn new(cfg: &AdrcGains) -> Self {
         Self { k: cfg.k, fal: Fal::new(cfg.alpha, cfg.delta), b0: cfg.b0, u_max_v: cfg.u_max_v }
     }
 
@@ -182,7 +183,7 @@ pub struct Adrc {
 
 impl Adrc {
     /// A controller at rest (ẑ = 0) for sampling period `h_s`.
-    pub fn new(cfg: &ControllerConfig, h_s: f64) -> Self {
+    pub fn new(cfg: &AdrcGains, h_s: f64) -> Self {
         Self { eso: Eso::new(cfg, h_s), nlef: Nlef::new(cfg) }
     }
 

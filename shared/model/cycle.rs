@@ -2,9 +2,9 @@
 //! reference at t_k, one ADRC step on the measurement, and the trajectory row that records
 //! it. Keeping it in one place is what makes `sim` and `run` agree bit for bit.
 
-use crate::model::adrc::Adrc;
-use crate::model::fin_model::sample_time_s;
-use crate::model::reference::Reference;
+use crate::adrc::Adrc;
+use crate::fin_model::sample_time_s;
+use crate::reference::Reference;
 
 /// Runs cycle `k` on measurement `y_mm`; returns the row (whose `u_v` is the command).
 pub fn control_cycle(ctl: &mut Adrc, reference: &Reference, k: u64, period_s: f64, y_mm: f64) -> TrajectoryRow {

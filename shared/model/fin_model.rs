@@ -13,8 +13,9 @@
 //! paper's ±70 mm sine (read literally with signed u, eq. 1 is even in u).
 //!
 //! ```
-//! use finstack::{FinModel, PlantConfig};
-//! let model = FinModel::new(&PlantConfig::default());
+//! use finstack_model::fin_model::FinModel;
+//! use finstack_model::params::FinParams;
+//! let model = FinModel::new(&FinParams::default());
 //! assert_eq!(model.z_mm(0.0, 0.0), model.f_mm(0.0)); // no input: the disturbance alone
 //! ```
 
@@ -22,7 +23,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use crate::config::{FnSpec, PlantConfig, Wave};
+use crate::params::{FinParams, FnSpec, Wave};
 
 impl FnSpec {
     /// `offset + amplitude · wave(omega_rad_s · t + phase_rad)`.
@@ -60,8 +61,8 @@ pub struct FinModel {
 }
 
 impl FinModel {
-    /// The model described by `[plant]`.
-    pub fn new(cfg: &PlantConfig) -> Self {
+    /// The model with these parameters (the config's `[plant]`).
+    pub fn new(cfg: &FinParams) -> Self {
         Self {
             s_mm: cfg.s_mm,
             l_mm: cfg.l_mm,
@@ -142,7 +143,7 @@ pub struct FinPlant {
 
 impl FinPlant {
     /// A plant at k = 0 with zero input, advanced in steps of `period_s`.
-    pub fn new(cfg: &PlantConfig, period_s: f64) -> Self {
+    pub fn new(cfg: &FinParams, period_s: f64) -> Self {
         let lag_decay = (cfg.actuator_lag_s > 0.0).then(|| (-period_s / cfg.actuator_lag_s).exp());
         let noise = (cfg.noise_std_mm > 0.0).then(|| {
             let normal = Normal::new(0.0, cfg.noise_std_mm).expect("validated noise_std_mm");

@@ -8,9 +8,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::STEP_TIME_EPS_S;
-use crate::model::cycle::TrajectoryRow;
-use crate::model::reference::Step;
+use crate::cycle::TrajectoryRow;
+use crate::params::STEP_TIME_EPS_S;
+use crate::reference::Step;
 
 /// Start of the window the paper's "after the first second" claims are evaluated over.
 pub const SETTLE_TIME_S: f64 = 1.0;

@@ -1,14 +1,14 @@
 //! The desired output z_d(t) (paper §V: the 0.2 Hz 70 mm sine, and the steps of eq. 31).
 //!
 //! ```
-//! use finstack::{Reference, ReferenceConfig};
-//! let steps = Reference::new(&ReferenceConfig::Steps { steps: vec![[0.0, 35.0], [3.0, 70.0]] });
+//! use finstack_model::reference::Reference;
+//! let steps = Reference::Steps(vec![(0.0, 35.0), (3.0, 70.0)]);
 //! assert_eq!(steps.at_sample(299, 0.01), 35.0);
 //! assert_eq!(steps.at_sample(300, 0.01), 70.0); // 300·0.01 ≥ 3 − 1e-9
 //! ```
 
-use crate::config::{ReferenceConfig, STEP_TIME_EPS_S};
-use crate::model::fin_model::sample_time_s;
+use crate::fin_model::sample_time_s;
+use crate::params::STEP_TIME_EPS_S;
 
 /// z_d(t) in mm, evaluated at sample times.
 #[derive(Debug, Clone, PartialEq)]
@@ -38,17 +38,9 @@ pub struct Step {
 }
 
 impl Reference {
-    /// The reference described by `[reference]`.
-    pub fn new(cfg: &ReferenceConfig) -> Self {
-        match cfg {
-            ReferenceConfig::Sine { amplitude_mm, frequency_hz, phase_rad, offset_mm } => Reference::Sine {
-                amplitude_mm: *amplitude_mm,
-                omega_rad_s: 2.0 * std::f64::consts::PI * frequency_hz,
-                phase_rad: *phase_rad,
-                offset_mm: *offset_mm,
-            },
-            ReferenceConfig::Steps { steps } => Reference::Steps(steps.iter().map(|s| (s[0], s[1])).collect()),
-        }
+    /// `offset_mm + amplitude_mm · sin(2π · frequency_hz · t + phase_rad)`.
+    pub fn sine(amplitude_mm: f64, frequency_hz: f64, phase_rad: f64, offset_mm: f64) -> Self {
+        Reference::Sine { amplitude_mm, omega_rad_s: 2.0 * std::f64::consts::PI * frequency_hz, phase_rad, offset_mm }
     }
 
     /// z_d at sample k, t_k = k·period_s. A step at t_s takes effect at the first sample with

@@ -1,9 +1,9 @@
 //! The two valve channels a command maps to (DESIGN.md §2, paper §IV: u > 0 inflates the lower chamber,
 //! u < 0 the upper, |u| is the valve voltage) and the watchdog rule; the process that applies
-//! them is [`crate::stack::valve_driver`].
+//! them is the valve driver (`finstack_stack::valve_driver`).
 //!
 //! ```
-//! use finstack::ValveChannels;
+//! use finstack_model::valve_channels::ValveChannels;
 //! let v = ValveChannels::from_command(-2.5, 10.0);
 //! assert_eq!((v.lower_v, v.upper_v), (0.0, 2.5));
 //! assert_eq!(v.u_eff_v(), -2.5); // what the fin sees: lower − upper

@@ -3,8 +3,8 @@
 //! `mlockall`, one latency sample per wake-up, missed periods skipped and counted). Whatever
 //! latency it shows is the machine's own floor; the stack cannot do better.
 
-use crate::rt::latency::{LatencyHistogram, Outlier, OutlierLog};
-use crate::rt::{self, now_ns, termination_requested, PeriodicClock, RtReport, RtRequest, RtSetupError};
+use finstack_rt::latency::{LatencyHistogram, Outlier, OutlierLog};
+use finstack_rt::{self as rt, now_ns, termination_requested, PeriodicClock, RtReport, RtRequest, RtSetupError};
 
 /// What one baseline phase measured.
 #[derive(Debug, Clone)]

@@ -3,7 +3,7 @@
 //! measured from the recording.
 //!
 //! ```
-//! use finstack::ops::faults::{Fault, FaultAction};
+//! use finstack_ops::faults::{Fault, FaultAction};
 //! let f: Fault = "kill:plant@2.5".parse().unwrap();
 //! assert_eq!((f.action, f.process, f.at_s), (FaultAction::Kill, "fin-plant", 2.5));
 //! let hog: Fault = "hog:core1@2+50ms".parse().unwrap();
@@ -24,7 +24,7 @@
 //! `fin-hw` of fin 3's device — every fin that device serves — and its reaction is read from
 //! fin 3's telemetry.
 //!
-//! The two stalls are the ground truth of the deadline proof ([`crate::data::attribution`]):
+//! The two stalls are the ground truth of the deadline proof ([`finstack_data::attribution`]):
 //! - `hog:core<N>@<s>+<ms>ms`: a SCHED_FIFO spinner at the sentinels' priority takes core N
 //!   for that long — the platform's (the sentinel of core N is held off as long);
 //! - `stall:controller@<s>+<ms>ms`: the controller burns that long inside one cycle while its
@@ -41,15 +41,15 @@
 //! - hardware driver restarted, or its device plugged back in → control resumes;
 //! - logger killed/restarted → the samples missing between the recording's segments.
 
-use crate::data::attribution::{ByCause, MissEvent};
-use crate::data::summary::{DeadlineSection, FaultReaction};
+use finstack_data::attribution::{ByCause, MissEvent};
+use finstack_data::summary::{DeadlineSection, FaultReaction};
 use std::collections::BTreeMap;
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
-use crate::stack::logger::RecordedMessage;
-use crate::wire::samples::{command_flags, valve_flags};
+use finstack_stack::logger::RecordedMessage;
+use finstack_wire::samples::{command_flags, valve_flags};
 
 /// What happens to the process.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -223,7 +223,7 @@ fn ms(from_ns: u64, to_ns: u64) -> f64 {
 }
 
 /// Measures the reaction to each carried-out fault from the run's recording (every segment,
-/// [`crate::stack::logger::read_run_recording`]). `lost` is the logger gap list of the merged
+/// [`finstack_stack::logger::read_run_recording`]). `lost` is the logger gap list of the merged
 /// summary (topic → lost samples).
 pub fn analyse(
     events: &[FaultEvent],

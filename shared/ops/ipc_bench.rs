@@ -24,12 +24,12 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::Config;
-use crate::ops::child;
-use crate::rt::latency::{LatencyFigures, LatencyHistogram};
-use crate::rt::{self, now_ns, termination_requested, PeriodicClock};
-use crate::wire::ipc::{Ipc, TopicPublisher};
-use crate::wire::samples::{CommandSample, StateSample};
+use crate::child;
+use finstack_config::Config;
+use finstack_rt::latency::{LatencyFigures, LatencyHistogram};
+use finstack_rt::{self as rt, now_ns, termination_requested, PeriodicClock};
+use finstack_wire::ipc::{Ipc, TopicPublisher};
+use finstack_wire::samples::{CommandSample, StateSample};
 
 /// The transports compared.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -203,7 +203,7 @@ pub fn receive(
 ) -> Result<(), IpcBenchError> {
     let err = |d: String| IpcBenchError::Receiver { transport: transport.name(), detail: d };
     let prio = (transport != Transport::Iceoryx2Poll).then_some(cfg.rt.valve_priority);
-    let request = crate::stack::process::rt_request(cfg, cfg.rt.io_core, prio);
+    let request = finstack_stack::process::rt_request(cfg, cfg.rt.io_core, prio);
     let (_rt, _guard) = rt::setup(&request).map_err(|e| err(e.to_string()))?;
     let mut hist = LatencyHistogram::new();
     let deadline = Instant::now() + Duration::from_secs(60);
@@ -252,7 +252,7 @@ pub fn receive(
         }
     }
     let named = [(transport.name(), hist)];
-    crate::rt::latency::write_hgrm_files(out, &named).map_err(|e| err(format!("writing {}: {e}", out.display())))
+    finstack_rt::latency::write_hgrm_files(out, &named).map_err(|e| err(format!("writing {}: {e}", out.display())))
 }
 
 /// Runs the comparison: for each transport, starts a receiver process (`finstack_exe
@@ -343,7 +343,7 @@ impl Receiver<'_> {
             return Err(receiver_err(self.transport, format!("exited with {status}")));
         }
         let name = self.transport.name();
-        let hist = crate::rt::latency::read_hist_file(&self.out.join(format!("{name}.hist")))
+        let hist = finstack_rt::latency::read_hist_file(&self.out.join(format!("{name}.hist")))
             .map_err(|e| receiver_err(self.transport, e))?;
         Ok(HopResult { transport: name.into(), sent, latency_ns: hist.figures() })
     }
@@ -363,7 +363,7 @@ fn send_timed(
     std::thread::scope(|scope| {
         scope
             .spawn(move || {
-                let request = crate::stack::process::Role::Controller.rt_request(cfg);
+                let request = finstack_stack::process::Role::Controller.rt_request(cfg);
                 let (_rt, _guard) = rt::setup(&request).map_err(|e| e.to_string())?;
                 let mut sender = Sender::open(transport, cfg, socket, pipe)?;
                 let mut clock = PeriodicClock::new(now_ns() + 20 * period_ns, period_ns);
@@ -447,7 +447,7 @@ fn spin_setup(cfg: &Config, core: usize) -> Result<(Option<usize>, String, rt::R
             return Err(format!("cannot return to SCHED_OTHER: {}", std::io::Error::last_os_error()));
         }
     }
-    let request = crate::stack::process::rt_request(cfg, core, None);
+    let request = finstack_stack::process::rt_request(cfg, core, None);
     let (report, guard) = rt::setup(&request).map_err(|e| e.to_string())?;
     if report.policy != "SCHED_OTHER" {
         return Err(format!("runs {} instead of SCHED_OTHER; it must not spin", report.policy));
@@ -530,7 +530,7 @@ pub fn ping_pong(
     for placement in Placement::ALL {
         let (result, hist) = ping_pong_one(cfg, config_path, finstack_exe, placement, round_trips)?;
         let name = format!("ping-pong-{}", placement.name());
-        crate::rt::latency::write_hgrm_files(out, &[(name.as_str(), hist)])
+        finstack_rt::latency::write_hgrm_files(out, &[(name.as_str(), hist)])
             .map_err(|e| ping_pong_err(placement, "pinger", format!("writing {}: {e}", out.display())))?;
         results.push(result);
     }

@@ -1,5 +1,5 @@
 //! `finstack run`: starts the processes of one fin from one config, with a stall sentinel on
-//! each core they use, supervises them and stops them; [`crate::ops::merge`] then turns what
+//! each core they use, supervises them and stops them; [`crate::merge`] then turns what
 //! they measured into `summary.json` (DESIGN.md §2, §6).
 //!
 //! Start order is the sentinels, logger, plant (emulator and/or hardware driver, `--plant`),
@@ -16,15 +16,15 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use crate::config::Config;
-use crate::data::summary::RunSummary;
-use crate::ops::child::{self, Signal, Stopped, Target};
-use crate::ops::faults::{Fault, FaultAction, FaultEvent};
-use crate::ops::progress::Progress;
-use crate::ops::run_dir::{remove_previous_results, PrintedReports};
-use crate::rt::termination_requested;
-use crate::stack::claim::FinClaim;
-use crate::stack::process::{Role, READY_PREFIX};
+use crate::child::{self, Signal, Stopped, Target};
+use crate::faults::{Fault, FaultAction, FaultEvent};
+use crate::progress::Progress;
+use crate::run_dir::{remove_previous_results, PrintedReports};
+use finstack_config::Config;
+use finstack_data::summary::RunSummary;
+use finstack_rt::termination_requested;
+use finstack_stack::claim::FinClaim;
+use finstack_stack::process::{Role, READY_PREFIX};
 
 /// How long a process may take to print `READY`.
 pub const READY_TIMEOUT: Duration = Duration::from_secs(15);
@@ -60,7 +60,7 @@ impl PlantSource {
 pub enum RunError {
     /// Another stack owns the fin (or its claim file is unusable): nothing was started.
     #[error(transparent)]
-    Claim(#[from] crate::stack::claim::ClaimError),
+    Claim(#[from] finstack_stack::claim::ClaimError),
     /// `[rt] require_rt = true` and the machine will refuse part of the real-time set-up:
     /// nothing was started.
     #[error("rt.require_rt = true, but {0}")]
@@ -71,7 +71,7 @@ pub enum RunError {
         /// `hardware` or `both`.
         plant: &'static str,
         /// The field, value and rule.
-        error: crate::config::FieldError,
+        error: finstack_config::FieldError,
     },
     /// The device of `[hardware]` does not answer: nothing was started.
     #[error("the device {device} is unreachable: {why}; nothing was started")]
@@ -79,7 +79,7 @@ pub enum RunError {
         /// Backend, address, unit.
         device: String,
         /// What failed.
-        why: crate::stack::device::DeviceError,
+        why: finstack_stack::device::DeviceError,
     },
     /// A binary could not be started.
     #[error("cannot start {process} ({path}): {source}")]
@@ -140,7 +140,7 @@ pub struct RunOptions {
     pub per_fin_processes: bool,
     /// `--bridge …`: start `fin-bridge` with these options (it is not needed by the loop: its
     /// exit is reported, never fatal).
-    pub bridge: Option<crate::stack::bridge::BridgeArgs>,
+    pub bridge: Option<finstack_stack::bridge::BridgeArgs>,
 }
 
 struct Proc {
@@ -183,7 +183,7 @@ impl Launch<'_> {
     /// Where a process writes its results: the run directory, or a per-fin process's
     /// `fins/<id>/`.
     fn out_dir(&self, fin: Option<u32>) -> PathBuf {
-        fin.map_or_else(|| self.opts.out.clone(), |id| crate::data::summary::fin_dir(&self.opts.out, id))
+        fin.map_or_else(|| self.opts.out.clone(), |id| finstack_data::summary::fin_dir(&self.opts.out, id))
     }
 
     fn spawn(
@@ -208,7 +208,7 @@ impl Launch<'_> {
         }
         cmd.stdout(Stdio::piped()).stdin(Stdio::null());
         let fds: Vec<String> = self.claims.iter().map(ToString::to_string).collect();
-        cmd.env(crate::stack::claim::CLAIM_FD_ENV, fds.join(","));
+        cmd.env(finstack_stack::claim::CLAIM_FD_ENV, fds.join(","));
         // SIGTERM if the launcher dies, so that a service still shuts down cleanly; the fins'
         // claims live on in every process of the stack.
         let claims = self.claims.clone();
@@ -306,7 +306,7 @@ impl Launch<'_> {
 
     /// Carries out one fault-plan step.
     fn inject(&self, cfg: &Config, fault: &Fault, procs: &mut Vec<Proc>) -> Result<FaultEvent, RunError> {
-        let at_ns = crate::rt::now_ns();
+        let at_ns = finstack_rt::now_ns();
         // The live processes the step is for: the newest of its name (every fin's plant, or
         // the one fin's, in a several-fin run).
         let targets: Vec<usize> = {
@@ -345,7 +345,7 @@ impl Launch<'_> {
             }
             FaultAction::Stall => {
                 let pid = current.map(|i| procs[i].child.id());
-                match pid.map(|pid| crate::rt::request_stall(pid, (fault.duration_ms * 1e6) as u64)) {
+                match pid.map(|pid| finstack_rt::request_stall(pid, (fault.duration_ms * 1e6) as u64)) {
                     Some(Ok(())) => {}
                     Some(Err(e)) => eprintln!("finstack: fault {fault}: {e}"),
                     None => eprintln!("finstack: fault {fault}: no controller running"),
@@ -445,7 +445,7 @@ impl Launch<'_> {
 /// `length`, so that nothing of the stack's — nor the sentinel, of equal priority and FIFO —
 /// runs there meanwhile. Started in the background; the launcher goes on supervising.
 fn hog_core(cfg: &Config, core: usize, length: Duration) {
-    let request = crate::rt::RtRequest {
+    let request = finstack_rt::RtRequest {
         core: Some(core),
         fifo_priority: Some(cfg.sentinel.priority),
         lock_memory: false,
@@ -454,14 +454,14 @@ fn hog_core(cfg: &Config, core: usize, length: Duration) {
         require: false,
     };
     std::thread::spawn(move || {
-        match crate::rt::setup(&request) {
+        match finstack_rt::setup(&request) {
             Ok((report, _guard)) if report.warnings.is_empty() => {}
             Ok((report, _guard)) => {
                 eprintln!("finstack: hog of core {core}: {} — it is not a real hog", report.warnings.join("; "))
             }
             Err(e) => eprintln!("finstack: hog of core {core}: {e}"),
         }
-        crate::rt::burn_until_ns(crate::rt::now_ns() + length.as_nanos() as u64);
+        finstack_rt::burn_until_ns(finstack_rt::now_ns() + length.as_nanos() as u64);
     });
 }
 
@@ -513,18 +513,18 @@ fn config_for(cfg: &Config, plant: PlantSource) -> Result<Config, RunError> {
     let word = if plant == PlantSource::Both { "both" } else { "hardware" };
     cfg.hardware.check_fits_loop(&cfg.loop_).map_err(|error| RunError::Config { plant: word, error })?;
     if plant == PlantSource::Both && cfg.hardware.source_id == cfg.plant.source_id {
-        let error = crate::config::FieldError {
+        let error = finstack_config::FieldError {
             field: "hardware.source_id".into(),
             value: cfg.hardware.source_id.to_string(),
             rule: format!("must differ from plant.source_id ({}): both sources publish states", cfg.plant.source_id),
         };
         return Err(RunError::Config { plant: word, error });
     }
-    if cfg.plant.mode == crate::config::PlantMode::Lockstep {
+    if cfg.plant.mode == finstack_config::PlantMode::Lockstep {
         eprintln!(
             "finstack: --plant {word} runs on hardware time: plant.mode = \"freerun\" for this run (config.toml records it)"
         );
-        cfg.plant.mode = crate::config::PlantMode::Freerun;
+        cfg.plant.mode = finstack_config::PlantMode::Freerun;
     }
     Ok(cfg)
 }
@@ -550,7 +550,7 @@ const CPU_SAMPLE_EVERY: Duration = Duration::from_millis(100);
 fn sample_cpu(procs: &mut [Proc]) {
     for p in procs.iter_mut() {
         if matches!(p.child.try_wait(), Ok(None)) {
-            if let Some(s) = crate::rt::platform::cpu_time_s(Some(p.child.id())) {
+            if let Some(s) = finstack_rt::platform::cpu_time_s(Some(p.child.id())) {
                 p.cpu_s = Some(s);
             }
         }
@@ -578,9 +578,9 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     // stack on the same prefix with any of these fins stops here.
     let claims = FinClaim::acquire_all(&cfg.ipc.prefix, &cfg.fin_ids(), "finstack run")?;
     let top_priority = if cfg.sentinel.enabled { cfg.sentinel.priority } else { cfg.rt.controller_priority };
-    let refused = crate::rt::preflight(top_priority, &cfg.rt.stack_cores());
+    let refused = finstack_rt::preflight(top_priority, &cfg.rt.stack_cores());
     if cfg.rt.require_rt && !refused.is_empty() {
-        return Err(RunError::RtRequired(crate::rt::join_warnings(&refused)));
+        return Err(RunError::RtRequired(finstack_rt::join_warnings(&refused)));
     }
     for w in &refused {
         eprintln!("finstack: WARNING: {w} — the stack runs, but its latency figures are not real-time figures");
@@ -588,8 +588,8 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     let devices = if opts.plant.has_hardware() { cfg.hardware.devices(&cfg.fin_ids()) } else { Vec::new() };
     for map in &devices {
         // Every device must answer before anything starts (fin-hw checks again as it starts).
-        let mut device = crate::stack::device::open_map(cfg, map);
-        let probe = crate::stack::hardware::bring_up(device.as_mut());
+        let mut device = finstack_stack::device::open_map(cfg, map);
+        let probe = finstack_stack::hardware::bring_up(device.as_mut());
         device.disconnect();
         if let Err(why) = probe {
             return Err(RunError::DeviceUnreachable { device: device.describe().to_string(), why });
@@ -617,24 +617,24 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
         hardware_devices: if cfg.is_multi_fin() { devices.into_iter().map(|d| d.fins).collect() } else { Vec::new() },
     };
     let mut procs: Vec<Proc> = Vec::new();
-    let steal_before = crate::rt::platform::steal_ns_per_cpu();
+    let steal_before = finstack_rt::platform::steal_ns_per_cpu();
     let started = Instant::now();
     let outcome = launch.start_all(cfg, &mut procs).and_then(|()| launch.supervise(cfg, &mut procs));
     let cpu = cpu_use(&mut procs, started.elapsed());
     stop_all(&mut procs);
-    let steal = crate::rt::platform::steal_delta(&steal_before, &crate::rt::platform::steal_ns_per_cpu());
+    let steal = finstack_rt::platform::steal_delta(&steal_before, &finstack_rt::platform::steal_ns_per_cpu());
     // iceoryx2's per-prefix management segment goes only if finstack created it: with the
     // default prefix it may be shared with every other iceoryx2 application on the host.
-    if let Err(e) = crate::wire::ipc::clean_up_domain(&cfg.ipc.prefix) {
+    if let Err(e) = finstack_wire::ipc::clean_up_domain(&cfg.ipc.prefix) {
         eprintln!("finstack: warning: iceoryx2 clean-up of prefix {:?}: {e}", cfg.ipc.prefix);
     }
     drop(claims);
     let events = outcome?;
     let printed = launch.printed.snapshot();
     let mut summary = if opts.per_fin_processes && cfg.is_multi_fin() {
-        crate::ops::merge::merge_per_fin_results(cfg, &opts.out, &events, &printed)?
+        crate::merge::merge_per_fin_results(cfg, &opts.out, &events, &printed)?
     } else {
-        crate::ops::merge::merge_results(cfg, &opts.out, &events, &printed)?
+        crate::merge::merge_results(cfg, &opts.out, &events, &printed)?
     };
     if let Some(p) = summary.platform.as_mut() {
         p.cpu_ms_per_s = cpu;

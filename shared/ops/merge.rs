@@ -6,26 +6,26 @@ use std::collections::BTreeMap;
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
-use crate::config::Config;
-use crate::data::attribution::{attribute_all, ByCause, Cause, CoreStalls};
-use crate::data::summary::{
+use crate::faults::{Fault, FaultAction, FaultEvent};
+use crate::launcher::{output_err, RunError};
+use finstack_config::Config;
+use finstack_data::attribution::{attribute_all, ByCause, Cause, CoreStalls};
+use finstack_data::summary::{
     worst_tracking, DeadlineSection, FaultSection, FinSummary, HardwareSection, PlatformSection, RecordingGap,
     RunSummary, SentinelWatch,
 };
-use crate::data::trajectory::read_trajectory;
-use crate::model::metrics::TrackingFigures;
-use crate::model::reference::Reference;
-use crate::ops::faults::{Fault, FaultAction, FaultEvent};
-use crate::ops::launcher::{output_err, RunError};
-use crate::rt::latency::LatencyFigures;
-use crate::rt::platform::HostInfo;
-use crate::stack::controller::ControllerReport;
-use crate::stack::hardware::HardwareReport;
-use crate::stack::logger::{segment_file, LoggerReport, RecordedMessage};
-use crate::stack::plant::PlantReport;
-use crate::stack::sentinel::{self, SentinelReport};
-use crate::stack::valve_driver::ValveReport;
-use crate::wire::samples::StallSample;
+use finstack_data::trajectory::read_trajectory;
+use finstack_model::metrics::TrackingFigures;
+use finstack_model::reference::Reference;
+use finstack_rt::latency::LatencyFigures;
+use finstack_rt::platform::HostInfo;
+use finstack_stack::controller::ControllerReport;
+use finstack_stack::hardware::HardwareReport;
+use finstack_stack::logger::{segment_file, LoggerReport, RecordedMessage};
+use finstack_stack::plant::PlantReport;
+use finstack_stack::sentinel::{self, SentinelReport};
+use finstack_stack::valve_driver::ValveReport;
+use finstack_wire::samples::StallSample;
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, RunError> {
     let text = std::fs::read_to_string(path).map_err(|e| output_err(path, e))?;
@@ -69,8 +69,8 @@ struct MergedSegments {
 fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
     // A logger killed in the middle of a checkpoint leaves a segment cut short, and no
     // restarted logger may have come to repair it: repair every one before reading.
-    for path in crate::stack::logger::recording_segments(dir) {
-        if let Err(e) = crate::stack::logger::repair_segment(&path) {
+    for path in finstack_stack::logger::recording_segments(dir) {
+        if let Err(e) = finstack_stack::logger::repair_segment(&path) {
             eprintln!("finstack: warning: cannot repair {}: {e}", path.display());
         }
     }
@@ -79,7 +79,7 @@ fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
     // counts put what it missed in the tail.
     let mut segments = Vec::new();
     let mut notes = Vec::new();
-    let count = crate::stack::logger::recording_segments(dir).len().max(1);
+    let count = finstack_stack::logger::recording_segments(dir).len().max(1);
     for n in 0..count as u32 {
         let path = dir.join(segment_file("logger", "json", n));
         if path.exists() {
@@ -98,7 +98,7 @@ fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
     let mut gaps = Vec::new();
     for topic in ["state", "command", "valve", "telemetry", "control", "stall", "steal"] {
         // One producer instance (publisher) may span several logger segments.
-        let mut by_publisher: BTreeMap<String, Vec<crate::stack::logger::SourceCounts>> = BTreeMap::new();
+        let mut by_publisher: BTreeMap<String, Vec<finstack_stack::logger::SourceCounts>> = BTreeMap::new();
         for seg in &segments {
             for c in seg.topics.get(topic).into_iter().flatten() {
                 by_publisher.entry(c.publisher.clone()).or_default().push(c.clone());
@@ -144,14 +144,14 @@ fn merged_trajectory(
     dir: &Path,
     segments: &[LoggerReport],
     fin: Option<u32>,
-) -> Result<Vec<crate::model::cycle::TrajectoryRow>, RunError> {
+) -> Result<Vec<finstack_model::cycle::TrajectoryRow>, RunError> {
     let mut rows = Vec::new();
     for seg in segments {
         let file = match fin {
             None => seg.trajectory.clone(),
             Some(id) => match seg.fins.iter().find(|f| f.id == id) {
                 Some(f) => f.trajectory.clone(),
-                None if seg.segment == 0 => crate::data::summary::fin_trajectory_path(id),
+                None if seg.segment == 0 => finstack_data::summary::fin_trajectory_path(id),
                 None => format!("fins/{id}/{}", segment_file("trajectory", "csv", seg.segment)),
             },
         };
@@ -170,7 +170,7 @@ fn merged_trajectory(
 /// The cycles the controller held (HOLD flag in its telemetry): they had no fresh
 /// measurement.
 fn held_cycles(recording: &[RecordedMessage], fin: Option<u32>) -> std::collections::BTreeSet<u64> {
-    let hold = u64::from(crate::wire::samples::command_flags::HOLD);
+    let hold = u64::from(finstack_wire::samples::command_flags::HOLD);
     recording
         .iter()
         .filter(|m| m.topic == "telemetry" && m.u64("flags") & hold != 0 && (fin.is_none() || m.fin == fin))
@@ -271,7 +271,7 @@ fn sentinel_stalls(
     (CoreStalls::from_samples(all), watches)
 }
 
-/// The deadline section with every miss and skip attributed ([`crate::data::attribution`]):
+/// The deadline section with every miss and skip attributed ([`finstack_data::attribution`]):
 /// a response miss or a skip on the controller's core; an actuation miss on the valve
 /// driver's core or the controller's (a late command makes a late actuation).
 fn attributed_deadline(
@@ -336,7 +336,7 @@ pub fn merge_per_fin_results(
     let mut fins = Vec::new();
     let mut summaries = Vec::new();
     for id in cfg.fin_ids() {
-        let fin_dir = crate::data::summary::fin_dir(dir, id);
+        let fin_dir = finstack_data::summary::fin_dir(dir, id);
         let mine: Vec<FaultEvent> = events
             .iter()
             .filter(|e| e.fault.parse::<Fault>().is_ok_and(|f| f.fin.is_none_or(|f| f == id)))
@@ -347,7 +347,7 @@ pub fn merge_per_fin_results(
         s.write(&path).map_err(|e| output_err(&path, e))?;
         fins.push(FinSummary {
             id,
-            trajectory: crate::data::summary::fin_trajectory_path(id),
+            trajectory: finstack_data::summary::fin_trajectory_path(id),
             cycles: s.cycles,
             tracking: s.tracking.clone(),
             held_cycles: s.faults.as_ref().map(|f| f.held_cycles),
@@ -359,10 +359,10 @@ pub fn merge_per_fin_results(
     // every measure over every fin: the fins' histograms added up
     let mut latency = BTreeMap::new();
     for name in ["wake", "compute", "response", "actuation", "state_age", "wake_co", "response_co"] {
-        let mut sum = crate::rt::latency::LatencyHistogram::new();
+        let mut sum = finstack_rt::latency::LatencyHistogram::new();
         for id in cfg.fin_ids() {
-            let path = crate::data::summary::fin_dir(dir, id).join(format!("{name}.hist"));
-            if let Ok(h) = crate::rt::latency::read_hist_file(&path) {
+            let path = finstack_data::summary::fin_dir(dir, id).join(format!("{name}.hist"));
+            if let Ok(h) = finstack_rt::latency::read_hist_file(&path) {
                 sum.add(&h);
             }
         }
@@ -370,7 +370,7 @@ pub fn merge_per_fin_results(
             latency.insert(name.to_string(), sum.figures());
         }
         let named = [(name, sum)];
-        crate::rt::latency::write_hgrm_files(dir, &named).map_err(|e| output_err(dir, e))?;
+        finstack_rt::latency::write_hgrm_files(dir, &named).map_err(|e| output_err(dir, e))?;
     }
     summary.latency_ns = Some(latency);
     if let Some(d) = summary.deadline.as_mut() {
@@ -428,7 +428,9 @@ fn merge_in(
         let reports: Vec<PlantReport> = cfg
             .fin_ids()
             .iter()
-            .filter_map(|id| read_json::<PlantReport>(&crate::data::summary::fin_dir(dir, *id).join(&plant_file)).ok())
+            .filter_map(|id| {
+                read_json::<PlantReport>(&finstack_data::summary::fin_dir(dir, *id).join(&plant_file)).ok()
+            })
             .collect();
         reports.first().cloned().map(|mut sum| {
             for r in &reports[1..] {
@@ -459,7 +461,7 @@ fn merge_in(
     } else if cfg.is_multi_fin() {
         cfg.fin_ids()
             .iter()
-            .map(|id| crate::data::summary::fin_dir(dir, *id))
+            .map(|id| finstack_data::summary::fin_dir(dir, *id))
             .filter_map(|d| read_json::<HardwareReport>(&d.join("hardware.json")).ok().map(|r| (d, r)))
             .collect()
     } else {
@@ -469,9 +471,9 @@ fn merge_in(
     // plan's reactions, everything. Without a plan only those messages are kept: a long run of
     // many fins records tens of millions of samples.
     let recording = if events.is_empty() {
-        let hold = u64::from(crate::wire::samples::command_flags::HOLD);
+        let hold = u64::from(finstack_wire::samples::command_flags::HOLD);
         let mut kept = Vec::new();
-        crate::stack::logger::for_each_recorded(
+        finstack_stack::logger::for_each_recorded(
             dir,
             |channel| channel.ends_with("/stall") || channel.ends_with("/telemetry"),
             |m| {
@@ -482,9 +484,9 @@ fn merge_in(
         );
         kept
     } else {
-        crate::stack::logger::read_run_recording(dir)
+        finstack_stack::logger::read_run_recording(dir)
     };
-    let steps = Reference::new(&cfg.reference).steps();
+    let steps = Reference::from(&cfg.reference).steps();
     let fin_tracking = |fin: Option<u32>| -> Result<(u64, TrackingFigures), RunError> {
         let rows = merged_trajectory(dir, &segments, fin)?;
         let held = held_cycles(&recording, fin);
@@ -497,7 +499,7 @@ fn merge_in(
             let report = controller.fins.iter().find(|f| f.id == id);
             fins.push(FinSummary {
                 id,
-                trajectory: crate::data::summary::fin_trajectory_path(id),
+                trajectory: finstack_data::summary::fin_trajectory_path(id),
                 cycles: rows,
                 tracking,
                 held_cycles: report.map(|f| f.counters.held_cycles),
@@ -518,14 +520,14 @@ fn merge_in(
         several => {
             // Several devices: their histograms added up, as the fins' in a per-fin merge.
             for name in ["device_read", "device_write"] {
-                let mut sum = crate::rt::latency::LatencyHistogram::new();
+                let mut sum = finstack_rt::latency::LatencyHistogram::new();
                 for (d, _) in several {
-                    if let Ok(h) = crate::rt::latency::read_hist_file(&d.join(format!("{name}.hist"))) {
+                    if let Ok(h) = finstack_rt::latency::read_hist_file(&d.join(format!("{name}.hist"))) {
                         sum.add(&h);
                     }
                 }
                 latency.insert(name.to_string(), sum.figures());
-                crate::rt::latency::write_hgrm_files(dir, &[(name, sum)]).map_err(|e| output_err(dir, e))?;
+                finstack_rt::latency::write_hgrm_files(dir, &[(name, sum)]).map_err(|e| output_err(dir, e))?;
             }
         }
     }
@@ -567,8 +569,8 @@ fn merge_in(
         source_switches: controller.counters.source_switches,
         recorded_samples: per_topic.iter().map(|(t, (r, _))| (t.clone(), *r)).collect(),
         injected: {
-            let mut injected = crate::ops::faults::analyse(events, &recording, &lost_samples);
-            crate::ops::faults::classify_stalls(&mut injected, events, &deadline);
+            let mut injected = crate::faults::analyse(events, &recording, &lost_samples);
+            crate::faults::classify_stalls(&mut injected, events, &deadline);
             injected
         },
         lost_samples,
@@ -597,9 +599,9 @@ fn merge_in(
     }
     let mut rt_loops = BTreeMap::new();
     let mut loop_of =
-        |name: &str, stats: Option<crate::rt::alloc::RtAllocStats>, peer: crate::rt::alloc::SystemCalls| {
+        |name: &str, stats: Option<finstack_rt::alloc::RtAllocStats>, peer: finstack_rt::alloc::SystemCalls| {
             if let Some(stats) = stats {
-                rt_loops.insert(name.to_string(), crate::data::summary::LoopAllocations::new(stats, peer));
+                rt_loops.insert(name.to_string(), finstack_data::summary::LoopAllocations::new(stats, peer));
             }
         };
     let mut controller_peer = controller.peer_lookups;
@@ -611,7 +613,7 @@ fn merge_in(
     }
     for (i, (_, h)) in hardware.iter().enumerate() {
         let peer =
-            crate::rt::alloc::SystemCalls { allocations: h.counters.ipc_allocations, frees: h.counters.ipc_frees };
+            finstack_rt::alloc::SystemCalls { allocations: h.counters.ipc_allocations, frees: h.counters.ipc_frees };
         // One loop per device: `fin-hw`, `fin-hw-1`, … in the order of their first fins.
         let name = if i == 0 { "fin-hw".to_string() } else { format!("fin-hw-{i}") };
         loop_of(&name, h.loop_allocations, peer);

@@ -3,7 +3,7 @@
 //!
 //! Each opens one Zenoh session that connects to the one endpoint given (retrying while the
 //! bridge is not there, so a restarted bridge is picked up again) and listens nowhere
-//! ([`crate::wire::zenoh::session_config`]). Payloads are the recording's JSON messages; the
+//! ([`finstack_wire::zenoh::session_config`]). Payloads are the recording's JSON messages; the
 //! remote recording writes them into its MCAP byte for byte.
 
 use std::collections::BTreeMap;
@@ -15,17 +15,17 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 
-use crate::data::trajectory::TRAJECTORY_HEADER;
-use crate::rt::latency::{LatencyFigures, LatencyHistogram};
-use crate::rt::{now_ns, termination_requested};
-use crate::stack::logger::{epoch_offset_ns, fin_channel, json_schema, Recordable};
-use crate::view::top::{TopError, TopState};
-use crate::wire::ipc::TopicSample;
-use crate::wire::samples::{
+use finstack_data::trajectory::TRAJECTORY_HEADER;
+use finstack_rt::latency::{LatencyFigures, LatencyHistogram};
+use finstack_rt::{now_ns, termination_requested};
+use finstack_stack::logger::{epoch_offset_ns, fin_channel, json_schema, Recordable};
+use finstack_view::top::{TopError, TopState};
+use finstack_wire::ipc::TopicSample;
+use finstack_wire::samples::{
     command_flags, control_commands, CommandSample, ControlReply, ControlSample, StallSample, StateSample,
     TelemetrySample, ValveSample,
 };
-use crate::wire::zenoh::{open_session, session_err, Endpoint, Keys, Side, ZenohError};
+use finstack_wire::zenoh::{open_session, session_err, Endpoint, Keys, Side, ZenohError};
 
 /// Samples a remote subscription may hold before Zenoh's receive path waits for the reader.
 const RECEIVE_QUEUE: usize = 1 << 16;
@@ -133,9 +133,9 @@ pub fn top(
     };
     state = state.with_title(format!("finstack top  ·  {ep}  ·  {}", keys.namespace()));
     match snapshot {
-        None => crate::view::top::show(&mut drain, &mut state, refresh),
+        None => finstack_view::top::show(&mut drain, &mut state, refresh),
         Some((after, width, height)) => {
-            crate::rt::install_termination_handler();
+            finstack_rt::install_termination_handler();
             let end = Instant::now() + after;
             while Instant::now() < end && !termination_requested() {
                 drain(&mut state)?;
@@ -143,7 +143,7 @@ pub fn top(
             }
             drain(&mut state)?;
             state.advance(now_ns());
-            print!("{}", crate::view::top::render_to_string(&state, width, height));
+            print!("{}", finstack_view::top::render_to_string(&state, width, height));
             Ok(())
         }
     }
@@ -213,7 +213,7 @@ pub fn record(
         let path = if fins.len() == 1 {
             out.join("trajectory.csv")
         } else {
-            let dir = crate::data::summary::fin_dir(out, fin);
+            let dir = finstack_data::summary::fin_dir(out, fin);
             std::fs::create_dir_all(&dir).map_err(|e| werr(&dir)(&e))?;
             dir.join("trajectory.csv")
         };
@@ -232,7 +232,7 @@ pub fn record(
     let offset = epoch_offset_ns();
     let started = Instant::now();
     let mut last_seen: BTreeMap<u32, Instant> = BTreeMap::new();
-    crate::rt::install_termination_handler();
+    finstack_rt::install_termination_handler();
     let mut connected = false;
     loop {
         if !connected && session.info().peers_zid().wait().next().is_some() {
@@ -316,7 +316,8 @@ pub fn record(
             release_hist.record(received_ns.saturating_sub(t.release_ns));
             publish_hist.record(received_ns.saturating_sub(t.publish_ns));
             if let Some((path, traj)) = trajectories.get_mut(&key.id) {
-                t.trajectory_row().write_csv(&mut traj.file).map_err(|e| werr(path)(&e))?;
+                finstack_data::trajectory::write_row(&mut traj.file, &t.trajectory_row())
+                    .map_err(|e| werr(path)(&e))?;
                 traj.rows += 1;
             }
         }
@@ -332,8 +333,8 @@ pub fn record(
         report.publish_to_receive_ns = Some(publish_hist.figures());
     }
     let hgrms = [("remote_release_to_receive", release_hist), ("remote_publish_to_receive", publish_hist)];
-    crate::rt::latency::write_hgrm_files(out, &hgrms).map_err(|e| werr(out)(&e))?;
-    crate::stack::process::write_report(out, "remote.json", &report).map_err(|e| werr(out)(&e))?;
+    finstack_rt::latency::write_hgrm_files(out, &hgrms).map_err(|e| werr(out)(&e))?;
+    finstack_stack::process::write_report(out, "remote.json", &report).map_err(|e| werr(out)(&e))?;
     Ok(report)
 }
 
@@ -343,14 +344,14 @@ fn stamp<T: Recordable + for<'de> Deserialize<'de>>(bytes: &[u8]) -> Option<(u64
 
 /// `finstack swap --connect`: asks the bridge (a Zenoh query on `<ns>/fin/<fin>/control`) to
 /// make fin `fin`'s controller follow source `to`, and returns the controller's answer as
-/// [`crate::ops::swap::swap_source`] does; a bridge without `--bridge-allow-control` refuses.
+/// [`crate::swap::swap_source`] does; a bridge without `--bridge-allow-control` refuses.
 pub fn swap(
     remote: &RemoteArgs,
-    cfg: &crate::config::Config,
+    cfg: &finstack_config::Config,
     fin: u32,
     to: u32,
     timeout: Duration,
-) -> Result<crate::ops::swap::SwapOutcome, RemoteError> {
+) -> Result<crate::swap::SwapOutcome, RemoteError> {
     let (session, keys, ep) = remote.open()?;
     let end = Instant::now() + timeout;
     let request_id = (u64::from(std::process::id()) << 32) ^ now_ns();
@@ -361,7 +362,7 @@ pub fn swap(
         command: control_commands::FOLLOW_SOURCE,
         source_id: to,
     };
-    let payload = crate::stack::logger::encode_message(&request);
+    let payload = finstack_stack::logger::encode_message(&request);
     let no_answer = || RemoteError::NoAnswer { fin, endpoint: ep.to_string(), timeout };
     while Instant::now() < end {
         // Ask once the bridge is connected; a query nobody can answer yet ends without replies.
@@ -383,8 +384,7 @@ pub fn swap(
                             fin,
                             why: format!("fin {fin}: the bridge answered with no ControlReply: {e}"),
                         })?;
-                    crate::ops::swap::outcome(cfg, fin, to, &r)
-                        .map_err(|e| RemoteError::Refused { fin, why: e.to_string() })
+                    crate::swap::outcome(cfg, fin, to, &r).map_err(|e| RemoteError::Refused { fin, why: e.to_string() })
                 }
                 Err(e) => {
                     let why = String::from_utf8_lossy(&e.payload().to_bytes()).into_owned();

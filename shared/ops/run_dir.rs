@@ -1,13 +1,13 @@
 //! Housekeeping of a run directory around one `finstack run`: what an earlier run left in it
 //! must not be merged into this one's summary, and the reports a process could not write
-//! there (a full disk) must still reach [`crate::ops::merge`].
+//! there (a full disk) must still reach [`crate::merge`].
 
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use crate::stack::process::REPORT_PREFIX;
+use finstack_stack::process::REPORT_PREFIX;
 
 /// Removes what an earlier run left in `dir`, so that nothing stale is merged.
 pub fn remove_previous_results(dir: &Path) {

@@ -9,10 +9,10 @@
 
 use std::time::{Duration, Instant};
 
-use crate::config::Config;
-use crate::rt::now_ns;
-use crate::wire::ipc::{Ipc, IpcError};
-use crate::wire::samples::{control_commands, control_status, ControlReply, ControlSample};
+use finstack_config::Config;
+use finstack_rt::now_ns;
+use finstack_wire::ipc::{Ipc, IpcError};
+use finstack_wire::samples::{control_commands, control_status, ControlReply, ControlSample};
 
 /// Why a swap failed.
 #[derive(Debug, thiserror::Error)]

@@ -2,7 +2,7 @@
 //! summaries, the `.hgrm` percentile-distribution text, and a bounded outlier log.
 //!
 //! ```
-//! use finstack::rt::latency::LatencyHistogram;
+//! use finstack_rt::latency::LatencyHistogram;
 //! let mut h = LatencyHistogram::new();
 //! for v in [40_000, 41_000, 9_500_000] { h.record(v); } // ns; never allocates
 //! let f = h.figures();

@@ -3,7 +3,7 @@
 //! An ordinary iceoryx2 subscriber of every topic of every fin (`cfg.fin_ids()`) and of the
 //! sentinels' `host/<core>/stall`, on the io core at SCHED_OTHER. Every `poll` it drains them
 //! and hands each sample, encoded exactly as the recording's MCAP message
-//! ([`crate::stack::logger::encode_message`]), to a bounded queue; a second thread puts the
+//! ([`crate::logger::encode_message`]), to a bounded queue; a second thread puts the
 //! queue on Zenoh under [`Keys`] (`<ns>/fin/<id>/<topic>`, `<ns>/host/<core>/stall`). When the
 //! network is slower than the stack the queue drops its **oldest** sample and counts it: the
 //! stack never waits for the bridge, and the bridge's iceoryx2 buffers (safe overflow) never
@@ -28,16 +28,16 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 
-use crate::config::Config;
-use crate::rt::{now_ns, termination_requested};
-use crate::stack::logger::encode_message;
-use crate::wire::ipc::{
+use crate::logger::encode_message;
+use finstack_config::Config;
+use finstack_rt::{now_ns, termination_requested};
+use finstack_wire::ipc::{
     Ipc, IpcError, PublisherId, TopicPublisher, TopicSample, TopicSubscriber, MAX_SUBSCRIBER_BUFFER,
 };
-use crate::wire::samples::{
+use finstack_wire::samples::{
     CommandSample, ControlReply, ControlSample, StallSample, StateSample, TelemetrySample, ValveSample,
 };
-use crate::wire::zenoh::{open_session, session_err, Endpoint, Keys, Side, ZenohError};
+use finstack_wire::zenoh::{open_session, session_err, Endpoint, Keys, Side, ZenohError};
 
 /// The report file in the run directory.
 pub const REPORT_FILE: &str = "bridge.json";
@@ -176,7 +176,7 @@ pub struct BridgeReport {
     /// Wall time since the bridge started, s.
     pub wall_s: f64,
     /// Scheduling obtained.
-    pub rt: Option<crate::rt::RtReport>,
+    pub rt: Option<finstack_rt::RtReport>,
     /// The bridge stopped cleanly (false in the once-a-second checkpoints).
     pub finished: bool,
 }
@@ -363,7 +363,7 @@ impl Bridge {
 
     /// Bridges until SIGINT/SIGTERM, writing `bridge.json` into `out` every second; returns
     /// the final report (also written).
-    pub fn run(mut self, out: &Path, rt: Option<crate::rt::RtReport>) -> Result<BridgeReport, BridgeError> {
+    pub fn run(mut self, out: &Path, rt: Option<finstack_rt::RtReport>) -> Result<BridgeReport, BridgeError> {
         self.report.rt = rt;
         let mut last_report = Instant::now();
         while !termination_requested() {
@@ -531,7 +531,7 @@ impl Bridge {
         }
         self.report.total = total;
         self.report.queue_high_water = self.high_water;
-        self.report.cpu_s = crate::rt::platform::cpu_time_s(None).unwrap_or(0.0);
+        self.report.cpu_s = finstack_rt::platform::cpu_time_s(None).unwrap_or(0.0);
         self.report.wall_s = self.started.elapsed().as_secs_f64();
     }
 
@@ -539,7 +539,7 @@ impl Bridge {
     fn checkpoint(&mut self, out: &Path, finished: bool) {
         self.refresh_report();
         self.report.finished = finished;
-        if let Err(e) = crate::stack::process::write_report(out, REPORT_FILE, &self.report) {
+        if let Err(e) = crate::process::write_report(out, REPORT_FILE, &self.report) {
             eprintln!("{NODE_NAME}: writing {}: {e}", out.join(REPORT_FILE).display());
         }
         let _ = self.status.put(encode_message(&self.report)).wait();
@@ -618,7 +618,7 @@ impl RunBridgeArgs {
         args.keys()?;
         if let Some(p) = &args.zenoh_config {
             // read it now: a missing file is a usage error before anything starts
-            crate::wire::zenoh::session_config(crate::wire::zenoh::Side::Listen, ep, Some(p), false)?;
+            finstack_wire::zenoh::session_config(finstack_wire::zenoh::Side::Listen, ep, Some(p), false)?;
         }
         Ok(Some(args))
     }

@@ -9,9 +9,9 @@
 //! simply takes it over — no pid files to judge, no clean-up.
 //!
 //! ```no_run
-//! use finstack::stack::claim::FinClaim;
+//! use finstack_stack::claim::FinClaim;
 //! let claim = FinClaim::acquire("iox2_", 0, "finstack run")?; // refused while another stack owns fin 0
-//! # Ok::<(), finstack::stack::claim::ClaimError>(())
+//! # Ok::<(), finstack_stack::claim::ClaimError>(())
 //! ```
 
 use std::fs::{File, OpenOptions};
@@ -56,7 +56,7 @@ pub struct FinClaim {
 
 /// The claim file of fin `fin` under iceoryx2 prefix `prefix`.
 pub fn claim_path(prefix: &str, fin: u32) -> PathBuf {
-    crate::rt::runtime_dir().join(format!("{prefix}fin{fin}.claim"))
+    finstack_rt::runtime_dir().join(format!("{prefix}fin{fin}.claim"))
 }
 
 fn io_err(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> ClaimError + '_ {
@@ -64,7 +64,7 @@ fn io_err(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> ClaimError +
 }
 
 fn open_claim_file(path: &std::path::Path) -> Result<File, ClaimError> {
-    let dir = crate::rt::runtime_dir();
+    let dir = finstack_rt::runtime_dir();
     if std::fs::create_dir(&dir).is_ok() {
         let _ = std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o1777));
     }

@@ -3,7 +3,7 @@
 //! Each cycle k, released at the absolute time t_k = t_0 + k·period:
 //! 1. take the newest state sample (drain the subscriber; no blocking, except in lockstep
 //!    emulation, where it waits — bounded by half the deadline — for the state of cycle k);
-//! 2. run one ADRC step ([`crate::model::cycle::control_cycle`]), or hold (u = 0, observer frozen)
+//! 2. run one ADRC step ([`finstack_model::cycle::control_cycle`]), or hold (u = 0, observer frozen)
 //!    when no fresh state is available;
 //! 3. loan → write → send the command and notify the valve driver;
 //! 4. publish telemetry;
@@ -20,21 +20,21 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use crate::data::run_state::{FollowedShare, FollowedSources, RunEpoch};
-use crate::data::summary::RejectedStates;
+use finstack_data::run_state::{FollowedShare, FollowedSources, RunEpoch};
+use finstack_data::summary::RejectedStates;
 
-use crate::config::{Config, PlantMode};
-use crate::model::adrc::Adrc;
-use crate::model::cycle::control_cycle;
-use crate::model::cycle::TrajectoryRow;
-use crate::model::fin_model::sample_time_s;
-use crate::model::reference::Reference;
-use crate::rt::alloc::SystemCalls;
-use crate::rt::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
-use crate::rt::{now_ns, termination_requested, PeriodicClock, Release, RtReport};
-use crate::stack::origin::{Origins, Sender};
-use crate::wire::ipc::{Ipc, IpcError, PublisherId, TopicPublisher, TopicSubscriber};
-use crate::wire::samples::{
+use crate::origin::{Origins, Sender};
+use finstack_config::{Config, PlantMode};
+use finstack_model::adrc::Adrc;
+use finstack_model::cycle::control_cycle;
+use finstack_model::cycle::TrajectoryRow;
+use finstack_model::fin_model::sample_time_s;
+use finstack_model::reference::Reference;
+use finstack_rt::alloc::SystemCalls;
+use finstack_rt::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
+use finstack_rt::{now_ns, termination_requested, PeriodicClock, Release, RtReport};
+use finstack_wire::ipc::{Ipc, IpcError, PublisherId, TopicPublisher, TopicSubscriber};
+use finstack_wire::samples::{
     command_flags, control_commands, control_status, valve_flags, CommandSample, ControlReply, ControlSample,
     StateSample, TelemetrySample, ValveSample,
 };
@@ -167,9 +167,9 @@ pub struct ControllerCounters {
 /// Runs one publish and adds the system-allocator calls it made on this thread to `count`
 /// (two relaxed atomic loads; see [`ControllerCounters::allocations_in_sends`]).
 fn counting_allocations<R>(count: &mut u64, publish: impl FnOnce() -> R) -> R {
-    let before = crate::rt::alloc::rt_system_allocations();
+    let before = finstack_rt::alloc::rt_system_allocations();
     let result = publish();
-    *count += crate::rt::alloc::rt_system_allocations() - before;
+    *count += finstack_rt::alloc::rt_system_allocations() - before;
     result
 }
 
@@ -194,9 +194,9 @@ pub struct ControllerReport {
     /// Outliers not kept because the logs were full.
     pub outliers_dropped: u64,
     /// Allocator activity inside the loop (`None` when `RtAllocator` is not installed).
-    pub loop_allocations: Option<crate::rt::alloc::RtAllocStats>,
+    pub loop_allocations: Option<finstack_rt::alloc::RtAllocStats>,
     /// What identifying publishers that joined while the loop ran cost it (counted in
-    /// `loop_allocations` too; see [`crate::stack::origin`]).
+    /// `loop_allocations` too; see [`crate::origin`]).
     #[serde(default)]
     pub peer_lookups: SystemCalls,
     /// A controller that resumed a run: what each fin followed when it started, and why.
@@ -352,8 +352,8 @@ impl FinLoop {
         Self {
             id,
             settings,
-            ctl: Adrc::new(&cfg.controller, cfg.loop_.period_s),
-            reference: Reference::new(&cfg.fin_reference(id)),
+            ctl: Adrc::new(&cfg.controller.gains(), cfg.loop_.period_s),
+            reference: Reference::from(&cfg.fin_reference(id)),
             ports,
             hist: ControllerHistograms::default(),
             miss_events: OutlierLog::with_capacity(OUTLIER_CAPACITY),
@@ -956,9 +956,9 @@ impl ControllerLoop {
     /// times this alone.
     pub fn run_released(&mut self, rel: Release) -> Result<(), IpcError> {
         // Fault rehearsal: a stall of the stack's own, asked for by `--fault stall:…`.
-        let stall_ns = crate::rt::take_stall_request_ns();
+        let stall_ns = finstack_rt::take_stall_request_ns();
         if stall_ns > 0 {
-            crate::rt::burn_until_ns(now_ns() + stall_ns);
+            finstack_rt::burn_until_ns(now_ns() + stall_ns);
         }
         let skipped = self.counters.skipped_periods;
         // The cycle index of this release: the emulated sample index of the first fin in
@@ -1009,7 +1009,7 @@ impl ControllerLoop {
     }
 
     /// The report of the run so far.
-    pub fn report(&self, rt: RtReport, loop_allocations: Option<crate::rt::alloc::RtAllocStats>) -> ControllerReport {
+    pub fn report(&self, rt: RtReport, loop_allocations: Option<finstack_rt::alloc::RtAllocStats>) -> ControllerReport {
         let mut latency_ns = BTreeMap::new();
         for (name, h) in self.named_histograms() {
             latency_ns.insert(name.to_string(), h.figures());

@@ -1,6 +1,6 @@
 //! `fin-hw`: the hardware driver — the plant emulator's place taken by a real device
-//! ([`crate::stack::device`]) behind the same two topics, for every fin the device serves
-//! (one `fin-hw` per device: [`crate::config::HardwareConfig::devices`]).
+//! ([`crate::device`]) behind the same two topics, for every fin the device serves
+//! (one `fin-hw` per device: [`finstack_config::HardwareConfig::devices`]).
 //!
 //! - **Writes**: on the valve samples of a wake-up it writes, in one call for the device's
 //!   fins, what each fin's valve driver applied (each fin's newest; a fin without a new sample
@@ -42,14 +42,14 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Config, HARDWARE_WAKE_MARGIN_NS};
-use crate::data::summary::{DeviceOutage, HardwareCounters};
-use crate::rt::latency::{LatencyFigures, LatencyHistogram};
-use crate::rt::{now_ns, termination_requested, RtReport};
-use crate::stack::device::{check_channels, Device, DeviceError, Health, Position, ValueRejected};
-use crate::stack::origin::{Origins, Sender};
-use crate::wire::ipc::{Ipc, IpcError, TopicPublisher, TopicSubscriber};
-use crate::wire::samples::{valve_flags, StateSample, ValveSample};
+use crate::device::{check_channels, Device, DeviceError, Health, Position, ValueRejected};
+use crate::origin::{Origins, Sender};
+use finstack_config::{Config, HARDWARE_WAKE_MARGIN_NS};
+use finstack_data::summary::{DeviceOutage, HardwareCounters};
+use finstack_rt::latency::{LatencyFigures, LatencyHistogram};
+use finstack_rt::{now_ns, termination_requested, RtReport};
+use finstack_wire::ipc::{Ipc, IpcError, TopicPublisher, TopicSubscriber};
+use finstack_wire::samples::{valve_flags, StateSample, ValveSample};
 
 /// Valve samples the driver's subscriber holds unread.
 pub const VALVE_BUFFER: usize = 64;
@@ -172,13 +172,13 @@ pub struct HardwareReport {
     /// Whether 0 V was written to both channels when the driver stopped.
     pub zeroed_on_exit: bool,
     /// Allocator activity in the loop (`None` when `RtAllocator` is not installed).
-    pub loop_allocations: Option<crate::rt::alloc::RtAllocStats>,
+    pub loop_allocations: Option<finstack_rt::alloc::RtAllocStats>,
 }
 
 impl HardwareReport {
     /// The summary's view of this device.
-    pub fn into_device(self) -> crate::data::summary::HardwareDevice {
-        crate::data::summary::HardwareDevice {
+    pub fn into_device(self) -> finstack_data::summary::HardwareDevice {
+        finstack_data::summary::HardwareDevice {
             device: self.device,
             fins: self.fins,
             source_id: self.source_id,
@@ -196,10 +196,10 @@ impl HardwareReport {
 /// call (the controller and the logger subscribe after the driver started), which is where the
 /// loop's only allocations are.
 fn in_ipc<R>(counters: &mut HardwareCounters, call: impl FnOnce() -> R) -> R {
-    let (a, f) = (crate::rt::alloc::rt_system_allocations(), crate::rt::alloc::rt_system_frees());
+    let (a, f) = (finstack_rt::alloc::rt_system_allocations(), finstack_rt::alloc::rt_system_frees());
     let result = call();
-    counters.ipc_allocations += crate::rt::alloc::rt_system_allocations() - a;
-    counters.ipc_frees += crate::rt::alloc::rt_system_frees() - f;
+    counters.ipc_allocations += finstack_rt::alloc::rt_system_allocations() - a;
+    counters.ipc_frees += finstack_rt::alloc::rt_system_frees() - f;
     result
 }
 
@@ -214,7 +214,7 @@ struct Shared {
 /// (not while unplugged), writes 0 V to both channels first, and hands it back.
 fn reconnect_thread(from_loop: Receiver<Box<dyn Device>>, to_loop: SyncSender<Box<dyn Device>>, shared: Arc<Shared>) {
     // It inherited the loop's SCHED_FIFO: a blocking connect must never compete with the loop.
-    crate::rt::become_normal_thread();
+    finstack_rt::become_normal_thread();
     while !shared.stop.load(Ordering::Relaxed) {
         let mut device = match from_loop.try_recv() {
             Ok(d) => d,
@@ -403,7 +403,7 @@ impl HardwareDriver {
             // read released by it started up to ~6.5 ms late (measured), after its release.
             let previous_release = (self.next_read_ns + self.lead_ns).saturating_sub(self.period_ns);
             if self.last_release_ns >= previous_release {
-                crate::rt::sleep_until_ns(self.next_read_ns);
+                finstack_rt::sleep_until_ns(self.next_read_ns);
             } else {
                 let last = self.fins.len() - 1;
                 self.fins[last].valve.wait(Duration::from_nanos(self.next_read_ns - now))?;
@@ -667,7 +667,7 @@ impl HardwareDriver {
         &self,
         rt: RtReport,
         zeroed_on_exit: bool,
-        loop_allocations: Option<crate::rt::alloc::RtAllocStats>,
+        loop_allocations: Option<finstack_rt::alloc::RtAllocStats>,
     ) -> HardwareReport {
         let latency_ns = self.histograms().iter().map(|(name, h)| (name.to_string(), h.figures())).collect();
         HardwareReport {

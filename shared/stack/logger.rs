@@ -1,6 +1,6 @@
 //! `fin-logger`: records every sample of every topic of one fin (DESIGN.md §2, §6).
 //!
-//! It is an ordinary subscriber with a deep buffer ([`crate::wire::ipc::MAX_SUBSCRIBER_BUFFER`]
+//! It is an ordinary subscriber with a deep buffer ([`finstack_wire::ipc::MAX_SUBSCRIBER_BUFFER`]
 //! samples per topic) that wakes on its own timer every [`DRAIN_INTERVAL`] (nobody notifies
 //! it: the controller's telemetry is sent without an event, which saves its cycle a
 //! cross-core wake-up) and drains all four topics and the sentinels' `host/<core>/stall`, so
@@ -44,10 +44,10 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use crate::data::trajectory::TRAJECTORY_HEADER;
-use crate::rt::{now_ns, termination_requested};
-use crate::wire::ipc::{Ipc, IpcError, PublisherId, TopicSample, TopicSubscriber, MAX_SUBSCRIBER_BUFFER};
-use crate::wire::samples::{CommandSample, StallSample, StateSample, TelemetrySample, ValveSample};
+use finstack_data::trajectory::TRAJECTORY_HEADER;
+use finstack_rt::{now_ns, termination_requested};
+use finstack_wire::ipc::{Ipc, IpcError, PublisherId, TopicSample, TopicSubscriber, MAX_SUBSCRIBER_BUFFER};
+use finstack_wire::samples::{CommandSample, StallSample, StateSample, TelemetrySample, ValveSample};
 
 /// Longest time between two drains.
 pub const DRAIN_INTERVAL: Duration = Duration::from_millis(10);
@@ -109,7 +109,7 @@ pub struct LoggerReport {
     /// The trajectory file.
     pub trajectory: String,
     /// Scheduling obtained (filled in by `fin-logger`).
-    pub rt: Option<crate::rt::RtReport>,
+    pub rt: Option<finstack_rt::RtReport>,
     /// topic → samples received but not in the recording because writing it failed (the
     /// first write error, e.g. a full disk, ends the recording; the logger keeps counting).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
@@ -278,7 +278,7 @@ struct FinRecording {
     committed_rows: u64,
     unwritten_rows: u64,
     /// Which telemetry publishers are the fin's controller: only theirs become rows.
-    controllers: crate::stack::origin::Origins,
+    controllers: crate::origin::Origins,
     /// Telemetry samples of any other publisher.
     foreign_telemetry: u64,
 }
@@ -534,7 +534,7 @@ impl Recorder {
     pub fn new(
         ipc: &Ipc,
         dir: &Path,
-        rt: Option<crate::rt::RtReport>,
+        rt: Option<finstack_rt::RtReport>,
         fins: &[u32],
         cores: &[usize],
     ) -> Result<Self, RecorderError> {
@@ -614,11 +614,11 @@ impl Recorder {
                 rows: 0,
                 committed_rows: 0,
                 unwritten_rows: 0,
-                controllers: crate::stack::origin::Origins::new(fin, crate::stack::origin::Sender::Controller),
+                controllers: crate::origin::Origins::new(fin, crate::origin::Sender::Controller),
                 foreign_telemetry: 0,
             });
         }
-        let steal_now = crate::rt::platform::steal_ns_per_cpu();
+        let steal_now = finstack_rt::platform::steal_ns_per_cpu();
         let mut stalls = Vec::new();
         let mut steal = Vec::new();
         for &core in cores {
@@ -782,7 +782,7 @@ impl Recorder {
         if self.mcap_failed() || self.steal.is_empty() {
             return Ok(());
         }
-        let now = crate::rt::platform::steal_ns_per_cpu();
+        let now = finstack_rt::platform::steal_ns_per_cpu();
         let stamp = now_ns();
         for ch in &mut self.steal {
             let Some(&total) = now.get(&ch.core) else { continue };
@@ -850,7 +850,7 @@ impl Recorder {
                     *foreign += 1;
                 } else if writing_rows {
                     // in memory until the commit: cannot fail
-                    let _ = t.trajectory_row().write_csv(trajectory);
+                    let _ = finstack_data::trajectory::write_row(trajectory, &t.trajectory_row());
                     *rows += 1;
                 } else {
                     *unwritten += 1;

@@ -22,8 +22,8 @@
 //! counts what a look-up inside it costs apart ([`Origins::lookup_cost`]): the documented
 //! peer-connect cost. The loop's own count must stay 0.
 
-use crate::rt::alloc::{count_system_calls, SystemCalls};
-use crate::wire::ipc::{PublisherId, TopicSample, TopicSubscriber};
+use finstack_rt::alloc::{count_system_calls, SystemCalls};
+use finstack_wire::ipc::{PublisherId, TopicSample, TopicSubscriber};
 
 /// Node-name prefix of a controller.
 pub const CONTROLLER: &str = "fin-controller";
@@ -39,7 +39,7 @@ pub const HARDWARE: &str = "fin-hw";
 /// `<role>-<a>.<b>.<c>` for any other set (a hardware device serving fins 0, 2 and 4).
 ///
 /// ```
-/// use finstack::stack::origin::{node_name, HARDWARE, VALVE_DRIVER};
+/// use finstack_stack::origin::{node_name, HARDWARE, VALVE_DRIVER};
 /// assert_eq!(node_name(VALVE_DRIVER, &[3]), "fin-valve-3");
 /// assert_eq!(node_name(VALVE_DRIVER, &[0, 1, 2]), "fin-valve-0-2");
 /// assert_eq!(node_name(HARDWARE, &[0, 2, 4]), "fin-hw-0.2.4");
@@ -57,7 +57,7 @@ pub fn node_name(role: &str, ids: &[u32]) -> String {
 /// Whether the node `name` plays `role` for fin `fin` (see [`node_name`]).
 ///
 /// ```
-/// use finstack::stack::origin::{node_name, serves_fin, CONTROLLER, HARDWARE, PLANT};
+/// use finstack_stack::origin::{node_name, serves_fin, CONTROLLER, HARDWARE, PLANT};
 /// assert!(serves_fin(&node_name(CONTROLLER, &[0, 1, 2, 3]), CONTROLLER, 3));
 /// assert!(!serves_fin(&node_name(CONTROLLER, &[0, 1, 2, 3]), CONTROLLER, 4));
 /// assert!(serves_fin("fin-plant-7", PLANT, 7) && !serves_fin("fin-plant-7", PLANT, 1));
@@ -98,7 +98,7 @@ impl Sender {
     /// Whether the node `name`, whose process is named `process`, is this sender for `fin`.
     ///
     /// ```
-    /// use finstack::stack::origin::Sender;
+    /// use finstack_stack::origin::Sender;
     /// assert!(Sender::ValveDriver.is("fin-valve-0-11", "fin-valve", 4));
     /// // a stranger that named its node like the valve driver
     /// assert!(!Sender::ValveDriver.is("fin-valve-0", "iox2-service", 0));

@@ -8,7 +8,7 @@
 //! - `freerun`: its own absolute-time clock at `rate_hz`; each tick applies the newest valve
 //!   output (0 V when the valve driver has gone silent) and publishes the newest state.
 //!
-//! Only the fin's valve driver moves the model ([`crate::stack::origin`]): another
+//! Only the fin's valve driver moves the model ([`crate::origin`]): another
 //! publisher's valve samples are counted (`foreign_publisher`) and dropped, and so is a
 //! sample of the valve driver's whose fields are out of range (`invalid`).
 
@@ -16,13 +16,13 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Config, PlantMode};
-use crate::model::fin_model::{FinPlant, PlantOutput};
-use crate::rt::alloc::{RtAllocStats, SystemCalls};
-use crate::rt::{now_ns, termination_requested, PeriodicClock, RtReport};
-use crate::stack::origin::{Origins, Sender};
-use crate::wire::ipc::{Ipc, IpcError, TopicPublisher, TopicSubscriber};
-use crate::wire::samples::{state_flags, valve_flags, StateSample, ValveSample};
+use crate::origin::{Origins, Sender};
+use finstack_config::{Config, PlantMode};
+use finstack_model::fin_model::{FinPlant, PlantOutput};
+use finstack_rt::alloc::{RtAllocStats, SystemCalls};
+use finstack_rt::{now_ns, termination_requested, PeriodicClock, RtReport};
+use finstack_wire::ipc::{Ipc, IpcError, TopicPublisher, TopicSubscriber};
+use finstack_wire::samples::{state_flags, valve_flags, StateSample, ValveSample};
 
 /// Lockstep: how often an idle emulator re-offers its current state to late subscribers.
 pub const LOCKSTEP_IDLE_POLL: Duration = Duration::from_millis(10);
@@ -76,7 +76,7 @@ pub struct PlantReport {
     #[serde(default)]
     pub loop_allocations: Option<RtAllocStats>,
     /// The peer-connect part of `loop_allocations`: identifying publishers that joined while
-    /// the loop ran ([`crate::stack::origin`]) and connecting subscribers inside publishes.
+    /// the loop ran ([`crate::origin`]) and connecting subscribers inside publishes.
     #[serde(default)]
     pub peer_connect: SystemCalls,
 }
@@ -106,7 +106,7 @@ impl PlantEmulator {
             PlantMode::Freerun => 1.0 / cfg.plant.rate_hz,
         };
         Ok(Self {
-            plant: FinPlant::new(&cfg.fin_plant(cfg.fin.id), step_s),
+            plant: FinPlant::new(&cfg.fin_plant(cfg.fin.id).params(), step_s),
             mode: cfg.plant.mode,
             source_id: cfg.plant.source_id,
             tick_ns: (step_s * 1e9).round() as u64,
@@ -140,9 +140,9 @@ impl PlantEmulator {
 
     fn run_lockstep(&mut self) -> Result<(), IpcError> {
         self.valve_drivers.prime(&self.valve);
-        crate::rt::alloc::enter_rt();
+        finstack_rt::alloc::enter_rt();
         let result = self.lockstep_loop();
-        crate::rt::alloc::leave_rt();
+        finstack_rt::alloc::leave_rt();
         result
     }
 
@@ -187,9 +187,9 @@ impl PlantEmulator {
 
     fn run_freerun(&mut self) -> Result<(), IpcError> {
         self.valve_drivers.prime(&self.valve);
-        crate::rt::alloc::enter_rt();
+        finstack_rt::alloc::enter_rt();
         let result = self.freerun_loop();
-        crate::rt::alloc::leave_rt();
+        finstack_rt::alloc::leave_rt();
         result
     }
 
@@ -234,7 +234,7 @@ impl PlantEmulator {
             mode: self.mode,
             source_id: self.source_id,
             counters: self.counters,
-            loop_allocations: crate::rt::alloc::stats(),
+            loop_allocations: finstack_rt::alloc::stats(),
             peer_connect: {
                 let mut c = self.valve_drivers.lookup_cost();
                 c.add(self.counters.allocations_in_sends);
@@ -259,7 +259,7 @@ fn publish_state(
     counters.states += 1;
     // iceoryx2 0.10 connects a subscriber that joined since the last publish inside it (and
     // its notifier collects the new listener set): the peer-connect cost, counted apart.
-    let (sent, cost) = crate::rt::alloc::count_system_calls(|| state.publish(sample));
+    let (sent, cost) = finstack_rt::alloc::count_system_calls(|| state.publish(sample));
     counters.publish_errors += u64::from(sent.is_err());
     counters.allocations_in_sends.add(cost);
 }

@@ -5,8 +5,8 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use crate::config::{Config, ConfigError};
-use crate::rt::{RtReport, RtRequest};
+use finstack_config::{Config, ConfigError};
+use finstack_rt::{RtReport, RtRequest};
 
 /// The line a process prints on stdout once every port is open and it is ready for the first
 /// release: `READY <process> <pid>`.
@@ -164,7 +164,7 @@ impl Role {
     }
 
     /// The real-time request of this role under `cfg` (a sentinel's: the one on the
-    /// controller's core; [`crate::stack::sentinel::rt_request`] gives any core's).
+    /// controller's core; [`crate::sentinel::rt_request`] gives any core's).
     pub fn rt_request(self, cfg: &Config) -> RtRequest {
         let rt = &cfg.rt;
         match self {
@@ -173,7 +173,7 @@ impl Role {
             Role::Plant => rt_request(cfg, rt.io_core, Some(rt.plant_priority)),
             Role::Logger => rt_request(cfg, rt.io_core, None),
             Role::Hardware => rt_request(cfg, rt.io_core, Some(rt.hardware_priority)),
-            Role::Sentinel => crate::stack::sentinel::rt_request(cfg, rt.controller_core),
+            Role::Sentinel => crate::sentinel::rt_request(cfg, rt.controller_core),
             // An ordinary process: no FIFO, no memory lock (Zenoh's runtime maps as it goes).
             Role::Bridge => {
                 RtRequest { lock_memory: false, prefault_stack_bytes: 0, ..rt_request(cfg, rt.io_core, None) }
@@ -190,7 +190,7 @@ pub struct Started {
     /// The scheduling and memory set-up obtained.
     pub rt: RtReport,
     /// Keeps `/dev/cpu_dma_latency` held.
-    pub guard: crate::rt::RtGuard,
+    pub guard: finstack_rt::RtGuard,
 }
 
 /// The common start of every stack process: load and validate the config (exit 2 on a bad
@@ -209,9 +209,9 @@ pub fn start_with(
     request: impl FnOnce(&Config) -> RtRequest,
 ) -> Result<Started, ExitCode> {
     let cfg = args.load_or_exit(process)?;
-    crate::wire::ipc::quiet_iceoryx2_logging();
-    crate::rt::install_termination_handler();
-    let (rt, guard) = crate::rt::setup(&request(&cfg)).map_err(|e| {
+    finstack_wire::ipc::quiet_iceoryx2_logging();
+    finstack_rt::install_termination_handler();
+    let (rt, guard) = finstack_rt::setup(&request(&cfg)).map_err(|e| {
         eprintln!("{process}: error: {e} (the config sets rt.require_rt = true)");
         ExitCode::from(2)
     })?;

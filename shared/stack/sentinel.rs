@@ -8,7 +8,7 @@
 //! stack). Each such stall is kept as `(core, release_ns, late_ns)` in a list allocated before
 //! the loop, and published on `host/<core>/stall` ([`StallSample`]), which the logger records.
 //! At exit the sentinel writes `sentinel-<core>.json` (every stall) and
-//! `sentinel-<core>.hgrm`/`.hist` (its wake-up lateness). [`crate::ops::merge`] then lays the
+//! `sentinel-<core>.hgrm`/`.hist` (its wake-up lateness). [`finstack_ops::merge`] then lays the
 //! stack's misses beside the stalls of their cores, one by one.
 //!
 //! It is its own process, not a thread of a stack process, so that a stalled stack process
@@ -16,11 +16,11 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::Config;
-use crate::rt::latency::{LatencyFigures, LatencyHistogram};
-use crate::rt::{now_ns, termination_requested, PeriodicClock, RtReport, RtRequest};
-use crate::wire::ipc::{Ipc, TopicPublisher};
-use crate::wire::samples::StallSample;
+use finstack_config::Config;
+use finstack_rt::latency::{LatencyFigures, LatencyHistogram};
+use finstack_rt::{now_ns, termination_requested, PeriodicClock, RtReport, RtRequest};
+use finstack_wire::ipc::{Ipc, TopicPublisher};
+use finstack_wire::samples::StallSample;
 
 /// Stalls kept per run; later ones are counted in [`SentinelReport::stalls_dropped`] (and
 /// still published).
@@ -79,10 +79,10 @@ pub struct SentinelReport {
     pub wake_ns: LatencyFigures,
     /// Allocator activity inside the loop (`None` when `RtAllocator` is not installed).
     #[serde(default)]
-    pub loop_allocations: Option<crate::rt::alloc::RtAllocStats>,
+    pub loop_allocations: Option<finstack_rt::alloc::RtAllocStats>,
     /// The peer-connect part of `loop_allocations`: connecting subscribers inside sends.
     #[serde(default)]
-    pub peer_connect: crate::rt::alloc::SystemCalls,
+    pub peer_connect: finstack_rt::alloc::SystemCalls,
 }
 
 /// The sentinel's loop and what it has seen so far.
@@ -101,7 +101,7 @@ pub struct Sentinel {
     skipped: u64,
     first_wake_ns: u64,
     last_wake_ns: u64,
-    peer_connect: crate::rt::alloc::SystemCalls,
+    peer_connect: finstack_rt::alloc::SystemCalls,
 }
 
 impl Sentinel {
@@ -130,7 +130,7 @@ impl Sentinel {
             skipped: 0,
             first_wake_ns: 0,
             last_wake_ns: 0,
-            peer_connect: crate::rt::alloc::SystemCalls::default(),
+            peer_connect: finstack_rt::alloc::SystemCalls::default(),
         }
     }
 
@@ -138,7 +138,7 @@ impl Sentinel {
     /// is allocated in [`Sentinel::new`], the histogram's counts before the first record.
     pub fn run(&mut self) {
         let mut clock = PeriodicClock::new(now_ns() + self.period_ns, self.period_ns);
-        crate::rt::alloc::enter_rt();
+        finstack_rt::alloc::enter_rt();
         loop {
             let r = clock.wait();
             if termination_requested() {
@@ -147,7 +147,7 @@ impl Sentinel {
             self.observe(r.release_ns, r.wake_ns);
             self.skipped += clock.finish(now_ns());
         }
-        crate::rt::alloc::leave_rt();
+        finstack_rt::alloc::leave_rt();
     }
 
     /// Takes one wake-up: `wake_ns` for the release due at `release_ns`.
@@ -171,7 +171,7 @@ impl Sentinel {
         }
         // iceoryx2 0.10 connects a subscriber that joined since the last send inside it: the
         // peer-connect cost, counted apart.
-        let (sent, cost) = crate::rt::alloc::count_system_calls(|| self.publisher.as_ref().map(|p| p.send(stall)));
+        let (sent, cost) = finstack_rt::alloc::count_system_calls(|| self.publisher.as_ref().map(|p| p.send(stall)));
         self.peer_connect.add(cost);
         match sent {
             Some(Ok(_)) => self.published += 1,
@@ -200,7 +200,7 @@ impl Sentinel {
             published: self.published,
             publish_errors: self.publish_errors,
             wake_ns: self.wake.figures(),
-            loop_allocations: crate::rt::alloc::stats(),
+            loop_allocations: finstack_rt::alloc::stats(),
             peer_connect: self.peer_connect,
         }
     }

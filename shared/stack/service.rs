@@ -9,18 +9,18 @@
 use std::process::ExitCode;
 use std::time::Duration;
 
-use crate::data::run_state::{FollowedSources, RunEpoch, RUN_CLOCK_FILE};
-use crate::rt::{self, alloc as rt_alloc, latency};
-use crate::stack::claim::FinClaim;
-use crate::stack::controller::ControllerLoop;
-use crate::stack::hardware::HardwareDriver;
-use crate::stack::logger::Recorder;
-use crate::stack::origin;
-use crate::stack::plant::PlantEmulator;
-use crate::stack::process::{self, ProcessArgs, Role, Started};
-use crate::stack::sentinel::Sentinel;
-use crate::stack::valve_driver::ValveDrivers;
-use crate::wire::ipc::Ipc;
+use crate::claim::FinClaim;
+use crate::controller::ControllerLoop;
+use crate::hardware::HardwareDriver;
+use crate::logger::Recorder;
+use crate::origin;
+use crate::plant::PlantEmulator;
+use crate::process::{self, ProcessArgs, Role, Started};
+use crate::sentinel::Sentinel;
+use crate::valve_driver::ValveDrivers;
+use finstack_data::run_state::{FollowedSources, RunEpoch, RUN_CLOCK_FILE};
+use finstack_rt::{self as rt, alloc as rt_alloc, latency};
+use finstack_wire::ipc::Ipc;
 
 /// How long a controller waits for the first state sample.
 pub const FIRST_STATE_TIMEOUT: Duration = Duration::from_secs(10);
@@ -61,7 +61,7 @@ pub fn run(role: Role, args: &ProcessArgs, extra: RoleArgs) -> ExitCode {
         Role::Logger => logger(args),
         Role::Sentinel => sentinel(args, extra.core),
         Role::Hardware => hardware(args),
-        Role::Bridge => bridge(args, &crate::stack::bridge::BridgeArgs::default()),
+        Role::Bridge => bridge(args, &crate::bridge::BridgeArgs::default()),
     };
     result.err().unwrap_or(ExitCode::SUCCESS)
 }
@@ -75,7 +75,7 @@ fn controller(args: &ProcessArgs) -> Result<(), ExitCode> {
     let fins = cfg.fin_ids();
     let _claims = FinClaim::for_process_fins(&cfg.ipc.prefix, &fins, NAME).map_err(|e| fail(&e))?;
     // One controller per fin: refuse to start beside a live one of any of these fins.
-    let owners = crate::wire::ipc::live_nodes_where(&cfg.ipc.prefix, |name| {
+    let owners = finstack_wire::ipc::live_nodes_where(&cfg.ipc.prefix, |name| {
         fins.iter().any(|&fin| origin::serves_fin(name, origin::CONTROLLER, fin))
     })
     .map_err(|e| fail(&e))?;
@@ -167,7 +167,7 @@ fn finish(
     name: &str,
     args: &ProcessArgs,
     written: std::io::Result<()>,
-    result: Result<(), crate::wire::ipc::IpcError>,
+    result: Result<(), finstack_wire::ipc::IpcError>,
 ) -> Result<(), ExitCode> {
     written.map_err(|e| process::fail(name, format!("writing results to {}: {e}", args.out.display())))?;
     result.map_err(|e| process::fail(name, e))
@@ -210,14 +210,14 @@ fn sentinel(args: &ProcessArgs, core: Option<usize>) -> Result<(), ExitCode> {
     };
     let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
     let Started { cfg, rt: rt_report, guard: _rt_guard } =
-        process::start_with(NAME, args, |cfg| crate::stack::sentinel::rt_request(cfg, core))?;
-    let ipc = Ipc::open(&cfg.ipc.prefix, &crate::stack::sentinel::node_name(core), cfg.fin.id).map_err(|e| fail(&e))?;
+        process::start_with(NAME, args, |cfg| crate::sentinel::rt_request(cfg, core))?;
+    let ipc = Ipc::open(&cfg.ipc.prefix, &crate::sentinel::node_name(core), cfg.fin.id).map_err(|e| fail(&e))?;
     let mut sentinel = Sentinel::new(&cfg, &ipc, core);
     process::announce_ready(NAME);
     sentinel.run();
     let report = sentinel.report(rt_report);
     let hist_name = format!("sentinel-{core}");
-    let written = process::write_report(&args.out, &crate::stack::sentinel::report_file(core), &report)
+    let written = process::write_report(&args.out, &crate::sentinel::report_file(core), &report)
         .and(latency::write_hgrm_files(&args.out, &[(hist_name.as_str(), sentinel.wake().clone())]));
     finish(NAME, args, written, Ok(()))
 }
@@ -249,9 +249,9 @@ fn hardware(args: &ProcessArgs) -> Result<(), ExitCode> {
         eprintln!("{NAME}: invalid config: fin {} is not one of the config's fins", cfg.fin.id);
         return Err(ExitCode::from(2));
     };
-    crate::stack::hardware::install_unplug_handlers();
-    let mut device = crate::stack::device::open_map(&cfg, &map);
-    if let Err(e) = crate::stack::hardware::bring_up(device.as_mut()) {
+    crate::hardware::install_unplug_handlers();
+    let mut device = crate::device::open_map(&cfg, &map);
+    if let Err(e) = crate::hardware::bring_up(device.as_mut()) {
         return Err(fail(&format!("the device {} is unreachable: {e}", device.describe())));
     }
     let node = origin::node_name(origin::HARDWARE, &map.fins);
@@ -269,12 +269,12 @@ fn hardware(args: &ProcessArgs) -> Result<(), ExitCode> {
 }
 
 /// Runs `finstack service bridge` / `fin-bridge` with its own options, returning its exit code.
-pub fn run_bridge(args: &ProcessArgs, bridge_args: &crate::stack::bridge::BridgeArgs) -> ExitCode {
+pub fn run_bridge(args: &ProcessArgs, bridge_args: &crate::bridge::BridgeArgs) -> ExitCode {
     set_process_name(Role::Bridge.process_name());
     bridge(args, bridge_args).err().unwrap_or(ExitCode::SUCCESS)
 }
 
-fn bridge(args: &ProcessArgs, bridge_args: &crate::stack::bridge::BridgeArgs) -> Result<(), ExitCode> {
+fn bridge(args: &ProcessArgs, bridge_args: &crate::bridge::BridgeArgs) -> Result<(), ExitCode> {
     const NAME: &str = "fin-bridge";
     let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
     if bridge_args.listen.is_none() {
@@ -287,7 +287,7 @@ fn bridge(args: &ProcessArgs, bridge_args: &crate::stack::bridge::BridgeArgs) ->
     }
     // Pinned before Zenoh starts its threads: they inherit the io core.
     let Started { cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, args, Role::Bridge)?;
-    let bridge = crate::stack::bridge::Bridge::new(&cfg, bridge_args).map_err(|e| fail(&e))?;
+    let bridge = crate::bridge::Bridge::new(&cfg, bridge_args).map_err(|e| fail(&e))?;
     process::announce_ready(NAME);
     bridge.run(&args.out, Some(rt_report)).map(drop).map_err(|e| fail(&e))
 }

@@ -7,14 +7,14 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::Config;
-use crate::model::valve_channels::{ValveChannels, Watchdog};
-use crate::rt::alloc::{RtAllocStats, SystemCalls};
-use crate::rt::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
-use crate::rt::{now_ns, termination_requested, RtReport};
-use crate::stack::origin::{Origins, Sender};
-use crate::wire::ipc::{Ipc, IpcError, TopicPublisher, TopicSubscriber};
-use crate::wire::samples::{valve_flags, CommandSample, ValveSample};
+use crate::origin::{Origins, Sender};
+use finstack_config::Config;
+use finstack_model::valve_channels::{ValveChannels, Watchdog};
+use finstack_rt::alloc::{RtAllocStats, SystemCalls};
+use finstack_rt::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
+use finstack_rt::{now_ns, termination_requested, RtReport};
+use finstack_wire::ipc::{Ipc, IpcError, TopicPublisher, TopicSubscriber};
+use finstack_wire::samples::{valve_flags, CommandSample, ValveSample};
 
 /// Counters of one valve-driver run.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -68,7 +68,7 @@ pub struct ValveReport {
     #[serde(default)]
     pub loop_allocations: Option<RtAllocStats>,
     /// The peer-connect part of `loop_allocations`: identifying publishers that joined while
-    /// the loop ran ([`crate::stack::origin`]) and connecting subscribers inside publishes.
+    /// the loop ran ([`crate::origin`]) and connecting subscribers inside publishes.
     #[serde(default)]
     pub peer_connect: SystemCalls,
 }
@@ -155,7 +155,7 @@ impl ValveDriver {
                 foreign += 1;
             } else {
                 n += 1;
-                if c.flags & crate::wire::samples::command_flags::LOCKSTEP_STALL != 0 {
+                if c.flags & finstack_wire::samples::command_flags::LOCKSTEP_STALL != 0 {
                     newest_stall = Some(c);
                 } else {
                     newest = Some(c);
@@ -190,7 +190,7 @@ impl ValveDriver {
 
     fn apply(&mut self, c: CommandSample) -> Option<u64> {
         let mut flags = valve_flags::FROM_COMMAND;
-        if c.flags & crate::wire::samples::command_flags::LOCKSTEP_STALL != 0 {
+        if c.flags & finstack_wire::samples::command_flags::LOCKSTEP_STALL != 0 {
             flags |= valve_flags::LOCKSTEP_STALL;
         }
         if !c.u_v.is_finite() {
@@ -244,7 +244,7 @@ impl ValveDriver {
         self.seq += 1;
         // iceoryx2 0.10 connects a subscriber that joined since the last publish inside it (and
         // its notifier collects the new listener set): the peer-connect cost, counted apart.
-        let (sent, cost) = crate::rt::alloc::count_system_calls(|| self.output.publish(sample));
+        let (sent, cost) = finstack_rt::alloc::count_system_calls(|| self.output.publish(sample));
         self.sends_cost.add(cost);
         match sent {
             Ok(_) => self.counters.samples_published += 1,
@@ -275,7 +275,7 @@ impl ValveDriver {
             vented_on_exit: f.vented_on_exit,
             miss_events: f.miss_events,
             fins: Vec::new(),
-            loop_allocations: crate::rt::alloc::stats(),
+            loop_allocations: finstack_rt::alloc::stats(),
             peer_connect: self.peer_connect(),
         }
     }
@@ -340,9 +340,9 @@ impl ValveDrivers {
         for f in &mut self.fins {
             f.publishers.prime(&f.commands);
         }
-        crate::rt::alloc::enter_rt();
+        finstack_rt::alloc::enter_rt();
         let result = self.run_loop();
-        crate::rt::alloc::leave_rt();
+        finstack_rt::alloc::leave_rt();
         result
     }
 
@@ -420,7 +420,7 @@ impl ValveDrivers {
             vented_on_exit: fins.iter().all(|f| f.vented_on_exit),
             miss_events: self.miss_events.events().to_vec(),
             fins,
-            loop_allocations: crate::rt::alloc::stats(),
+            loop_allocations: finstack_rt::alloc::stats(),
             peer_connect: self.peer_connect(),
         }
     }

@@ -2,10 +2,10 @@
 //! for spreadsheets, pandas and PlotJuggler's CSV loader.
 //!
 //! `recording.mcap` holds one JSON-encoded channel per topic, `/fin/<id>/<topic>`
-//! ([`crate::stack::logger`]). Each channel becomes `<topic>.csv` in the run directory:
+//! ([`finstack_stack::logger`]). Each channel becomes `<topic>.csv` in the run directory:
 //!
 //! - header: `log_time_ns,publish_time_ns`, then the sample's fields in the order of the first
-//!   message's JSON keys — the order of the struct's fields in [`crate::wire::samples`] (a channel
+//!   message's JSON keys — the order of the struct's fields in [`finstack_wire::samples`] (a channel
 //!   without messages takes the order of its JSON schema's `properties`);
 //! - one row per message, in recording order; `log_time_ns` and `publish_time_ns` are the
 //!   MCAP record's times (UNIX-epoch ns);
@@ -15,9 +15,9 @@
 //!   empty field; nested objects and arrays as their JSON text.
 //!
 //! ```no_run
-//! let files = finstack::view::export::export_csv(std::path::Path::new("runs/default"))?;
+//! let files = finstack_view::export::export_csv(std::path::Path::new("runs/default"))?;
 //! for f in &files { println!("wrote {}", f.display()); }
-//! # Ok::<(), finstack::view::export::ExportError>(())
+//! # Ok::<(), finstack_view::export::ExportError>(())
 //! ```
 
 use std::borrow::Cow;
@@ -268,7 +268,7 @@ fn schema_columns(channel: &mcap::Channel) -> Result<Vec<String>, ExportError> {
 /// files written, sorted. Existing files of those names are replaced.
 pub fn export_csv(run_dir: &Path) -> Result<Vec<PathBuf>, ExportError> {
     let mut outputs = Outputs { dir: run_dir, by_channel: BTreeMap::new(), file_owner: BTreeMap::new() };
-    let mut files = crate::stack::logger::recording_segments(run_dir);
+    let mut files = finstack_stack::logger::recording_segments(run_dir);
     if files.is_empty() {
         files.push(run_dir.join(RECORDING_FILE)); // reported as missing below
     }

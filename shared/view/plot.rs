@@ -10,7 +10,7 @@
 //! can be searched and selected. The figure title is also the SVG's `<title>`.
 //!
 //! ```no_run
-//! use finstack::view::plot::{time_series_plot, Panel, RefLine, Series, TimeSeriesPlot};
+//! use finstack_view::plot::{time_series_plot, Panel, RefLine, Series, TimeSeriesPlot};
 //! let t: Vec<f64> = (0..=1000).map(|k| k as f64 * 0.01).collect(); // 10 ms period, s
 //! let u: Vec<f64> = t.iter().map(|t| 12.0 * (0.4 * std::f64::consts::PI * t).sin()).collect();
 //! let plot = TimeSeriesPlot {
@@ -24,14 +24,14 @@
 //!     }],
 //! };
 //! time_series_plot(&plot, "u.svg".as_ref(), "u.png".as_ref())?;
-//! # Ok::<(), finstack::view::plot::PlotError>(())
+//! # Ok::<(), finstack_view::plot::PlotError>(())
 //! ```
 
 use std::path::{Path, PathBuf};
 
 use plotters::style::RGBColor;
 
-use crate::rt::latency::Hgrm;
+use finstack_rt::latency::Hgrm;
 
 mod draw;
 mod format;

@@ -7,12 +7,12 @@
 //! (`[ipc] prefix`) isolates whole stacks from each other — and parallel tests.
 //!
 //! ```no_run
-//! use finstack::wire::ipc::Ipc;
-//! use finstack::wire::samples::StateSample;
+//! use finstack_wire::ipc::Ipc;
+//! use finstack_wire::samples::StateSample;
 //! let ipc = Ipc::open("iox2_", "example", 0)?;
 //! let state = ipc.publisher::<StateSample>()?;
 //! state.publish(StateSample { seq: 0, y_mm: 4.0, ..Default::default() })?;
-//! # Ok::<(), finstack::wire::ipc::IpcError>(())
+//! # Ok::<(), finstack_wire::ipc::IpcError>(())
 //! ```
 
 use std::fmt::Debug;
@@ -30,7 +30,7 @@ use iceoryx2::service::builder::event::EventOpenOrCreateError;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
 use iceoryx2::service::service_name::ServiceNameError;
 
-use crate::wire::samples::{
+use crate::samples::{
     CommandSample, ControlReply, ControlSample, StallSample, StateSample, TelemetrySample, ValveSample,
 };
 
@@ -51,8 +51,8 @@ pub const MAX_NODES: usize = 20;
 /// (`--per-fin-processes`, or fins started by hand with `--fin`), up to [`MAX_FINS`] of them,
 /// besides the usual readers.
 ///
-/// [`MAX_FINS`]: crate::config::MAX_FINS
-pub const MAX_HOST_SUBSCRIBERS: usize = crate::config::MAX_FINS as usize + MAX_SUBSCRIBERS;
+/// [`MAX_FINS`]: finstack_config::MAX_FINS
+pub const MAX_HOST_SUBSCRIBERS: usize = finstack_config::MAX_FINS as usize + MAX_SUBSCRIBERS;
 /// Largest subscriber buffer of a host topic: a stall is rare, and the logger drains every
 /// 10 ms, so a small buffer keeps the sentinel's segment small for all those subscribers.
 pub const MAX_HOST_SUBSCRIBER_BUFFER: usize = 128;
@@ -636,12 +636,12 @@ pub fn domain_exists(prefix: &str) -> bool {
 }
 
 fn domain_marker(prefix: &str) -> std::path::PathBuf {
-    crate::rt::runtime_dir().join(format!("{prefix}.created-by-finstack"))
+    finstack_rt::runtime_dir().join(format!("{prefix}.created-by-finstack"))
 }
 
 /// Notes that a finstack process is about to create `prefix`'s management segment.
 fn mark_domain_created(prefix: &str) {
-    let _ = std::fs::create_dir_all(crate::rt::runtime_dir());
+    let _ = std::fs::create_dir_all(finstack_rt::runtime_dir());
     let _ = std::fs::write(domain_marker(prefix), b"");
 }
 

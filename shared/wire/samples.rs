@@ -105,11 +105,11 @@ pub struct StateSample {
 
 impl StateSample {
     /// The sample of plant output `out`, measured now: number `seq` of producer `source_id`.
-    pub fn measured(out: &crate::PlantOutput, seq: u64, source_id: u32, flags: u32) -> Self {
+    pub fn measured(out: &finstack_model::fin_model::PlantOutput, seq: u64, source_id: u32, flags: u32) -> Self {
         Self {
             seq,
             k: out.k,
-            sample_time_ns: crate::rt::now_ns(),
+            sample_time_ns: finstack_rt::now_ns(),
             t_s: out.t_s,
             y_mm: out.y_mm,
             z_mm: out.z_mm,
@@ -177,7 +177,7 @@ pub struct ValveSample {
 /// `fin/<id>/telemetry`: everything about controller cycle k — the paper's figures (z_d, y,
 /// ẑ1, ẑ2, u, r) and the cycle's timestamps.
 ///
-/// The figures repeat [`crate::TrajectoryRow`]'s fields instead of embedding one: a flat
+/// The figures repeat [`finstack_model::cycle::TrajectoryRow`]'s fields instead of embedding one: a flat
 /// `#[repr(C)]` layout is what the stock `iox2` CLI and the recording's JSON schema show
 /// field by field, and it keeps the pure model free of wire derives;
 /// [`TelemetrySample::trajectory_row`] is the one place that maps between them.
@@ -239,8 +239,8 @@ pub struct TelemetrySample {
 
 impl TelemetrySample {
     /// The trajectory row this telemetry sample records.
-    pub fn trajectory_row(&self) -> crate::model::cycle::TrajectoryRow {
-        crate::model::cycle::TrajectoryRow {
+    pub fn trajectory_row(&self) -> finstack_model::cycle::TrajectoryRow {
+        finstack_model::cycle::TrajectoryRow {
             k: self.k,
             t_s: self.t_s,
             z_d_mm: self.z_d_mm,

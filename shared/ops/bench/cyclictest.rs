@@ -6,11 +6,11 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use crate::config::Config;
-use crate::ops::child::{self, Signal, Target};
-use crate::ops::launcher::STOP_TIMEOUT;
-use crate::rt::latency::LatencyHistogram;
-use crate::rt::termination_requested;
+use crate::child::{self, Signal, Target};
+use crate::launcher::STOP_TIMEOUT;
+use finstack_config::Config;
+use finstack_rt::latency::LatencyHistogram;
+use finstack_rt::termination_requested;
 
 /// Whether cyclictest is installed; says on stderr what its absence means.
 pub(super) fn available() -> bool {

@@ -8,8 +8,8 @@ use std::path::Path;
 
 use super::schema::{BenchReport, GrowthRow};
 use super::{out_err, BenchError, StackVariant};
-use crate::data::attribution::ByCause;
-use crate::rt::latency::{LatencyFigures, LatencyHistogram};
+use finstack_data::attribution::ByCause;
+use finstack_rt::latency::{LatencyFigures, LatencyHistogram};
 
 /// The two stack phases of `fins` fins, in the order of pair `pair`.
 pub(super) fn variants(fins: u32, pair: u32) -> [StackVariant; 2] {
@@ -45,14 +45,14 @@ impl GrowthAcc {
         &mut self,
         dir: &Path,
         v: &StackVariant,
-        summary: &crate::data::summary::RunSummary,
+        summary: &finstack_data::summary::RunSummary,
     ) -> Result<(), BenchError> {
         let p50 = if v.per_fin_processes || v.fins == 1 {
             summary.latency_ns.as_ref().and_then(|l| l.get("compute")).map(|f| f.p50 as f64)
         } else {
             let path = dir.join("controller.json");
             let text = std::fs::read_to_string(&path).map_err(|e| out_err(&path, e))?;
-            let report: crate::stack::controller::ControllerReport =
+            let report: finstack_stack::controller::ControllerReport =
                 serde_json::from_str(&text).map_err(|e| out_err(&path, e))?;
             let fins: Vec<f64> =
                 report.fins.iter().filter_map(|f| f.latency_ns.get("compute")).map(|c| c.p50 as f64).collect();
@@ -118,7 +118,7 @@ pub(super) fn growth_rows(
 
 /// `fins-growth.svg/.png`: response p99 (and p50) against fins, for both layouts.
 pub(super) fn write_growth_plot(dir: &Path, r: &BenchReport) -> Result<(), BenchError> {
-    use crate::view::plot::{time_series_plot, Panel, RefLine, Series, TimeSeriesPlot};
+    use finstack_view::plot::{time_series_plot, Panel, RefLine, Series, TimeSeriesPlot};
     let layouts = ["one-controller", "per-fin"];
     let x: Vec<f64> = r.fins_growth.iter().filter(|g| g.layout == layouts[0]).map(|g| f64::from(g.fins)).collect();
     if x.is_empty() {

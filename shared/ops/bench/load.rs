@@ -5,8 +5,8 @@ use std::process::{Child, Command, Stdio};
 
 use serde::{Deserialize, Serialize};
 
-use crate::ops::child::{self, Signal, Target};
-use crate::ops::launcher::STOP_TIMEOUT;
+use crate::child::{self, Signal, Target};
+use crate::launcher::STOP_TIMEOUT;
 
 /// Load profiles.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]

@@ -1,6 +1,6 @@
 //! `finstack bench`: the deadline evidence. In one run, on the controller's core and policy:
 //!
-//! 1. a **platform baseline** per pair: the bare timer loop of [`crate::ops::baseline`], then,
+//! 1. a **platform baseline** per pair: the bare timer loop of [`crate::baseline`], then,
 //!    when rt-tests is installed, Debian's `cyclictest` in a phase of its own as an external
 //!    cross-check (side by side on one core and priority, each would perturb the other);
 //! 2. the **full stack** (`finstack run` with the plant in freerun mode, its sentinels
@@ -10,7 +10,7 @@
 //!    variants of the stack (with and without the sentinels; the valve driver on the I/O
 //!    core or on the controller's), alternating which goes first;
 //! 4. optional **load** from `stress-ng`, started and stopped by the bench;
-//! 5. the **IPC hop** comparison of [`crate::ops::ipc_bench`], and its busy-polling ping-pong.
+//! 5. the **IPC hop** comparison of [`crate::ipc_bench`], and its busy-polling ping-pong.
 //!
 //! Stack phases last `--duration` seconds, baseline and cyclictest phases
 //! `--baseline-duration` (default: the same). Outputs: one `.hgrm` per measure and phase,
@@ -35,12 +35,12 @@ pub use load::Load;
 pub use schema::{BenchReport, GrowthRow, Headline, MeasureFigures, PairRatios, Phase, Tools, DEADLINE_MEASURES};
 pub use table::bench_table;
 
-use crate::config::{Config, PlantMode};
-use crate::ops::ipc_bench::{HopResult, PingPongResult};
-use crate::ops::progress::Progress;
-use crate::rt::latency::{write_hgrm_files, LatencyHistogram};
-use crate::rt::platform::HostInfo;
-use crate::rt::{termination_requested, RtRequest};
+use crate::ipc_bench::{HopResult, PingPongResult};
+use crate::progress::Progress;
+use finstack_config::{Config, PlantMode};
+use finstack_rt::latency::{write_hgrm_files, LatencyHistogram};
+use finstack_rt::platform::HostInfo;
+use finstack_rt::{termination_requested, RtRequest};
 use load::LoadGenerator;
 use phases::{baseline_phase, cyclictest_phase, stack_phase, Results};
 
@@ -165,14 +165,14 @@ pub enum BenchError {
         /// Pair number.
         pair: u32,
         /// Why.
-        source: crate::ops::launcher::RunError,
+        source: crate::launcher::RunError,
     },
     /// The baseline could not get its scheduling (with `require_rt`).
     #[error("baseline: {0}")]
-    Baseline(#[from] crate::rt::RtSetupError),
+    Baseline(#[from] finstack_rt::RtSetupError),
     /// The IPC comparison failed.
     #[error(transparent)]
-    Ipc(#[from] crate::ops::ipc_bench::IpcBenchError),
+    Ipc(#[from] crate::ipc_bench::IpcBenchError),
     /// Reading or writing results failed.
     #[error("{path}: {detail}")]
     Output {
@@ -211,7 +211,7 @@ impl<'a> Bench<'a> {
         cfg.loop_.duration_s = opts.duration_s;
         cfg.plant.mode = PlantMode::Freerun;
         cfg.plant.rate_hz = opts.rate_hz;
-        let request = crate::stack::process::Role::Controller.rt_request(&cfg);
+        let request = finstack_stack::process::Role::Controller.rt_request(&cfg);
         let (period_ns, deadline_ns) = (cfg.loop_.period_ns(), cfg.loop_.deadline_ns());
         let baseline_cycles = (opts.baseline_duration_s() * opts.rate_hz).round().max(1.0) as u64;
         Self { cfg, opts, request, period_ns, deadline_ns, baseline_cycles }
@@ -224,7 +224,7 @@ impl<'a> Bench<'a> {
         let (opts, pairs) = (self.opts, f64::from(self.opts.pairs));
         let ipc_s = opts.ipc_samples as f64 / opts.ipc_rate_hz * 4.0
             + 2.0
-            + crate::ops::ipc_bench::ping_pong_expected_s(opts.ipc_samples);
+            + crate::ipc_bench::ping_pong_expected_s(opts.ipc_samples);
         let pair_s = if !opts.fins.is_empty() {
             let platform = if cyclictest::available() { 2.0 } else { 1.0 };
             2.0 * opts.fins.len() as f64 * (opts.duration_s + 4.0) + platform * opts.baseline_duration_s()
@@ -300,7 +300,7 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
     let ipc = ipc_phase(&b, &config_path, &mut progress)?;
     let ipc_ping_pong = ping_pong_phase(&b, &config_path, &mut progress)?;
     drop(load);
-    if let Err(e) = crate::wire::ipc::clean_up_domain(&b.cfg.ipc.prefix) {
+    if let Err(e) = finstack_wire::ipc::clean_up_domain(&b.cfg.ipc.prefix) {
         eprintln!("finstack bench: warning: iceoryx2 clean-up of prefix {:?}: {e}", b.cfg.ipc.prefix);
     }
     progress.finish();
@@ -333,7 +333,7 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
         wall_time_s: wall.elapsed().as_secs_f64(),
         fins_growth,
     };
-    crate::stack::process::write_report(&opts.out, "bench.json", &report).map_err(|e| out_err(&opts.out, e))?;
+    finstack_stack::process::write_report(&opts.out, "bench.json", &report).map_err(|e| out_err(&opts.out, e))?;
     plot::write_percentile_plot(&opts.out, &report)?;
     fins::write_growth_plot(&opts.out, &report)?;
     Ok(report)
@@ -345,7 +345,7 @@ fn headline(results: &Results, table: &BTreeMap<String, BTreeMap<String, Measure
     if results.stack_cycles == 0 {
         return None;
     }
-    let mut by = crate::data::attribution::ByCause::default();
+    let mut by = finstack_data::attribution::ByCause::default();
     for c in results.by_cause.values() {
         by.merge(c);
     }
@@ -372,17 +372,10 @@ fn ipc_phase(b: &Bench, config_path: &Path, progress: &mut Progress) -> Result<V
     }
     progress.phase("IPC hop comparison");
     let out = opts.out.join("ipc");
-    Ok(crate::ops::ipc_bench::compare(
-        &b.cfg,
-        config_path,
-        &opts.finstack_exe,
-        opts.ipc_samples,
-        opts.ipc_rate_hz,
-        &out,
-    )?)
+    Ok(crate::ipc_bench::compare(&b.cfg, config_path, &opts.finstack_exe, opts.ipc_samples, opts.ipc_rate_hz, &out)?)
 }
 
-/// The IPC ping-pong of [`crate::ops::ipc_bench::ping_pong`], unless `--ipc-samples 0`.
+/// The IPC ping-pong of [`crate::ipc_bench::ping_pong`], unless `--ipc-samples 0`.
 fn ping_pong_phase(b: &Bench, config_path: &Path, progress: &mut Progress) -> Result<Vec<PingPongResult>, BenchError> {
     let opts = b.opts;
     if opts.ipc_samples == 0 {
@@ -390,7 +383,7 @@ fn ping_pong_phase(b: &Bench, config_path: &Path, progress: &mut Progress) -> Re
     }
     progress.phase("IPC ping-pong (same core, cross core)");
     let out = opts.out.join("ipc");
-    Ok(crate::ops::ipc_bench::ping_pong(&b.cfg, config_path, &opts.finstack_exe, opts.ipc_samples, &out)?)
+    Ok(crate::ipc_bench::ping_pong(&b.cfg, config_path, &opts.finstack_exe, opts.ipc_samples, &out)?)
 }
 
 /// Writes one `<measure>-<kind>.hgrm` per merged histogram into `dir`; returns the figures as

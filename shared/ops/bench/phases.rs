@@ -9,12 +9,12 @@ use super::cyclictest::Cyclictest;
 use super::recording::{hop_histogram, write_stack_interval_logs};
 use super::schema::{MeasureFigures, PairRatios, Phase};
 use super::{out_err, Bench, BenchError, StackVariant};
-use crate::data::attribution::{ByCause, Cause, MissEvent};
-use crate::data::summary::DeadlineSection;
-use crate::ops::baseline::{run_timer_baseline, BaselineResult};
-use crate::ops::launcher::{run_stack, RunOptions};
-use crate::rt::latency::{read_hist_file, write_hgrm_files, LatencyFigures, LatencyHistogram};
-use crate::rt::RtReport;
+use crate::baseline::{run_timer_baseline, BaselineResult};
+use crate::launcher::{run_stack, RunOptions};
+use finstack_data::attribution::{ByCause, Cause, MissEvent};
+use finstack_data::summary::DeadlineSection;
+use finstack_rt::latency::{read_hist_file, write_hgrm_files, LatencyFigures, LatencyHistogram};
+use finstack_rt::RtReport;
 
 /// The stack's measures, as its `.hist` files name them.
 const STACK_MEASURES: [&str; 7] = ["wake", "compute", "response", "actuation", "state_age", "wake_co", "response_co"];
@@ -118,8 +118,8 @@ fn write_baseline_files(dir: &Path, pair: u32, base: &BaselineResult) -> Result<
     }
     let hlog = dir.join("wake.hlog");
     let comment = format!("finstack bench pair {pair}: platform baseline wake (ns), 1 s intervals");
-    let offset = crate::stack::logger::epoch_offset_ns();
-    crate::rt::latency::write_interval_log(&hlog, &base.samples, offset, &comment).map_err(|e| out_err(&hlog, e))
+    let offset = finstack_stack::logger::epoch_offset_ns();
+    finstack_rt::latency::write_interval_log(&hlog, &base.samples, offset, &comment).map_err(|e| out_err(&hlog, e))
 }
 
 /// The full stack of pair `pair` (`finstack run`, plant in freerun) as `variant` sets it up,

@@ -16,12 +16,12 @@ pub(super) fn write_percentile_plot(dir: &Path, r: &BenchReport) -> Result<(), B
             let path = dir.join(format!("{measure}-{kind}.hgrm"));
             if let Ok(text) = std::fs::read_to_string(&path) {
                 let label = if kind == "baseline" { "platform baseline" } else { kind.as_str() };
-                let hgrm = crate::rt::latency::parse_hgrm(&text).map_err(|e| out_err(&path, e))?;
+                let hgrm = finstack_rt::latency::parse_hgrm(&text).map_err(|e| out_err(&path, e))?;
                 parsed.push((format!("{measure}, {label}"), hgrm));
             }
         }
     }
-    let curves: Vec<(&str, &crate::rt::latency::Hgrm)> = parsed.iter().map(|(l, h)| (l.as_str(), h)).collect();
+    let curves: Vec<(&str, &finstack_rt::latency::Hgrm)> = parsed.iter().map(|(l, h)| (l.as_str(), h)).collect();
     let what = match &r.compare {
         Some(c) => format!("--compare {c}"),
         None => "baseline vs stack".to_string(),
@@ -31,6 +31,6 @@ pub(super) fn write_percentile_plot(dir: &Path, r: &BenchReport) -> Result<(), B
         r.config, r.rate_hz, r.tools.load, r.pairs, r.phase_duration_s
     );
     let (svg, png) = (dir.join("bench-percentiles.svg"), dir.join("bench-percentiles.png"));
-    crate::view::plot::percentile_plot(&title, &curves, Some(r.deadline_ns as f64 / 1000.0), &svg, &png)
+    finstack_view::plot::percentile_plot(&title, &curves, Some(r.deadline_ns as f64 / 1000.0), &svg, &png)
         .map_err(|e| out_err(&svg, e))
 }

@@ -7,9 +7,9 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use super::{out_err, BenchError};
-use crate::rt::latency::LatencyHistogram;
-use crate::stack::logger::{epoch_offset_ns, for_each_recorded};
-use crate::wire::samples::valve_flags::FROM_COMMAND;
+use finstack_rt::latency::LatencyHistogram;
+use finstack_stack::logger::{epoch_offset_ns, for_each_recorded};
+use finstack_wire::samples::valve_flags::FROM_COMMAND;
 
 /// One `<measure>.hlog` (1 s interval histograms) per stack measure of the run in `run_dir`.
 pub(super) fn write_stack_interval_logs(run_dir: &Path, pair: u32) -> Result<(), BenchError> {
@@ -37,7 +37,7 @@ pub(super) fn write_stack_interval_logs(run_dir: &Path, pair: u32) -> Result<(),
     for (measure, samples) in &series {
         let path = run_dir.join(format!("{measure}.hlog"));
         let comment = format!("finstack bench pair {pair}: stack {measure} (ns), 1 s intervals, from the recording");
-        crate::rt::latency::write_interval_log(&path, samples, offset, &comment).map_err(|e| out_err(&path, e))?;
+        finstack_rt::latency::write_interval_log(&path, samples, offset, &comment).map_err(|e| out_err(&path, e))?;
     }
     Ok(())
 }

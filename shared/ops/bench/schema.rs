@@ -6,11 +6,11 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use super::load::Load;
-use crate::data::attribution::{ByCause, MissEvent};
-use crate::ops::ipc_bench::{HopResult, PingPongResult};
-use crate::rt::latency::{LatencyFigures, LatencyHistogram};
-use crate::rt::platform::HostInfo;
-use crate::rt::RtReport;
+use crate::ipc_bench::{HopResult, PingPongResult};
+use finstack_data::attribution::{ByCause, MissEvent};
+use finstack_rt::latency::{LatencyFigures, LatencyHistogram};
+use finstack_rt::platform::HostInfo;
+use finstack_rt::RtReport;
 
 /// A measure's figures in `bench.json`: the latency figures plus misses per million cycles.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -23,7 +23,7 @@ pub struct MeasureFigures {
     /// `misses` per million values.
     pub misses_per_million: f64,
     /// `response` and `actuation` of the stack: the misses by cause
-    /// ([`crate::data::attribution`]).
+    /// ([`finstack_data::attribution`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub by_cause: Option<ByCause>,
 }
@@ -36,7 +36,7 @@ impl MeasureFigures {
     pub fn of(h: &LatencyHistogram, deadline_ns: u64, measure: &str) -> Self {
         let f = h.figures();
         let misses = if DEADLINE_MEASURES.contains(&measure) {
-            h.histogram().count_between(deadline_ns + 1, crate::rt::latency::HIGHEST_NS)
+            h.histogram().count_between(deadline_ns + 1, finstack_rt::latency::HIGHEST_NS)
         } else {
             0
         };

@@ -12,12 +12,12 @@
 //! the loop starts) and may allocate.
 //!
 //! Adding a backend: a file here with a type that implements [`Device`], a variant of
-//! [`crate::config::HardwareBackend`] (its config word), and its arm in [`open`].
+//! [`finstack_config::HardwareBackend`] (its config word), and its arm in [`open`].
 
 pub mod modbus_tcp;
 pub mod omron_fins;
 
-use crate::config::{Config, HardwareBackend};
+use finstack_config::{Config, HardwareBackend};
 
 /// One position measurement.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -34,14 +34,8 @@ pub struct Position {
     pub answered_ns: u64,
 }
 
-/// The channels of one fin on its device: the position input and the two valve outputs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct FinChannels {
-    /// Input register of the position.
-    pub position_register: u16,
-    /// Holding registers of the lower and the upper valve channel (adjacent, either order).
-    pub valve_registers: [u16; 2],
-}
+/// The channels of one fin on its device (part of the config's per-fin map).
+pub use finstack_config::FinChannels;
 
 /// How the link to the device is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -120,8 +114,8 @@ pub fn open_at(cfg: &Config, address: &str, unit_id: u8, fins: &[FinChannels]) -
     }
 }
 
-/// The device of `map` (one of [`crate::config::HardwareConfig::devices`]), not yet connected.
-pub fn open_map(cfg: &Config, map: &crate::config::DeviceMap) -> Box<dyn Device> {
+/// The device of `map` (one of [`finstack_config::HardwareConfig::devices`]), not yet connected.
+pub fn open_map(cfg: &Config, map: &finstack_config::DeviceMap) -> Box<dyn Device> {
     open_at(cfg, &map.address, map.unit_id, &map.channels)
 }
 

@@ -30,8 +30,8 @@ use rmodbus::client::ModbusRequest;
 use rmodbus::{guess_response_frame_len, ModbusProto};
 
 use super::{volts_to_register, Device, DeviceError, FinChannels, Health, Position};
-use crate::config::HardwareConfig;
-use crate::rt::now_ns;
+use finstack_config::HardwareConfig;
+use finstack_rt::now_ns;
 
 /// Time-outs in a row after which the link counts as lost.
 pub const LOST_AFTER_TIMEOUTS: u32 = 3;

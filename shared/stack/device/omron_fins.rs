@@ -41,8 +41,8 @@ use std::os::fd::AsRawFd;
 use std::time::Duration;
 
 use super::{Device, DeviceError, Health, Position};
-use crate::config::{AnalogRange, HardwareConfig, OmronFinsConfig};
-use crate::rt::now_ns;
+use finstack_config::{AnalogRange, HardwareConfig, OmronFinsConfig};
+use finstack_rt::now_ns;
 
 /// Time-outs in a row after which the link counts as lost.
 pub const LOST_AFTER_TIMEOUTS: u32 = 3;
@@ -71,10 +71,10 @@ pub const AREA_CIO_BIT: u8 = 0x30;
 pub const SPECIAL_IO_FIRST_WORD: u16 = 2000;
 /// Words per special I/O unit.
 pub const WORDS_PER_UNIT: u16 = 10;
-/// The highest special I/O unit number of a CJ1 (CIO 2950–2959).
-pub const MAX_UNIT: u32 = 95;
 /// Outputs of a CJ1W-DA08V, inputs of a CJ1W-AD081-V1.
-pub const CHANNELS_PER_UNIT: u32 = 8;
+pub use finstack_config::OMRON_CHANNELS_PER_UNIT as CHANNELS_PER_UNIT;
+/// The highest special I/O unit number of a CJ1 (a config rule, so it lives in the config).
+pub use finstack_config::OMRON_MAX_UNIT as MAX_UNIT;
 /// Response length before the data: header, command code, end code.
 const RESPONSE_DATA_AT: usize = HEADER_LEN + 4;
 

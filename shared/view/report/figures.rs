@@ -8,14 +8,14 @@ use std::path::Path;
 
 use super::load::RunData;
 use super::{FigureFile, ReportError, PAPER_ERROR_BOUND_MM};
-use crate::data::attribution::Cause;
-use crate::model::cycle::TrajectoryRow;
-use crate::rt::latency::Hgrm;
-use crate::view::plot::{
+use crate::plot::{
     format_us, heat_map_plot, percentile_panels_plot, small_multiples_plot, time_series_plot, timeline_plot, HeatCell,
     HeatMapPlot, HeatRow, Panel, PercentilePanel, PlotError, RefLine, Series, SmallMultiplesPlot, SmallPanel,
     TimeSeriesPlot, TimelineMarks, TimelinePlot, TimelineSeries, MAX_HEAT_COLUMNS,
 };
+use finstack_data::attribution::Cause;
+use finstack_model::cycle::TrajectoryRow;
+use finstack_rt::latency::Hgrm;
 
 /// Measures that no deadline applies to, drawn in a panel of their own: `state_age` is about
 /// one period by design (lockstep: the state for t_k is computed right after command k−1),

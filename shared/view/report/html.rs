@@ -6,10 +6,10 @@ use std::path::Path;
 
 use super::load::RunData;
 use super::{read_text, FigureFile, ReportError, FIGURES_DIR, MEASURE_ORDER};
-use crate::data::attribution::MissEvent;
-use crate::data::summary::RunSummary;
-use crate::rt::latency::Hgrm;
-use crate::view::plot::{format_us, xml_escape};
+use crate::plot::{format_us, xml_escape};
+use finstack_data::attribution::MissEvent;
+use finstack_data::summary::RunSummary;
+use finstack_rt::latency::Hgrm;
 
 const STYLE: &str = "body{font-family:'DejaVu Sans',Verdana,sans-serif;margin:2em auto;max-width:1250px;color:#222;\
 padding:0 1em}h1{font-size:1.6em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}\

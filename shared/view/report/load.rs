@@ -8,12 +8,12 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 
 use super::{parse_err, read_text, ReportError, MEASURE_ORDER};
-use crate::config::Config;
-use crate::data::summary::RunSummary;
-use crate::data::trajectory::read_trajectory;
-use crate::model::cycle::TrajectoryRow;
-use crate::rt::latency::{parse_hgrm, Hgrm};
-use crate::wire::samples::command_flags;
+use finstack_config::Config;
+use finstack_data::summary::RunSummary;
+use finstack_data::trajectory::read_trajectory;
+use finstack_model::cycle::TrajectoryRow;
+use finstack_rt::latency::{parse_hgrm, Hgrm};
+use finstack_wire::samples::command_flags;
 
 /// The `response` of one cycle, from the telemetry of `recording.mcap`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -60,7 +60,7 @@ impl ConfigFacts {
             deadline_s: c.loop_.deadline_s(),
             duration_s: c.loop_.duration_s,
             u_max_v: c.controller.u_max_v,
-            steps: matches!(c.reference, crate::config::ReferenceConfig::Steps { .. }),
+            steps: matches!(c.reference, finstack_config::ReferenceConfig::Steps { .. }),
             discretization: format!("{:?}", c.controller.discretization).to_lowercase(),
             phase_step_rad: c.fins.phase_step_rad,
         }
@@ -152,7 +152,7 @@ impl RunData {
         let bench: Option<serde_json::Value> =
             optional(dir, "bench.json", |p| serde_json::from_str(&read_text(p)?).map_err(|e| parse_err(p, e)))?;
         let mut telemetry: BTreeMap<String, Vec<CycleResponse>> = BTreeMap::new();
-        for path in crate::stack::logger::recording_segments(dir) {
+        for path in finstack_stack::logger::recording_segments(dir) {
             for (topic, cycles) in read_telemetry(&path)? {
                 telemetry.entry(topic).or_default().extend(cycles);
             }
@@ -214,7 +214,7 @@ impl RunData {
 fn read_trajectory_segments(dir: &Path) -> Result<Option<Vec<TrajectoryRow>>, ReportError> {
     let mut trajectory: Option<Vec<TrajectoryRow>> = None;
     for n in 0.. {
-        let name = crate::stack::logger::segment_file("trajectory", "csv", n);
+        let name = finstack_stack::logger::segment_file("trajectory", "csv", n);
         let Some(rows) = optional(dir, &name, |p| {
             let file = std::fs::File::open(p).map_err(|source| ReportError::Read { path: p.to_path_buf(), source })?;
             read_trajectory(BufReader::new(file)).map_err(|e| parse_err(p, e))

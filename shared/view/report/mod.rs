@@ -18,7 +18,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::view::plot::PlotError;
+use crate::plot::PlotError;
 
 mod figures;
 mod html;

@@ -3,8 +3,8 @@
 
 use super::model::TopState;
 use super::{TopError, NODE_NAME};
-use crate::wire::ipc::{Ipc, TopicSubscriber, MAX_SUBSCRIBER_BUFFER};
-use crate::wire::samples::{StallSample, TelemetrySample};
+use finstack_wire::ipc::{Ipc, TopicSubscriber, MAX_SUBSCRIBER_BUFFER};
+use finstack_wire::samples::{StallSample, TelemetrySample};
 
 /// One fin's subscription. Declared before the node so that it is dropped first.
 struct Feed {

@@ -5,7 +5,7 @@
 //! layers, each usable on its own:
 //!
 //! - the model, [`TopState`] (`model`): pure, fed with
-//!   [`TelemetrySample`](crate::wire::samples::TelemetrySample)s and a clock, no IPC;
+//!   [`TelemetrySample`](finstack_wire::samples::TelemetrySample)s and a clock, no IPC;
 //! - the view, [`render`] (and [`render_to_string`] / [`render_to_buffer`] for headless use)
 //!   (`view`): one fin's panel, or for several fins a row per fin beside a fin × time heat
 //!   map of z (`rows`);
@@ -14,8 +14,8 @@
 //!   quits on q, Esc or Ctrl-C and restores the terminal on every way out (`terminal`).
 //!
 //! ```
-//! use finstack::wire::samples::TelemetrySample;
-//! use finstack::view::top::{render_to_string, TopState};
+//! use finstack_wire::samples::TelemetrySample;
+//! use finstack_view::top::{render_to_string, TopState};
 //! let mut top = TopState::new(&[3]).unwrap();
 //! for k in 0..100u64 {
 //!     let release_ns = k * 10_000_000; // a 10 ms period
@@ -32,7 +32,7 @@ use std::time::Duration;
 use ratatui::backend::CrosstermBackend;
 use ratatui::Terminal;
 
-use crate::wire::ipc::IpcError;
+use finstack_wire::ipc::IpcError;
 
 mod feed;
 mod model;
@@ -47,7 +47,7 @@ pub use view::{header_line, render, render_to_buffer, render_to_string, sparklin
 
 /// Shortest accepted refresh interval.
 pub const MIN_REFRESH: Duration = Duration::from_millis(10);
-/// Longest accepted refresh interval: the subscriber buffer ([`crate::wire::ipc::MAX_SUBSCRIBER_BUFFER`]
+/// Longest accepted refresh interval: the subscriber buffer ([`finstack_wire::ipc::MAX_SUBSCRIBER_BUFFER`]
 /// samples) must not overflow between two drains at 100 Hz.
 pub const MAX_REFRESH: Duration = Duration::from_secs(5);
 /// iceoryx2 node name of `finstack top`.
@@ -97,22 +97,22 @@ fn event_loop(
 ) -> Result<(), TopError> {
     loop {
         drain(state)?;
-        state.advance(crate::rt::now_ns());
+        state.advance(finstack_rt::now_ns());
         tui.draw(|frame| render(frame, state)).map_err(terminal_err("draw"))?;
-        if terminal::wait_for_quit(refresh)? || crate::rt::termination_requested() {
+        if terminal::wait_for_quit(refresh)? || finstack_rt::termination_requested() {
             return Ok(());
         }
     }
 }
 
 /// Runs `finstack top`: subscribes to `fin/<id>/telemetry` of each of `fins` under the
-/// iceoryx2 `prefix` (one node per fin, named [`NODE_NAME`], via [`crate::wire::ipc::Ipc::open`]) and redraws
+/// iceoryx2 `prefix` (one node per fin, named [`NODE_NAME`], via [`finstack_wire::ipc::Ipc::open`]) and redraws
 /// every `refresh` (10 ms … 5 s; 250 ms suits a person) until q, Esc or Ctrl-C, or SIGINT /
-/// SIGTERM (it installs [`crate::rt::install_termination_handler`]). Fins whose stack is not
+/// SIGTERM (it installs [`finstack_rt::install_termination_handler`]). Fins whose stack is not
 /// running yet show "waiting" and appear when it starts. The terminal is restored on every
 /// way out, errors and panics included. All iceoryx2 ports stay on the calling thread. On
 /// the way out, when no other node uses `prefix` any more, its iceoryx2 management segment is
-/// removed too ([`crate::wire::ipc::clean_up_domain`]), so that `top` leaves nothing behind.
+/// removed too ([`finstack_wire::ipc::clean_up_domain`]), so that `top` leaves nothing behind.
 ///
 /// Misses are attributed live against the sentinel of `controller_core` with the response
 /// deadline `deadline_ns` (the config's `[rt] controller_core` and `[loop] deadline_s`).
@@ -134,7 +134,7 @@ pub fn run_top(
     }
     let result = watch(prefix, fins, refresh, &mut state);
     // Best effort: a failed clean-up only leaves the segment for the next user of the prefix.
-    let _ = crate::wire::ipc::clean_up_domain(prefix);
+    let _ = finstack_wire::ipc::clean_up_domain(prefix);
     result
 }
 
@@ -146,7 +146,7 @@ fn watch(prefix: &str, fins: &[u32], refresh: Duration, state: &mut TopState) ->
 
 /// The terminal part of `finstack top` with any feed: `drain` moves what arrived into the
 /// state each frame (the iceoryx2 feeds here; `finstack top --connect`'s Zenoh subscription in
-/// [`crate::ops::remote`]). Redraws every `refresh` until q, Esc, Ctrl-C or SIGINT/SIGTERM.
+/// [`finstack_ops::remote`]). Redraws every `refresh` until q, Esc, Ctrl-C or SIGINT/SIGTERM.
 pub fn show(
     drain: &mut dyn FnMut(&mut TopState) -> Result<usize, TopError>,
     state: &mut TopState,
@@ -158,7 +158,7 @@ pub fn show(
     if !std::io::stdout().is_terminal() {
         return Err(TopError::NotATerminal);
     }
-    crate::rt::install_termination_handler();
+    finstack_rt::install_termination_handler();
     let _screen = terminal::Screen::enter()?;
     let mut tui = Terminal::new(CrosstermBackend::new(std::io::stdout())).map_err(terminal_err("open the terminal"))?;
     tui.clear().map_err(terminal_err("clear"))?;

@@ -4,9 +4,9 @@ use std::collections::VecDeque;
 
 use hdrhistogram::Histogram;
 
-use crate::data::attribution::{attribute, ByCause, CoreStalls};
-use crate::rt::latency::{LatencyFigures, LatencyHistogram, Outlier, HIGHEST_NS, LOWEST_NS, SIGNIFICANT_DIGITS};
-use crate::wire::samples::{command_flags, StallSample, TelemetrySample};
+use finstack_data::attribution::{attribute, ByCause, CoreStalls};
+use finstack_rt::latency::{LatencyFigures, LatencyHistogram, Outlier, HIGHEST_NS, LOWEST_NS, SIGNIFICANT_DIGITS};
+use finstack_wire::samples::{command_flags, StallSample, TelemetrySample};
 
 use super::TopError;
 
@@ -255,7 +255,7 @@ impl FinView {
     }
 
     /// The response misses received since `top` started, by cause (the platform's when the
-    /// sentinel of the controller's core saw a stall as long, [`crate::data::attribution`]).
+    /// sentinel of the controller's core saw a stall as long, [`finstack_data::attribution`]).
     pub fn seen_misses(&self) -> ByCause {
         self.seen_misses
     }
@@ -313,8 +313,8 @@ impl TopState {
         Ok(Self {
             title: "finstack top".into(),
             fins: fins.iter().map(|&id| FinView::new(id)).collect(),
-            controller_core: crate::config::RtConfig::default().controller_core as u32,
-            deadline_ns: crate::config::LoopConfig::default().deadline_ns(),
+            controller_core: finstack_config::RtConfig::default().controller_core as u32,
+            deadline_ns: finstack_config::LoopConfig::default().deadline_ns(),
             stalls: VecDeque::new(),
         })
     }

@@ -12,7 +12,7 @@ use ratatui::Frame;
 
 use super::model::{FinView, Mode, TopState, HISTORY_STEP_NS};
 use super::view::{mode_color, render_fin, sparkline_levels, PANEL_HEIGHT, SPARK_BARS, SPARK_SCALE};
-use crate::view::plot::wave_color;
+use crate::plot::wave_color;
 
 /// Release time covered by one heat-map cell and one sparkline column of a fin row: 250 ms in
 /// ns (5 sparkline points of [`HISTORY_STEP_NS`]).

@@ -12,7 +12,7 @@ use ratatui::widgets::{Block, Paragraph, Sparkline};
 use ratatui::{Frame, Terminal};
 
 use super::model::{FinView, Mode, TopState};
-use crate::rt::latency::LatencyFigures;
+use finstack_rt::latency::LatencyFigures;
 
 /// Rows of one fin's panel: 2 border rows and 5 lines of figures.
 pub(super) const PANEL_HEIGHT: u16 = 7;

@@ -4,6 +4,6 @@
 
 pub mod attribution;
 pub mod run_state;
-pub(crate) mod sim_dir;
+pub mod sim_dir;
 pub mod summary;
-pub(crate) mod trajectory;
+pub mod trajectory;

@@ -3,7 +3,7 @@
 //! `mlockall`, a prefaulted stack and `/dev/cpu_dma_latency` held at 0.
 //!
 //! ```no_run
-//! use finstack::rt::{now_ns, PeriodicClock};
+//! use finstack_rt::{now_ns, PeriodicClock};
 //! let mut clock = PeriodicClock::new(now_ns() + 10_000_000, 10_000_000); // 10 ms period
 //! for _ in 0..3 {
 //!     let release = clock.wait(); // sleeps with clock_nanosleep(TIMER_ABSTIME) until t_k
@@ -15,7 +15,7 @@
 
 pub mod alloc;
 pub mod latency;
-pub(crate) mod platform;
+pub mod platform;
 
 use std::io::Write;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};

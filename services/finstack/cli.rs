@@ -6,9 +6,9 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-use crate::config::{Config, ConfigError};
-use crate::ops::bench::{BenchOptions, Load};
-use crate::ops::ipc_bench::{Placement, Transport};
+use finstack::config::{Config, ConfigError};
+use finstack::ops::bench::{BenchOptions, Load};
+use finstack::ops::ipc_bench::{Placement, Transport};
 
 #[derive(Parser)]
 #[command(name = "finstack", version, about = "ESO + NLEF real-time control stack for a pneumatic soft bionic fin")]
@@ -82,7 +82,7 @@ enum Cmd {
         /// SCHED_FIFO spinner takes core N: the platform's) or `stall:controller@<s>+<ms>ms`
         /// (the controller burns inside one cycle: the stack's own). Repeatable.
         #[arg(long = "fault", value_parser = parse_fault)]
-        faults: Vec<crate::ops::faults::Fault>,
+        faults: Vec<finstack::ops::faults::Fault>,
         /// Keep running when a process other than the controller exits (reported in the
         /// summary); implied by --fault.
         #[arg(long)]
@@ -90,10 +90,10 @@ enum Cmd {
         /// What provides the fins' states: the plant emulator, the hardware drivers (one
         /// `fin-hw` per device of `[hardware]`'s per-fin map), or both (the controller follows the emulator until
         /// `finstack swap --to <hardware.source_id>`). `hardware` and `both` run freerun.
-        #[arg(long, value_enum, default_value_t = crate::ops::launcher::PlantSource::Emulator)]
-        plant: crate::ops::launcher::PlantSource,
+        #[arg(long, value_enum, default_value_t = finstack::ops::launcher::PlantSource::Emulator)]
+        plant: finstack::ops::launcher::PlantSource,
         #[command(flatten)]
-        bridge: crate::stack::bridge::RunBridgeArgs,
+        bridge: finstack::stack::bridge::RunBridgeArgs,
     },
     /// Make a fin's controller follow another state source (hot swap), at a cycle boundary.
     /// Refused (exit 1, with the reason) when that source is not delivering valid, fresh
@@ -112,7 +112,7 @@ enum Cmd {
         timeout_ms: u64,
         /// Swap on a remote stack through its bridge (started with --bridge-allow-control).
         #[command(flatten)]
-        remote: crate::ops::remote::RemoteArgs,
+        remote: finstack::ops::remote::RemoteArgs,
     },
     /// Figures (SVG + PNG) and a self-contained report.html for a run directory (sim, run or
     /// bench).
@@ -134,7 +134,7 @@ enum Cmd {
         refresh_ms: u64,
         /// Show a remote stack through its bridge (`finstack run --bridge …` there).
         #[command(flatten)]
-        remote: crate::ops::remote::RemoteArgs,
+        remote: finstack::ops::remote::RemoteArgs,
         /// With --connect: no terminal; collect for this many seconds, then print one frame.
         #[arg(long, value_name = "SECONDS", requires = "connect")]
         snapshot_after: Option<f64>,
@@ -145,7 +145,7 @@ enum Cmd {
         #[command(flatten)]
         cfg: ConfigArg,
         #[command(flatten)]
-        remote: crate::ops::remote::RemoteArgs,
+        remote: finstack::ops::remote::RemoteArgs,
         /// The directory to write.
         #[arg(long)]
         out: PathBuf,
@@ -186,7 +186,7 @@ enum Cmd {
         /// and without the sentinels: their cost) or `valve-placement` (valve driver on the I/O
         /// core or on the controller's).
         #[arg(long, value_enum)]
-        compare: Option<crate::ops::bench::Compare>,
+        compare: Option<finstack::ops::bench::Compare>,
         /// Loop rate, Hz (the plant emulator free-runs at the same rate).
         #[arg(long, default_value_t = 100.0)]
         rate: f64,
@@ -218,9 +218,9 @@ enum Cmd {
     Service {
         /// Which process.
         #[arg(value_enum)]
-        role: crate::stack::process::Role,
+        role: finstack::stack::process::Role,
         #[command(flatten)]
-        args: crate::stack::process::ProcessArgs,
+        args: finstack::stack::process::ProcessArgs,
         /// Plant only: override `[plant] source_id` (run a second emulator beside the first).
         #[arg(long)]
         source_id: Option<u32>,
@@ -228,7 +228,7 @@ enum Cmd {
         #[arg(long)]
         core: Option<usize>,
         #[command(flatten)]
-        bridge: crate::stack::bridge::BridgeArgs,
+        bridge: finstack::stack::bridge::BridgeArgs,
     },
     /// Receiver side of the IPC hop comparison (started by `finstack bench`).
     #[command(hide = true)]
@@ -257,7 +257,7 @@ enum Cmd {
     },
 }
 
-fn parse_fault(s: &str) -> Result<crate::ops::faults::Fault, String> {
+fn parse_fault(s: &str) -> Result<finstack::ops::faults::Fault, String> {
     s.parse()
 }
 
@@ -301,8 +301,8 @@ fn prepare_out_dir(out: &std::path::Path) -> Result<(), ExitCode> {
 
 /// A fault plan must fit the run: every step within `duration_s`, and a restart only of a
 /// process the plan stopped before.
-fn check_fault_plan(cfg: &Config, faults: &[crate::ops::faults::Fault]) -> Result<(), ExitCode> {
-    use crate::ops::faults::FaultAction;
+fn check_fault_plan(cfg: &Config, faults: &[finstack::ops::faults::Fault]) -> Result<(), ExitCode> {
+    use finstack::ops::faults::FaultAction;
     let mut plan = faults.to_vec();
     plan.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
     let mut stopped: Vec<&str> = Vec::new();
@@ -357,8 +357,8 @@ fn check_fault_plan(cfg: &Config, faults: &[crate::ops::faults::Fault]) -> Resul
 
 /// A fault plan must name only processes that the run starts.
 fn check_plant_plan(
-    plant: crate::ops::launcher::PlantSource,
-    faults: &[crate::ops::faults::Fault],
+    plant: finstack::ops::launcher::PlantSource,
+    faults: &[finstack::ops::faults::Fault],
 ) -> Result<(), ExitCode> {
     for f in faults {
         let missing = match f.process {
@@ -411,7 +411,7 @@ fn failure(e: impl std::fmt::Display) -> ExitCode {
 }
 
 fn report(dir: &std::path::Path) -> Result<(), ExitCode> {
-    let files = crate::view::report::write_report(dir).map_err(failure)?;
+    let files = finstack::view::report::write_report(dir).map_err(failure)?;
     println!("report: {} ({} figures)", files.html.display(), files.figures.len());
     Ok(())
 }
@@ -427,17 +427,17 @@ fn exe() -> PathBuf {
 /// Parses the command line and runs the command.
 pub fn main() -> ExitCode {
     let result = match Cli::parse().command {
-        Cmd::Service { role: crate::stack::process::Role::Bridge, args, bridge, .. } => {
-            return crate::stack::service::run_bridge(&args, &bridge)
+        Cmd::Service { role: finstack::stack::process::Role::Bridge, args, bridge, .. } => {
+            return finstack::stack::service::run_bridge(&args, &bridge)
         }
         Cmd::Service { role, args, source_id, core, .. } => {
-            return crate::stack::service::run(role, &args, crate::stack::service::RoleArgs { source_id, core })
+            return finstack::stack::service::run(role, &args, finstack::stack::service::RoleArgs { source_id, core })
         }
         Cmd::Check { cfg } => check(&cfg),
         Cmd::Sim { cfg, out, fins, no_report } => load_fins(&cfg, fins).and_then(|cfg| {
             let out = default_out(out, &cfg.name);
             prepare_out_dir(&out)?;
-            let summary = crate::data::sim_dir::write(&cfg, &out, |_, _| {})
+            let summary = finstack::data::sim_dir::write(&cfg, &out, |_, _| {})
                 .map_err(|e| failure(format!("writing {}: {e}", out.display())))?;
             print!("{}", summary.tracking_text());
             if !no_report {
@@ -457,9 +457,9 @@ pub fn main() -> ExitCode {
                 }
                 let out = default_out(out, &cfg.name);
                 prepare_out_dir(&out)?;
-                crate::rt::install_termination_handler();
+                finstack::rt::install_termination_handler();
                 let exe = exe();
-                let opts = crate::ops::launcher::RunOptions {
+                let opts = finstack::ops::launcher::RunOptions {
                     out,
                     exe,
                     progress: !quiet,
@@ -469,10 +469,9 @@ pub fn main() -> ExitCode {
                     per_fin_processes,
                     bridge,
                 };
-                let summary = crate::ops::launcher::run_stack(&cfg, &opts).map_err(|e| match e {
-                    crate::ops::launcher::RunError::RtRequired(_) | crate::ops::launcher::RunError::Config { .. } => {
-                        usage_error(&e.to_string())
-                    }
+                let summary = finstack::ops::launcher::run_stack(&cfg, &opts).map_err(|e| match e {
+                    finstack::ops::launcher::RunError::RtRequired(_)
+                    | finstack::ops::launcher::RunError::Config { .. } => usage_error(&e.to_string()),
                     other => failure(other),
                 })?;
                 print!("{}", summary.table());
@@ -508,8 +507,11 @@ pub fn main() -> ExitCode {
             fins,
             quiet,
         } => load(&cfg).and_then(|cfg| {
-            if let Some(n) = fins.iter().find(|&&n| n == 0 || n > crate::config::MAX_FINS) {
-                return Err(usage_error(&format!("--fins {n}: each count must be in 1..={}", crate::config::MAX_FINS)));
+            if let Some(n) = fins.iter().find(|&&n| n == 0 || n > finstack::config::MAX_FINS) {
+                return Err(usage_error(&format!(
+                    "--fins {n}: each count must be in 1..={}",
+                    finstack::config::MAX_FINS
+                )));
             }
             if !fins.is_empty() && compare.is_some() {
                 return Err(usage_error("--fins and --compare: choose one"));
@@ -520,7 +522,7 @@ pub fn main() -> ExitCode {
             if let Some(d) = baseline_duration.filter(|d| !(d.is_finite() && *d > 0.0)) {
                 return Err(usage_error(&format!("--baseline-duration = {d}: must be > 0 seconds")));
             }
-            let max_rate = 1.0 / crate::config::MIN_PERIOD_S;
+            let max_rate = 1.0 / finstack::config::MIN_PERIOD_S;
             if !(rate.is_finite() && rate > 0.0 && rate <= max_rate) {
                 return Err(usage_error(&format!("--rate = {rate}: must satisfy 0 < rate <= {max_rate} Hz")));
             }
@@ -530,7 +532,7 @@ pub fn main() -> ExitCode {
             if !(ipc_rate.is_finite() && ipc_rate > 0.0) {
                 return Err(usage_error(&format!("--ipc-rate = {ipc_rate}: must be > 0 Hz")));
             }
-            crate::rt::install_termination_handler();
+            finstack::rt::install_termination_handler();
             let opts = BenchOptions {
                 out: default_out(out, &format!("bench-{}", cfg.name)),
                 duration_s: duration,
@@ -545,19 +547,19 @@ pub fn main() -> ExitCode {
                 progress: !quiet,
                 fins,
             };
-            let report = crate::ops::bench::run_bench(&cfg, &opts).map_err(failure)?;
-            print!("{}", crate::ops::bench::bench_table(&report));
+            let report = finstack::ops::bench::run_bench(&cfg, &opts).map_err(failure)?;
+            print!("{}", finstack::ops::bench::bench_table(&report));
             println!("wrote {}", opts.out.display());
             Ok(())
         }),
         Cmd::Swap { cfg, fin, to, timeout_ms, remote } => load(&cfg).and_then(|mut cfg| {
             cfg.fin.id = fin.unwrap_or(cfg.fin.id);
-            use crate::ops::swap::SwapOutcome;
+            use finstack::ops::swap::SwapOutcome;
             let timeout = std::time::Duration::from_millis(timeout_ms);
             let outcome = if remote.connect.is_some() {
-                crate::ops::remote::swap(&remote, &cfg, cfg.fin.id, to, timeout).map_err(failure)?
+                finstack::ops::remote::swap(&remote, &cfg, cfg.fin.id, to, timeout).map_err(failure)?
             } else {
-                crate::ops::swap::swap_source(&cfg, to, timeout).map_err(failure)?
+                finstack::ops::swap::swap_source(&cfg, to, timeout).map_err(failure)?
             };
             match outcome {
                 SwapOutcome::Switched { k } => {
@@ -581,15 +583,15 @@ pub fn main() -> ExitCode {
                     Some(s) => Some((std::time::Duration::from_secs_f64(s), 120, 14)),
                     None => None,
                 };
-                crate::view::top::TopState::new(&fins).and_then(|state| {
+                finstack::view::top::TopState::new(&fins).and_then(|state| {
                     let state = state.with_timing(core, deadline);
-                    crate::ops::remote::top(&remote, state, refresh, snapshot)
+                    finstack::ops::remote::top(&remote, state, refresh, snapshot)
                 })
             } else {
-                crate::view::top::run_top(&cfg.ipc.prefix, &fins, refresh, core, deadline)
+                finstack::view::top::run_top(&cfg.ipc.prefix, &fins, refresh, core, deadline)
             };
             shown.map_err(|e| {
-                use crate::view::top::TopError;
+                use finstack::view::top::TopError;
                 match e {
                     TopError::NoFins | TopError::DuplicateFin(_) | TopError::InvalidRefresh(_) => {
                         usage_error(&e.to_string())
@@ -609,7 +611,7 @@ pub fn main() -> ExitCode {
             }
             let fins = if fins.is_empty() { cfg.fin_ids() } else { fins };
             prepare_out_dir(&out)?;
-            let report = crate::ops::remote::record(
+            let report = finstack::ops::remote::record(
                 &remote,
                 &fins,
                 &out,
@@ -625,15 +627,16 @@ pub fn main() -> ExitCode {
             if !csv {
                 Err(usage_error("finstack export: choose a format (--csv)"))
             } else {
-                crate::view::export::export_csv(&dir).map_err(failure).map(|files| {
+                finstack::view::export::export_csv(&dir).map_err(failure).map(|files| {
                     files.iter().for_each(|f| println!("wrote {}", f.display()));
                 })
             }
         }
-        Cmd::IpcHopReceiver { cfg, transport, samples, socket, out } => load(&cfg)
-            .and_then(|cfg| crate::ops::ipc_bench::receive(&cfg, transport, samples, &socket, &out).map_err(failure)),
+        Cmd::IpcHopReceiver { cfg, transport, samples, socket, out } => load(&cfg).and_then(|cfg| {
+            finstack::ops::ipc_bench::receive(&cfg, transport, samples, &socket, &out).map_err(failure)
+        }),
         Cmd::IpcPong { cfg, placement, round_trips } => {
-            load(&cfg).and_then(|cfg| crate::ops::ipc_bench::pong(&cfg, placement, round_trips).map_err(failure))
+            load(&cfg).and_then(|cfg| finstack::ops::ipc_bench::pong(&cfg, placement, round_trips).map_err(failure))
         }
     };
     result.err().unwrap_or(ExitCode::SUCCESS)

@@ -1,0 +1,405 @@
+//! The config's sections, `[loop]` to `[sentinel]`, each with its defaults (`[hardware]` is
+//! [`crate::hardware`]).
+
+use serde::{Deserialize, Serialize};
+
+use finstack_model::params::{AdrcGains, Discretization, FinParams, FnSpec};
+use finstack_model::reference::Reference;
+
+/// `[loop]`: the controller's period and run length.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoopConfig {
+    /// Sampling period h in seconds (paper: 0.01 s).
+    pub period_s: f64,
+    /// Run length in seconds; cycles k = 0..=round(duration_s / period_s).
+    pub duration_s: f64,
+    /// Deadline for `response` and `actuation`, seconds after each release; defaults to
+    /// `period_s`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub deadline_s: Option<f64>,
+}
+
+impl LoopConfig {
+    /// The deadline in seconds (`deadline_s`, or `period_s` when unset).
+    pub fn deadline_s(&self) -> f64 {
+        self.deadline_s.unwrap_or(self.period_s)
+    }
+
+    /// Index of the last cycle: `round(duration_s / period_s)`; the run has `last_k() + 1`
+    /// cycles.
+    pub fn last_k(&self) -> u64 {
+        (self.duration_s / self.period_s).round() as u64
+    }
+
+    /// Number of cycles in a full run, `last_k() + 1`.
+    pub fn cycles(&self) -> u64 {
+        self.last_k() + 1
+    }
+
+    /// The period in integer nanoseconds (rounded), as the real-time loop uses it.
+    pub fn period_ns(&self) -> u64 {
+        (self.period_s * 1e9).round() as u64
+    }
+
+    /// The deadline in integer nanoseconds (rounded).
+    pub fn deadline_ns(&self) -> u64 {
+        (self.deadline_s() * 1e9).round() as u64
+    }
+}
+
+impl Default for LoopConfig {
+    fn default() -> Self {
+        Self { period_s: 0.01, duration_s: 10.0, deadline_s: None }
+    }
+}
+
+/// `[reference]`: the desired output z_d(t) in millimetres.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum ReferenceConfig {
+    /// z_d(t) = offset_mm + amplitude_mm · sin(2π · frequency_hz · t + phase_rad).
+    Sine {
+        /// Amplitude in mm.
+        amplitude_mm: f64,
+        /// Frequency in Hz.
+        frequency_hz: f64,
+        /// Phase in radians.
+        #[serde(default)]
+        phase_rad: f64,
+        /// Offset in mm.
+        #[serde(default)]
+        offset_mm: f64,
+    },
+    /// Piecewise-constant z_d: `[[t_s, z_mm], ...]`, the first at t = 0.
+    Steps {
+        /// `[t_s, z_mm]` pairs, strictly increasing in time.
+        steps: Vec<[f64; 2]>,
+    },
+}
+
+impl Default for ReferenceConfig {
+    fn default() -> Self {
+        ReferenceConfig::Sine { amplitude_mm: 70.0, frequency_hz: 0.2, phase_rad: 0.0, offset_mm: 0.0 }
+    }
+}
+
+impl From<&ReferenceConfig> for Reference {
+    fn from(cfg: &ReferenceConfig) -> Self {
+        match cfg {
+            ReferenceConfig::Sine { amplitude_mm, frequency_hz, phase_rad, offset_mm } => {
+                Reference::sine(*amplitude_mm, *frequency_hz, *phase_rad, *offset_mm)
+            }
+            ReferenceConfig::Steps { steps } => Reference::Steps(steps.iter().map(|s| (s[0], s[1])).collect()),
+        }
+    }
+}
+
+/// `[controller]`: ESO gains ξ1, ξ2 (paper eq. 9) and NLEF gains k, α, δ, b0 (eqs. 20, 21).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerConfig {
+    /// Observer gain ξ1 in 1/s (> 0).
+    pub xi1: f64,
+    /// Observer gain ξ2 in 1/s² (> 0).
+    pub xi2: f64,
+    /// Feedback gain k (> 0).
+    pub k: f64,
+    /// fal exponent α (0 < α < 1).
+    pub alpha: f64,
+    /// fal linear-band half-width δ in mm (> 0).
+    pub delta: f64,
+    /// Rough input gain b0 in mm/(V·s) (> 0).
+    pub b0: f64,
+    /// Command saturation |u| ≤ u_max_v in volts (> 0).
+    pub u_max_v: f64,
+    /// `euler` or `zoh`.
+    pub discretization: Discretization,
+    /// A state sample older than this many periods is stale: the controller holds.
+    pub stale_after_periods: u32,
+    /// Measurements with |y| above this are physically impossible and rejected, mm.
+    pub max_abs_y_mm: f64,
+    /// iceoryx2 node names whose state samples the controller accepts besides the stack's
+    /// own state sources (`fin-plant-<fin>`, `fin-hw-<fins>`): a lab's own driver, registered
+    /// on purpose. Empty by default: no other node's states are used.
+    pub state_nodes: Vec<String>,
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        let AdrcGains { xi1, xi2, k, alpha, delta, b0, u_max_v, discretization } = AdrcGains::default();
+        Self {
+            xi1,
+            xi2,
+            k,
+            alpha,
+            delta,
+            b0,
+            u_max_v,
+            discretization,
+            stale_after_periods: 3,
+            max_abs_y_mm: 250.0,
+            state_nodes: Vec::new(),
+        }
+    }
+}
+
+impl ControllerConfig {
+    /// The gains the model's controller runs with.
+    pub fn gains(&self) -> AdrcGains {
+        AdrcGains {
+            xi1: self.xi1,
+            xi2: self.xi2,
+            k: self.k,
+            alpha: self.alpha,
+            delta: self.delta,
+            b0: self.b0,
+            u_max_v: self.u_max_v,
+            discretization: self.discretization,
+        }
+    }
+}
+
+/// How the plant emulator advances.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum PlantMode {
+    /// On valve sample k, advance one period and publish the state for t_{k+1}.
+    #[default]
+    Lockstep,
+    /// Own absolute-time clock at `rate_hz`, publishing the newest state each tick.
+    Freerun,
+}
+
+/// `[plant]`: the fin model (DESIGN.md §4) and the emulator process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlantConfig {
+    /// Point on the fin, mm from its root (paper: 105).
+    pub s_mm: f64,
+    /// Rod length L in mm (paper: 35).
+    #[serde(rename = "L_mm")]
+    pub l_mm: f64,
+    /// First-order actuator lag τ in seconds; 0 is the paper's static model.
+    pub actuator_lag_s: f64,
+    /// Standard deviation of Gaussian measurement noise in mm; 0 disables it.
+    pub noise_std_mm: f64,
+    /// Seed of the noise generator.
+    pub seed: u64,
+    /// f(t) in mm: disturbance and unmodelled dynamics.
+    pub f_mm: FnSpec,
+    /// f_θ(t) in degrees per volt.
+    pub f_theta_deg: FnSpec,
+    /// f_ψ(t) in degrees per volt.
+    pub f_psi_deg: FnSpec,
+    /// f_s1(t) in mm per volt.
+    pub f_s1_mm: FnSpec,
+    /// f_s2(t) in mm per volt.
+    pub f_s2_mm: FnSpec,
+    /// `lockstep` or `freerun`.
+    pub mode: PlantMode,
+    /// Tick rate of the freerun emulator in Hz.
+    pub rate_hz: f64,
+    /// `source_id` this emulator stamps on its samples.
+    pub source_id: u32,
+}
+
+impl Default for PlantConfig {
+    fn default() -> Self {
+        let FinParams {
+            s_mm,
+            l_mm,
+            actuator_lag_s,
+            noise_std_mm,
+            seed,
+            f_mm,
+            f_theta_deg,
+            f_psi_deg,
+            f_s1_mm,
+            f_s2_mm,
+        } = FinParams::default();
+        Self {
+            s_mm,
+            l_mm,
+            actuator_lag_s,
+            noise_std_mm,
+            seed,
+            f_mm,
+            f_theta_deg,
+            f_psi_deg,
+            f_s1_mm,
+            f_s2_mm,
+            mode: PlantMode::Lockstep,
+            rate_hz: 100.0,
+            source_id: 1,
+        }
+    }
+}
+
+impl PlantConfig {
+    /// The fin model's parameters.
+    pub fn params(&self) -> FinParams {
+        FinParams {
+            s_mm: self.s_mm,
+            l_mm: self.l_mm,
+            actuator_lag_s: self.actuator_lag_s,
+            noise_std_mm: self.noise_std_mm,
+            seed: self.seed,
+            f_mm: self.f_mm,
+            f_theta_deg: self.f_theta_deg,
+            f_psi_deg: self.f_psi_deg,
+            f_s1_mm: self.f_s1_mm,
+            f_s2_mm: self.f_s2_mm,
+        }
+    }
+}
+
+/// `[valve]`: the valve-driver process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ValveConfig {
+    /// Valve input range: each channel is clamped to [0, max_v] volts.
+    pub max_v: f64,
+    /// Without a fresh command for this many periods both channels vent (0 V).
+    pub watchdog_periods: u32,
+    /// `source_id` this driver stamps on its samples.
+    pub source_id: u32,
+}
+
+impl Default for ValveConfig {
+    fn default() -> Self {
+        Self { max_v: 10.0, watchdog_periods: 3, source_id: 1 }
+    }
+}
+
+/// `[fin]`: which of the stingray's fins.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct FinConfig {
+    /// Fin number; services are `fin/<id>/<topic>`.
+    pub id: u32,
+}
+
+/// Most fins one stack drives (the stingray has twelve; a stack may span several robots'
+/// worth on one machine, never more than this).
+pub const MAX_FINS: u32 = 64;
+
+/// `[fins]`: how many fins one stack drives, and the travelling wave along them. The fins
+/// are `fin.id .. fin.id + count`; fin i tracks the reference with its phase less
+/// `i · phase_step_rad` (step references are the same for every fin).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FinsConfig {
+    /// Number of fins, 1..=[`MAX_FINS`].
+    pub count: u32,
+    /// Phase lag from one fin to the next, rad.
+    pub phase_step_rad: f64,
+}
+
+impl Default for FinsConfig {
+    fn default() -> Self {
+        Self { count: 1, phase_step_rad: std::f64::consts::FRAC_PI_6 }
+    }
+}
+
+/// `[ipc]`: iceoryx2 isolation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IpcConfig {
+    /// iceoryx2 `global.prefix`: stacks with different prefixes never see each other.
+    pub prefix: String,
+}
+
+impl Default for IpcConfig {
+    fn default() -> Self {
+        Self { prefix: "iox2_".into() }
+    }
+}
+
+/// `[rt]`: where and how each process runs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RtConfig {
+    /// Core of the controller's loop.
+    pub controller_core: usize,
+    /// SCHED_FIFO priority of the controller (1..=99).
+    pub controller_priority: i32,
+    /// Core of the plant emulator and logger (and of the valve driver unless `valve_core`).
+    pub io_core: usize,
+    /// Core of the valve driver (default: `io_core`). On `controller_core` it wakes without a
+    /// cross-core interrupt, below the controller's priority.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub valve_core: Option<usize>,
+    /// SCHED_FIFO priority of the valve driver (1..=99, below the controller's).
+    pub valve_priority: i32,
+    /// SCHED_FIFO priority of the plant emulator (1..=99).
+    pub plant_priority: i32,
+    /// Fail instead of warning when SCHED_FIFO or mlockall is refused.
+    pub require_rt: bool,
+    /// SCHED_FIFO priority of the hardware driver (1..=99, below the valve driver's).
+    pub hardware_priority: i32,
+}
+
+impl Default for RtConfig {
+    fn default() -> Self {
+        Self {
+            controller_core: 1,
+            controller_priority: 80,
+            io_core: 0,
+            valve_core: None,
+            valve_priority: 70,
+            plant_priority: 60,
+            require_rt: false,
+            hardware_priority: 65,
+        }
+    }
+}
+
+impl RtConfig {
+    /// The valve driver's core: `valve_core`, or `io_core`.
+    pub fn valve_core(&self) -> usize {
+        self.valve_core.unwrap_or(self.io_core)
+    }
+
+    /// The distinct cores the stack's processes run on, in ascending order.
+    pub fn stack_cores(&self) -> Vec<usize> {
+        let mut cores = vec![self.controller_core, self.io_core, self.valve_core()];
+        cores.sort_unstable();
+        cores.dedup();
+        cores
+    }
+}
+
+/// `[sentinel]`: one small process per core the stack uses, SCHED_FIFO above every stack
+/// process, waking at `rate_hz` on an absolute-time clock and recording each wake-up later
+/// than `threshold_us`: a stall of its core that the stack saw at the same moment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SentinelConfig {
+    /// Start the sentinels with the stack (`finstack run`).
+    pub enabled: bool,
+    /// Wake-ups per second.
+    pub rate_hz: f64,
+    /// A wake-up later than this is a stall, µs.
+    pub threshold_us: f64,
+    /// SCHED_FIFO priority, above `rt.controller_priority`.
+    pub priority: i32,
+}
+
+impl Default for SentinelConfig {
+    fn default() -> Self {
+        Self { enabled: true, rate_hz: 1000.0, threshold_us: 200.0, priority: 99 }
+    }
+}
+
+impl SentinelConfig {
+    /// The wake-up period, ns.
+    pub fn period_ns(&self) -> u64 {
+        (1e9 / self.rate_hz).round() as u64
+    }
+
+    /// The stall threshold, ns.
+    pub fn threshold_ns(&self) -> u64 {
+        (self.threshold_us * 1e3).round() as u64
+    }
+}
