@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 use finstack::config::Config;
-use finstack::stack::logger::{read_recording, read_run_recording, RecordedMessage};
+use finstack::data::recording::{read_recording, read_run_recording, RecordedMessage};
 
 mod common;
 use common::{bin, json, python, serial, wait_exit, write_cfg, Guard};

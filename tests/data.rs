@@ -48,7 +48,7 @@ fn run_stack(cfg: &Path, out: &Path, pfx: &str, faults: &[&str]) {
 }
 
 fn segments(dir: &Path) -> Vec<PathBuf> {
-    let s = finstack::stack::logger::recording_segments(dir);
+    let s = finstack::data::recording::recording_segments(dir);
     assert!(!s.is_empty(), "no recording in {}", dir.display());
     s
 }
@@ -144,7 +144,7 @@ fn every_segment_opens_with_pypi_mcap_after_a_sigkill_and_restart_and_recorded_p
     let read = read_with_pypi_mcap(&files);
     // each segment holds exactly what its logger reported
     for (n, f) in files.iter().enumerate() {
-        let report = json(&out.join(finstack::stack::logger::segment_file("logger", "json", n as u32)));
+        let report = json(&out.join(finstack::data::recording::segment_file("logger", "json", n as u32)));
         assert_eq!(count(&read[f]), report_recorded(&report), "{}: file vs its logger report", f.display());
     }
     // distinct samples over all segments (a restarted logger is handed each topic's last
@@ -184,7 +184,7 @@ fn a_sigkilled_logger_without_restart_leaves_a_segment_pypi_mcap_opens() {
     assert!(!tel.is_empty());
     assert_eq!(tel, (0..tel.len() as u64).collect::<Vec<_>>(), "telemetry 0..n, contiguous");
     assert!((tel.len() as u64) < cfg.loop_.cycles(), "the kill ended the recording early");
-    assert!(finstack::stack::logger::is_finished_mcap(&bytes), "ends in a footer");
+    assert!(finstack::data::recording::is_finished_mcap(&bytes), "ends in a footer");
     // what the producers sent after the logger's last checkpoint is counted as lost
     let f = faults_of(&out);
     assert!(!f.unrecorded_tail.is_empty(), "the tail after the last checkpoint is counted");
@@ -319,11 +319,11 @@ fn a_segment_cut_inside_a_chunk_is_repaired_into_one_pypi_mcap_opens() {
     let bytes = std::fs::read(&path).unwrap();
     let cut = &bytes[..bytes.len() * 2 / 3];
     std::fs::write(&path, cut).unwrap();
-    assert!(!finstack::stack::logger::is_finished_mcap(cut));
-    let complete = finstack::stack::logger::read_recording(&path).len() as u64;
+    assert!(!finstack::data::recording::is_finished_mcap(cut));
+    let complete = finstack::data::recording::read_recording(&path).len() as u64;
     assert!(complete > 0 && complete < u64::from(total), "{complete} messages in complete chunks");
     assert_eq!(finstack::stack::logger::repair_segment(&path).unwrap(), Some(complete));
-    assert!(finstack::stack::logger::is_finished_mcap(&std::fs::read(&path).unwrap()));
+    assert!(finstack::data::recording::is_finished_mcap(&std::fs::read(&path).unwrap()));
     assert_eq!(finstack::stack::logger::repair_segment(&path).unwrap(), None, "a finished file is left alone");
     let read = read_with_pypi_mcap(std::slice::from_ref(&path));
     let seqs: Vec<u64> = read[&path]["command"].iter().map(|p| p.1).collect();

@@ -203,7 +203,7 @@ fn a_swap_on_one_fin_moves_that_fin_only() {
         assert_eq!(f["counters"]["source_switches"].as_u64(), Some(switches), "fin {id}");
     }
     // in the recording, the last telemetry of each fin says where its state came from
-    let recording = finstack::stack::logger::read_run_recording(&out);
+    let recording = finstack::data::recording::read_run_recording(&out);
     for id in cfg.fin_ids() {
         let last = recording.iter().rev().find(|m| m.topic == "telemetry" && m.fin == Some(id)).unwrap();
         let want = if id == fin { to } else { cfg.plant.source_id };

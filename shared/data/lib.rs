@@ -3,6 +3,7 @@
 //! directory `finstack sim` writes.
 
 pub mod attribution;
+pub mod recording;
 pub mod run_state;
 pub mod sim_dir;
 pub mod summary;

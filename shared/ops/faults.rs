@@ -48,7 +48,7 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
-use finstack_stack::logger::RecordedMessage;
+use finstack_data::recording::RecordedMessage;
 use finstack_wire::samples::{command_flags, valve_flags};
 
 /// What happens to the process.
@@ -223,7 +223,7 @@ fn ms(from_ns: u64, to_ns: u64) -> f64 {
 }
 
 /// Measures the reaction to each carried-out fault from the run's recording (every segment,
-/// [`finstack_stack::logger::read_run_recording`]). `lost` is the logger gap list of the merged
+/// [`finstack_data::recording::read_run_recording`]). `lost` is the logger gap list of the merged
 /// summary (topic → lost samples).
 pub fn analyse(
     events: &[FaultEvent],

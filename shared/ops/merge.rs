@@ -10,6 +10,7 @@ use crate::faults::{Fault, FaultAction, FaultEvent};
 use crate::launcher::{output_err, RunError};
 use finstack_config::Config;
 use finstack_data::attribution::{attribute_all, ByCause, Cause, CoreStalls};
+use finstack_data::recording::{segment_file, RecordedMessage};
 use finstack_data::summary::{
     worst_tracking, DeadlineSection, FaultSection, FinSummary, HardwareSection, PlatformSection, RecordingGap,
     RunSummary, SentinelWatch,
@@ -21,7 +22,7 @@ use finstack_rt::latency::LatencyFigures;
 use finstack_rt::platform::HostInfo;
 use finstack_stack::controller::ControllerReport;
 use finstack_stack::hardware::HardwareReport;
-use finstack_stack::logger::{segment_file, LoggerReport, RecordedMessage};
+use finstack_stack::logger::LoggerReport;
 use finstack_stack::plant::PlantReport;
 use finstack_stack::sentinel::{self, SentinelReport};
 use finstack_stack::valve_driver::ValveReport;
@@ -69,7 +70,7 @@ struct MergedSegments {
 fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
     // A logger killed in the middle of a checkpoint leaves a segment cut short, and no
     // restarted logger may have come to repair it: repair every one before reading.
-    for path in finstack_stack::logger::recording_segments(dir) {
+    for path in finstack_data::recording::recording_segments(dir) {
         if let Err(e) = finstack_stack::logger::repair_segment(&path) {
             eprintln!("finstack: warning: cannot repair {}: {e}", path.display());
         }
@@ -79,7 +80,7 @@ fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
     // counts put what it missed in the tail.
     let mut segments = Vec::new();
     let mut notes = Vec::new();
-    let count = finstack_stack::logger::recording_segments(dir).len().max(1);
+    let count = finstack_data::recording::recording_segments(dir).len().max(1);
     for n in 0..count as u32 {
         let path = dir.join(segment_file("logger", "json", n));
         if path.exists() {
@@ -473,7 +474,7 @@ fn merge_in(
     let recording = if events.is_empty() {
         let hold = u64::from(finstack_wire::samples::command_flags::HOLD);
         let mut kept = Vec::new();
-        finstack_stack::logger::for_each_recorded(
+        finstack_data::recording::for_each_recorded(
             dir,
             |channel| channel.ends_with("/stall") || channel.ends_with("/telemetry"),
             |m| {
@@ -484,7 +485,7 @@ fn merge_in(
         );
         kept
     } else {
-        finstack_stack::logger::read_run_recording(dir)
+        finstack_data::recording::read_run_recording(dir)
     };
     let steps = Reference::from(&cfg.reference).steps();
     let fin_tracking = |fin: Option<u32>| -> Result<(u64, TrackingFigures), RunError> {

@@ -18,9 +18,9 @@ use zenoh::Wait;
 use finstack_data::trajectory::TRAJECTORY_HEADER;
 use finstack_rt::latency::{LatencyFigures, LatencyHistogram};
 use finstack_rt::{now_ns, termination_requested};
-use finstack_stack::logger::{epoch_offset_ns, fin_channel, json_schema, Recordable};
 use finstack_view::top::{TopError, TopState};
 use finstack_wire::ipc::TopicSample;
+use finstack_wire::recording::{epoch_offset_ns, fin_channel, json_schema, Recordable};
 use finstack_wire::samples::{
     command_flags, control_commands, CommandSample, ControlReply, ControlSample, StallSample, StateSample,
     TelemetrySample, ValveSample,
@@ -362,7 +362,7 @@ pub fn swap(
         command: control_commands::FOLLOW_SOURCE,
         source_id: to,
     };
-    let payload = finstack_stack::logger::encode_message(&request);
+    let payload = finstack_wire::recording::encode_message(&request);
     let no_answer = || RemoteError::NoAnswer { fin, endpoint: ep.to_string(), timeout };
     while Instant::now() < end {
         // Ask once the bridge is connected; a query nobody can answer yet ends without replies.

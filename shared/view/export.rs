@@ -268,7 +268,7 @@ fn schema_columns(channel: &mcap::Channel) -> Result<Vec<String>, ExportError> {
 /// files written, sorted. Existing files of those names are replaced.
 pub fn export_csv(run_dir: &Path) -> Result<Vec<PathBuf>, ExportError> {
     let mut outputs = Outputs { dir: run_dir, by_channel: BTreeMap::new(), file_owner: BTreeMap::new() };
-    let mut files = finstack_stack::logger::recording_segments(run_dir);
+    let mut files = finstack_data::recording::recording_segments(run_dir);
     if files.is_empty() {
         files.push(run_dir.join(RECORDING_FILE)); // reported as missing below
     }

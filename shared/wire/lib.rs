@@ -2,5 +2,6 @@
 //! that carry them, and the Zenoh keys that carry them across machines.
 
 pub mod ipc;
+pub mod recording;
 pub mod samples;
 pub mod zenoh;

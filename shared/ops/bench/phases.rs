@@ -118,7 +118,7 @@ fn write_baseline_files(dir: &Path, pair: u32, base: &BaselineResult) -> Result<
     }
     let hlog = dir.join("wake.hlog");
     let comment = format!("finstack bench pair {pair}: platform baseline wake (ns), 1 s intervals");
-    let offset = finstack_stack::logger::epoch_offset_ns();
+    let offset = finstack_wire::recording::epoch_offset_ns();
     finstack_rt::latency::write_interval_log(&hlog, &base.samples, offset, &comment).map_err(|e| out_err(&hlog, e))
 }
 

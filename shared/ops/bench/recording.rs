@@ -7,8 +7,9 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use super::{out_err, BenchError};
+use finstack_data::recording::for_each_recorded;
 use finstack_rt::latency::LatencyHistogram;
-use finstack_stack::logger::{epoch_offset_ns, for_each_recorded};
+use finstack_wire::recording::epoch_offset_ns;
 use finstack_wire::samples::valve_flags::FROM_COMMAND;
 
 /// One `<measure>.hlog` (1 s interval histograms) per stack measure of the run in `run_dir`.

@@ -152,7 +152,7 @@ impl RunData {
         let bench: Option<serde_json::Value> =
             optional(dir, "bench.json", |p| serde_json::from_str(&read_text(p)?).map_err(|e| parse_err(p, e)))?;
         let mut telemetry: BTreeMap<String, Vec<CycleResponse>> = BTreeMap::new();
-        for path in finstack_stack::logger::recording_segments(dir) {
+        for path in finstack_data::recording::recording_segments(dir) {
             for (topic, cycles) in read_telemetry(&path)? {
                 telemetry.entry(topic).or_default().extend(cycles);
             }
@@ -214,7 +214,7 @@ impl RunData {
 fn read_trajectory_segments(dir: &Path) -> Result<Option<Vec<TrajectoryRow>>, ReportError> {
     let mut trajectory: Option<Vec<TrajectoryRow>> = None;
     for n in 0.. {
-        let name = finstack_stack::logger::segment_file("trajectory", "csv", n);
+        let name = finstack_data::recording::segment_file("trajectory", "csv", n);
         let Some(rows) = optional(dir, &name, |p| {
             let file = std::fs::File::open(p).map_err(|source| ReportError::Read { path: p.to_path_buf(), source })?;
             read_trajectory(BufReader::new(file)).map_err(|e| parse_err(p, e))

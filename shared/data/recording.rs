@@ -1,0 +1,100 @@
+//! Reading a run's recording: its segments (`recording.mcap`, `recording.1.mcap`, …) and
+//! their messages, for the merge, the report, the export, the bench and the tests. The file
+//! is mapped and scanned, so a long run's recording is read in the memory of what the caller
+//! keeps.
+
+use std::path::{Path, PathBuf};
+
+/// The file name of `stem.ext` in segment `n`: `stem.ext` for 0, `stem.n.ext` after that.
+pub fn segment_file(stem: &str, ext: &str, n: u32) -> String {
+    if n == 0 {
+        format!("{stem}.{ext}")
+    } else {
+        format!("{stem}.{n}.{ext}")
+    }
+}
+
+/// The first segment number whose recording does not exist yet in `dir`.
+pub fn next_segment(dir: &Path) -> u32 {
+    (0..).find(|n| !dir.join(segment_file("recording", "mcap", *n)).exists()).unwrap_or(0)
+}
+
+/// Whether `bytes` is a finished MCAP file (magic at both ends and a readable footer).
+pub fn is_finished_mcap(bytes: &[u8]) -> bool {
+    mcap::read::footer(bytes).is_ok()
+}
+
+/// One recorded message: the topic (last component of the channel, e.g. `telemetry`) and its
+/// JSON payload.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedMessage {
+    /// `state`, `command`, `valve` or `telemetry`.
+    pub topic: String,
+    /// The fin of a `/fin/<id>/<topic>` channel (`None` for the host's channels).
+    pub fin: Option<u32>,
+    /// The sample as recorded.
+    pub value: serde_json::Value,
+}
+
+impl RecordedMessage {
+    /// An unsigned integer field (0 when absent).
+    pub fn u64(&self, field: &str) -> u64 {
+        self.value.get(field).and_then(serde_json::Value::as_u64).unwrap_or(0)
+    }
+}
+
+/// Every message of the MCAP file at `path`, in file order. Reading stops at the first
+/// unreadable record (the partial chunk of a logger killed during a checkpoint's write). A
+/// missing or unreadable file gives nothing.
+pub fn read_recording(path: &Path) -> Vec<RecordedMessage> {
+    let mut all = Vec::new();
+    for_each_message(path, &|_| true, &mut |m| all.push(m));
+    all
+}
+
+/// Calls `f` with each message of the MCAP file at `path` whose channel topic `keep` admits,
+/// in file order, as [`read_recording`] reads them. The file is mapped, not read into memory,
+/// and a payload is parsed only for a channel `keep` admits: a long run's recording of many
+/// fins (GBs) is scanned in the memory of what `f` keeps.
+fn for_each_message(path: &Path, keep: &dyn Fn(&str) -> bool, f: &mut dyn FnMut(RecordedMessage)) {
+    let Ok(file) = std::fs::File::open(path) else { return };
+    // SAFETY: a recording is read after its logger has stopped writing it (the run's merge,
+    // the bench, the tests); a file truncated while mapped would fault, not be misread.
+    let Ok(bytes) = (unsafe { memmap2::Mmap::map(&file) }) else { return };
+    let Ok(stream) = mcap::MessageStream::new(&bytes) else { return };
+    for msg in stream.map_while(Result::ok) {
+        let channel = &msg.channel.topic;
+        if !keep(channel) {
+            continue;
+        }
+        let topic = channel.rsplit('/').next().unwrap_or_default().to_string();
+        let fin = channel.strip_prefix("/fin/").and_then(|r| r.split('/').next()).and_then(|id| id.parse().ok());
+        if let Ok(value) = serde_json::from_slice(&msg.data) {
+            f(RecordedMessage { topic, fin, value });
+        }
+    }
+}
+
+/// The recording files of a run directory, segment 0 first: `recording.mcap`,
+/// `recording.1.mcap`, … (every segment that exists, up to the first missing number).
+pub fn recording_segments(dir: &Path) -> Vec<PathBuf> {
+    (0..).map(|n| dir.join(segment_file("recording", "mcap", n))).take_while(|p| p.is_file()).collect()
+}
+
+/// Every message of every segment of the run in `dir`, segment by segment in file order. A
+/// sample that two segments both hold (a restarted logger is handed the last sample of
+/// each topic again) appears twice.
+pub fn read_run_recording(dir: &Path) -> Vec<RecordedMessage> {
+    let mut all = Vec::new();
+    for_each_recorded(dir, |_| true, |m| all.push(m));
+    all
+}
+
+/// Calls `f` with every message of the run in `dir` (every segment, in the order of
+/// [`read_run_recording`]) on a channel whose MCAP topic (`/fin/<id>/<topic>`,
+/// `/host/<core>/<topic>`) `keep` admits; the others are skipped unparsed.
+pub fn for_each_recorded(dir: &Path, keep: impl Fn(&str) -> bool, mut f: impl FnMut(RecordedMessage)) {
+    for path in recording_segments(dir) {
+        for_each_message(&path, &keep, &mut f);
+    }
+}

@@ -1,0 +1,108 @@
+//! How a sample is recorded: its MCAP channel, its payload encoding and its schema, the
+//! same for the logger, the bridge and the remote recorder (readers are in
+//! `finstack_data::recording`).
+
+use serde::Serialize;
+
+use finstack_rt::now_ns;
+
+use crate::ipc::TopicSample;
+use crate::samples::{CommandSample, StallSample, StateSample, TelemetrySample, ValveSample};
+
+/// How a sample type is recorded.
+pub trait Recordable: TopicSample + Serialize {
+    /// Per-source sequence number.
+    fn seq(&self) -> u64;
+    /// Producer id.
+    fn source_id(&self) -> u32;
+    /// The sample's own CLOCK_MONOTONIC timestamp (publish or measurement time), ns.
+    fn stamp_ns(&self) -> u64;
+}
+
+/// Implements [`Recordable`] from the name of a sample's timestamp field.
+macro_rules! recordable {
+    ($($ty:ty => $stamp:ident),* $(,)?) => {$(
+        impl Recordable for $ty {
+            fn seq(&self) -> u64 {
+                self.seq
+            }
+            fn source_id(&self) -> u32 {
+                self.source_id
+            }
+            fn stamp_ns(&self) -> u64 {
+                self.$stamp
+            }
+        }
+    )*};
+}
+
+recordable! {
+    StateSample => sample_time_ns,
+    CommandSample => written_ns,
+    ValveSample => applied_ns,
+    TelemetrySample => publish_ns,
+}
+
+impl Recordable for StallSample {
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn source_id(&self) -> u32 {
+        self.source_id
+    }
+    fn stamp_ns(&self) -> u64 {
+        self.release_ns + self.late_ns
+    }
+}
+
+/// `host/<core>/steal` in the recording: a core's steal time, sampled once a second from
+/// `/proc/stat` by the logger (one-tick resolution; supporting evidence for the sentinels).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct StealSample {
+    /// Per-core sequence number.
+    pub seq: u64,
+    /// When it was read, CLOCK_MONOTONIC ns.
+    pub sample_ns: u64,
+    /// Steal time since the logger started, ns.
+    pub steal_ns: u64,
+    /// Steal time since the previous sample, ns.
+    pub interval_steal_ns: u64,
+    /// The core.
+    pub core: u32,
+    /// Producer id: the core again.
+    pub source_id: u32,
+}
+
+/// The payload of `sample`'s MCAP message: its JSON (serde field names; a non-finite float
+/// is `null`). The bridge publishes the same bytes on Zenoh.
+pub fn encode_message<T: Serialize>(sample: &T) -> Vec<u8> {
+    serde_json::to_vec(sample).expect("samples serialise")
+}
+
+/// The MCAP channel (topic) of a fin's topic: `/fin/<id>/<topic>`.
+pub fn fin_channel(fin: u32, topic: &str) -> String {
+    format!("/fin/{fin}/{topic}")
+}
+
+/// A JSON schema for `T`, derived from the fields of its serialised default (integers and
+/// numbers), titled with the topic.
+pub fn json_schema<T: Serialize + Default>(topic: &str) -> serde_json::Value {
+    let sample = serde_json::to_value(T::default()).expect("samples serialise");
+    let mut properties = serde_json::Map::new();
+    for (name, value) in sample.as_object().expect("samples are structs") {
+        let ty = if value.is_f64() { "number" } else { "integer" };
+        properties.insert(name.clone(), serde_json::json!({ "type": ty }));
+    }
+    serde_json::json!({
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": format!("finstack {topic}"),
+        "type": "object",
+        "properties": properties,
+    })
+}
+
+/// UNIX-epoch time minus CLOCK_MONOTONIC, ns: converts monotonic stamps to wall time.
+pub fn epoch_offset_ns() -> u64 {
+    let wall = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+    wall.saturating_sub(now_ns())
+}
