@@ -87,7 +87,7 @@ fn a_hog_of_the_core_is_the_platform_s_and_a_stall_of_the_controller_the_stack_s
         raw["deadline"]["misses"].as_u64().unwrap()
     );
     // the run table shows the causes
-    let table = summary.table();
+    let table = finstack::view::summary_text::run_table(&summary);
     // (a stack miss says "[stack]", or "[stack: its core stalled only …]" when the noisy host
     // stalled the core a little at the same time)
     assert!(table.contains("[platform: core") && table.contains("[stack"), "{table}");

@@ -134,7 +134,7 @@ fn a_step_report_leads_with_the_step_table_not_max_r() {
     let dir = tempfile::tempdir().unwrap();
     sim(&config("paper-step.toml"), dir.path());
     let summary = RunSummary::read(&dir.path().join("summary.json")).unwrap();
-    let text = summary.tracking_text();
+    let text = finstack::view::summary_text::tracking_text(&summary);
     let first_step = text.find("step at").expect("the steps are printed");
     let max_r = text.find("max |r|").expect("max |r| still there, after the steps");
     assert!(first_step < max_r, "the steps lead:\n{text}");
@@ -154,7 +154,9 @@ fn a_run_shorter_than_1_s_says_there_is_no_data_after_1_s() {
     let printed = run_ok(finstack(&["sim", "--config"]).arg(&cfg_path).arg("--out").arg(&out));
     let summary = RunSummary::read(&out.join("summary.json")).unwrap();
     assert_eq!(summary.tracking.cycles_after_1s, Some(0));
-    for text in [summary.tracking_text(), String::from_utf8_lossy(&printed.stdout).into_owned()] {
+    for text in
+        [finstack::view::summary_text::tracking_text(&summary), String::from_utf8_lossy(&printed.stdout).into_owned()]
+    {
         assert!(text.contains("no measured cycle after 1 s"), "{text}");
         assert!(!text.contains("max |r| after 1 s = 0.0000"), "{text}");
     }
@@ -163,7 +165,7 @@ fn a_run_shorter_than_1_s_says_there_is_no_data_after_1_s() {
     // a full-length run still prints its figures
     let full = dir.path().join("full");
     sim(&config("paper-sine.toml"), &full);
-    let t = RunSummary::read(&full.join("summary.json")).unwrap().tracking_text();
+    let t = finstack::view::summary_text::tracking_text(&RunSummary::read(&full.join("summary.json")).unwrap());
     assert!(t.contains("max |r| after 1 s = ") && !t.contains("no data"), "{t}");
 }
 

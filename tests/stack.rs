@@ -125,7 +125,10 @@ fn check_lockstep_run(cfg: &Path, tag: &str) {
             platform.rt_loops.get(name).unwrap_or_else(|| panic!("{name}'s loop allocations: {:?}", platform.rt_loops));
         assert!(a.own().is_zero(), "{name}'s loop called the system allocator itself: {a:?}");
     }
-    assert!(summary.table().contains("RT loop allocations/frees: controller 0/0"), "the run table prints them");
+    assert!(
+        finstack::view::summary_text::run_table(&summary).contains("RT loop allocations/frees: controller 0/0"),
+        "the run table prints them"
+    );
     assert!(!platform.host.kernel_release.is_empty());
 
     // Nothing of this stack is left in shared memory.

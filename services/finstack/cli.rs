@@ -299,80 +299,6 @@ fn prepare_out_dir(out: &std::path::Path) -> Result<(), ExitCode> {
     result.map_err(|e| usage_error(&format!("--out {}: cannot write the run directory: {e}", out.display())))
 }
 
-/// A fault plan must fit the run: every step within `duration_s`, and a restart only of a
-/// process the plan stopped before.
-fn check_fault_plan(cfg: &Config, faults: &[finstack::ops::faults::Fault]) -> Result<(), ExitCode> {
-    use finstack::ops::faults::FaultAction;
-    let mut plan = faults.to_vec();
-    plan.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
-    let mut stopped: Vec<&str> = Vec::new();
-    for f in &plan {
-        let fins = cfg.fin_ids();
-        if let Some(fin) = f.fin.filter(|id| !fins.contains(id)) {
-            return Err(usage_error(&format!(
-                "--fault {f}: fin {fin} is not one of this stack's fins {}..={}",
-                fins[0],
-                fins[fins.len() - 1]
-            )));
-        }
-        if f.at_s > cfg.loop_.duration_s {
-            return Err(usage_error(&format!(
-                "--fault {f}: at {} s lies beyond the run (loop.duration_s = {} s)",
-                f.at_s, cfg.loop_.duration_s
-            )));
-        }
-        match f.action {
-            FaultAction::Hog => {
-                let cores = std::thread::available_parallelism().map_or(1, usize::from);
-                if f.core.is_some_and(|c| c >= cores) {
-                    return Err(usage_error(&format!("--fault {f}: this machine has cores 0..={}", cores - 1)));
-                }
-            }
-            FaultAction::Stall => {}
-            FaultAction::Kill | FaultAction::Term => stopped.push(f.process),
-            FaultAction::Unplug => stopped.push("fin-hw (unplugged)"),
-            FaultAction::Replug => match stopped.iter().position(|p| *p == "fin-hw (unplugged)") {
-                Some(i) => {
-                    stopped.remove(i);
-                }
-                None => {
-                    return Err(usage_error(&format!("--fault {f}: replugs without an earlier unplug in the plan")))
-                }
-            },
-            FaultAction::Restart => match stopped.iter().position(|p| *p == f.process) {
-                Some(i) => {
-                    stopped.remove(i);
-                }
-                None => {
-                    return Err(usage_error(&format!(
-                        "--fault {f}: restarts {} without an earlier kill or term of it in the plan",
-                        f.process
-                    )))
-                }
-            },
-        }
-    }
-    Ok(())
-}
-
-/// A fault plan must name only processes that the run starts.
-fn check_plant_plan(
-    plant: finstack::ops::launcher::PlantSource,
-    faults: &[finstack::ops::faults::Fault],
-) -> Result<(), ExitCode> {
-    for f in faults {
-        let missing = match f.process {
-            "fin-hw" => !plant.has_hardware(),
-            "fin-plant" => !plant.has_emulator(),
-            _ => false,
-        };
-        if missing {
-            return Err(usage_error(&format!("--fault {f}: this run has no {} (see --plant)", f.process)));
-        }
-    }
-    Ok(())
-}
-
 /// A bad config: one line naming every broken rule (`finstack check` lists them instead).
 fn report_config_error(e: ConfigError) -> ExitCode {
     match &e {
@@ -439,7 +365,7 @@ pub fn main() -> ExitCode {
             prepare_out_dir(&out)?;
             let summary = finstack::data::sim_dir::write(&cfg, &out, |_, _| {})
                 .map_err(|e| failure(format!("writing {}: {e}", out.display())))?;
-            print!("{}", summary.tracking_text());
+            print!("{}", finstack::view::summary_text::tracking_text(&summary));
             if !no_report {
                 report(&out)?;
             }
@@ -449,8 +375,12 @@ pub fn main() -> ExitCode {
         Cmd::Report { dir } => report(&dir),
         Cmd::Run { cfg, out, fins, per_fin_processes, quiet, no_report, faults, keep_going, plant, bridge } => {
             load_fins(&cfg, fins).and_then(|cfg| {
-                check_fault_plan(&cfg, &faults)?;
-                check_plant_plan(plant, &faults)?;
+                let runs = |process: &str| match process {
+                    "fin-hw" => plant.has_hardware(),
+                    "fin-plant" => plant.has_emulator(),
+                    _ => true,
+                };
+                finstack::ops::faults::check_plan(&cfg, &faults, runs).map_err(|e| usage_error(&e.to_string()))?;
                 let bridge = bridge.bridge_args().map_err(|e| usage_error(&e.to_string()))?;
                 if let Some(f) = faults.iter().find(|f| f.process == "fin-bridge" && bridge.is_none()) {
                     return Err(usage_error(&format!("--fault {f}: this run has no fin-bridge (see --bridge)")));
@@ -474,7 +404,7 @@ pub fn main() -> ExitCode {
                     | finstack::ops::launcher::RunError::Config { .. } => usage_error(&e.to_string()),
                     other => failure(other),
                 })?;
-                print!("{}", summary.table());
+                print!("{}", finstack::view::summary_text::run_table(&summary));
                 let errors = summary.recording_errors();
                 if let Some(first) = errors.first() {
                     // Not all of the run reached the disk: the whole summary goes to stdout, and

@@ -48,6 +48,7 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
+use finstack_config::Config;
 use finstack_data::recording::RecordedMessage;
 use finstack_wire::samples::{command_flags, valve_flags};
 
@@ -363,3 +364,110 @@ pub fn classify_stalls(reactions: &mut [FaultReaction], events: &[FaultEvent], d
         }
     }
 }
+
+/// Why a fault plan does not fit its run (a usage error: `finstack run` exits 2 with it).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlanError {
+    /// The fault names a fin the stack does not drive.
+    #[error("--fault {fault}: fin {fin} is not one of this stack's fins {first}..={last}")]
+    NotOurFin {
+        /// The fault as written.
+        fault: String,
+        /// The fin it names.
+        fin: u32,
+        /// The stack's first fin.
+        first: u32,
+        /// The stack's last fin.
+        last: u32,
+    },
+    /// The fault comes after the run has ended.
+    #[error("--fault {fault}: at {at_s} s lies beyond the run (loop.duration_s = {duration_s} s)")]
+    BeyondRun {
+        /// The fault as written.
+        fault: String,
+        /// When it is planned, s.
+        at_s: f64,
+        /// The run's length, s.
+        duration_s: f64,
+    },
+    /// A hog on a core this machine does not have.
+    #[error("--fault {fault}: this machine has cores 0..={last_core}")]
+    NoSuchCore {
+        /// The fault as written.
+        fault: String,
+        /// The machine's last core.
+        last_core: usize,
+    },
+    /// A replug with no unplug before it.
+    #[error("--fault {fault}: replugs without an earlier unplug in the plan")]
+    ReplugWithoutUnplug {
+        /// The fault as written.
+        fault: String,
+    },
+    /// A restart of a process the plan did not stop.
+    #[error("--fault {fault}: restarts {process} without an earlier kill or term of it in the plan")]
+    RestartWithoutStop {
+        /// The fault as written.
+        fault: String,
+        /// The process.
+        process: &'static str,
+    },
+    /// The fault names a process this run does not start.
+    #[error("--fault {fault}: this run has no {process} (see --plant)")]
+    NoSuchProcess {
+        /// The fault as written.
+        fault: String,
+        /// The process.
+        process: &'static str,
+    },
+}
+
+/// Checks that a fault plan fits its run: every step within `loop.duration_s` and on one of
+/// the stack's fins, a hog on a core this machine has, a restart only of a process the plan
+/// stopped before (a replug only after an unplug), and only processes the run starts
+/// (`runs("fin-hw")`, `runs("fin-plant")`: the plant source decides).
+pub fn check_plan(cfg: &Config, faults: &[Fault], runs: impl Fn(&str) -> bool) -> Result<(), PlanError> {
+    let mut plan = faults.to_vec();
+    plan.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
+    let fins = cfg.fin_ids();
+    let mut stopped: Vec<&str> = Vec::new();
+    for f in &plan {
+        let fault = f.to_string();
+        if let Some(fin) = f.fin.filter(|id| !fins.contains(id)) {
+            return Err(PlanError::NotOurFin { fault, fin, first: fins[0], last: fins[fins.len() - 1] });
+        }
+        if f.at_s > cfg.loop_.duration_s {
+            return Err(PlanError::BeyondRun { fault, at_s: f.at_s, duration_s: cfg.loop_.duration_s });
+        }
+        match f.action {
+            FaultAction::Hog => {
+                let cores = std::thread::available_parallelism().map_or(1, usize::from);
+                if f.core.is_some_and(|c| c >= cores) {
+                    return Err(PlanError::NoSuchCore { fault, last_core: cores - 1 });
+                }
+            }
+            FaultAction::Stall => {}
+            FaultAction::Kill | FaultAction::Term => stopped.push(f.process),
+            FaultAction::Unplug => stopped.push(UNPLUGGED),
+            FaultAction::Replug => match stopped.iter().position(|p| *p == UNPLUGGED) {
+                Some(i) => {
+                    stopped.remove(i);
+                }
+                None => return Err(PlanError::ReplugWithoutUnplug { fault }),
+            },
+            FaultAction::Restart => match stopped.iter().position(|p| *p == f.process) {
+                Some(i) => {
+                    stopped.remove(i);
+                }
+                None => return Err(PlanError::RestartWithoutStop { fault, process: f.process }),
+            },
+        }
+    }
+    if let Some(f) = faults.iter().find(|f| matches!(f.process, "fin-hw" | "fin-plant") && !runs(f.process)) {
+        return Err(PlanError::NoSuchProcess { fault: f.to_string(), process: f.process });
+    }
+    Ok(())
+}
+
+/// What an unplug stops, in [`check_plan`]'s list of stopped processes.
+const UNPLUGGED: &str = "fin-hw (unplugged)";

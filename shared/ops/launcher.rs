@@ -11,7 +11,7 @@
 
 use std::io::{BufRead, BufReader};
 use std::os::fd::RawFd;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -20,6 +20,8 @@ use crate::child::{self, Signal, Stopped, Target};
 use crate::faults::{Fault, FaultAction, FaultEvent};
 use crate::progress::Progress;
 use crate::run_dir::{remove_previous_results, PrintedReports};
+use crate::run_error::output_err;
+pub use crate::run_error::RunError;
 use finstack_config::Config;
 use finstack_data::summary::RunSummary;
 use finstack_rt::termination_requested;
@@ -53,68 +55,6 @@ impl PlantSource {
     pub fn has_emulator(self) -> bool {
         self != PlantSource::Hardware
     }
-}
-
-/// Why a run failed.
-#[derive(Debug, thiserror::Error)]
-pub enum RunError {
-    /// Another stack owns the fin (or its claim file is unusable): nothing was started.
-    #[error(transparent)]
-    Claim(#[from] finstack_stack::claim::ClaimError),
-    /// `[rt] require_rt = true` and the machine will refuse part of the real-time set-up:
-    /// nothing was started.
-    #[error("rt.require_rt = true, but {0}")]
-    RtRequired(String),
-    /// The config does not fit the chosen state source (exit 2): nothing was started.
-    #[error("invalid config for --plant {plant}: {error}")]
-    Config {
-        /// `hardware` or `both`.
-        plant: &'static str,
-        /// The field, value and rule.
-        error: finstack_config::FieldError,
-    },
-    /// The device of `[hardware]` does not answer: nothing was started.
-    #[error("the device {device} is unreachable: {why}; nothing was started")]
-    DeviceUnreachable {
-        /// Backend, address, unit.
-        device: String,
-        /// What failed.
-        why: finstack_stack::device::DeviceError,
-    },
-    /// A binary could not be started.
-    #[error("cannot start {process} ({path}): {source}")]
-    Spawn {
-        /// Process name.
-        process: String,
-        /// Binary path.
-        path: PathBuf,
-        /// OS error.
-        source: std::io::Error,
-    },
-    /// A process did not become ready.
-    #[error("{process} did not become ready: {why}")]
-    NotReady {
-        /// Process name.
-        process: String,
-        /// What happened instead.
-        why: String,
-    },
-    /// A process exited while the run was going on.
-    #[error("{process} exited unexpectedly ({status}); the stack was stopped and the valves vented")]
-    UnexpectedExit {
-        /// Process name.
-        process: String,
-        /// Its exit status.
-        status: String,
-    },
-    /// The results could not be read or written.
-    #[error("run directory {path}: {detail}")]
-    Output {
-        /// The file.
-        path: PathBuf,
-        /// What went wrong.
-        detail: String,
-    },
 }
 
 /// Where and how to run.
@@ -171,12 +111,6 @@ struct Launch<'a> {
     /// Several fins with a hardware driver: each device's fins (`fin-hw --fin <its first>`
     /// serves them, its results in that fin's `fins/<id>/`).
     hardware_devices: Vec<Vec<u32>>,
-}
-
-/// `RunError::Output` for `path`: the one way the launcher and the merge name a run-directory
-/// file they could not read or write.
-pub(crate) fn output_err(path: &Path, e: impl std::fmt::Display) -> RunError {
-    RunError::Output { path: path.to_path_buf(), detail: e.to_string() }
 }
 
 impl Launch<'_> {

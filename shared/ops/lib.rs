@@ -11,4 +11,5 @@ pub mod merge;
 pub mod progress;
 pub mod remote;
 pub mod run_dir;
+pub mod run_error;
 pub mod swap;

@@ -7,7 +7,7 @@ use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
 use crate::faults::{Fault, FaultAction, FaultEvent};
-use crate::launcher::{output_err, RunError};
+use crate::run_error::{output_err, RunError};
 use finstack_config::Config;
 use finstack_data::attribution::{attribute_all, ByCause, Cause, CoreStalls};
 use finstack_data::recording::{segment_file, RecordedMessage};

@@ -3,4 +3,5 @@
 pub mod export;
 pub mod plot;
 pub mod report;
+pub mod summary_text;
 pub mod top;

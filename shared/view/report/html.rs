@@ -281,7 +281,11 @@ fn deadline_html(run: &RunData) -> String {
         ("… the platform's (its core stalled too)", d.by_cause.platform.to_string()),
         ("skipped periods", d.skipped_periods.to_string()),
     ];
-    let mut s = format!("<h2>Deadline</h2>\n<p>{}</p>\n{}", esc(&d.headline(cycles)), kv_table(&rows));
+    let mut s = format!(
+        "<h2>Deadline</h2>\n<p>{}</p>\n{}",
+        esc(&crate::summary_text::deadline_headline(d, cycles)),
+        kv_table(&rows)
+    );
     if !d.sentinels.is_empty() {
         let headers = ["core", "stalls", "longest (µs)", "total (µs)", "steal (µs)", "from"];
         let rows: Vec<Vec<String>> = d

@@ -36,14 +36,16 @@ use finstack_wire::ipc::IpcError;
 
 mod feed;
 mod model;
+mod panel;
 mod rows;
 mod terminal;
 mod view;
 
 pub use feed::TopFeeds;
 pub use model::{FinView, Mode, TopState, WindowFigures, HISTORY_POINTS, HISTORY_STEP_NS, WINDOW_NS};
+pub use panel::{sparkline_levels, SPARK_BARS};
 pub use rows::{focus_fin, heat_cells, HEAT_COLUMN_NS};
-pub use view::{header_line, render, render_to_buffer, render_to_string, sparkline_levels, QUIT_HINT, SPARK_BARS};
+pub use view::{header_line, render, render_to_buffer, render_to_string, QUIT_HINT};
 
 /// Shortest accepted refresh interval.
 pub const MIN_REFRESH: Duration = Duration::from_millis(10);

@@ -11,7 +11,7 @@ use ratatui::widgets::{Block, Paragraph, Sparkline};
 use ratatui::Frame;
 
 use super::model::{FinView, Mode, TopState, HISTORY_STEP_NS};
-use super::view::{mode_color, render_fin, sparkline_levels, PANEL_HEIGHT, SPARK_BARS, SPARK_SCALE};
+use super::panel::{mode_color, render_fin, sparkline_levels, PANEL_HEIGHT, SPARK_BARS, SPARK_SCALE};
 use crate::plot::wave_color;
 
 /// Release time covered by one heat-map cell and one sparkline column of a fin row: 250 ms in
