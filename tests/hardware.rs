@@ -1,3 +1,4 @@
+// Long file: every scenario of the hardware driver against the device simulator (swap, unplug, guards, restart, twelve fins) shares one set-up.
 //! The hardware driver `fin-hw` against a device simulator: real Modbus/TCP on loopback to an
 //! independent Modbus implementation (PyPI pymodbus, `tests/device_sim.py`) that runs the fin
 //! model behind the register map of `[hardware]`, for one fin or for twelve on two devices.

@@ -1,3 +1,4 @@
+// Long file: the `[hardware]` section is one schema with its per-fin map and the rules that check them.
 //! `[hardware]`: the hardware driver `fin-hw` and the devices behind it, with the per-fin map.
 //!
 //! Each fin of the stack has a device (an address and a Modbus unit id) and its channels on
@@ -22,7 +23,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::validate::Validator;
+use crate::validator::Validator;
 use crate::{FieldError, LoopConfig};
 
 /// The channels of one fin on its device: the position input and the two valve outputs.

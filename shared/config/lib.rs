@@ -22,6 +22,7 @@ mod error;
 mod hardware;
 mod sections;
 mod validate;
+mod validator;
 
 pub use error::{ConfigError, FieldError};
 pub use finstack_model::params::{AdrcGains, Discretization, FinParams, FnSpec, Wave, STEP_TIME_EPS_S};

@@ -1,7 +1,8 @@
 //! The rules of DESIGN.md §6: [`Config::validate`] collects every broken one.
 
 use crate::hardware;
-use crate::{Config, ConfigError, FieldError, ReferenceConfig, MAX_DURATION_S, MAX_FINS, MAX_PREFIX_LEN, MIN_PERIOD_S};
+use crate::validator::Validator;
+use crate::{Config, ConfigError, ReferenceConfig, MAX_DURATION_S, MAX_FINS, MAX_PREFIX_LEN, MIN_PERIOD_S};
 
 impl Config {
     /// Checks every rule of DESIGN.md §6 and returns all broken ones.
@@ -192,45 +193,6 @@ fn check_steps(v: &mut Validator, steps: &[[f64; 2]]) {
                 &steps[i][0].to_string(),
                 &format!("step times must be strictly increasing (previous is {})", steps[i - 1][0]),
             );
-        }
-    }
-}
-
-/// Collects broken rules (the hardware section's checks add theirs).
-#[derive(Default)]
-pub(crate) struct Validator {
-    pub(crate) errors: Vec<FieldError>,
-}
-
-impl Validator {
-    pub(crate) fn push(&mut self, field: &str, value: &str, rule: &str) {
-        self.errors.push(FieldError { field: field.into(), value: value.into(), rule: rule.into() });
-    }
-
-    /// Records an error and returns false when `value` is NaN or infinite.
-    pub(crate) fn finite(&mut self, field: &str, value: f64) -> bool {
-        if value.is_finite() {
-            true
-        } else {
-            self.push(field, &value.to_string(), "must be a finite number");
-            false
-        }
-    }
-
-    /// Checks value > 0; returns whether it is (so that further rules are checked only then).
-    pub(crate) fn positive(&mut self, field: &str, value: f64) -> bool {
-        if self.finite(field, value) && value <= 0.0 {
-            let short = field.rsplit('.').next().unwrap_or(field);
-            self.push(field, &value.to_string(), &format!("must satisfy {short} > 0"));
-            return false;
-        }
-        value.is_finite()
-    }
-
-    pub(crate) fn non_negative(&mut self, field: &str, value: f64) {
-        if self.finite(field, value) && value < 0.0 {
-            let short = field.rsplit('.').next().unwrap_or(field);
-            self.push(field, &value.to_string(), &format!("must satisfy {short} >= 0"));
         }
     }
 }

@@ -1,3 +1,4 @@
+// Long file: one benchmark, the process-to-process hop over iceoryx2 and the baselines it is held against, with its pinger and ponger.
 //! The IPC hop comparison of `finstack bench`: the one-way latency of a command sample
 //! between two processes through iceoryx2 (receiver blocked on the event, and receiver
 //! busy-polling), a Unix domain datagram socket and a pipe.

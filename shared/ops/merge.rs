@@ -1,3 +1,4 @@
+// Long file: one concept, merging the processes' reports into summary.json, whose sections are built side by side.
 //! The run directory after a run: the processes' reports and every logger segment merged
 //! into one `summary.json` (DESIGN.md §6) — recorded and lost samples per topic, the holes
 //! between logger segments, and the tracking figures of the cycles that had a measurement.

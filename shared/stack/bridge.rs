@@ -1,3 +1,4 @@
+// Long file: the Zenoh bridge is one process, its forwarding thread and its guarded control path, which read best together.
 //! `fin-bridge`: the stack on Zenoh (DESIGN.md §8, "Across machines").
 //!
 //! An ordinary iceoryx2 subscriber of every topic of every fin (`cfg.fin_ids()`) and of the

@@ -1,3 +1,4 @@
+// Long file: one RT loop, the hardware driver's, with its phasing, outage and guard rules, which must be read as one.
 //! `fin-hw`: the hardware driver — the plant emulator's place taken by a real device
 //! ([`crate::device`]) behind the same two topics, for every fin the device serves
 //! (one `fin-hw` per device: [`finstack_config::HardwareConfig::devices`]).

@@ -1,3 +1,4 @@
+// Long file: one concept, the iceoryx2 node, services and typed ports every process uses, and their one error type.
 //! The one place where services are opened: every process gets its ports from here, so all
 //! of them agree on names, QoS and payload types (DESIGN.md §2).
 //!
@@ -112,14 +113,13 @@ pub fn topic_service_name<T: TopicSample>(id: u32) -> String {
 
 /// Why an IPC operation failed: one variant per operation, each holding iceoryx2's own error
 /// (all of them `Copy + Eq`, so a caller can match on the cause). Display gives the operation,
-/// the name it was done on and iceoryx2's error by its `Debug` name, as before these were
-/// typed. The transfer variants carry no text, so building one never allocates inside the
+/// the name it was done on and iceoryx2's own `Display` of its error. The transfer variants carry no text, so building one never allocates inside the
 /// real-time loop.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[non_exhaustive]
 pub enum IpcError {
     /// The prefix or node name is not a valid iceoryx2 name.
-    #[error("invalid iceoryx2 name {name:?}: {source:?}")]
+    #[error("invalid iceoryx2 name {name:?}: {source}")]
     InvalidName {
         /// The name.
         name: String,
@@ -127,7 +127,7 @@ pub enum IpcError {
         source: SemanticStringError,
     },
     /// The service name of a topic is not a valid iceoryx2 service name.
-    #[error("invalid iceoryx2 name {name:?}: {source:?}")]
+    #[error("invalid iceoryx2 name {name:?}: {source}")]
     InvalidServiceName {
         /// The service name.
         name: String,
@@ -135,7 +135,7 @@ pub enum IpcError {
         source: ServiceNameError,
     },
     /// The node could not be created.
-    #[error("cannot create iceoryx2 node {node:?}: {source:?}")]
+    #[error("cannot create iceoryx2 node {node:?}: {source}")]
     Node {
         /// Node name.
         node: String,
@@ -143,7 +143,7 @@ pub enum IpcError {
         source: NodeCreationFailure,
     },
     /// The nodes of a prefix could not be listed (the clean-up and single-controller checks).
-    #[error("cannot create iceoryx2 node \"<list {prefix}>\": {source:?}")]
+    #[error("cannot create iceoryx2 node \"<list {prefix}>\": {source}")]
     NodeList {
         /// The iceoryx2 prefix.
         prefix: String,
@@ -152,7 +152,7 @@ pub enum IpcError {
     },
     /// A topic's publish-subscribe service could not be opened or created (e.g. an
     /// incompatible sample layout).
-    #[error("cannot open service {service}: {source:?}")]
+    #[error("cannot open service {service}: {source}")]
     PubSubService {
         /// Service name.
         service: String,
@@ -160,7 +160,7 @@ pub enum IpcError {
         source: PublishSubscribeOpenOrCreateError,
     },
     /// A topic's event service could not be opened or created.
-    #[error("cannot open service {service}: {source:?}")]
+    #[error("cannot open service {service}: {source}")]
     EventService {
         /// Service name.
         service: String,
@@ -168,7 +168,7 @@ pub enum IpcError {
         source: EventOpenOrCreateError,
     },
     /// A publisher could not be created (e.g. the service's publisher slots are taken).
-    #[error("cannot create a publisher on {service}: {source:?}")]
+    #[error("cannot create a publisher on {service}: {source}")]
     Publisher {
         /// Service name.
         service: String,
@@ -176,7 +176,7 @@ pub enum IpcError {
         source: PublisherCreateError,
     },
     /// A subscriber could not be created (e.g. the service's subscriber slots are taken).
-    #[error("cannot create a subscriber on {service}: {source:?}")]
+    #[error("cannot create a subscriber on {service}: {source}")]
     Subscriber {
         /// Service name.
         service: String,
@@ -184,7 +184,7 @@ pub enum IpcError {
         source: SubscriberCreateError,
     },
     /// A notifier could not be created.
-    #[error("cannot create a notifier on {service}: {source:?}")]
+    #[error("cannot create a notifier on {service}: {source}")]
     Notifier {
         /// Service name.
         service: String,
@@ -192,7 +192,7 @@ pub enum IpcError {
         source: NotifierCreateError,
     },
     /// A listener could not be created.
-    #[error("cannot create a listener on {service}: {source:?}")]
+    #[error("cannot create a listener on {service}: {source}")]
     Listener {
         /// Service name.
         service: String,
@@ -200,7 +200,7 @@ pub enum IpcError {
         source: ListenerCreateError,
     },
     /// No shared-memory slot could be loaned for a sample (all loaned, or the segment is full).
-    #[error("loan on the {topic} topic failed")]
+    #[error("loan on the {topic} topic failed: {source}")]
     Loan {
         /// The topic.
         topic: &'static str,
@@ -208,7 +208,7 @@ pub enum IpcError {
         source: LoanError,
     },
     /// A loaned sample could not be sent.
-    #[error("send on the {topic} topic failed")]
+    #[error("send on the {topic} topic failed: {source}")]
     Send {
         /// The topic.
         topic: &'static str,
@@ -216,7 +216,7 @@ pub enum IpcError {
         source: SendError,
     },
     /// The listeners could not be notified.
-    #[error("notify on the {topic} topic failed")]
+    #[error("notify on the {topic} topic failed: {source}")]
     Notify {
         /// The topic.
         topic: &'static str,
@@ -224,7 +224,7 @@ pub enum IpcError {
         source: NotifierNotifyError,
     },
     /// A sample could not be received.
-    #[error("receive on the {topic} topic failed")]
+    #[error("receive on the {topic} topic failed: {source}")]
     Receive {
         /// The topic.
         topic: &'static str,
@@ -232,7 +232,7 @@ pub enum IpcError {
         source: ReceiveError,
     },
     /// Waiting on the topic's listener failed (an interrupting signal is no error).
-    #[error("wait on the {topic} topic failed")]
+    #[error("wait on the {topic} topic failed: {source}")]
     Wait {
         /// The topic.
         topic: &'static str,
@@ -240,7 +240,7 @@ pub enum IpcError {
         source: ListenerWaitError,
     },
     /// A publisher could not connect subscribers that appeared since its last send.
-    #[error("update connections on the {topic} topic failed")]
+    #[error("update connections on the {topic} topic failed: {source}")]
     UpdateConnections {
         /// The topic.
         topic: &'static str,

@@ -1,3 +1,4 @@
+// Long file: one backend, the FINS/UDP frames of a CJ1 PLC in fixed buffers, with the unit tests of its frames.
 //! The OMRON FINS/UDP backend: a CJ1-series PLC with an Ethernet Unit (CJ1W-ETN21, UDP port
 //! 9600), its analog output unit CJ1W-DA08V driving the two valves (as on the paper's rig) and an
 //! analog input unit CJ1W-AD081-V1 reading the position. No PLC program is needed: the driver
