@@ -235,9 +235,8 @@ fn no_crate_has_a_circle_of_modules() {
             all.push(format!("{}: {}", c.display(), circle.join(" -> ")));
         }
     }
-    for root in [repo.join("services/finstack")] {
-        all.extend(circles(&root).into_iter().map(|c| format!("{}: {}", root.display(), c.join(" -> "))));
-    }
+    let cli = repo.join("services/finstack");
+    all.extend(circles(&cli).into_iter().map(|c| format!("{}: {}", cli.display(), c.join(" -> "))));
     assert!(all.is_empty(), "circles:\n{}", all.join("\n"));
 }
 
