@@ -313,7 +313,14 @@ fn the_fins_bench_runs_both_layouts_of_each_fin_count_and_draws_the_growth() {
         let per_cycle = if g.layout == "per-fin" { u64::from(g.fins) } else { 1 };
         let want = 2 * cycles * per_cycle;
         let got = g.response.count;
-        assert!(got.abs_diff(want) * 100 <= want, "{}: {got} responses, about {want} expected", g.kind);
+        // a release the host took the vCPU through is skipped, never replayed (and counted, per
+        // fin in the per-fin layout): those cycles have no response
+        let skipped: u64 = r.phases.iter().filter(|p| p.kind == g.kind).map(|p| p.skipped_periods).sum();
+        assert!(
+            got <= want && (want - got) <= skipped + want / 100,
+            "{}: {got} responses, {want} expected less the {skipped} skipped periods",
+            g.kind
+        );
         assert!(g.compute_per_fin_p50_ns > 0.0, "{}", g.kind);
         // the growth per added fin is against the fewest fins of the same layout
         let fewest = r.fins_growth.iter().find(|f| f.layout == g.layout).unwrap();

@@ -67,6 +67,19 @@ fn each_kind_of_error_prints_one_readable_line_with_its_cause() {
     let e = RunError::Spawn { process: "fin-plant".into(), path: "/nonexistent/fin-plant".into(), source };
     readable(&e, &["fin-plant", "/nonexistent/fin-plant", "No such file or directory"]);
 
+    // the views: a report and an export of a run directory that is not there, `top` of no fin
+    let e = finstack::view::report::write_report(&missing).unwrap_err();
+    readable(&e, &["/nonexistent/finstack.toml"]);
+    let e = finstack::view::export::export_csv(&missing).unwrap_err();
+    readable(&e, &["/nonexistent/finstack.toml", "No such file or directory"]);
+    let e =
+        finstack::view::top::run_top("errtop_", &[], std::time::Duration::from_millis(100), 1, 10_000_000).unwrap_err();
+    readable(&e, &["no fins"]);
+
+    // a bridge namespace with a wildcard
+    let e = finstack::wire::zenoh::Keys::new("lab/*").unwrap_err();
+    readable(&e, &["lab/*", "no wildcards"]);
+
     // a device that fails (the loop's Copy error, by the I/O error's kind)
     let e = DeviceError::Io(std::io::ErrorKind::ConnectionRefused);
     readable(&e, &["I/O error", "refused"]);

@@ -679,6 +679,12 @@ fn twelve_fins_track_through_two_devices_and_one_unplugged_device_holds_its_fin_
         let mut windows = planned_or_platform_windows(&cfg, hw, &events, fin, &stalls);
         windows.extend(stalls.iter().copied());
         let checked = assert_tracks(fin, &tel, &windows);
+        // the plan's unplugs of this fin's device (the platform's outages have windows too)
+        let unplugs = hw
+            .outages
+            .iter()
+            .filter(|o| o.cause.contains("unplugged (fault plan)") && (o.fins.is_empty() || o.fins.contains(&fin)))
+            .count();
         let in_outage: Vec<&serde_json::Value> = tel
             .iter()
             .filter(|t| {
@@ -688,12 +694,12 @@ fn twelve_fins_track_through_two_devices_and_one_unplugged_device_holds_its_fin_
             .collect();
         assert!(!in_outage.is_empty(), "fin {fin}: cycles during the unplug");
         if fin == last {
-            assert_eq!(windows.len(), 1, "fin {fin}: its device's unplug");
+            assert_eq!(unplugs, 1, "fin {fin}: its device's unplug: {:?}", hw.outages);
             for t in &in_outage {
                 assert_ne!(u64_of(t, "flags") & HOLD, 0, "fin {fin} holds while its device is unplugged: {t}");
             }
         } else {
-            assert!(windows.is_empty(), "fin {fin} had no planned outage");
+            assert_eq!(unplugs, 0, "fin {fin} had no planned outage: {:?}", hw.outages);
             assert!(checked as u64 * 10 >= (tel.len() as u64) * 8, "fin {fin}: {checked} cycles checked");
             for t in &in_outage {
                 assert_eq!(

@@ -13,7 +13,7 @@ use std::time::Duration;
 use common::*;
 use finstack::config::Config;
 use finstack::wire::ipc::Ipc;
-use finstack::wire::samples::{CommandSample, TelemetrySample};
+use finstack::wire::samples::{valve_flags, CommandSample, TelemetrySample};
 
 /// Pids of the processes whose name (`/proc/<pid>/comm`) is `comm`.
 fn pids_named(comm: &str) -> Vec<u32> {
@@ -163,14 +163,28 @@ fn samples_of_a_foreign_publisher_never_reach_the_valves_or_the_trajectory() {
     let publishers = logger["topics"]["telemetry"].as_array().map_or(0, Vec::len);
     assert_eq!(publishers, 2, "the recording keeps both publishers' telemetry apart: {}", logger["topics"]);
     // Foreign commands never feed the watchdog, and they never trip it either. The watchdog
-    // trips when the *controller* is silent for `watchdog_periods`; on this VM the host can
-    // deschedule the controller's vCPU that long, and then the controller's own counters show
-    // it (a late wake-up: a miss or a skipped period). Only a trip without such a stall would
-    // be the stranger's doing.
+    // trips when the *controller* is silent for `watchdog_periods`: after the run's last cycle
+    // (the valve driver outlives the controller by the launcher's shutdown, which takes more
+    // than three periods on a loaded machine), or when the host deschedules the controller's
+    // vCPU that long, and then the controller's own counters show it (a late wake-up: a miss
+    // or a skipped period). Only a trip during the run without such a stall would be the
+    // stranger's doing; the recording says when each vent was.
     let d = &summary["deadline"];
     let controller_stalled = d["response_misses"].as_u64() != Some(0) || d["skipped_periods"].as_u64() != Some(0);
+    let recording = finstack::data::recording::read_run_recording(&out);
+    let last_command_ns = recording.iter().filter(|m| m.topic == "command").map(|m| m.u64("written_ns")).max().unwrap();
+    let vents_in_run: Vec<u64> = recording
+        .iter()
+        .filter(|m| m.topic == "valve" && m.u64("flags") & u64::from(valve_flags::WATCHDOG_VENTED) != 0)
+        .map(|m| m.u64("applied_ns"))
+        .filter(|t| *t < last_command_ns)
+        .collect();
     let trips = summary["faults"]["watchdog_trips"].as_u64().unwrap();
-    assert!(trips == 0 || controller_stalled, "{trips} watchdog trips with no controller stall: {d}");
+    assert!(trips as usize >= vents_in_run.len().min(1), "a vent in the recording is a counted trip");
+    assert!(
+        vents_in_run.is_empty() || controller_stalled,
+        "watchdog vents during the run with no controller stall (at {vents_in_run:?}, last command at {last_command_ns}): {d}"
+    );
 }
 
 #[test]
