@@ -331,9 +331,18 @@ fn the_fins_bench_runs_both_layouts_of_each_fin_count_and_draws_the_growth() {
                 assert!((ns - want).abs() < 1e-6, "{}: {ns} ns per added fin, {want} from the rows", g.kind);
             }
         }
+        // every process's CPU is measured; it is read in clock ticks (10 ms), so a process that
+        // used less than a tick in a 1 s phase reads 0 (seen: fin-plant of fins-1-per-fin), but
+        // the stack as a whole did run
         for p in ["fin-controller", "fin-valve", "fin-plant", "fin-logger"] {
-            assert!(g.cpu_ms_per_s.get(p).is_some_and(|ms| *ms > 0.0), "{}: CPU of {p}: {:?}", g.kind, g.cpu_ms_per_s);
+            assert!(
+                g.cpu_ms_per_s.get(p).is_some_and(|ms| ms.is_finite() && *ms >= 0.0),
+                "{}: CPU of {p}: {:?}",
+                g.kind,
+                g.cpu_ms_per_s
+            );
         }
+        assert!(g.cpu_ms_per_s.values().sum::<f64>() > 0.0, "{}: {:?}", g.kind, g.cpu_ms_per_s);
     }
     // the per-fin layout ran a controller per fin, each in its own directory
     let per_fin = r.phases.iter().find(|p| p.kind == "fins-3-per-fin").unwrap();
