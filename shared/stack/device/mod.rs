@@ -51,6 +51,22 @@ pub enum Health {
     Down,
 }
 
+/// Time-outs in a row after which a backend's link counts as lost.
+pub const LOST_AFTER_TIMEOUTS: u32 = 3;
+
+impl Health {
+    /// The health of a backend's link, the same rule for every backend: down when not
+    /// connected, broken (a socket error) or after [`LOST_AFTER_TIMEOUTS`] time-outs in a
+    /// row; degraded after fewer; up otherwise.
+    pub fn of_link(connected: bool, broken: bool, consecutive_timeouts: u32) -> Self {
+        match consecutive_timeouts {
+            _ if !connected || broken || consecutive_timeouts >= LOST_AFTER_TIMEOUTS => Health::Down,
+            0 => Health::Up,
+            n => Health::Degraded { consecutive_timeouts: n },
+        }
+    }
+}
+
 /// Why a device request failed. `Copy` and allocation-free: the loop counts it and goes on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum DeviceError {
@@ -167,6 +183,19 @@ pub fn volts_to_register(volts: f64, counts_per_volt: f64) -> u16 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_link_is_down_when_unconnected_broken_or_after_the_time_outs_in_a_row() {
+        assert_eq!(Health::of_link(true, false, 0), Health::Up);
+        assert_eq!(Health::of_link(true, false, 1), Health::Degraded { consecutive_timeouts: 1 });
+        assert_eq!(
+            Health::of_link(true, false, LOST_AFTER_TIMEOUTS - 1),
+            Health::Degraded { consecutive_timeouts: LOST_AFTER_TIMEOUTS - 1 }
+        );
+        assert_eq!(Health::of_link(true, false, LOST_AFTER_TIMEOUTS), Health::Down);
+        assert_eq!(Health::of_link(true, true, 0), Health::Down);
+        assert_eq!(Health::of_link(false, false, 0), Health::Down);
+    }
 
     #[test]
     fn channels_outside_the_valve_range_are_rejected() {

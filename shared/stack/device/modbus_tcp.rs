@@ -20,7 +20,7 @@
 //! runtime). Each request gets a new transaction id, and an answer with another id — the late
 //! answer of a request that timed out — is skipped. A request that timed out with part of an
 //! answer read, a closed connection or a socket error break the link ([`Health::Down`]); so do
-//! [`LOST_AFTER_TIMEOUTS`] calls in a row that timed out.
+//! [`LOST_AFTER_TIMEOUTS`](super::LOST_AFTER_TIMEOUTS) calls in a row that timed out.
 
 use std::io::{ErrorKind, Read, Write};
 use std::net::{TcpStream, ToSocketAddrs};
@@ -33,8 +33,6 @@ use super::{volts_to_register, Device, DeviceError, FinChannels, Health, Positio
 use finstack_config::HardwareConfig;
 use finstack_rt::now_ns;
 
-/// Time-outs in a row after which the link counts as lost.
-pub const LOST_AFTER_TIMEOUTS: u32 = 3;
 /// The longest Modbus/TCP frame (MBAP header + 253-byte PDU).
 pub const MAX_FRAME: usize = 260;
 /// A TCP connect may take this long at least (the request time-out may be shorter).
@@ -365,12 +363,7 @@ impl Device for ModbusTcp {
     }
 
     fn health(&self) -> Health {
-        match (&self.stream, self.consecutive_timeouts) {
-            (None, _) => Health::Down,
-            _ if self.broken || self.consecutive_timeouts >= LOST_AFTER_TIMEOUTS => Health::Down,
-            (Some(_), 0) => Health::Up,
-            (Some(_), n) => Health::Degraded { consecutive_timeouts: n },
-        }
+        Health::of_link(self.stream.is_some(), self.broken, self.consecutive_timeouts)
     }
 
     fn describe(&self) -> &str {

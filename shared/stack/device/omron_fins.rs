@@ -32,7 +32,7 @@
 //! time-out (a socket read time-out would be rounded up to whole jiffies). Each request
 //! gets a new service id (SID), and an answer with another SID — the late answer of a request
 //! that timed out — is skipped. UDP keeps frames apart, so a time-out does not break the link;
-//! [`LOST_AFTER_TIMEOUTS`] in a row, or a socket error, do ([`Health::Down`]). [`Device::connect`]
+//! [`LOST_AFTER_TIMEOUTS`](super::LOST_AFTER_TIMEOUTS) in a row, or a socket error, do ([`Health::Down`]). [`Device::connect`]
 //! sets the DA08V's conversion enable bits of the fin's two outputs (a bit write, `01 02` on the
 //! CIO bit area) — a FINS request, so connecting proves the PLC answers.
 
@@ -45,8 +45,6 @@ use super::{Device, DeviceError, Health, Position};
 use finstack_config::{AnalogRange, HardwareConfig, OmronFinsConfig};
 use finstack_rt::now_ns;
 
-/// Time-outs in a row after which the link counts as lost.
-pub const LOST_AFTER_TIMEOUTS: u32 = 3;
 /// A connect (its conversion-enable write) may take this long at least.
 pub const MIN_CONNECT_TIMEOUT: Duration = Duration::from_millis(200);
 /// The FINS header: ICF RSV GCT DNA DA1 DA2 SNA SA1 SA2 SID.
@@ -555,12 +553,7 @@ impl Device for OmronFins {
     }
 
     fn health(&self) -> Health {
-        match (&self.socket, self.consecutive_timeouts) {
-            (None, _) => Health::Down,
-            _ if self.broken || self.consecutive_timeouts >= LOST_AFTER_TIMEOUTS => Health::Down,
-            (Some(_), 0) => Health::Up,
-            (Some(_), n) => Health::Degraded { consecutive_timeouts: n },
-        }
+        Health::of_link(self.socket.is_some(), self.broken, self.consecutive_timeouts)
     }
 
     fn describe(&self) -> &str {
