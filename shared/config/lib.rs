@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 
 mod error;
 mod hardware;
+mod live;
 mod sections;
 mod validate;
 mod validator;
@@ -32,6 +33,7 @@ pub use hardware::{
     AnalogRange, DeviceMap, FinChannels, HardwareBackend, HardwareConfig, HardwareFinConfig, OmronFinsConfig,
     HARDWARE_WAKE_MARGIN_NS, OMRON_CHANNELS_PER_UNIT, OMRON_MAX_UNIT,
 };
+pub use live::{parse_assignment, ScheduleEntry};
 pub use sections::{
     ControllerConfig, FinConfig, FinsConfig, IpcConfig, LoopConfig, PlantConfig, PlantMode, ReferenceConfig, RtConfig,
     SentinelConfig, ValveConfig, MAX_FINS,
@@ -79,6 +81,9 @@ pub struct Config {
     pub sentinel: SentinelConfig,
     /// The hardware driver (`fin-hw`) and its device.
     pub hardware: HardwareConfig,
+    /// Live-parameter changes at fixed times (`[[schedule]]`).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub schedule: Vec<ScheduleEntry>,
 }
 
 impl Default for Config {
@@ -96,6 +101,7 @@ impl Default for Config {
             rt: RtConfig::default(),
             sentinel: SentinelConfig::default(),
             hardware: HardwareConfig::default(),
+            schedule: Vec::new(),
         }
     }
 }
@@ -187,6 +193,16 @@ impl Config {
         p
     }
 
+    /// How many cycles a ramping live change takes: `controller.ramp_s` in periods, at least 1.
+    pub fn ramp_cycles(&self) -> u64 {
+        ((self.controller.ramp_s / self.loop_.period_s).round() as u64).max(1)
+    }
+
+    /// Fin `id`'s `[[schedule]]` as `(k, change)`, k the first cycle at or after each `t_s`.
+    pub fn fin_schedule(&self, id: u32) -> Vec<(u64, finstack_model::live::ParamChange)> {
+        live::for_fin(&self.schedule, id, self.loop_.period_s)
+    }
+
     /// What `finstack sim` runs for fin `id`: its reference, the gains, its plant.
     pub fn sim_setup(&self, id: u32) -> SimSetup {
         SimSetup {
@@ -196,6 +212,8 @@ impl Config {
             gains: self.controller.gains(),
             plant: self.fin_plant(id).params(),
             valve_max_v: self.valve.max_v,
+            ramp_cycles: self.ramp_cycles(),
+            schedule: self.fin_schedule(id),
         }
     }
 

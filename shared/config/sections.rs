@@ -115,6 +115,9 @@ pub struct ControllerConfig {
     pub u_max_v: f64,
     /// `euler` or `zoh`.
     pub discretization: Discretization,
+    /// How long a live change of k, b0, α, δ, u_max or the reference's amplitude or offset
+    /// takes to ramp from the old value to the new one, s (0: at once; `finstack_model::live`).
+    pub ramp_s: f64,
     /// A state sample older than this many periods is stale: the controller holds.
     pub stale_after_periods: u32,
     /// Measurements with |y| above this are physically impossible and rejected, mm.
@@ -137,6 +140,7 @@ impl Default for ControllerConfig {
             b0,
             u_max_v,
             discretization,
+            ramp_s: 0.2,
             stale_after_periods: 3,
             max_abs_y_mm: 250.0,
             state_nodes: Vec::new(),

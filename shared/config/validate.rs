@@ -1,6 +1,9 @@
 //! The rules of DESIGN.md §6: [`Config::validate`] collects every broken one.
 
+use finstack_model::live::LiveParam;
+
 use crate::hardware;
+use crate::live;
 use crate::validator::Validator;
 use crate::{Config, ConfigError, ReferenceConfig, MAX_DURATION_S, MAX_FINS, MAX_PREFIX_LEN, MIN_PERIOD_S};
 
@@ -16,7 +19,7 @@ impl Config {
         }
     }
 
-    fn check_into(&self, v: &mut Validator) {
+    pub(crate) fn check_into(&self, v: &mut Validator) {
         if self.name.is_empty() || self.name.contains(['/', '\\']) || self.name == "." || self.name == ".." {
             v.push("name", &format!("{:?}", self.name), "must be a non-empty file name without '/'");
         }
@@ -52,19 +55,23 @@ impl Config {
             ReferenceConfig::Steps { steps } => check_steps(v, steps),
         }
         let c = &self.controller;
-        for (name, value) in [
-            ("controller.xi1", c.xi1),
-            ("controller.xi2", c.xi2),
-            ("controller.k", c.k),
-            ("controller.b0", c.b0),
-            ("controller.delta", c.delta),
-            ("controller.u_max_v", c.u_max_v),
+        // The live parameters' rules are the model's, so `finstack set`, `[[schedule]]` and the
+        // controller keep the same ones.
+        for (param, value) in [
+            (LiveParam::Xi1, c.xi1),
+            (LiveParam::Xi2, c.xi2),
+            (LiveParam::K, c.k),
+            (LiveParam::B0, c.b0),
+            (LiveParam::Delta, c.delta),
+            (LiveParam::UMaxV, c.u_max_v),
+            (LiveParam::Alpha, c.alpha),
         ] {
-            v.positive(name, value);
+            if let Err(rule) = param.check(value) {
+                v.push(param.key(), &value.to_string(), rule);
+            }
         }
-        if v.finite("controller.alpha", c.alpha) && !(c.alpha > 0.0 && c.alpha < 1.0) {
-            v.push("controller.alpha", &c.alpha.to_string(), "must satisfy 0 < alpha < 1");
-        }
+        v.non_negative("controller.ramp_s", c.ramp_s);
+        live::check(v, &self.schedule, self.loop_.duration_s, &self.fin_ids(), &self.reference);
         v.positive("controller.max_abs_y_mm", c.max_abs_y_mm);
         if c.stale_after_periods == 0 {
             v.push("controller.stale_after_periods", "0", "must be at least 1");

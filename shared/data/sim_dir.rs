@@ -3,7 +3,7 @@
 //! config (`[fins] count > 1`) writes `fins/<id>/trajectory.csv` per fin instead, and the
 //! fins' tracking in `summary.json`'s `fins`.
 
-use crate::summary::{fin_trajectory_path, worst_tracking, FinSummary, RunSummary};
+use crate::summary::{fin_trajectory_path, worst_tracking, FinSummary, LiveChange, RunSummary};
 use finstack_config::Config;
 use finstack_model::cycle::TrajectoryRow;
 use finstack_model::metrics::TrackingFigures;
@@ -28,8 +28,11 @@ pub fn write(cfg: &Config, out: &std::path::Path, mut progress: impl FnMut(u64, 
     let steps = Reference::from(&cfg.reference).steps();
     let mut fins = Vec::new();
     let mut single = None;
+    let mut live_changes = Vec::new();
     for id in cfg.fin_ids() {
-        let rows = finstack_model::sim::simulate(&cfg.sim_setup(id), &mut progress);
+        let rows = finstack_model::sim::simulate_logged(&cfg.sim_setup(id), &mut progress, |c| {
+            live_changes.push(LiveChange::applied(id, &c, 0));
+        });
         let tracking = TrackingFigures::compute(&rows, &steps);
         if cfg.is_multi_fin() {
             let trajectory = fin_trajectory_path(id);
@@ -62,6 +65,7 @@ pub fn write(cfg: &Config, out: &std::path::Path, mut progress: impl FnMut(u64, 
         platform: None,
         hardware: None,
         fins,
+        live_changes,
     };
     summary.write(&out.join("summary.json"))?;
     Ok(summary)

@@ -46,6 +46,57 @@ pub struct RunSummary {
     /// (the largest max |r| after 1 s). Absent for one fin.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub fins: Vec<FinSummary>,
+    /// Every live-parameter change applied (`[[schedule]]`, `finstack set`), in the order
+    /// applied; the recording has each on `/fin/<id>/params`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub live_changes: Vec<LiveChange>,
+}
+
+/// One live-parameter change in `summary.json` and `controller.json`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LiveChange {
+    /// Fin id.
+    pub fin: u32,
+    /// The cycle it was applied at (its first cycle).
+    pub k: u64,
+    /// The parameter, by its config key (`controller.k`).
+    pub param: finstack_model::live::LiveParam,
+    /// The value in use before.
+    pub from: f64,
+    /// The new value.
+    pub to: f64,
+    /// Cycles from `from` to `to`, the first included (1: at once).
+    pub ramp_cycles: u64,
+    /// `schedule` or `operator`.
+    pub origin: ChangeOrigin,
+    /// The operator's request id (0 for the schedule).
+    pub request_id: u64,
+}
+
+impl LiveChange {
+    /// Fin `fin`'s change `c` as applied (`request_id` 0 for the schedule).
+    pub fn applied(fin: u32, c: &finstack_model::live::AppliedChange, request_id: u64) -> Self {
+        Self {
+            fin,
+            k: c.k,
+            param: c.param,
+            from: c.from,
+            to: c.to,
+            ramp_cycles: c.ramp_cycles,
+            origin: if c.scheduled { ChangeOrigin::Schedule } else { ChangeOrigin::Operator },
+            request_id,
+        }
+    }
+}
+
+/// Where a live change came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ChangeOrigin {
+    /// The config's `[[schedule]]`.
+    Schedule,
+    /// An operator's `finstack set`.
+    Operator,
 }
 
 /// One fin of a several-fin stack in `summary.json`.

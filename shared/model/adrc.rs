@@ -92,6 +92,16 @@ impl Eso {
         self.z2_hat
     }
 
+    /// New gains ξ1, ξ2, b0 (a live change): the estimates are kept; a zero-order hold's
+    /// matrices are recomputed only when a gain they depend on changed.
+    pub fn retune(&mut self, cfg: &AdrcGains) {
+        let changed = (self.xi1, self.xi2, self.b0) != (cfg.xi1, cfg.xi2, cfg.b0);
+        if changed && self.zoh.is_some() {
+            self.zoh = Some(zoh_matrices(cfg, self.h));
+        }
+        (self.xi1, self.xi2, self.b0) = (cfg.xi1, cfg.xi2, cfg.b0);
+    }
+
     /// Overwrites the estimates (used to re-seed after an outage).
     pub fn set_estimates(&mut self, z1_hat_mm: f64, z2_hat: f64) {
         self.z1_hat_mm = z1_hat_mm;
@@ -190,6 +200,13 @@ impl Adrc {
     /// The observer.
     pub fn eso(&self) -> &Eso {
         &self.eso
+    }
+
+    /// New gains for the observer and the feedback law (a live change), keeping the
+    /// observer's estimates.
+    pub fn retune(&mut self, cfg: &AdrcGains) {
+        self.eso.retune(cfg);
+        self.nlef = Nlef::new(cfg);
     }
 
     /// The observer, mutably (for re-seeding after an outage).

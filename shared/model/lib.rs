@@ -6,6 +6,7 @@
 pub mod adrc;
 pub mod cycle;
 pub mod fin_model;
+pub mod live;
 pub mod metrics;
 pub mod params;
 pub mod reference;

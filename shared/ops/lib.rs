@@ -12,4 +12,5 @@ pub mod progress;
 pub mod remote;
 pub mod run_dir;
 pub mod run_error;
+pub mod set;
 pub mod swap;

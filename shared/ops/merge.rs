@@ -98,7 +98,7 @@ fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
     }
     let mut per_topic: BTreeMap<String, (u64, u64)> = BTreeMap::new();
     let mut gaps = Vec::new();
-    for topic in ["state", "command", "valve", "telemetry", "control", "stall", "steal"] {
+    for topic in ["state", "command", "valve", "telemetry", "params", "control", "stall", "steal"] {
         // One producer instance (publisher) may span several logger segments.
         let mut by_publisher: BTreeMap<String, Vec<finstack_stack::logger::SourceCounts>> = BTreeMap::new();
         for seg in &segments {
@@ -358,6 +358,7 @@ pub fn merge_per_fin_results(
         summaries.push(s);
     }
     let mut summary = summaries.first().cloned().expect("a stack has at least one fin");
+    summary.live_changes = summaries.iter().flat_map(|s| s.live_changes.iter().copied()).collect();
     // every measure over every fin: the fins' histograms added up
     let mut latency = BTreeMap::new();
     for name in ["wake", "compute", "response", "actuation", "state_age", "wake_co", "response_co"] {
@@ -645,5 +646,6 @@ fn merge_in(
         platform: Some(platform),
         hardware: HardwareSection::of_devices(hardware.into_iter().map(|(_, h)| h.into_device()).collect()),
         fins,
+        live_changes: controller.live_changes.clone(),
     })
 }

@@ -22,7 +22,7 @@ use finstack_view::top::{TopError, TopState};
 use finstack_wire::ipc::TopicSample;
 use finstack_wire::recording::{epoch_offset_ns, fin_channel, json_schema, Recordable};
 use finstack_wire::samples::{
-    command_flags, control_commands, CommandSample, ControlReply, ControlSample, StallSample, StateSample,
+    command_flags, CommandSample, ControlReply, ControlSample, StallSample, StateSample,
     TelemetrySample, ValveSample,
 };
 use finstack_wire::zenoh::{open_session, session_err, Endpoint, Keys, Side, ZenohError};
@@ -352,16 +352,22 @@ pub fn swap(
     to: u32,
     timeout: Duration,
 ) -> Result<crate::swap::SwapOutcome, RemoteError> {
+    let r = exchange(remote, fin, crate::swap::follow_request(to), timeout)?;
+    crate::swap::outcome(cfg, fin, to, &r).map_err(|e| RemoteError::Refused { fin, why: e.to_string() })
+}
+
+/// Sends `request` to fin `fin`'s controller through the bridge (a Zenoh query on
+/// `<ns>/fin/<fin>/control`) and returns the controller's answer; a bridge without
+/// `--bridge-allow-control` refuses (`swap --connect`, `set --connect`).
+pub fn exchange(
+    remote: &RemoteArgs,
+    fin: u32,
+    request: ControlSample,
+    timeout: Duration,
+) -> Result<ControlReply, RemoteError> {
     let (session, keys, ep) = remote.open()?;
     let end = Instant::now() + timeout;
-    let request_id = (u64::from(std::process::id()) << 32) ^ now_ns();
-    let request = ControlSample {
-        seq: 0,
-        request_id,
-        issued_ns: now_ns(),
-        command: control_commands::FOLLOW_SOURCE,
-        source_id: to,
-    };
+    let request = ControlSample { issued_ns: now_ns(), ..request };
     let payload = finstack_wire::recording::encode_message(&request);
     let no_answer = || RemoteError::NoAnswer { fin, endpoint: ep.to_string(), timeout };
     while Instant::now() < end {
@@ -378,14 +384,10 @@ pub fn swap(
             .map_err(session_err("query"))?;
         if let Ok(reply) = replies.recv() {
             return match reply.result() {
-                Ok(sample) => {
-                    let r: ControlReply =
-                        serde_json::from_slice(&sample.payload().to_bytes()).map_err(|e| RemoteError::Refused {
-                            fin,
-                            why: format!("fin {fin}: the bridge answered with no ControlReply: {e}"),
-                        })?;
-                    crate::swap::outcome(cfg, fin, to, &r).map_err(|e| RemoteError::Refused { fin, why: e.to_string() })
-                }
+                Ok(sample) => serde_json::from_slice(&sample.payload().to_bytes()).map_err(|e| RemoteError::Refused {
+                    fin,
+                    why: format!("fin {fin}: the bridge answered with no ControlReply: {e}"),
+                }),
                 Err(e) => {
                     let why = String::from_utf8_lossy(&e.payload().to_bytes()).into_owned();
                     Err(RemoteError::Refused { fin, why: format!("fin {fin}: {why}") })

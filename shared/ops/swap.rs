@@ -1,5 +1,6 @@
 //! Operator commands to a running controller over `fin/<id>/control` (not signals), applied at
-//! a cycle boundary and acknowledged on `fin/<id>/control_reply` — `finstack swap`.
+//! a cycle boundary and acknowledged on `fin/<id>/control_reply` — the exchange itself, and
+//! `finstack swap` (`finstack set` is [`crate::set`]).
 //!
 //! The exchange is a request with an id and a reply carrying it back: the controller answers
 //! every request with what it did (switched at cycle k, already following) or why it refused
@@ -72,43 +73,56 @@ fn refusal_reason(r: &ControlReply, stale_after_ms: f64) -> String {
     }
 }
 
-/// Asks fin `cfg.fin.id`'s controller to follow state source `to` and waits for its answer.
-pub fn swap_source(cfg: &Config, to: u32, timeout: Duration) -> Result<SwapOutcome, SwapError> {
+/// A new request id: unique per request (this process and the time it was made).
+pub fn new_request_id() -> u64 {
+    (u64::from(std::process::id()) << 32) ^ now_ns()
+}
+
+/// Sends `request` to fin `cfg.fin.id`'s controller and waits for its answer (the reply with
+/// the request's id), resending it every 100 ms: the controller may connect late, and a
+/// request sent again with the same id gets the same answer.
+pub fn exchange(cfg: &Config, request: ControlSample, timeout: Duration) -> Result<ControlReply, SwapError> {
     let fin = cfg.fin.id;
     let ipc = Ipc::open(&cfg.ipc.prefix, "finstack-swap", fin)?;
     let replies = ipc.subscriber::<ControlReply>(64)?;
     let control = ipc.publisher::<ControlSample>()?;
-    // Unique per request: this process and the time it was made.
-    let request_id = (u64::from(std::process::id()) << 32) ^ now_ns();
     let end = Instant::now() + timeout;
     let mut seq = 0;
     let mut last_sent = None::<Instant>;
     while Instant::now() < end {
-        // (Re)send every 100 ms until answered: the controller may connect late, and a
-        // request sent again with the same id gets the same answer.
         if last_sent.is_none_or(|t| t.elapsed() > Duration::from_millis(100)) {
-            control.publish(ControlSample {
-                seq,
-                request_id,
-                issued_ns: now_ns(),
-                command: control_commands::FOLLOW_SOURCE,
-                source_id: to,
-            })?;
+            control.publish(ControlSample { seq, issued_ns: now_ns(), ..request })?;
             seq += 1;
             last_sent = Some(Instant::now());
         }
         replies.wait(Duration::from_millis(20))?;
         let mut answer = None;
         replies.drain(|r| {
-            if r.request_id == request_id && answer.is_none() {
+            if r.request_id == request.request_id && answer.is_none() {
                 answer = Some(r);
             }
         })?;
         if let Some(r) = answer {
-            return outcome(cfg, fin, to, &r);
+            return Ok(r);
         }
     }
     Err(SwapError::NoAnswer { fin, timeout })
+}
+
+/// The request to follow state source `to`.
+pub fn follow_request(to: u32) -> ControlSample {
+    ControlSample {
+        request_id: new_request_id(),
+        command: control_commands::FOLLOW_SOURCE,
+        source_id: to,
+        ..ControlSample::default()
+    }
+}
+
+/// Asks fin `cfg.fin.id`'s controller to follow state source `to` and waits for its answer.
+pub fn swap_source(cfg: &Config, to: u32, timeout: Duration) -> Result<SwapOutcome, SwapError> {
+    let r = exchange(cfg, follow_request(to), timeout)?;
+    outcome(cfg, cfg.fin.id, to, &r)
 }
 
 /// What the controller of `fin` answered to a request to follow `to` (here or through the

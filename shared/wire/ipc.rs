@@ -32,7 +32,7 @@ use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateE
 use iceoryx2::service::service_name::ServiceNameError;
 
 use crate::samples::{
-    CommandSample, ControlReply, ControlSample, StallSample, StateSample, TelemetrySample, ValveSample,
+    CommandSample, ControlReply, ControlSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample,
 };
 
 /// Identifies one publisher port (a restarted process gets a new one).
@@ -94,6 +94,9 @@ impl TopicSample for ControlSample {
 }
 impl TopicSample for ControlReply {
     const TOPIC: &'static str = "control_reply";
+}
+impl TopicSample for ParamSample {
+    const TOPIC: &'static str = "params";
 }
 impl TopicSample for StallSample {
     const TOPIC: &'static str = "stall";

@@ -7,7 +7,7 @@ use serde::Serialize;
 use finstack_rt::now_ns;
 
 use crate::ipc::TopicSample;
-use crate::samples::{CommandSample, StallSample, StateSample, TelemetrySample, ValveSample};
+use crate::samples::{CommandSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample};
 
 /// How a sample type is recorded.
 pub trait Recordable: TopicSample + Serialize {
@@ -41,6 +41,7 @@ recordable! {
     CommandSample => written_ns,
     ValveSample => applied_ns,
     TelemetrySample => publish_ns,
+    ParamSample => applied_ns,
 }
 
 impl Recordable for StallSample {

@@ -40,6 +40,9 @@ pub mod command_flags {
 pub mod control_commands {
     /// Follow the state source `source_id` from the next cycle on.
     pub const FOLLOW_SOURCE: u32 = 1;
+    /// Set the live parameters `params[..n_params]`, all at once at the next cycle
+    /// (`finstack set`; `finstack_model::live`).
+    pub const SET_PARAMS: u32 = 2;
 }
 
 /// Outcomes of [`ControlReply::status`].
@@ -55,7 +58,28 @@ pub mod control_status {
     pub const STALE_SOURCE: u32 = 4;
     /// Refused: the command is not one of [`super::control_commands`].
     pub const UNKNOWN_COMMAND: u32 = 5;
+    /// Done: every parameter of the request is applied from cycle `k` on.
+    pub const APPLIED: u32 = 6;
+    /// Refused: parameter `param` is not a live one, or its value breaks its rule; nothing
+    /// of the request is applied.
+    pub const INVALID_PARAM: u32 = 7;
+    /// Refused: parameter `param` belongs to a sine reference and this fin's is not one;
+    /// nothing of the request is applied.
+    pub const NOT_A_SINE: u32 = 8;
+    /// Refused: `n_params` is 0 or more than the request holds.
+    pub const BAD_REQUEST: u32 = 9;
 }
+
+/// Values of [`ParamSample::origin`].
+pub mod param_origin {
+    /// The config's `[[schedule]]`.
+    pub const SCHEDULE: u32 = 1;
+    /// An operator (`finstack set`, here or through the bridge).
+    pub const OPERATOR: u32 = 2;
+}
+
+/// Most parameters one [`ControlSample`] sets.
+pub const MAX_PARAMS_PER_REQUEST: usize = 8;
 
 /// Flag bits of [`ValveSample::flags`].
 pub mod valve_flags {
@@ -253,10 +277,24 @@ impl TelemetrySample {
     }
 }
 
-/// `fin/<id>/control`: operator commands to the controller (e.g. `finstack swap`), applied at
-/// the next cycle boundary.
+/// One live parameter's new value in a [`ControlSample`]: `param` is
+/// `finstack_model::live::LiveParam::code`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, serde::Deserialize)]
-#[type_name("finstack.ControlSample.v2")]
+#[type_name("finstack.ParamValue.v1")]
+#[repr(C)]
+pub struct ParamValue {
+    /// The parameter's code.
+    pub param: u32,
+    /// Padding.
+    pub reserved: u32,
+    /// Its new value.
+    pub value: f64,
+}
+
+/// `fin/<id>/control`: operator commands to the controller (`finstack swap`, `finstack
+/// set`), applied at the next cycle boundary.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, serde::Deserialize)]
+#[type_name("finstack.ControlSample.v3")]
 #[repr(C)]
 pub struct ControlSample {
     /// Per-issuer sequence number.
@@ -268,14 +306,23 @@ pub struct ControlSample {
     pub issued_ns: u64,
     /// One of [`control_commands`].
     pub command: u32,
-    /// The argument: the state source to follow.
+    /// `FOLLOW_SOURCE`'s argument: the state source to follow.
     pub source_id: u32,
+    /// `SET_PARAMS`: how many of `params` are set.
+    #[serde(default)]
+    pub n_params: u32,
+    /// Padding.
+    #[serde(default)]
+    pub reserved: u32,
+    /// `SET_PARAMS`' arguments.
+    #[serde(default)]
+    pub params: [ParamValue; MAX_PARAMS_PER_REQUEST],
 }
 
 /// `fin/<id>/control_reply`: the controller's answer to a [`ControlSample`] — what it did, at
 /// which cycle, or why it refused.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, serde::Deserialize)]
-#[type_name("finstack.ControlReply.v1")]
+#[type_name("finstack.ControlReply.v2")]
 #[repr(C)]
 pub struct ControlReply {
     /// Per-controller sequence number.
@@ -294,6 +341,44 @@ pub struct ControlReply {
     pub status: u32,
     /// The source followed after the answer.
     pub following: u32,
+    /// `SET_PARAMS` refused: the code of the parameter refused (0: none).
+    #[serde(default)]
+    pub param: u32,
+    /// Padding.
+    #[serde(default)]
+    pub reserved: u32,
+}
+
+/// `fin/<id>/params`: one live-parameter change as the controller applied it — from a
+/// `finstack set` or the config's `[[schedule]]` (`finstack_model::live`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, serde::Deserialize)]
+#[type_name("finstack.ParamSample.v1")]
+#[repr(C)]
+pub struct ParamSample {
+    /// Per-controller sequence number, from 0.
+    pub seq: u64,
+    /// The cycle it was applied at: its first cycle.
+    pub k: u64,
+    /// The operator's request id (0: the schedule).
+    pub request_id: u64,
+    /// When it was applied, CLOCK_MONOTONIC ns.
+    pub applied_ns: u64,
+    /// The value in use before it.
+    #[serde(deserialize_with = "f64_or_null")]
+    pub from: f64,
+    /// The new value.
+    #[serde(deserialize_with = "f64_or_null")]
+    pub to: f64,
+    /// Cycles from `from` to `to`, the first included (1: at once).
+    pub ramp_cycles: u64,
+    /// The parameter's code (`finstack_model::live::LiveParam::code`).
+    pub param: u32,
+    /// One of [`param_origin`].
+    pub origin: u32,
+    /// Controller id.
+    pub source_id: u32,
+    /// Padding.
+    pub reserved: u32,
 }
 
 /// `host/<core>/stall`: one stall of a core, seen by its `fin-sentinel` — a wake-up of a

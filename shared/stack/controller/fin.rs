@@ -6,7 +6,6 @@ use super::*;
 /// The loop's fixed settings, derived from the config once (never changed by a cycle).
 #[derive(Debug, Clone, Copy)]
 pub(super) struct LoopSettings {
-    pub(super) period_s: f64,
     pub(super) period_ns: u64,
     pub(super) deadline_ns: u64,
     pub(super) last_k: u64,
@@ -23,19 +22,6 @@ impl LoopSettings {
     }
 }
 
-/// What the loop does with the next fresh state.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) enum Mode {
-    /// Normal ADRC steps.
-    Tracking,
-    /// No fresh state (the source is gone or silent): u = 0, observer frozen. On the next
-    /// fresh state ẑ1 is re-seeded to y (ẑ2 kept), so control resumes without a kick.
-    Holding,
-    /// A new source was switched to, or the run resumed after a controller restart: the next
-    /// fresh state re-seeds ẑ1 to y. Unlike `Holding`, a lockstep cycle still waits for it.
-    Reseed,
-}
-
 /// One fin inside the control loop: its controller, reference, ports, state sources, mode,
 /// counters and histograms. The loop runs every fin's step at each release; the fins never
 /// interact, so a dead source on one fin holds that fin only.
@@ -43,8 +29,12 @@ pub(super) enum Mode {
 pub(super) struct FinLoop {
     pub(super) id: u32,
     pub(super) settings: LoopSettings,
-    pub(super) ctl: Adrc,
-    pub(super) reference: Reference,
+    /// Its controller, reference, mode and live parameters.
+    pub(super) control: FinControl,
+    /// Every live change applied, published and kept for the report.
+    pub(super) params: ParamLog,
+    /// The last `finstack set` answered (a resent copy gets the same answer).
+    pub(super) last_set: Option<LastSet>,
     pub(super) ports: ControllerPorts,
     /// `compute` (this fin's step start → its command sent), `response` (release → its
     /// command sent), `state_age`; `wake` stays empty (a release is the loop's).
@@ -66,7 +56,6 @@ pub(super) struct FinLoop {
     pub(super) started_ns: u64,
     pub(super) last_used_seq: Option<u64>,
     pub(super) consecutive_stalls: u64,
-    pub(super) mode: Mode,
     /// A switch happened and its SOURCE_SWITCH flag is still to be published on the next
     /// cycle's command (a lockstep stall may lie in between).
     pub(super) switch_unannounced: bool,
@@ -96,8 +85,15 @@ impl FinLoop {
         Self {
             id,
             settings,
-            ctl: Adrc::new(&cfg.controller.gains(), cfg.loop_.period_s),
-            reference: Reference::from(&cfg.fin_reference(id)),
+            control: FinControl::new(
+                &cfg.controller.gains(),
+                Reference::from(&cfg.fin_reference(id)),
+                cfg.loop_.period_s,
+                cfg.ramp_cycles(),
+            )
+            .with_schedule(cfg.fin_schedule(id)),
+            params: ParamLog::new(id),
+            last_set: None,
             ports,
             hist: ControllerHistograms::default(),
             miss_events: OutlierLog::with_capacity(OUTLIER_CAPACITY),
@@ -113,7 +109,6 @@ impl FinLoop {
             started_ns: 0,
             last_used_seq: None,
             consecutive_stalls: 0,
-            mode: Mode::Tracking,
             switch_unannounced: false,
             sent: false,
             command_seq: 0,
@@ -180,32 +175,16 @@ impl FinLoop {
             Some(arrived) => arrived,
             None => rel.release_ns.saturating_sub(s.sample_time_ns) <= self.settings.stale_after_ns,
         });
+        let (control, log, port) = (&mut self.control, &mut self.params, &self.ports.params);
+        control.begin_cycle(k, |c| log.publish(port, &c, 0));
         match fresh {
             Some(s) => {
-                if self.mode != Mode::Tracking {
-                    // Resume without a kick: ẑ1 = y, ẑ2 kept from before the outage.
-                    let z2 = self.ctl.eso().z2_hat();
-                    self.ctl.eso_mut().set_estimates(s.y_mm, z2);
-                    self.mode = Mode::Tracking;
-                }
                 self.last_used_seq = Some(s.seq);
-                (control_cycle(&mut self.ctl, &self.reference, k, self.settings.period_s, s.y_mm), flags, Some(s))
+                (self.control.track(k, s.y_mm), flags, Some(s))
             }
             None => {
-                self.mode = Mode::Holding;
                 self.counters.held_cycles += 1;
-                let z_d_mm = self.reference.at_sample(k, self.settings.period_s);
-                let y = state.map_or(f64::NAN, |s| s.y_mm);
-                let row = TrajectoryRow {
-                    k,
-                    t_s: sample_time_s(k, self.settings.period_s),
-                    z_d_mm,
-                    y_mm: y,
-                    z1_hat_mm: self.ctl.eso().z1_hat_mm(),
-                    z2_hat: self.ctl.eso().z2_hat(),
-                    u_v: 0.0,
-                    r_mm: z_d_mm - y,
-                };
+                let row = self.control.hold(k, state.map_or(f64::NAN, |s| s.y_mm));
                 (row, flags | command_flags::HOLD, state)
             }
         }
@@ -226,7 +205,7 @@ impl FinLoop {
         let mut lockstep_arrived = None;
         if self.settings.lockstep {
             // While holding, do not wait: the plant is gone until a state shows up by itself.
-            let wait_ns = if self.mode == Mode::Holding {
+            let wait_ns = if self.control.mode() == Mode::Holding {
                 0
             } else {
                 (self.settings.deadline_ns as f64 * LOCKSTEP_WAIT_FRACTION) as u64
@@ -346,9 +325,12 @@ impl FinLoop {
         {
             latency_ns.insert(name.to_string(), h.figures());
         }
+        let mut counters = self.counters;
+        counters.publish_errors += self.params.publish_errors;
+        counters.allocations_in_sends += self.params.allocations_in_sends;
         FinControllerReport {
             id: self.id,
-            counters: self.counters,
+            counters,
             latency_ns,
             miss_events: self.miss_events.events().to_vec(),
             following: self.followed,

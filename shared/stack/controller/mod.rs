@@ -25,18 +25,17 @@ use finstack_data::summary::RejectedStates;
 
 use crate::origin::{Origins, Sender};
 use finstack_config::{Config, PlantMode};
-use finstack_model::adrc::Adrc;
-use finstack_model::cycle::control_cycle;
+use finstack_data::summary::LiveChange;
 use finstack_model::cycle::TrajectoryRow;
-use finstack_model::fin_model::sample_time_s;
+use finstack_model::live::{AppliedChange, LiveError, LiveParam, ParamChange};
 use finstack_model::reference::Reference;
 use finstack_rt::alloc::SystemCalls;
 use finstack_rt::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
 use finstack_rt::{now_ns, termination_requested, PeriodicClock, Release, RtReport};
 use finstack_wire::ipc::{Ipc, IpcError, PublisherId, TopicPublisher, TopicSubscriber};
 use finstack_wire::samples::{
-    command_flags, control_commands, control_status, valve_flags, CommandSample, ControlReply, ControlSample,
-    StateSample, TelemetrySample, ValveSample,
+    command_flags, control_commands, control_status, param_origin, valve_flags, CommandSample, ControlReply,
+    ControlSample, ParamSample, StateSample, TelemetrySample, ValveSample, MAX_PARAMS_PER_REQUEST,
 };
 
 /// Outliers (misses, skips) kept by cycle number; more are only counted.
@@ -66,6 +65,8 @@ pub struct ControllerPorts {
     pub control: TopicSubscriber<ControlSample>,
     /// `fin/<id>/control_reply`: what the controller did with each operator command.
     pub control_reply: TopicPublisher<ControlReply>,
+    /// `fin/<id>/params`: every live-parameter change applied.
+    pub params: TopicPublisher<ParamSample>,
 }
 
 impl ControllerPorts {
@@ -85,18 +86,23 @@ impl ControllerPorts {
             valve: ipc.quiet_subscriber_at::<ValveSample>(id, 16)?,
             control: ipc.quiet_subscriber_at::<ControlSample>(id, 4)?,
             control_reply: ipc.publisher_at::<ControlReply>(id)?,
+            params: ipc.publisher_at::<ParamSample>(id)?,
         })
     }
 }
 
 /// The newest accepted state of one source.
 mod fin;
+mod params;
 mod report;
 mod run_loop;
 mod sources;
 
-use fin::{FinLoop, FinStep, LoopSettings, Mode};
+use fin::{FinLoop, FinStep, LoopSettings};
+use finstack_model::cycle::{FinControl, Mode};
 use report::counting_allocations;
 pub use report::{ControllerCounters, ControllerHistograms, ControllerReport, FinControllerReport, FinResume};
 pub use run_loop::ControllerLoop;
+use params::{LastSet, ParamLog};
+pub use params::PARAM_LOG_CAPACITY;
 use sources::SourceSlot;

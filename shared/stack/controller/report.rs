@@ -110,6 +110,12 @@ pub struct ControllerReport {
     /// figures are the loop's).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub fins: Vec<FinControllerReport>,
+    /// Every live-parameter change applied, fin by fin, each fin's in the order applied.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub live_changes: Vec<LiveChange>,
+    /// Changes not kept because a fin's log ([`super::PARAM_LOG_CAPACITY`]) was full.
+    #[serde(default)]
+    pub live_changes_dropped: u64,
 }
 
 /// One fin of a several-fin controller in `controller.json`.

@@ -45,7 +45,6 @@ impl ControllerLoop {
     pub fn for_fins(cfg: &Config, fins: Vec<(u32, ControllerPorts)>) -> Self {
         let period_ns = cfg.loop_.period_ns();
         let settings = LoopSettings {
-            period_s: cfg.loop_.period_s,
             period_ns,
             deadline_ns: cfg.loop_.deadline_ns(),
             last_k: cfg.loop_.last_k(),
@@ -186,7 +185,7 @@ impl ControllerLoop {
             f.started_ns = started_ns;
             f.k = if lockstep { f.newest.map_or(next, |s| s.k) } else { next };
             f.counters.resumed_at_k = Some(f.k);
-            f.mode = Mode::Reseed;
+            f.control.set_mode(Mode::Reseed);
         }
     }
 
@@ -206,9 +205,9 @@ impl ControllerLoop {
             c.held_cycles += x.held_cycles;
             c.lockstep_waits += x.lockstep_waits;
             c.lockstep_stalls += x.lockstep_stalls;
-            c.publish_errors += x.publish_errors;
+            c.publish_errors += x.publish_errors + f.params.publish_errors;
             c.commands_published += x.commands_published;
-            c.allocations_in_sends += x.allocations_in_sends;
+            c.allocations_in_sends += x.allocations_in_sends + f.params.allocations_in_sends;
             c.rejected_states.add(&x.rejected_states);
             c.source_switches += x.source_switches;
             c.missing_actuation_cycles += x.missing_actuation_cycles;
@@ -326,6 +325,8 @@ impl ControllerLoop {
             peer_lookups: self.peer_lookups(),
             resumed_following: self.resumed.clone(),
             fins,
+            live_changes: self.fins.iter().flat_map(|f| f.params.kept.iter().copied()).collect(),
+            live_changes_dropped: self.fins.iter().map(|f| f.params.dropped).sum(),
         }
     }
 

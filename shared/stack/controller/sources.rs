@@ -1,5 +1,6 @@
 //! A fin's state sources and the swap rules: which states are accepted and kept per source,
-//! which source is followed, and what `finstack swap` may change.
+//! which source is followed, and what `finstack swap` may change; the operator's requests
+//! (swap and `finstack set`) are answered here at each cycle boundary.
 
 use super::*;
 
@@ -66,18 +67,28 @@ impl FinLoop {
         });
         self.counters.receive_errors += u64::from(drained.is_err());
         for c in requests.iter().take(n.min(requests.len())) {
-            let (status, age_ns) = self.follow_request(c, k, release_ns);
-            self.counters.refused_controls +=
-                u64::from(!matches!(status, control_status::SWITCHED | control_status::ALREADY_FOLLOWING));
+            let (reply_k, status, age_ns, param) = if c.command == control_commands::SET_PARAMS {
+                let (at, status, param) = self.set_request(c, k);
+                (at, status, u64::MAX, param)
+            } else {
+                let (status, age_ns) = self.follow_request(c, k, release_ns);
+                (k, status, age_ns, 0)
+            };
+            self.counters.refused_controls += u64::from(!matches!(
+                status,
+                control_status::SWITCHED | control_status::ALREADY_FOLLOWING | control_status::APPLIED
+            ));
             let reply = ControlReply {
                 seq: self.reply_seq,
                 request_id: c.request_id,
-                k,
+                k: reply_k,
                 age_ns,
                 command: c.command,
                 source_id: c.source_id,
                 status,
                 following: self.followed.unwrap_or(0),
+                param,
+                reserved: 0,
             };
             self.reply_seq += 1;
             let sent = counting_allocations(&mut self.counters.allocations_in_sends, || {
@@ -113,7 +124,7 @@ impl FinLoop {
         self.follow(c.source_id);
         self.newest = Some(latest);
         self.counters.source_switches += 1;
-        self.mode = Mode::Reseed;
+        self.control.set_mode(Mode::Reseed);
         self.switch_unannounced = true;
         (control_status::SWITCHED, age_ns)
     }

@@ -48,7 +48,7 @@ use finstack_data::trajectory::TRAJECTORY_HEADER;
 use finstack_rt::{now_ns, termination_requested};
 use finstack_wire::ipc::{Ipc, PublisherId, TopicSample, TopicSubscriber, MAX_SUBSCRIBER_BUFFER};
 use finstack_wire::recording::{encode_message, epoch_offset_ns, fin_channel, json_schema, Recordable, StealSample};
-use finstack_wire::samples::{CommandSample, StallSample, StateSample, TelemetrySample, ValveSample};
+use finstack_wire::samples::{CommandSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample};
 
 mod commit_file;
 mod report;
@@ -77,13 +77,15 @@ struct StealChannel {
     seq: u64,
 }
 
-/// One fin's four subscriptions and its trajectory file.
+/// One fin's five subscriptions and its trajectory file.
 struct FinRecording {
     id: u32,
     state: Channel<StateSample>,
     command: Channel<CommandSample>,
     valve: Channel<ValveSample>,
     telemetry: Channel<TelemetrySample>,
+    /// The controller's live-parameter changes.
+    params: Channel<ParamSample>,
     trajectory: CommitFile,
     trajectory_path: PathBuf,
     /// The file relative to the run directory.
@@ -191,6 +193,7 @@ impl Recorder {
                 TelemetrySample::TOPIC,
                 json_schema::<TelemetrySample>("telemetry"),
             )?;
+            let params = open(fin_path(ParamSample::TOPIC), ParamSample::TOPIC, json_schema::<ParamSample>("params"))?;
             let name = segment_file("trajectory", "csv", segment);
             let trajectory_name = if several { format!("fins/{fin}/{name}") } else { name };
             let trajectory_path = dir.join(&trajectory_name);
@@ -206,6 +209,7 @@ impl Recorder {
                 command: Channel { sub: ipc.quiet_subscriber_at(fin, buf)?, id: command },
                 valve: Channel { sub: ipc.quiet_subscriber_at(fin, buf)?, id: valve },
                 telemetry: Channel { sub: ipc.quiet_subscriber_at(fin, buf)?, id: telemetry },
+                params: Channel { sub: ipc.quiet_subscriber_at(fin, buf)?, id: params },
                 trajectory,
                 trajectory_path,
                 trajectory_name,
@@ -440,6 +444,7 @@ impl Recorder {
             drain_channel(&mut f.state, &mut out, |_, _, _| {})?;
             drain_channel(&mut f.command, &mut out, |_, _, _| {})?;
             drain_channel(&mut f.valve, &mut out, |_, _, _| {})?;
+            drain_channel(&mut f.params, &mut out, |_, _, _| {})?;
             let writing_rows = f.trajectory.failed().is_none();
             let (trajectory, rows, unwritten) = (&mut f.trajectory, &mut f.rows, &mut f.unwritten_rows);
             let (controllers, foreign) = (&mut f.controllers, &mut f.foreign_telemetry);
