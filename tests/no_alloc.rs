@@ -34,12 +34,13 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
 use finstack::rt::alloc::{self as rt_alloc, RtAllocator};
+use finstack::model::live::LiveParam;
 use finstack::rt::now_ns;
 use finstack::stack::controller::{ControllerLoop, ControllerPorts};
 use finstack::wire::ipc::{Ipc, TopicPublisher};
 use finstack::wire::samples::{
-    command_flags, control_commands, control_status, CommandSample, ControlReply, ControlSample, StateSample,
-    TelemetrySample,
+    command_flags, control_commands, control_status, CommandSample, ControlReply, ControlSample, ParamValue,
+    StateSample, TelemetrySample, MAX_PARAMS_PER_REQUEST,
 };
 use finstack::{Config, FinPlant, PlantMode};
 
@@ -394,10 +395,12 @@ fn check_cycles(tally: &Tally, expect: impl Fn(u32) -> Expect, in_use: impl Fn(u
     }
 }
 
-/// `finstack swap`'s exchange in the cycle, as the tool does it: its ports (a `control`
-/// publisher, a `control_reply` subscriber) appear mid-run, then requests — switch to source
-/// 2, refused for an unknown source, already following, an unknown command — each answered,
-/// while two sources deliver. Two cycles connect a new peer ([`Expect::Connects`]): the
+/// `finstack swap`'s and `finstack set`'s exchange in the cycle, as the tools do it: their
+/// ports (a `control` publisher, a `control_reply` subscriber) appear mid-run, then requests
+/// — switch to source 2, refused for an unknown source, already following, an unknown
+/// command, a set of k and b0 (a zero-order-hold observer, so b0's ramp recomputes its
+/// matrices every cycle after it), the same set resent (answered again, applied once), a set
+/// refused by its rule — each answered, while two sources deliver. Two cycles connect a new peer ([`Expect::Connects`]): the
 /// first `receive` on `control` after the tool's publisher appeared (pool only; the
 /// connection keeps one pool block while it lives), and the first reply after its
 /// subscriber appeared: the reply publisher's connection (pool only) and its notifier's
@@ -407,7 +410,8 @@ fn check_cycles(tally: &Tally, expect: impl Fn(u32) -> Expect, in_use: impl Fn(u
 #[test]
 fn a_source_swap_allocates_from_the_system_only_when_the_tools_listener_joins() {
     let _g = serial();
-    let cfg = config("sw", PlantMode::Freerun);
+    let mut cfg = config("sw", PlantMode::Freerun);
+    cfg.controller.discretization = finstack::Discretization::Zoh;
     let prefix = cfg.ipc.prefix.clone();
     {
         let ipc = Ipc::open(&prefix, "no-alloc-test", 0).unwrap();
@@ -422,11 +426,24 @@ fn a_source_swap_allocates_from_the_system_only_when_the_tools_listener_joins() 
         let tool_node = Ipc::open(&prefix, "no-alloc-swap", 0).unwrap();
         let mut tool = None;
         let tool_joins = 30;
+        let set = |params: &[(LiveParam, f64)]| {
+            let mut p = [ParamValue::default(); MAX_PARAMS_PER_REQUEST];
+            for (slot, (param, value)) in p.iter_mut().zip(params) {
+                *slot = ParamValue { param: param.code(), reserved: 0, value: *value };
+            }
+            (params.len() as u32, p)
+        };
+        let none = (0, [ParamValue::default(); MAX_PARAMS_PER_REQUEST]);
+        let gains = set(&[(LiveParam::K, 60.0), (LiveParam::B0, 9000.0)]);
+        // (cycle, request id, command, source, params, answer, parameter samples published)
         let requests = [
-            (40, control_commands::FOLLOW_SOURCE, 2, control_status::SWITCHED),
-            (60, control_commands::FOLLOW_SOURCE, 7, control_status::UNKNOWN_SOURCE),
-            (80, control_commands::FOLLOW_SOURCE, 2, control_status::ALREADY_FOLLOWING),
-            (90, 99, 1, control_status::UNKNOWN_COMMAND),
+            (40, 40, control_commands::FOLLOW_SOURCE, 2, none, control_status::SWITCHED, 0),
+            (60, 60, control_commands::FOLLOW_SOURCE, 7, none, control_status::UNKNOWN_SOURCE, 0),
+            (80, 80, control_commands::FOLLOW_SOURCE, 2, none, control_status::ALREADY_FOLLOWING, 0),
+            (90, 90, 99, 1, none, control_status::UNKNOWN_COMMAND, 0),
+            (95, 95, control_commands::SET_PARAMS, 0, gains, control_status::APPLIED, 2),
+            (100, 95, control_commands::SET_PARAMS, 0, gains, control_status::APPLIED, 0),
+            (105, 105, control_commands::SET_PARAMS, 0, set(&[(LiveParam::Alpha, 1.5)]), control_status::INVALID_PARAM, 0),
         ];
         let pool = rt_alloc::pool_blocks_in_use();
         let mut tally = Tally::default();
@@ -441,9 +458,19 @@ fn a_source_swap_allocates_from_the_system_only_when_the_tools_listener_joins() 
                 );
                 tool = Some(ports);
             }
-            if let Some(&(_, command, source_id, _)) = requests.iter().find(|r| r.0 == i) {
-                let request_id = u64::from(i);
-                let c = ControlSample { seq: request_id, request_id, issued_ns: now_ns(), command, source_id };
+            if let Some(&(_, request_id, command, source_id, (n_params, params), _, _)) =
+                requests.iter().find(|r| r.0 == i)
+            {
+                let c = ControlSample {
+                    seq: u64::from(i),
+                    request_id,
+                    issued_ns: now_ns(),
+                    command,
+                    source_id,
+                    n_params,
+                    reserved: 0,
+                    params,
+                };
                 tool.as_ref().unwrap().0.publish(c).unwrap();
             }
             tally.cycle(&mut control);
@@ -454,13 +481,17 @@ fn a_source_swap_allocates_from_the_system_only_when_the_tools_listener_joins() 
             }
         }
         let c = control.counters();
-        let expected: Vec<(u64, u32)> = requests.iter().map(|r| (u64::from(r.0), r.3)).collect();
+        let expected: Vec<(u64, u32)> = requests.iter().map(|r| (r.1, r.5)).collect();
         assert_eq!(got, expected, "every request answered, in order");
         assert_eq!(c.source_switches, 1, "{c:?}");
-        assert_eq!(c.refused_controls, 2, "{c:?}");
+        assert_eq!(c.refused_controls, 3, "{c:?}");
+        let report = control.report(finstack::rt::RtReport::default(), None);
+        let applied: Vec<(u64, LiveParam, f64)> = report.live_changes.iter().map(|l| (l.k, l.param, l.to)).collect();
+        let k = report.live_changes.first().map_or(0, |l| l.k);
+        assert_eq!(applied, [(k, LiveParam::K, 60.0), (k, LiveParam::B0, 9000.0)], "applied once, both at one cycle");
         assert_eq!(c.cycles, u64::from(WARM_UP + MEASURED), "{c:?}");
         let first_reply = requests[0].0;
-        let publishes = |i: u32| 2 + u64::from(requests.iter().any(|r| r.0 == i));
+        let publishes = |i: u32| 2 + requests.iter().find(|r| r.0 == i).map_or(0, |r| 1 + r.6);
         check_cycles(
             &tally,
             |i| match i {
