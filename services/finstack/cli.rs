@@ -136,6 +136,22 @@ enum Cmd {
         #[command(flatten)]
         remote: finstack::ops::remote::RemoteArgs,
     },
+    /// Feed a run's recording back through the controller's code (one process, no clock, no
+    /// IPC) and compare u cycle by cycle with the recorded commands: every difference is 0 on
+    /// an unchanged run (exit 1 names the first cycle that differs, with its inputs). With
+    /// `--set` it shows what other parameters would have commanded on the same measurements.
+    /// Writes `RUN_DIR/replay/`: replay.json, replay.csv, a figure of recorded and replayed u.
+    Replay {
+        /// A `finstack run` directory.
+        run_dir: PathBuf,
+        /// `key=value` live parameters to replay with instead of the run's, e.g.
+        /// `--set controller.k=60` (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Where to write (default: RUN_DIR/replay).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Figures (SVG + PNG) and a self-contained report.html for a run directory (sim, run or
     /// bench).
     Report {
@@ -348,6 +364,18 @@ fn check(arg: &ConfigArg) -> Result<(), ExitCode> {
     }
 }
 
+/// `key=value` live-parameter assignments (`set`, `replay --set`); every bad one is named
+/// (exit 2).
+fn parse_assignments(assignments: &[String]) -> Result<Vec<finstack::model::live::ParamChange>, ExitCode> {
+    let (good, bad): (Vec<_>, Vec<_>) =
+        assignments.iter().map(|a| finstack::config::parse_assignment(a)).partition(Result::is_ok);
+    if bad.is_empty() {
+        Ok(good.into_iter().filter_map(Result::ok).collect())
+    } else {
+        Err(report_config_error(ConfigError::Invalid(bad.into_iter().filter_map(Result::err).collect())))
+    }
+}
+
 fn usage_error(msg: &str) -> ExitCode {
     eprintln!("error: {msg}");
     ExitCode::from(2)
@@ -525,17 +553,7 @@ pub fn main() -> ExitCode {
         }),
         Cmd::Set { cfg, fin, assignments, timeout_ms, remote } => load(&cfg).and_then(|mut cfg| {
             cfg.fin.id = fin.unwrap_or(cfg.fin.id);
-            let mut changes = Vec::new();
-            let mut bad = Vec::new();
-            for a in &assignments {
-                match finstack::config::parse_assignment(a) {
-                    Ok(c) => changes.push(c),
-                    Err(e) => bad.push(e),
-                }
-            }
-            if !bad.is_empty() {
-                return Err(report_config_error(finstack::config::ConfigError::Invalid(bad)));
-            }
+            let changes = parse_assignments(&assignments)?;
             cfg.with_live_changes(&changes).map_err(report_config_error)?;
             let timeout = std::time::Duration::from_millis(timeout_ms);
             let k = if remote.connect.is_some() {
@@ -547,6 +565,37 @@ pub fn main() -> ExitCode {
             println!("fin {}: {} (from cycle k = {k})", cfg.fin.id, what.join(", "));
             Ok(())
         }),
+        Cmd::Replay { run_dir, set, out } => (|| {
+            let changes = parse_assignments(&set)?;
+            let report = finstack::ops::replay::replay(&run_dir, &changes, out.as_deref()).map_err(|e| match e {
+                finstack::ops::replay::ReplayError::Config { source, .. } => report_config_error(source),
+                other => failure(other),
+            })?;
+            let out = out.unwrap_or_else(|| run_dir.join("replay"));
+            for f in &report.fins {
+                let mut line = format!("fin {}: {} cycles replayed", f.fin, f.cycles);
+                if f.controllers > 1 {
+                    line += &format!(" ({} controller instances)", f.controllers);
+                }
+                if f.differing == 0 {
+                    line += ", Δu = 0 on every one";
+                } else {
+                    line += &format!(", {} differ (max |Δu| = {:.6} V)", f.differing, f.max_abs_du_v);
+                }
+                println!("{line}");
+                if let (Some(c), true) = (f.first_difference, changes.is_empty()) {
+                    println!(
+                        "  first difference at k = {}: z = {} mm, z_d = {} mm, ẑ1 = {}, ẑ2 = {}, flags = {:#x}: recorded u = {} V, replayed u = {} V",
+                        c.k, c.y_mm, c.z_d_mm, c.z1_hat_mm, c.z2_hat, c.flags, c.u_recorded_v, c.u_replayed_v
+                    );
+                }
+            }
+            println!("wrote {}", out.display());
+            if changes.is_empty() && !report.exact() {
+                return Err(failure("the replay does not reproduce the recorded commands"));
+            }
+            Ok(())
+        })(),
         Cmd::Top { cfg, fins, refresh_ms, remote, snapshot_after } => load(&cfg).and_then(|cfg| {
             let fins = if fins.is_empty() { cfg.fin_ids() } else { fins };
             let refresh = std::time::Duration::from_millis(refresh_ms);

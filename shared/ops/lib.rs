@@ -10,6 +10,7 @@ pub mod launcher;
 pub mod merge;
 pub mod progress;
 pub mod remote;
+pub mod replay;
 pub mod run_dir;
 pub mod run_error;
 pub mod set;
