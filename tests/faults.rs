@@ -77,6 +77,8 @@ fn a_dead_plant_makes_the_controller_hold_and_a_new_one_resumes_without_a_kick()
         assert!(r.abs() < 5.0, "k={} r={r}", t["k"]);
     }
     assert!(tel.iter().all(|t| t["u_v"].as_f64().is_some_and(f64::is_finite)));
+    // The recording holds what the controller did through the fault plan: hold and re-seed.
+    assert_replays_exactly(&out);
 }
 
 #[test]
@@ -167,6 +169,8 @@ fn hot_swap_to_a_lagged_emulator_mid_run_keeps_tracking() {
         topic(&messages, "state").iter().map(|s| s["source_id"].as_u64().unwrap()).collect();
     assert_eq!(sources, [1, 2].into_iter().collect());
     assert_eq!(faults_of(&out).source_switches, 1);
+    // ... and replays through the swap exactly.
+    assert_replays_exactly(&out);
 }
 
 #[test]

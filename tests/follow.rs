@@ -119,6 +119,9 @@ fn a_controller_restarted_after_a_swap_follows_the_source_swapped_to() {
     assert!(back.is_none(), "a cycle after the swap used source 1: {back:?}");
     let restart_k = c["counters"]["resumed_at_k"].as_u64().expect("the last controller resumed the run");
     assert!(rows.iter().any(|r| r.0 > restart_k && r.1 == 2), "the restarted controller tracked on source 2");
+    // Two controller instances, one recording: the replay re-seeds the second as it started.
+    let replay = assert_replays_exactly(&s.out);
+    assert_eq!(replay["fins"][0]["controllers"], 2, "{replay}");
     assert!(!s.out.join("following.json").exists(), "the finished run removed its followed sources");
     drop(s.dir);
     assert_eq!(shm_left(&s.pfx), Vec::<String>::new());

@@ -493,6 +493,8 @@ fn the_stack_tracks_the_paper_sine_through_modbus_tcp_on_loopback() {
         assert!(src == u64::from(cfg.hardware.source_id) || src == 0, "one source, the device: {t}");
     }
     check_device_consistency(&cfg, &messages, &events, cfg.fin.id);
+    // The recording holds every measurement the controller used on hardware time.
+    assert_replays_exactly(&out);
 }
 
 #[test]
@@ -764,6 +766,7 @@ fn finstack_swap_moves_the_controller_from_the_emulator_to_the_device_at_one_cyc
         of_fin(&messages, None, "state").iter().map(|s| u64_of(s, "source_id")).collect();
     assert_eq!(sources, [emulator, device].into_iter().collect());
     check_device_consistency(&cfg, &messages, &events, cfg.fin.id);
+    assert_replays_exactly(&out);
 }
 
 #[test]

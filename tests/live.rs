@@ -141,6 +141,40 @@ fn finstack_set_changes_a_running_stack_at_the_cycle_it_names_as_a_schedule_woul
     assert_eq!(first_cycle_at(t_s, period), k);
     let sim = sim_trajectory(&equivalent, dir.path());
     assert_eq!(std::fs::read(out.join("trajectory.csv")).unwrap(), sim, "run with set at k = {k} == sim with its schedule");
+    let replay = assert_replays_exactly(&out);
+    assert_eq!(replay["fins"][0]["live_changes"], 3, "{replay}");
+}
+
+#[test]
+fn replay_reproduces_a_freerun_run_with_a_schedule_and_shows_another_gain_open_loop() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg_path = write_cfg(
+        dir.path(),
+        "freerun",
+        "[loop]\nduration_s = 4.0\n[plant]\nmode = \"freerun\"\n[[schedule]]\nt_s = 1.0\ncontroller.k = 80.0\nreference.frequency_hz = 0.4\n",
+    );
+    let out = dir.path().join("run");
+    run_ok(&mut run_cmd(&cfg_path, &out, &prefix("fr")));
+    let replay = assert_replays_exactly(&out);
+    assert_eq!(replay["fins"][0]["live_changes"], 2, "{replay}");
+
+    // Open loop: what k = 30 would have commanded on the same measurements.
+    let other = dir.path().join("k30");
+    let res = finstack(&["replay", "--set", "controller.k=30", "--out"]).arg(&other).arg(&out).output().unwrap();
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let r = json(&other.join("replay.json"));
+    let cycles = r["fins"][0]["cycles"].as_u64().unwrap();
+    assert_eq!(cycles, replay["fins"][0]["cycles"].as_u64().unwrap());
+    assert!(r["fins"][0]["differing"].as_u64().unwrap() > 0, "another gain commands otherwise: {r}");
+    assert_eq!(r["set"][0], "controller.k=30");
+    let csv = std::fs::read_to_string(other.join("replay.csv")).unwrap();
+    assert_eq!(csv.lines().count() as u64, cycles + 1, "a row per cycle and the header");
+    assert!(other.join("u.svg").is_file() && other.join("u.png").is_file());
+    // A bad --set is a config error naming its rule.
+    let res = finstack(&["replay", "--set", "controller.alpha=3"]).arg(&out).output().unwrap();
+    assert_eq!(res.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&res.stderr).contains("controller.alpha = 3: must satisfy 0 < alpha < 1"));
 }
 
 #[test]

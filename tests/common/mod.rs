@@ -310,3 +310,32 @@ pub fn finish_publisher(mut child: Child, what: &str) {
     }
     assert!(status.success(), "{what}: {status:?} {err}");
 }
+
+/// Runs `finstack replay` on the run directory `out` and requires that it reproduces every
+/// recorded command exactly: one replayed cycle per telemetry sample of each fin in the
+/// recording, each state found, Δu = 0 on every one. Returns `replay.json`.
+pub fn assert_replays_exactly(out: &Path) -> serde_json::Value {
+    let res = finstack(&["replay"]).arg(out).output().unwrap();
+    let stdout = String::from_utf8_lossy(&res.stdout);
+    assert!(res.status.success(), "replay of {}: {stdout}{}", out.display(), String::from_utf8_lossy(&res.stderr));
+    let report = json(&out.join("replay").join("replay.json"));
+    let bytes = std::fs::read(out.join("recording.mcap")).unwrap();
+    let mut telemetry: std::collections::BTreeMap<String, std::collections::BTreeSet<(u64, u64)>> = Default::default();
+    for msg in mcap::MessageStream::new(&bytes).unwrap().map_while(Result::ok) {
+        if msg.channel.topic.ends_with("/telemetry") {
+            let t: serde_json::Value = serde_json::from_slice(&msg.data).unwrap();
+            let key = (t["seq"].as_u64().unwrap(), t["publish_ns"].as_u64().unwrap());
+            telemetry.entry(msg.channel.topic.clone()).or_default().insert(key);
+        }
+    }
+    for fin in report["fins"].as_array().unwrap() {
+        let id = fin["fin"].as_u64().unwrap();
+        let recorded = telemetry.remove(&format!("/fin/{id}/telemetry")).unwrap_or_default();
+        assert_eq!(fin["cycles"].as_u64().unwrap(), recorded.len() as u64, "fin {id}: one cycle per telemetry sample");
+        assert!(!recorded.is_empty());
+        assert_eq!(fin["differing"], 0, "fin {id}: {fin}");
+        assert_eq!(fin["states_missing"], 0, "fin {id}: {fin}");
+        assert_eq!(fin["commands_missing"], 0, "fin {id}: {fin}");
+    }
+    report
+}
