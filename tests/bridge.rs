@@ -214,6 +214,7 @@ fn across_the_veth_remote_record_top_python_client_and_refused_swap() {
     let asked = Instant::now();
     let swap = hosts.in_b(&exe, &["swap", "--connect", &ep, "--to", "1", "--timeout-ms", "5000"]).output().unwrap();
     eprintln!("remote swap answered in {:?}", asked.elapsed());
+    let set = hosts.in_b(&exe, &["set", "--connect", &ep, "--timeout-ms", "5000", "controller.k=70"]).output().unwrap();
 
     finish(stack, "fin-bridge and finstack run in A", Duration::from_secs(60));
     finish(record, "finstack record --connect", Duration::from_secs(30));
@@ -241,8 +242,12 @@ fn across_the_veth_remote_record_top_python_client_and_refused_swap() {
     let stderr = String::from_utf8_lossy(&swap.stderr);
     assert_eq!(swap.status.code(), Some(1), "{stderr}");
     assert!(stderr.contains("refused") && stderr.contains("--bridge-allow-control"), "{stderr}");
+    // ... and so was the remote set
+    let stderr = String::from_utf8_lossy(&set.stderr);
+    assert_eq!(set.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("--bridge-allow-control"), "{stderr}");
     let bridge = json(&bridge_out.join("bridge.json"));
-    assert_eq!(bridge["control"]["refused"].as_u64(), Some(1), "{bridge}");
+    assert_eq!(bridge["control"]["refused"].as_u64(), Some(2), "{bridge}");
     assert_eq!(bridge["control"]["forwarded"].as_u64(), Some(0), "{bridge}");
     assert_eq!(bridge["finished"].as_bool(), Some(true), "{bridge}");
     let total = &bridge["total"];
@@ -309,6 +314,7 @@ fn bridge_killed_and_restarted_mid_run_remote_record_resumes_and_allowed_swap_wo
     // after the restart: 4.5 s of cycles in the stack's trajectory
     wait_for_rows(&a_out.join("trajectory.csv"), (4.5 / cfg.loop_.period_s) as usize, Duration::from_secs(40));
     let swap = hosts.in_b(&exe, &["swap", "--connect", &ep, "--to", "2", "--timeout-ms", "5000"]).output().unwrap();
+    let set = hosts.in_b(&exe, &["set", "--connect", &ep, "--timeout-ms", "5000", "controller.k=70"]).output().unwrap();
     finish(stack, "the stack in A", Duration::from_secs(60));
     finish(record, "finstack record --connect", Duration::from_secs(30));
 
@@ -319,8 +325,19 @@ fn bridge_killed_and_restarted_mid_run_remote_record_resumes_and_allowed_swap_wo
     let summary = json(&a_out.join("summary.json"));
     assert_eq!(summary["faults"]["source_switches"].as_u64(), Some(1), "{}", summary["faults"]);
     let bridge = json(&a_out.join("bridge.json"));
-    assert_eq!(bridge["control"]["forwarded"].as_u64(), Some(1), "the restarted bridge forwarded the swap: {bridge}");
-    assert_eq!(bridge["control"]["answered"].as_u64(), Some(1), "{bridge}");
+    assert_eq!(bridge["control"]["forwarded"].as_u64(), Some(2), "the restarted bridge forwarded swap and set: {bridge}");
+    assert_eq!(bridge["control"]["answered"].as_u64(), Some(2), "{bridge}");
+    // The remote set: applied at the cycle it named, in the summary and in both recordings.
+    let set_out = String::from_utf8_lossy(&set.stdout);
+    assert!(set.status.success(), "{set_out}{}", String::from_utf8_lossy(&set.stderr));
+    let set_k: u64 = set_out.rsplit("k = ").next().and_then(|r| r.trim_end_matches([')', '\n']).parse().ok()).unwrap();
+    assert_eq!(summary["live_changes"][0]["k"].as_u64(), Some(set_k), "{}", summary["live_changes"]);
+    assert_eq!(summary["live_changes"][0]["param"], "controller.k");
+    for rec in [read_run_recording(&a_out), read_recording(&b_out.join("recording.mcap"))] {
+        let params: Vec<&RecordedMessage> = rec.iter().filter(|m| m.topic == "params").collect();
+        assert_eq!(params.len(), 1);
+        assert_eq!(params[0].u64("k"), set_k);
+    }
     assert_eq!(bridge["control"]["refused"].as_u64(), Some(0), "{bridge}");
 
     // The loop: every cycle ran, and up to the swap the trajectory is `finstack sim`'s.

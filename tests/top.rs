@@ -17,7 +17,8 @@ use finstack::view::top::{
     HISTORY_STEP_NS, QUIT_HINT, WINDOW_NS,
 };
 use finstack::wire::ipc::{Ipc, TopicPublisher, MAX_SUBSCRIBER_BUFFER};
-use finstack::wire::samples::{command_flags, TelemetrySample};
+use finstack::model::live::LiveParam;
+use finstack::wire::samples::{command_flags, ParamSample, TelemetrySample};
 
 mod common;
 use common::{serial, shm_left};
@@ -157,6 +158,29 @@ fn render_shows_the_fin_with_its_figures() {
     assert!(frame.contains("100.0 Hz"), "{frame}");
     assert!(frame.contains("p50 40.0 µs"), "{frame}");
     assert!(frame.contains("state src 2"), "{frame}");
+}
+
+#[test]
+fn render_shows_the_newest_live_change_and_how_many_came_before() {
+    let mut top = TopState::new(&[0]).unwrap();
+    for k in 0..50 {
+        top.observe(0, &cycle(k, 40_000));
+    }
+    let change = |seq, k, param: LiveParam, from, to| ParamSample {
+        seq,
+        k,
+        from,
+        to,
+        param: param.code(),
+        ramp_cycles: 20,
+        ..ParamSample::default()
+    };
+    assert!(top.observe_params(0, &change(0, 20, LiveParam::B0, 8000.0, 9000.0)));
+    assert!(top.observe_params(0, &change(1, 41, LiveParam::K, 50.0, 60.0)));
+    assert!(!top.observe_params(5, &change(2, 41, LiveParam::K, 50.0, 60.0)), "fin 5 is not shown");
+    top.advance(T0_NS + 49 * PERIOD_NS);
+    let frame = render_to_string(&top, 160, 16);
+    assert!(frame.contains("set controller.k 50→60 @k 41 (+1)"), "{frame}");
 }
 
 /// The row of fin `id` in a several-fin frame: the line whose table cell starts with the id.

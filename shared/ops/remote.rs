@@ -22,7 +22,7 @@ use finstack_view::top::{TopError, TopState};
 use finstack_wire::ipc::TopicSample;
 use finstack_wire::recording::{epoch_offset_ns, fin_channel, json_schema, Recordable};
 use finstack_wire::samples::{
-    command_flags, CommandSample, ControlReply, ControlSample, StallSample, StateSample,
+    command_flags, CommandSample, ControlReply, ControlSample, ParamSample, StallSample, StateSample,
     TelemetrySample, ValveSample,
 };
 use finstack_wire::zenoh::{open_session, session_err, Endpoint, Keys, Side, ZenohError};
@@ -110,6 +110,11 @@ pub fn top(
         .with(zenoh::handlers::FifoChannel::new(RECEIVE_QUEUE))
         .wait()
         .map_err(|e| TopError::Remote(session_err("subscribe")(e).to_string()))?;
+    let params = session
+        .declare_subscriber(keys.every_fin(ParamSample::TOPIC))
+        .with(zenoh::handlers::FifoChannel::new(RECEIVE_QUEUE))
+        .wait()
+        .map_err(|e| TopError::Remote(session_err("subscribe")(e).to_string()))?;
     let stalls = session
         .declare_subscriber(keys.host(state.controller_core(), StallSample::TOPIC))
         .with(zenoh::handlers::FifoChannel::new(RECEIVE_QUEUE))
@@ -119,6 +124,12 @@ pub fn top(
         while let Ok(Some(s)) = stalls.try_recv() {
             if let Ok(stall) = serde_json::from_slice::<StallSample>(&s.payload().to_bytes()) {
                 state.observe_stall(&stall);
+            }
+        }
+        while let Ok(Some(s)) = params.try_recv() {
+            let Some(key) = keys.parse(s.key_expr().as_str()) else { continue };
+            if let Ok(c) = serde_json::from_slice::<ParamSample>(&s.payload().to_bytes()) {
+                state.observe_params(key.id, &c);
             }
         }
         let mut n = 0;
@@ -276,6 +287,7 @@ pub fn record(
                 serde_json::from_slice::<TelemetrySample>(&bytes).ok().map(|t| (t.stamp_ns(), t.seq, Some(t)))
             }
             StallSample::TOPIC => stamp::<StallSample>(&bytes).map(|(s, q)| (s, q, None)),
+            ParamSample::TOPIC => stamp::<ParamSample>(&bytes).map(|(s, q)| (s, q, None)),
             ControlSample::TOPIC | ControlReply::TOPIC => continue,
             _ => None,
         };
@@ -291,6 +303,7 @@ pub fn record(
                     CommandSample::TOPIC => json_schema::<CommandSample>(topic),
                     ValveSample::TOPIC => json_schema::<ValveSample>(topic),
                     TelemetrySample::TOPIC => json_schema::<TelemetrySample>(topic),
+                    ParamSample::TOPIC => json_schema::<ParamSample>(topic),
                     _ => json_schema::<StallSample>(topic),
                 };
                 let name = format!("finstack.{topic}");

@@ -11,7 +11,7 @@
 //! hold a publisher back either; a sample iceoryx2 overwrote before the bridge drained it is
 //! counted as `lost_ipc` from the sequence numbers.
 //!
-//! **Remote control.** `finstack swap --connect` sends its request as a Zenoh query on
+//! **Remote control.** `finstack swap --connect` and `finstack set --connect` send its request as a Zenoh query on
 //! `<ns>/fin/<id>/control` (a put there is treated alike, without an answer). Without
 //! `--allow-control` every such request is refused (the query gets an error naming the flag)
 //! and counted in `control.refused`; with it, the bridge publishes it on the fin's iceoryx2
@@ -36,7 +36,7 @@ use finstack_wire::ipc::{
 };
 use finstack_wire::recording::encode_message;
 use finstack_wire::samples::{
-    CommandSample, ControlReply, ControlSample, StallSample, StateSample, TelemetrySample, ValveSample,
+    CommandSample, ControlReply, ControlSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample,
 };
 use finstack_wire::zenoh::{open_session, session_err, Endpoint, Keys, Side, ZenohError};
 
@@ -206,6 +206,7 @@ struct FinPorts {
     command: (TopicSubscriber<CommandSample>, usize),
     valve: (TopicSubscriber<ValveSample>, usize),
     telemetry: (TopicSubscriber<TelemetrySample>, usize),
+    params: (TopicSubscriber<ParamSample>, usize),
     control: (TopicSubscriber<ControlSample>, usize),
     control_reply: (TopicSubscriber<ControlReply>, usize),
     /// Only with `--allow-control`.
@@ -270,6 +271,7 @@ impl Bridge {
             let command = k(CommandSample::TOPIC);
             let valve = k(ValveSample::TOPIC);
             let telemetry = k(TelemetrySample::TOPIC);
+            let params = k(ParamSample::TOPIC);
             let control = k(ControlSample::TOPIC);
             let control_reply = k(ControlReply::TOPIC);
             let buf = MAX_SUBSCRIBER_BUFFER;
@@ -279,6 +281,7 @@ impl Bridge {
                 command: (ipc.subscriber(buf)?, command),
                 valve: (ipc.subscriber(buf)?, valve),
                 telemetry: (ipc.subscriber(buf)?, telemetry),
+                params: (ipc.subscriber(64)?, params),
                 control: (ipc.subscriber(64)?, control),
                 control_reply: (ipc.subscriber(64)?, control_reply),
                 control_out: if args.allow_control { Some(ipc.publisher()?) } else { None },
@@ -416,6 +419,7 @@ impl Bridge {
             take(&f.command, &mut batch, |s| s.seq)?;
             take(&f.valve, &mut batch, |s| s.seq)?;
             take(&f.telemetry, &mut batch, |s| s.seq)?;
+            take(&f.params, &mut batch, |s| s.seq)?;
             take(&f.control, &mut batch, |s| s.seq)?;
             let (sub, idx) = &f.control_reply;
             sub.drain_with_origin(|p, s| {

@@ -6,7 +6,7 @@ use hdrhistogram::Histogram;
 
 use finstack_data::attribution::{attribute, ByCause, CoreStalls};
 use finstack_rt::latency::{LatencyFigures, LatencyHistogram, Outlier, HIGHEST_NS, LOWEST_NS, SIGNIFICANT_DIGITS};
-use finstack_wire::samples::{command_flags, StallSample, TelemetrySample};
+use finstack_wire::samples::{command_flags, ParamSample, StallSample, TelemetrySample};
 
 use super::TopError;
 
@@ -82,6 +82,9 @@ pub struct FinView {
     steps: VecDeque<u64>,
     /// The response misses `top` received, by cause.
     seen_misses: ByCause,
+    /// Live-parameter changes seen (`finstack set`, `[[schedule]]`), and the newest.
+    live_changes: u64,
+    last_change: Option<ParamSample>,
 }
 
 impl FinView {
@@ -104,6 +107,8 @@ impl FinView {
             z_mm: VecDeque::with_capacity(HISTORY_POINTS),
             steps: VecDeque::with_capacity(HISTORY_POINTS),
             seen_misses: ByCause::default(),
+            live_changes: 0,
+            last_change: None,
         }
     }
 
@@ -198,6 +203,11 @@ impl FinView {
     /// Samples `top` missed: gaps in `seq` from one controller (its buffer overflowed).
     pub fn lost(&self) -> u64 {
         self.lost
+    }
+
+    /// Live-parameter changes seen, and the newest.
+    pub fn live_changes(&self) -> (u64, Option<&ParamSample>) {
+        (self.live_changes, self.last_change.as_ref())
     }
 
     /// Times the state source the controller follows changed (hot swaps seen).
@@ -369,6 +379,15 @@ impl TopState {
             fin.seen_misses.add(c, 1);
         }
         fin.observe(sample);
+        true
+    }
+
+    /// Feeds one live-parameter change of fin `fin_id` (`fin/<id>/params`); false when that
+    /// fin is not shown.
+    pub fn observe_params(&mut self, fin_id: u32, change: &ParamSample) -> bool {
+        let Some(fin) = self.fins.iter_mut().find(|f| f.fin_id == fin_id) else { return false };
+        fin.live_changes += 1;
+        fin.last_change = Some(*change);
         true
     }
 

@@ -88,12 +88,22 @@ fn counters_line(fin: &FinView) -> String {
         format!(" (seen: {} stack, {} platform)", seen.stack, seen.platform)
     };
     format!(
-        "cycles {}  recv {}  lost {}  {:.1} Hz  misses {misses}{causes}  skipped {skipped}  state src {state_src}{swaps}",
+        "cycles {}  recv {}  lost {}  {:.1} Hz  misses {misses}{causes}  skipped {skipped}  state src {state_src}{swaps}{}",
         fin.cycles(),
         fin.received(),
         fin.lost(),
         fin.last_second().rate_hz,
+        live_change_text(fin),
     )
+}
+
+/// `  set controller.k 50→60 @k 412 (+2)`: the newest live change, and how many others were
+/// seen; empty before the first.
+pub(super) fn live_change_text(fin: &FinView) -> String {
+    let (n, Some(last)) = fin.live_changes() else { return String::new() };
+    let name = finstack_model::live::LiveParam::from_code(last.param).map_or("?", |p| p.key());
+    let more = if n > 1 { format!(" (+{})", n - 1) } else { String::new() };
+    format!("  set {name} {}→{} @k {}{more}", last.from, last.to, last.k)
 }
 
 fn latency_line(label: &str, f: &LatencyFigures) -> String {
