@@ -9,5 +9,6 @@ pub mod fin_model;
 pub mod metrics;
 pub mod params;
 pub mod reference;
+pub mod reference_table;
 pub mod sim;
 pub mod valve_channels;

@@ -9,6 +9,7 @@
 
 use crate::fin_model::sample_time_s;
 use crate::params::STEP_TIME_EPS_S;
+use crate::reference_table::Table;
 
 /// z_d(t) in mm, evaluated at sample times.
 #[derive(Debug, Clone, PartialEq)]
@@ -26,6 +27,9 @@ pub enum Reference {
     },
     /// Piecewise constant, `(t_s, z_mm)` sorted by time, the first at 0.
     Steps(Vec<(f64, f64)>),
+    /// Rows of a table (a reference file), linear or held between rows, held or repeated
+    /// after the last ([`Table`]).
+    Table(Table),
 }
 
 /// One step of a step reference, as the metrics evaluate it.
@@ -54,13 +58,14 @@ impl Reference {
             Reference::Steps(steps) => {
                 steps.iter().take_while(|(ts, _)| t >= ts - STEP_TIME_EPS_S).last().map_or(steps[0].1, |(_, z)| *z)
             }
+            Reference::Table(table) => table.at(t),
         }
     }
 
-    /// The steps, for a step reference; empty for a sine.
+    /// The steps, for a step reference; empty for a sine or a table.
     pub fn steps(&self) -> Vec<Step> {
         match self {
-            Reference::Sine { .. } => Vec::new(),
+            Reference::Sine { .. } | Reference::Table(_) => Vec::new(),
             Reference::Steps(s) => s.iter().map(|&(t_s, target_mm)| Step { t_s, target_mm }).collect(),
         }
     }
