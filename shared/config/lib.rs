@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 
 mod error;
 mod hardware;
+mod reference_file;
 mod sections;
 mod validate;
 mod validator;
@@ -27,15 +28,18 @@ mod validator;
 pub use error::{ConfigError, FieldError};
 pub use finstack_model::params::{AdrcGains, Discretization, FinParams, FnSpec, Wave, STEP_TIME_EPS_S};
 use finstack_model::reference::Reference;
+pub use finstack_model::reference_table::Interpolation;
 use finstack_model::sim::SimSetup;
 pub use hardware::{
     AnalogRange, DeviceMap, FinChannels, HardwareBackend, HardwareConfig, HardwareFinConfig, OmronFinsConfig,
     HARDWARE_WAKE_MARGIN_NS, OMRON_CHANNELS_PER_UNIT, OMRON_MAX_UNIT,
 };
+pub use reference_file::{ReferenceTable, TableColumns};
 pub use sections::{
     ControllerConfig, FinConfig, FinsConfig, IpcConfig, LoopConfig, PlantConfig, PlantMode, ReferenceConfig, RtConfig,
     SentinelConfig, ValveConfig, MAX_FINS,
 };
+use validator::Validator;
 
 /// `config/default.toml`, compiled into every binary.
 pub const DEFAULT_TOML: &str = include_str!("../../config/default.toml");
@@ -119,7 +123,8 @@ impl Config {
     }
 
     /// Reads, parses and validates a config file, or the embedded default when `path` is
-    /// `None`.
+    /// `None`. A reference file (`[reference] kind = "file"`) is read too, relative to the
+    /// config file's directory (to the working directory for the embedded default).
     pub fn load(path: Option<&Path>) -> Result<Self, ConfigError> {
         Self::load_with(path, |_| {})
     }
@@ -136,8 +141,29 @@ impl Config {
             }
         };
         overrides(&mut cfg);
-        cfg.validate()?;
+        let mut v = Validator::default();
+        cfg.read_reference_into(path.and_then(Path::parent).unwrap_or(Path::new("")), &mut v);
+        cfg.check_into(&mut v);
+        v.into_result()?;
         Ok(cfg)
+    }
+
+    /// Reads a reference file's rows (`[reference] kind = "file"`; nothing for the other
+    /// kinds), its path relative to `base_dir` unless absolute. The path becomes absolute, so
+    /// that [`Config::to_toml_string`] names the same file wherever it is read. [`Config::load`]
+    /// does this; a config parsed from a string needs it before [`Config::validate`].
+    pub fn read_reference_file(&mut self, base_dir: &Path) -> Result<(), ConfigError> {
+        let mut v = Validator::default();
+        self.read_reference_into(base_dir, &mut v);
+        v.into_result()
+    }
+
+    fn read_reference_into(&mut self, base_dir: &Path, v: &mut Validator) {
+        if let ReferenceConfig::File { path, table, .. } = &mut self.reference {
+            let joined = base_dir.join(&*path);
+            *path = std::path::absolute(&joined).unwrap_or(joined);
+            *table = reference_file::read(path, v).map(std::sync::Arc::new);
+        }
     }
 
     /// The fins this stack drives: `fin.id .. fin.id + fins.count`.
@@ -162,6 +188,8 @@ impl Config {
 
     /// Fin `id`'s reference: the sine's phase less `id · phase_step_rad` (the travelling
     /// wave); a step reference is the same for every fin. Fin 0 tracks `[reference]` itself.
+    /// A reference file gives fin `id` its `fin_<id>` column, or the `z_mm` column to every
+    /// fin; `phase_step_rad` does not apply to a file (a per-fin file holds its own wave).
     ///
     /// ```
     /// use finstack_config::{Config, ReferenceConfig};
@@ -173,8 +201,12 @@ impl Config {
     /// ```
     pub fn fin_reference(&self, id: u32) -> ReferenceConfig {
         let mut r = self.reference.clone();
-        if let ReferenceConfig::Sine { phase_rad, .. } = &mut r {
-            *phase_rad -= f64::from(id) * self.fins.phase_step_rad;
+        match &mut r {
+            ReferenceConfig::Sine { phase_rad, .. } => *phase_rad -= f64::from(id) * self.fins.phase_step_rad,
+            ReferenceConfig::File { table: Some(table), .. } if matches!(table.columns, TableColumns::PerFin(_)) => {
+                *table = std::sync::Arc::new(table.for_fin(id));
+            }
+            ReferenceConfig::Steps { .. } | ReferenceConfig::File { .. } => {}
         }
         r
     }

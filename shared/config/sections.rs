@@ -1,10 +1,16 @@
 //! The config's sections, `[loop]` to `[sentinel]`, each with its defaults (`[hardware]` is
 //! [`crate::hardware`]).
 
+use std::path::PathBuf;
+use std::sync::Arc;
+
 use serde::{Deserialize, Serialize};
 
 use finstack_model::params::{AdrcGains, Discretization, FinParams, FnSpec};
 use finstack_model::reference::Reference;
+use finstack_model::reference_table::{Interpolation, Table};
+
+use crate::reference_file::ReferenceTable;
 
 /// `[loop]`: the controller's period and run length.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -76,6 +82,24 @@ pub enum ReferenceConfig {
         /// `[t_s, z_mm]` pairs, strictly increasing in time.
         steps: Vec<[f64; 2]>,
     },
+    /// Rows of a CSV file (`t_s` and `z_mm` or one `fin_<id>` per fin; docs/references.md),
+    /// read when the config is loaded.
+    File {
+        /// The CSV file; a relative path is relative to the config file's directory. Loading
+        /// makes it absolute, so that the run directory's `config.toml` names the same file
+        /// for every process.
+        path: PathBuf,
+        /// Between rows: `linear` (default) or `hold`.
+        #[serde(default)]
+        interpolation: Interpolation,
+        /// After the last row: hold its value (false, default) or start again from the first
+        /// row (true; the period is the last row's `t_s`, and the last row must equal the first).
+        #[serde(default)]
+        repeat: bool,
+        /// The rows, once read ([`crate::Config::load`] reads them); not part of the TOML.
+        #[serde(skip)]
+        table: Option<Arc<ReferenceTable>>,
+    },
 }
 
 impl Default for ReferenceConfig {
@@ -91,6 +115,19 @@ impl From<&ReferenceConfig> for Reference {
                 Reference::sine(*amplitude_mm, *frequency_hz, *phase_rad, *offset_mm)
             }
             ReferenceConfig::Steps { steps } => Reference::Steps(steps.iter().map(|s| (s[0], s[1])).collect()),
+            // A validated config's table keeps every rule of `Table::new` (`Config::validate`
+            // checks them with the file's lines); a file reference that was never read or
+            // broke a rule is a config `validate` refused, so using it is a bug in the caller.
+            ReferenceConfig::File { path, interpolation, repeat, table } => {
+                let Some(table) = table else {
+                    panic!("reference file {} was not read: load the config with Config::load", path.display())
+                };
+                let z = table.first_column().to_vec();
+                match Table::new(table.t_s.clone(), z, *interpolation, *repeat) {
+                    Ok(t) => Reference::Table(t),
+                    Err(e) => panic!("reference file {}: {e}; Config::validate refuses it", path.display()),
+                }
+            }
         }
     }
 }

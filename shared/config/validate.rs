@@ -1,7 +1,7 @@
 //! The rules of DESIGN.md §6: [`Config::validate`] collects every broken one.
 
-use crate::hardware;
 use crate::validator::Validator;
+use crate::{hardware, reference_file};
 use crate::{Config, ConfigError, ReferenceConfig, MAX_DURATION_S, MAX_FINS, MAX_PREFIX_LEN, MIN_PERIOD_S};
 
 impl Config {
@@ -9,14 +9,10 @@ impl Config {
     pub fn validate(&self) -> Result<(), ConfigError> {
         let mut v = Validator::default();
         self.check_into(&mut v);
-        if v.errors.is_empty() {
-            Ok(())
-        } else {
-            Err(ConfigError::Invalid(v.errors))
-        }
+        v.into_result()
     }
 
-    fn check_into(&self, v: &mut Validator) {
+    pub(crate) fn check_into(&self, v: &mut Validator) {
         if self.name.is_empty() || self.name.contains(['/', '\\']) || self.name == "." || self.name == ".." {
             v.push("name", &format!("{:?}", self.name), "must be a non-empty file name without '/'");
         }
@@ -50,6 +46,8 @@ impl Config {
                 v.finite("reference.offset_mm", *offset_mm);
             }
             ReferenceConfig::Steps { steps } => check_steps(v, steps),
+            // checked below, with the fins
+            ReferenceConfig::File { .. } => {}
         }
         let c = &self.controller;
         for (name, value) in [
@@ -171,6 +169,20 @@ impl Config {
         hardware::check(v, &self.hardware, if fins_ok { self.fin_ids() } else { Vec::new() });
         hardware::check_omron_fins(v, &self.hardware, self.valve.max_v, if fins_ok { f.count } else { 1 });
         v.finite("fins.phase_step_rad", f.phase_step_rad);
+        if let ReferenceConfig::File { path, repeat, table, .. } = &self.reference {
+            let fins = if fins_ok { self.fin_ids() } else { Vec::new() };
+            let limits = reference_file::Limits { max_abs_y_mm: c.max_abs_y_mm, repeat: *repeat, fins: &fins };
+            match table {
+                Some(table) => reference_file::check(v, path, table, &limits),
+                // reading it failed, and said why
+                None if v.errors.iter().any(|e| e.field.starts_with("reference.path")) => {}
+                None => v.push(
+                    "reference.path",
+                    &format!("{:?}", path.display().to_string()),
+                    "was not read: Config::load reads a reference file (Config::read_reference_file for a config from a string)",
+                ),
+            }
+        }
     }
 }
 

@@ -9,6 +9,15 @@ pub(crate) struct Validator {
 }
 
 impl Validator {
+    /// Every broken rule, or `Ok`.
+    pub(crate) fn into_result(self) -> Result<(), crate::ConfigError> {
+        if self.errors.is_empty() {
+            Ok(())
+        } else {
+            Err(crate::ConfigError::Invalid(self.errors))
+        }
+    }
+
     pub(crate) fn push(&mut self, field: &str, value: &str, rule: &str) {
         self.errors.push(FieldError { field: field.into(), value: value.into(), rule: rule.into() });
     }
