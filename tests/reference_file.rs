@@ -10,6 +10,12 @@ use std::path::{Path, PathBuf};
 
 use common::*;
 use finstack::config::{Config, ConfigError, ReferenceConfig};
+use finstack::rt::alloc::{self as rt_alloc, RtAllocator};
+
+/// The controller's allocator, so that a thread marked real-time counts its allocations (the
+/// other tests' threads go straight to the system allocator).
+#[global_allocator]
+static ALLOC: RtAllocator = RtAllocator;
 
 /// A config in `dir` whose reference is the file `csv_name` holding `csv`, plus `extra` TOML
 /// (whole tables after `[reference]`'s keys).
@@ -229,6 +235,45 @@ fn each_fin_gets_its_column_and_a_z_mm_file_is_every_fins() {
     for id in cfg.fin_ids() {
         assert_eq!(cfg.sim_setup(id).reference, fin0, "fin {id}");
     }
+}
+
+#[test]
+fn evaluating_a_file_reference_makes_no_allocation_on_a_real_time_thread() {
+    // the gait's twelve tables, and a repeating held one, each over twice its run
+    let dir = tempfile::tempdir().unwrap();
+    let gait = Config::load(Some(&config("gait-12.toml"))).unwrap();
+    let looped = file_cfg(
+        dir.path(),
+        "loop.csv",
+        "t_s,z_mm\n0,0\n0.3,20\n0.6,0\n",
+        "interpolation = \"hold\"\nrepeat = true",
+        "",
+    );
+    let looped = Config::load(Some(&looped)).unwrap();
+    let references: Vec<_> =
+        gait.fin_ids().iter().map(|&id| gait.sim_setup(id).reference).chain([looped.sim_setup(0).reference]).collect();
+    let (h, cycles) = (gait.loop_.period_s, 2 * gait.loop_.cycles());
+    let pool_allocations = || rt_alloc::stats().expect("the RT allocator is installed").pool_allocations;
+    let pool_before = pool_allocations();
+    rt_alloc::enter_rt();
+    let (sum, calls) = rt_alloc::count_system_calls(|| {
+        let mut sum = 0.0;
+        for reference in &references {
+            for k in 0..cycles {
+                sum += std::hint::black_box(reference.at_sample(k, h));
+            }
+        }
+        sum
+    });
+    rt_alloc::leave_rt();
+    assert!(sum.is_finite());
+    assert!(calls.is_zero(), "system-allocator calls: {calls:?}");
+    assert_eq!(pool_allocations(), pool_before, "pool blocks taken");
+    // the counter does see an allocation on a real-time thread: the 0 above is a measurement
+    rt_alloc::enter_rt();
+    let ((), planted) = rt_alloc::count_system_calls(|| drop(std::hint::black_box(vec![0u8; 4096])));
+    rt_alloc::leave_rt();
+    assert_eq!((planted.allocations, planted.frees), (1, 1));
 }
 
 fn trajectory(dir: &Path, fin: u32) -> Vec<u8> {

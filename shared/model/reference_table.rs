@@ -264,9 +264,6 @@ mod tests {
         assert_eq!(new(&[0.5, 1.0], &[1.0, 1.0], false), Err(TableError::FirstNotZero(0.5)));
         assert_eq!(new(&[0.0, 1.0, 1.0], &[1.0, 2.0, 3.0], false), Err(TableError::NotIncreasing { row: 2 }));
         assert_eq!(new(&[0.0], &[1.0], true), Err(TableError::RepeatNeedsTwoRows));
-        assert_eq!(
-            new(&[0.0, 1.0], &[1.0, 2.0], true),
-            Err(TableError::RepeatNotClosed { first: 1.0, last: 2.0 })
-        );
+        assert_eq!(new(&[0.0, 1.0], &[1.0, 2.0], true), Err(TableError::RepeatNotClosed { first: 1.0, last: 2.0 }));
     }
 }
