@@ -10,5 +10,6 @@ pub mod live;
 pub mod metrics;
 pub mod params;
 pub mod reference;
+pub mod reference_table;
 pub mod sim;
 pub mod valve_channels;
