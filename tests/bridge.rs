@@ -325,7 +325,11 @@ fn bridge_killed_and_restarted_mid_run_remote_record_resumes_and_allowed_swap_wo
     let summary = json(&a_out.join("summary.json"));
     assert_eq!(summary["faults"]["source_switches"].as_u64(), Some(1), "{}", summary["faults"]);
     let bridge = json(&a_out.join("bridge.json"));
-    assert_eq!(bridge["control"]["forwarded"].as_u64(), Some(2), "the restarted bridge forwarded swap and set: {bridge}");
+    assert_eq!(
+        bridge["control"]["forwarded"].as_u64(),
+        Some(2),
+        "the restarted bridge forwarded swap and set: {bridge}"
+    );
     assert_eq!(bridge["control"]["answered"].as_u64(), Some(2), "{bridge}");
     // The remote set: applied at the cycle it named, in the summary and in both recordings.
     let set_out = String::from_utf8_lossy(&set.stdout);

@@ -39,7 +39,14 @@ fn changes(s: &serde_json::Value) -> Vec<(u64, String, f64, String)> {
 fn recorded_params(out: &Path) -> Vec<(u64, u64, f64, u64)> {
     topic(&mcap_messages(&out.join("recording.mcap")), "params")
         .iter()
-        .map(|m| (m["k"].as_u64().unwrap(), m["param"].as_u64().unwrap(), m["to"].as_f64().unwrap(), m["origin"].as_u64().unwrap()))
+        .map(|m| {
+            (
+                m["k"].as_u64().unwrap(),
+                m["param"].as_u64().unwrap(),
+                m["to"].as_f64().unwrap(),
+                m["origin"].as_u64().unwrap(),
+            )
+        })
         .collect()
 }
 
@@ -140,7 +147,11 @@ fn finstack_set_changes_a_running_stack_at_the_cycle_it_names_as_a_schedule_woul
     );
     assert_eq!(first_cycle_at(t_s, period), k);
     let sim = sim_trajectory(&equivalent, dir.path());
-    assert_eq!(std::fs::read(out.join("trajectory.csv")).unwrap(), sim, "run with set at k = {k} == sim with its schedule");
+    assert_eq!(
+        std::fs::read(out.join("trajectory.csv")).unwrap(),
+        sim,
+        "run with set at k = {k} == sim with its schedule"
+    );
     let replay = assert_replays_exactly(&out);
     assert_eq!(replay["fins"][0]["live_changes"], 3, "{replay}");
 }

@@ -33,8 +33,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
-use finstack::rt::alloc::{self as rt_alloc, RtAllocator};
 use finstack::model::live::LiveParam;
+use finstack::rt::alloc::{self as rt_alloc, RtAllocator};
 use finstack::rt::now_ns;
 use finstack::stack::controller::{ControllerLoop, ControllerPorts};
 use finstack::wire::ipc::{Ipc, TopicPublisher};
@@ -443,7 +443,15 @@ fn a_source_swap_allocates_from_the_system_only_when_the_tools_listener_joins() 
             (90, 90, 99, 1, none, control_status::UNKNOWN_COMMAND, 0),
             (95, 95, control_commands::SET_PARAMS, 0, gains, control_status::APPLIED, 2),
             (100, 95, control_commands::SET_PARAMS, 0, gains, control_status::APPLIED, 0),
-            (105, 105, control_commands::SET_PARAMS, 0, set(&[(LiveParam::Alpha, 1.5)]), control_status::INVALID_PARAM, 0),
+            (
+                105,
+                105,
+                control_commands::SET_PARAMS,
+                0,
+                set(&[(LiveParam::Alpha, 1.5)]),
+                control_status::INVALID_PARAM,
+                0,
+            ),
         ];
         let pool = rt_alloc::pool_blocks_in_use();
         let mut tally = Tally::default();

@@ -12,12 +12,12 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use finstack::model::live::LiveParam;
 use finstack::view::top::{
     render_to_buffer, render_to_string, sparkline_levels, Mode, TopError, TopFeeds, TopState, HEAT_COLUMN_NS,
     HISTORY_STEP_NS, QUIT_HINT, WINDOW_NS,
 };
 use finstack::wire::ipc::{Ipc, TopicPublisher, MAX_SUBSCRIBER_BUFFER};
-use finstack::model::live::LiveParam;
 use finstack::wire::samples::{command_flags, ParamSample, TelemetrySample};
 
 mod common;

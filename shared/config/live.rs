@@ -64,7 +64,11 @@ pub(crate) fn check(
     for (i, entry) in schedule.iter().enumerate() {
         let field = |name: &str| format!("schedule[{i}].{name}");
         if v.finite(&field("t_s"), entry.t_s) && !(entry.t_s >= 0.0 && entry.t_s <= duration_s) {
-            v.push(&field("t_s"), &entry.t_s.to_string(), &format!("must satisfy 0 <= t_s <= loop.duration_s ({duration_s})"));
+            v.push(
+                &field("t_s"),
+                &entry.t_s.to_string(),
+                &format!("must satisfy 0 <= t_s <= loop.duration_s ({duration_s})"),
+            );
         }
         if let Some(fin) = entry.fin {
             if !fin_ids.contains(&fin) {
@@ -76,13 +80,21 @@ pub(crate) fn check(
             any = true;
             let Some(param) = LiveParam::from_key(&key) else {
                 let live: Vec<&str> = LiveParam::ALL.iter().map(|p| p.key()).collect();
-                v.push(&field(&key), &value.to_string(), &format!("is not a live parameter (live: {})", live.join(", ")));
+                v.push(
+                    &field(&key),
+                    &value.to_string(),
+                    &format!("is not a live parameter (live: {})", live.join(", ")),
+                );
                 continue;
             };
             if let Err(rule) = param.check(value) {
                 v.push(&field(&key), &value.to_string(), rule);
             } else if param.is_reference() && !matches!(reference, ReferenceConfig::Sine { .. }) {
-                v.push(&field(&key), &value.to_string(), "is live only for a sine reference (reference.kind = \"sine\")");
+                v.push(
+                    &field(&key),
+                    &value.to_string(),
+                    "is live only for a sine reference (reference.kind = \"sine\")",
+                );
             }
         }
         if !any {

@@ -254,10 +254,8 @@ mod tests {
     fn a_refused_request_changes_nothing() {
         let mut fc = control();
         let before = fc.clone();
-        let bad = [
-            ParamChange { param: LiveParam::K, value: 60.0 },
-            ParamChange { param: LiveParam::Alpha, value: 1.5 },
-        ];
+        let bad =
+            [ParamChange { param: LiveParam::K, value: 60.0 }, ParamChange { param: LiveParam::Alpha, value: 1.5 }];
         let mut reported = 0;
         let e = fc.apply(5, &bad, |_| reported += 1).unwrap_err();
         assert_eq!(e.param(), LiveParam::Alpha);

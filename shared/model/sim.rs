@@ -4,8 +4,8 @@
 //! `finstack run` call.
 
 use crate::cycle::{FinControl, TrajectoryRow};
-use crate::live::{AppliedChange, ParamChange};
 use crate::fin_model::FinPlant;
+use crate::live::{AppliedChange, ParamChange};
 use crate::params::{AdrcGains, FinParams};
 use crate::reference::Reference;
 use crate::valve_channels::ValveChannels;

@@ -22,8 +22,8 @@ use finstack_view::top::{TopError, TopState};
 use finstack_wire::ipc::TopicSample;
 use finstack_wire::recording::{epoch_offset_ns, fin_channel, json_schema, Recordable};
 use finstack_wire::samples::{
-    command_flags, CommandSample, ControlReply, ControlSample, ParamSample, StallSample, StateSample,
-    TelemetrySample, ValveSample,
+    command_flags, CommandSample, ControlReply, ControlSample, ParamSample, StallSample, StateSample, TelemetrySample,
+    ValveSample,
 };
 use finstack_wire::zenoh::{open_session, session_err, Endpoint, Keys, Side, ZenohError};
 

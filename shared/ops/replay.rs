@@ -156,36 +156,40 @@ fn read_fin(dir: &Path, fin: u32) -> FinRecording {
     let mut seen_telemetry = std::collections::HashSet::new();
     let mut seen_params = std::collections::HashSet::new();
     let mut seen_commands = std::collections::HashSet::new();
-    for_each_recorded(dir, |c| channels.iter().any(|x| x == c), |m| match m.topic.as_str() {
-        "telemetry" => {
-            if let Ok(t) = serde_json::from_value::<TelemetrySample>(m.value) {
-                // A restarted logger is handed the last sample again.
-                if seen_telemetry.insert((t.seq, t.publish_ns)) {
-                    rec.telemetry.push(t);
+    for_each_recorded(
+        dir,
+        |c| channels.iter().any(|x| x == c),
+        |m| match m.topic.as_str() {
+            "telemetry" => {
+                if let Ok(t) = serde_json::from_value::<TelemetrySample>(m.value) {
+                    // A restarted logger is handed the last sample again.
+                    if seen_telemetry.insert((t.seq, t.publish_ns)) {
+                        rec.telemetry.push(t);
+                    }
                 }
             }
-        }
-        "state" => {
-            if let Ok(s) = serde_json::from_value::<StateSample>(m.value) {
-                rec.states.insert((s.source_id, s.seq, s.sample_time_ns), s.y_mm);
-            }
-        }
-        "params" => {
-            if let Ok(p) = serde_json::from_value::<ParamSample>(m.value) {
-                if seen_params.insert((p.seq, p.applied_ns)) {
-                    rec.params.push(p);
+            "state" => {
+                if let Ok(s) = serde_json::from_value::<StateSample>(m.value) {
+                    rec.states.insert((s.source_id, s.seq, s.sample_time_ns), s.y_mm);
                 }
             }
-        }
-        "command" => {
-            if let Ok(c) = serde_json::from_value::<CommandSample>(m.value) {
-                if c.flags & command_flags::LOCKSTEP_STALL == 0 && seen_commands.insert((c.seq, c.written_ns)) {
-                    rec.commands.push(c);
+            "params" => {
+                if let Ok(p) = serde_json::from_value::<ParamSample>(m.value) {
+                    if seen_params.insert((p.seq, p.applied_ns)) {
+                        rec.params.push(p);
+                    }
                 }
             }
-        }
-        _ => {}
-    });
+            "command" => {
+                if let Ok(c) = serde_json::from_value::<CommandSample>(m.value) {
+                    if c.flags & command_flags::LOCKSTEP_STALL == 0 && seen_commands.insert((c.seq, c.written_ns)) {
+                        rec.commands.push(c);
+                    }
+                }
+            }
+            _ => {}
+        },
+    );
     rec
 }
 

@@ -7,8 +7,8 @@ use std::time::Duration;
 
 use finstack_config::Config;
 use finstack_model::live::{LiveParam, ParamChange};
-use finstack_wire::samples::{control_commands, control_status, ControlReply, ControlSample, ParamValue};
 use finstack_wire::samples::MAX_PARAMS_PER_REQUEST;
+use finstack_wire::samples::{control_commands, control_status, ControlReply, ControlSample, ParamValue};
 
 use crate::swap::{new_request_id, SwapError};
 

@@ -100,9 +100,9 @@ mod sources;
 
 use fin::{FinLoop, FinStep, LoopSettings};
 use finstack_model::cycle::{FinControl, Mode};
+pub use params::PARAM_LOG_CAPACITY;
+use params::{LastSet, ParamLog};
 use report::counting_allocations;
 pub use report::{ControllerCounters, ControllerHistograms, ControllerReport, FinControllerReport, FinResume};
 pub use run_loop::ControllerLoop;
-use params::{LastSet, ParamLog};
-pub use params::PARAM_LOG_CAPACITY;
 use sources::SourceSlot;
