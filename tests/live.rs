@@ -182,6 +182,26 @@ fn replay_reproduces_a_freerun_run_with_a_schedule_and_shows_another_gain_open_l
     let csv = std::fs::read_to_string(other.join("replay.csv")).unwrap();
     assert_eq!(csv.lines().count() as u64, cycles + 1, "a row per cycle and the header");
     assert!(other.join("u.svg").is_file() && other.join("u.png").is_file());
+    // A recording that does not hold what the controller ran with is caught: the same
+    // recording with another k in its config.toml differs from the first cycle on, and the
+    // replay says where, with the cycle's inputs (exit 1).
+    let tampered = dir.path().join("tampered");
+    std::fs::create_dir_all(&tampered).unwrap();
+    for f in ["recording.mcap", "config.toml"] {
+        std::fs::copy(out.join(f), tampered.join(f)).unwrap();
+    }
+    let text = std::fs::read_to_string(tampered.join("config.toml")).unwrap();
+    let k_line = text.lines().find(|l| l.starts_with("k = ")).expect("config.toml names k").to_string();
+    std::fs::write(tampered.join("config.toml"), text.replace(&k_line, "k = 51.0")).unwrap();
+    let res = finstack(&["replay"]).arg(&tampered).output().unwrap();
+    let stdout = String::from_utf8_lossy(&res.stdout);
+    assert_eq!(res.status.code(), Some(1), "{stdout}");
+    let first_k = json(&out.join("replay").join("replay.json"))["fins"][0]["first_difference"].clone();
+    assert!(first_k.is_null(), "the untouched run has no difference");
+    let t = json(&tampered.join("replay").join("replay.json"));
+    let first = &t["fins"][0]["first_difference"];
+    assert!(stdout.contains(&format!("first difference at k = {}", first["k"])), "{stdout}");
+    assert!(first["u_recorded_v"] != first["u_replayed_v"], "{first}");
     // A bad --set is a config error naming its rule.
     let res = finstack(&["replay", "--set", "controller.alpha=3"]).arg(&out).output().unwrap();
     assert_eq!(res.status.code(), Some(2));

@@ -316,6 +316,9 @@ fn the_twelve_fin_gait_runs_in_lockstep_equal_to_sim_byte_for_byte() {
             );
         }
     }
+    // Twelve fins, one recording: the replay reproduces every fin's every command.
+    let replay = assert_replays_exactly(&run);
+    assert_eq!(replay["fins"].as_array().unwrap().len(), 12, "{replay}");
     finstack::wire::ipc::clean_up_domain(&pfx).unwrap();
     assert_eq!(shm_left(&pfx), Vec::<String>::new());
 }

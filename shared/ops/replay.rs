@@ -375,14 +375,25 @@ pub fn replay(run_dir: &Path, set: &[ParamChange], out: Option<&Path>) -> Result
     let config_err = |source| ReplayError::Config { dir: run_dir.to_path_buf(), source };
     let cfg = Config::load(Some(&run_dir.join("config.toml"))).map_err(config_err)?;
     let cfg = cfg.with_live_changes(set).map_err(config_err)?;
-    if !run_dir.join("recording.mcap").is_file() {
-        return Err(ReplayError::NoRecording(run_dir.to_path_buf()));
+    // One recording for the run, or one per fin (`--per-fin-processes`: `fins/<id>/`).
+    let recording_dir = |fin: u32| {
+        let per_fin = finstack_data::summary::fin_dir(run_dir, fin);
+        if run_dir.join("recording.mcap").is_file() || !per_fin.join("recording.mcap").is_file() {
+            run_dir.to_path_buf()
+        } else {
+            per_fin
+        }
+    };
+    for fin in cfg.fin_ids() {
+        if !recording_dir(fin).join("recording.mcap").is_file() {
+            return Err(ReplayError::NoRecording(run_dir.to_path_buf()));
+        }
     }
     let out = out.map_or_else(|| run_dir.join("replay"), Path::to_path_buf);
     std::fs::create_dir_all(&out).map_err(|e| write_err(&out)(e.to_string()))?;
     let mut fins = Vec::new();
     for fin in cfg.fin_ids() {
-        let (report, cycles) = replay_fin(run_dir, &cfg, fin)?;
+        let (report, cycles) = replay_fin(&recording_dir(fin), &cfg, fin)?;
         write_csv(&out.join(&report.csv), &cycles)?;
         write_figure(&out, fin, cfg.is_multi_fin(), &cycles)?;
         fins.push(report);
