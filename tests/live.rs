@@ -12,6 +12,16 @@ use common::*;
 use finstack::config::Config;
 use finstack::model::live::{first_cycle_at, LiveParam};
 
+/// Two trajectories byte for byte; on a difference, the first row that differs.
+fn assert_same_rows(got: &[u8], want: &[u8], what: &str) {
+    if got != want {
+        let (g, w) = (String::from_utf8_lossy(got), String::from_utf8_lossy(want));
+        let first = g.lines().zip(w.lines()).position(|(a, b)| a != b);
+        let row = |s: &str, i: Option<usize>| i.and_then(|i| s.lines().nth(i)).unwrap_or("(none)").to_string();
+        panic!("{what}: first differing line {first:?}: {} vs {}", row(&g, first), row(&w, first));
+    }
+}
+
 fn summary(dir: &Path) -> serde_json::Value {
     json(&dir.join("summary.json"))
 }
@@ -74,7 +84,11 @@ fn a_schedule_changes_the_run_exactly_where_it_says_and_run_equals_sim() {
 
     let out = dir.path().join("run");
     run_ok(&mut run_cmd(&cfg_path, &out, &prefix("sch")));
-    assert_eq!(std::fs::read(out.join("trajectory.csv")).unwrap(), sim, "lockstep run == sim with the schedule");
+    assert_same_rows(
+        &std::fs::read(out.join("trajectory.csv")).unwrap(),
+        &sim,
+        "lockstep run == sim with the schedule",
+    );
 
     // Every scheduled assignment is listed, at the cycle its t_s maps to.
     let mut expected: Vec<(u64, String, f64, String)> = cfg
