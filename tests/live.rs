@@ -267,3 +267,49 @@ fn a_schedule_that_breaks_a_rule_names_field_value_and_rule() {
         assert!(err.contains(expected), "{text}: {err}");
     }
 }
+
+#[test]
+fn a_restarted_controller_takes_over_its_predecessors_live_parameters() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg_path =
+        write_cfg(dir.path(), "restarted", "[loop]\nduration_s = 6.0\n[[schedule]]\nt_s = 1.0\ncontroller.k = 80.0\n");
+    let out = dir.path().join("run");
+    let pfx = prefix("rs");
+    let mut c = run_cmd(&cfg_path, &out, &pfx);
+    c.args(["--fault", "kill:controller@3", "--fault", "restart:controller@3.5"]);
+    let mut stack = Guard(c.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap());
+    wait_for_file(&out.join("trajectory.csv"), 2000, Duration::from_secs(30));
+    let set = finstack(&["set", "--ipc-prefix", &pfx, "--timeout-ms", "10000", "--config"])
+        .arg(&cfg_path)
+        .arg("controller.b0=7000")
+        .output()
+        .unwrap();
+    assert!(set.status.success(), "{}", String::from_utf8_lossy(&set.stderr));
+    let set_k = set_cycle(&String::from_utf8_lossy(&set.stdout));
+    let status = wait_exit(&mut stack.0, Duration::from_secs(60));
+    let mut err = String::new();
+    if let Some(e) = stack.0.stderr.as_mut() {
+        let _ = std::io::Read::read_to_string(e, &mut err);
+    }
+    assert!(status.success(), "{err}");
+    assert!(err.contains("takes over its predecessor's live parameters"), "{err}");
+    let cfg = Config::load(Some(&cfg_path)).unwrap();
+    let scheduled_k = first_cycle_at(cfg.schedule[0].t_s, cfg.loop_.period_s);
+    assert!(set_k < scheduled_k, "the set came before the schedule's change at {scheduled_k}: {set_k}");
+
+    // The second controller took over k from the schedule and b0 from the operator at once,
+    // at the cycle it resumed at, and said so on /fin/0/params.
+    let resumed_at = json(&out.join("controller.json"))["counters"]["resumed_at_k"].as_u64().expect("resumed");
+    let mut resumed: Vec<(u64, u64, f64, u64)> = recorded_params(&out).into_iter().filter(|p| p.3 == 3).collect();
+    resumed.sort_by_key(|p| p.1);
+    assert_eq!(
+        resumed,
+        [(resumed_at, LiveParam::K.code().into(), 80.0, 3), (resumed_at, LiveParam::B0.code().into(), 7000.0, 3)]
+    );
+    assert!(!out.join("live-params.json").exists(), "the finished run removed its live parameters");
+    // ... and the replay, which re-seeds a fresh controller where the second took over,
+    // reproduces every command of both.
+    let replay = assert_replays_exactly(&out);
+    assert_eq!(replay["fins"][0]["controllers"], 2, "{replay}");
+}

@@ -6,6 +6,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::attribution::{ByCause, MissEvent};
+pub use finstack_model::live::ChangeOrigin;
 use finstack_model::metrics::TrackingFigures;
 use finstack_rt::latency::LatencyFigures;
 use finstack_rt::platform::HostInfo;
@@ -67,7 +68,7 @@ pub struct LiveChange {
     pub to: f64,
     /// Cycles from `from` to `to`, the first included (1: at once).
     pub ramp_cycles: u64,
-    /// `schedule` or `operator`.
+    /// `schedule`, `operator` or `resumed`.
     pub origin: ChangeOrigin,
     /// The operator's request id (0 for the schedule).
     pub request_id: u64,
@@ -83,20 +84,10 @@ impl LiveChange {
             from: c.from,
             to: c.to,
             ramp_cycles: c.ramp_cycles,
-            origin: if c.scheduled { ChangeOrigin::Schedule } else { ChangeOrigin::Operator },
+            origin: c.origin,
             request_id,
         }
     }
-}
-
-/// Where a live change came from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ChangeOrigin {
-    /// The config's `[[schedule]]`.
-    Schedule,
-    /// An operator's `finstack set`.
-    Operator,
 }
 
 /// One fin of a several-fin stack in `summary.json`.

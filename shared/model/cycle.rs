@@ -6,7 +6,7 @@
 
 use crate::adrc::Adrc;
 use crate::fin_model::sample_time_s;
-use crate::live::{self, AppliedChange, LiveError, LiveParam, ParamChange, Ramp, Ramps};
+use crate::live::{self, AppliedChange, ChangeOrigin, LiveError, LiveParam, ParamChange, Ramp, Ramps};
 use crate::params::AdrcGains;
 use crate::reference::Reference;
 
@@ -164,22 +164,50 @@ impl FinControl {
     ) -> Result<(), LiveError> {
         self.check(changes)?;
         for c in changes {
-            applied(self.apply_one(k, *c, false));
+            let ramp = if c.param.ramps() { self.ramp_cycles } else { 1 };
+            applied(self.apply_one(k, *c, ramp, ChangeOrigin::Operator));
         }
         self.ctl.retune(&self.gains);
         Ok(())
     }
 
-    fn apply_one(&mut self, k: u64, c: ParamChange, scheduled: bool) -> AppliedChange {
+    /// A change as a recording lists it (`finstack replay`): applied at cycle `k` over the
+    /// recorded `ramp_cycles`, unchecked (it was applied once already).
+    pub fn apply_recorded(&mut self, k: u64, c: ParamChange, ramp_cycles: u64, origin: ChangeOrigin) {
+        self.apply_one(k, c, ramp_cycles.max(1), origin);
+        self.ctl.retune(&self.gains);
+    }
+
+    /// A restarted controller taking over a run at cycle `k`: the schedule's changes due
+    /// before k, then `values` (what its predecessor last ran with), all at once, each
+    /// reported to `applied`. Ramps its predecessor had in flight end at their targets.
+    pub fn resume(&mut self, k: u64, values: &[ParamChange], mut applied: impl FnMut(AppliedChange)) {
+        while let Some(&(due, c)) = self.schedule.get(self.next_scheduled) {
+            if due >= k {
+                break;
+            }
+            self.next_scheduled += 1;
+            if self.check(&[c]).is_ok() {
+                applied(self.apply_one(k, c, 1, ChangeOrigin::Resumed));
+            }
+        }
+        for c in values {
+            if self.check(&[*c]).is_ok() && self.value(c.param).to_bits() != c.value.to_bits() {
+                applied(self.apply_one(k, *c, 1, ChangeOrigin::Resumed));
+            }
+        }
+        self.ctl.retune(&self.gains);
+    }
+
+    fn apply_one(&mut self, k: u64, c: ParamChange, ramp_cycles: u64, origin: ChangeOrigin) -> AppliedChange {
         let from = self.value(c.param);
-        let ramp_cycles = if c.param.ramps() { self.ramp_cycles } else { 1 };
         if ramp_cycles > 1 {
             self.ramps[live::slot(c.param)] = Some(Ramp { k0: k, from, to: c.value, cycles: ramp_cycles });
         } else {
             self.ramps[live::slot(c.param)] = None;
             live::write(c.param, c.value, sample_time_s(k, self.period_s), &mut self.gains, &mut self.reference);
         }
-        AppliedChange { k, param: c.param, from, to: c.value, ramp_cycles, scheduled }
+        AppliedChange { k, param: c.param, from, to: c.value, ramp_cycles, origin }
     }
 
     /// Starts cycle `k`: applies the scheduled changes that are due (each reported to
@@ -193,7 +221,8 @@ impl FinControl {
             }
             self.next_scheduled += 1;
             if self.check(&[c]).is_ok() {
-                applied(self.apply_one(k, c, true));
+                let ramp = if c.param.ramps() { self.ramp_cycles } else { 1 };
+                applied(self.apply_one(k, c, ramp, ChangeOrigin::Schedule));
                 retune = true;
             }
         }
@@ -278,7 +307,7 @@ mod tests {
         }
         let z_before = (b.adrc().eso().z1_hat_mm(), b.adrc().eso().z2_hat());
         b.apply(20, &[ParamChange { param: LiveParam::K, value: 100.0 }], |c| {
-            assert_eq!((c.k, c.from, c.to, c.ramp_cycles, c.scheduled), (20, 50.0, 100.0, 10, false));
+            assert_eq!((c.k, c.from, c.to, c.ramp_cycles, c.origin), (20, 50.0, 100.0, 10, ChangeOrigin::Operator));
         })
         .unwrap();
         assert_eq!((b.adrc().eso().z1_hat_mm(), b.adrc().eso().z2_hat()), z_before, "the observer is kept");
@@ -316,7 +345,27 @@ mod tests {
             assert_eq!(scheduled.track(k, y), live.track(k, y), "cycle {k}");
         }
         assert_eq!(seen.len(), 1);
-        assert!(seen[0].scheduled && seen[0].k == 30 && seen[0].from == 8000.0);
+        assert!(seen[0].origin == ChangeOrigin::Schedule && seen[0].k == 30 && seen[0].from == 8000.0);
+    }
+
+    #[test]
+    fn a_resumed_controller_takes_the_past_schedule_and_its_predecessors_values_at_once() {
+        let k80 = ParamChange { param: LiveParam::K, value: 80.0 };
+        let b0 = ParamChange { param: LiveParam::B0, value: 7000.0 };
+        let later = ParamChange { param: LiveParam::Xi1, value: 20.0 };
+        let mut fc = control().with_schedule(vec![(100, k80), (500, later)]);
+        let mut seen = Vec::new();
+        // The predecessor had k from the schedule, then an operator's k = 60 and b0.
+        fc.resume(300, &[ParamChange { param: LiveParam::K, value: 60.0 }, b0], |c| seen.push(c));
+        assert_eq!(fc.value(LiveParam::K), 60.0);
+        assert_eq!(fc.value(LiveParam::B0), 7000.0);
+        assert!(seen.iter().all(|c| c.origin == ChangeOrigin::Resumed && c.ramp_cycles == 1 && c.k == 300));
+        assert_eq!(seen.len(), 3, "{seen:?}");
+        // The schedule's later entry still comes at its cycle.
+        fc.begin_cycle(499, |_| panic!("nothing is due yet"));
+        let mut due = Vec::new();
+        fc.begin_cycle(500, |c| due.push(c.param));
+        assert_eq!(due, [LiveParam::Xi1]);
     }
 
     #[test]

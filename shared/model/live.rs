@@ -195,6 +195,18 @@ pub struct ParamChange {
     pub value: f64,
 }
 
+/// Where an applied change came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ChangeOrigin {
+    /// The config's `[[schedule]]`.
+    Schedule,
+    /// An operator's `finstack set`.
+    Operator,
+    /// A restarted controller taking over the values its predecessor ran with (at once).
+    Resumed,
+}
+
 /// A change as it was applied: at cycle `k`, from the value in use to `to`, over
 /// `ramp_cycles` cycles (1: at once).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -209,8 +221,8 @@ pub struct AppliedChange {
     pub to: f64,
     /// Cycles from `from` to `to`, the first included.
     pub ramp_cycles: u64,
-    /// Whether it came from the config's `[[schedule]]` (else from an operator).
-    pub scheduled: bool,
+    /// Where it came from.
+    pub origin: ChangeOrigin,
 }
 
 /// Why a change was refused: nothing of the request is applied.

@@ -20,11 +20,11 @@ use serde::{Deserialize, Serialize};
 use finstack_config::Config;
 use finstack_data::recording::for_each_recorded;
 use finstack_model::cycle::{FinControl, Mode};
-use finstack_model::live::{LiveParam, ParamChange};
+use finstack_model::live::{ChangeOrigin, LiveParam, ParamChange};
 use finstack_model::reference::Reference;
 use finstack_view::plot::{time_series_plot, Panel, Series, TimeSeriesPlot};
 use finstack_wire::recording::fin_channel;
-use finstack_wire::samples::{command_flags, CommandSample, ParamSample, StateSample, TelemetrySample};
+use finstack_wire::samples::{command_flags, param_origin, CommandSample, ParamSample, StateSample, TelemetrySample};
 
 /// Why a replay could not be made.
 #[derive(Debug, thiserror::Error)]
@@ -135,8 +135,8 @@ impl ReplayReport {
 #[derive(Default)]
 struct Incarnation {
     telemetry: Vec<TelemetrySample>,
-    /// The live changes it applied, by cycle, in the order applied.
-    changes: BTreeMap<u64, Vec<ParamChange>>,
+    /// The live changes it applied, by cycle, in the order applied, with their ramps.
+    changes: BTreeMap<u64, Vec<(ParamChange, u64, ChangeOrigin)>>,
 }
 
 /// What the recording holds for one fin.
@@ -212,7 +212,12 @@ fn incarnations(rec: &FinRecording) -> Vec<Incarnation> {
         let Some(param) = LiveParam::from_code(p.param) else { continue };
         let owner = out.iter_mut().find(|i| i.telemetry.last().is_some_and(|t| t.publish_ns >= p.applied_ns));
         if let Some(i) = owner {
-            i.changes.entry(p.k).or_default().push(ParamChange { param, value: p.to });
+            let origin = match p.origin {
+                param_origin::SCHEDULE => ChangeOrigin::Schedule,
+                param_origin::RESUMED => ChangeOrigin::Resumed,
+                _ => ChangeOrigin::Operator,
+            };
+            i.changes.entry(p.k).or_default().push((ParamChange { param, value: p.to }, p.ramp_cycles, origin));
         }
     }
     out
@@ -247,10 +252,9 @@ fn replay_fin(dir: &Path, cfg: &Config, fin: u32) -> Result<(FinReplay, Vec<Repl
             control.set_mode(Mode::Reseed);
         }
         for t in &inc.telemetry {
-            if let Some(changes) = inc.changes.get(&t.k) {
-                live_changes += changes.len() as u64;
-                // Recorded changes were applied, so they keep their rules.
-                let _ = control.apply(t.k, changes, |_| {});
+            for &(change, ramp_cycles, origin) in inc.changes.get(&t.k).into_iter().flatten() {
+                live_changes += 1;
+                control.apply_recorded(t.k, change, ramp_cycles, origin);
             }
             control.begin_cycle(t.k, |_| {});
             if t.flags & command_flags::SOURCE_SWITCH != 0 {

@@ -18,7 +18,7 @@ use crate::plant::PlantEmulator;
 use crate::process::{self, ProcessArgs, Role, Started};
 use crate::sentinel::Sentinel;
 use crate::valve_driver::ValveDrivers;
-use finstack_data::run_state::{FollowedSources, RunEpoch, RUN_CLOCK_FILE};
+use finstack_data::run_state::{FollowedSources, LiveValues, RunEpoch, RUN_CLOCK_FILE};
 use finstack_rt::{self as rt, alloc as rt_alloc, latency};
 use finstack_wire::ipc::Ipc;
 
@@ -95,6 +95,13 @@ fn controller(args: &ProcessArgs) -> Result<(), ExitCode> {
         if let Some(persisted) = FollowedSources::load(&args.out) {
             control.resume_following(&persisted);
         }
+        if let Some(live) = LiveValues::load(&args.out) {
+            for (fin, values) in &live.fins {
+                let list: Vec<String> = values.iter().map(|(p, v)| format!("{p} = {v}")).collect();
+                eprintln!("{NAME}: fin {fin} takes over its predecessor's live parameters: {}", list.join(", "));
+            }
+            control.resume_live(&live);
+        }
     }
     process::announce_ready(NAME);
     let wait = if resumed.is_some() { RESUME_STATE_WAIT } else { FIRST_STATE_TIMEOUT };
@@ -102,7 +109,7 @@ fn controller(args: &ProcessArgs) -> Result<(), ExitCode> {
     // Before the run's clock is set: a new run's t_0 is one period from now, and a first
     // release already past would be taken for a resumed run.
     control.identify_peers();
-    let followed = control.share_followed();
+    let followed = control.share_run_state();
     let recorder = followed
         .record_in(&args.out, cfg.rt.io_core)
         .map_err(|e| fail(&format!("starting the follow recorder: {e}")))?;
@@ -135,6 +142,7 @@ fn controller(args: &ProcessArgs) -> Result<(), ExitCode> {
             }
             // A new run: whatever an earlier run left in this directory is not this run's.
             FollowedSources::finish(&args.out);
+            LiveValues::finish(&args.out);
             let t0 = rt::now_ns() + cfg.loop_.period_ns();
             RunEpoch::begin(&args.out, &cfg, t0).unwrap_or_else(|e| {
                 eprintln!(
@@ -153,6 +161,7 @@ fn controller(args: &ProcessArgs) -> Result<(), ExitCode> {
     if control.is_done() {
         RunEpoch::finish(&args.out);
         FollowedSources::finish(&args.out);
+        LiveValues::finish(&args.out);
     }
     let report = control.report(rt_report, rt_alloc::stats());
     // The report first: on a full disk it still reaches the launcher (printed on stdout).

@@ -76,6 +76,8 @@ pub mod param_origin {
     pub const SCHEDULE: u32 = 1;
     /// An operator (`finstack set`, here or through the bridge).
     pub const OPERATOR: u32 = 2;
+    /// A restarted controller taking over its predecessor's values, at once.
+    pub const RESUMED: u32 = 3;
 }
 
 /// Most parameters one [`ControlSample`] sets.

@@ -49,7 +49,7 @@ pub(super) struct FinLoop {
     pub(super) valve_drivers: Origins,
     pub(super) followed: Option<u32>,
     /// Where the followed source is shared with the controller's recorder thread.
-    pub(super) followed_share: Option<Arc<FollowedShare>>,
+    pub(super) followed_share: Option<Arc<RunStateShare>>,
     /// The source to follow first (`--follow`); `None`: the first that delivers.
     pub(super) initial_source: Option<u32>,
     pub(super) last_ack_ns: Option<u64>,

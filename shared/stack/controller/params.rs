@@ -11,6 +11,9 @@ pub const PARAM_LOG_CAPACITY: usize = 1024;
 #[derive(Debug)]
 pub(super) struct ParamLog {
     pub(super) fin: u32,
+    /// Where every change's target is shared with the controller's recorder thread (for a
+    /// restarted controller to take over).
+    pub(super) share: Option<Arc<RunStateShare>>,
     pub(super) seq: u64,
     pub(super) kept: Vec<LiveChange>,
     pub(super) dropped: u64,
@@ -22,6 +25,7 @@ impl ParamLog {
     pub(super) fn new(fin: u32) -> Self {
         Self {
             fin,
+            share: None,
             seq: 0,
             kept: Vec::with_capacity(PARAM_LOG_CAPACITY),
             dropped: 0,
@@ -41,11 +45,18 @@ impl ParamLog {
             to: c.to,
             ramp_cycles: c.ramp_cycles,
             param: c.param.code(),
-            origin: if c.scheduled { param_origin::SCHEDULE } else { param_origin::OPERATOR },
+            origin: match c.origin {
+                ChangeOrigin::Schedule => param_origin::SCHEDULE,
+                ChangeOrigin::Operator => param_origin::OPERATOR,
+                ChangeOrigin::Resumed => param_origin::RESUMED,
+            },
             source_id: CONTROLLER_SOURCE_ID,
             reserved: 0,
         };
         self.seq += 1;
+        if let Some(share) = &self.share {
+            share.set_live(self.fin, c.param, c.to);
+        }
         let sent = counting_allocations(&mut self.allocations_in_sends, || port.send(sample));
         self.publish_errors += u64::from(sent.is_err());
         if self.kept.len() < self.kept.capacity() {

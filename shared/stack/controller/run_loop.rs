@@ -22,6 +22,8 @@ pub struct ControllerLoop {
     pub(super) done: bool,
     /// A resumed run: what each fin followed at the start.
     pub(super) resumed: Vec<FinResume>,
+    /// A resumed run: each fin's live values to take over (`live-params.json`).
+    pub(super) resumed_live: Vec<Vec<ParamChange>>,
 }
 
 impl ControllerLoop {
@@ -65,6 +67,7 @@ impl ControllerLoop {
             clock: None,
             done: false,
             resumed: Vec::new(),
+            resumed_live: Vec::new(),
         }
     }
 
@@ -79,17 +82,30 @@ impl ControllerLoop {
         self.fins.iter_mut().for_each(|f| f.initial_source = source);
     }
 
-    /// Shares every fin's followed source (from now on, and the choices made so far) with a
-    /// [`FollowedShare`], for the controller's recorder thread to persist.
-    pub fn share_followed(&mut self) -> Arc<FollowedShare> {
-        let share = FollowedShare::new(&self.fin_ids());
+    /// Shares every fin's followed source and live-parameter changes (from now on, and
+    /// those made so far) with a [`RunStateShare`], for the controller's recorder thread to
+    /// persist.
+    pub fn share_run_state(&mut self) -> Arc<RunStateShare> {
+        let share = RunStateShare::new(&self.fin_ids());
         for f in &mut self.fins {
             if let Some(id) = f.followed {
                 share.set(f.id, id);
             }
+            for c in &f.params.kept {
+                share.set_live(f.id, c.param, c.to);
+            }
             f.followed_share = Some(Arc::clone(&share));
+            f.params.share = Some(Arc::clone(&share));
         }
         share
+    }
+
+    /// A restarted controller: every fin takes over the live values its predecessor ran
+    /// with (`live-params.json`), at once, at the cycle it resumes at
+    /// ([`ControllerLoop::start_in`]); the schedule's changes due before it are taken at once
+    /// too. Each is published on `fin/<id>/params` as resumed.
+    pub fn resume_live(&mut self, persisted: &LiveValues) {
+        self.resumed_live = self.fins.iter().map(|f| persisted.of_fin(f.id)).collect();
     }
 
     /// A restarted controller: every fin in `persisted` follows what its predecessor
@@ -186,6 +202,11 @@ impl ControllerLoop {
             f.k = if lockstep { f.newest.map_or(next, |s| s.k) } else { next };
             f.counters.resumed_at_k = Some(f.k);
             f.control.set_mode(Mode::Reseed);
+        }
+        let values = std::mem::take(&mut self.resumed_live);
+        for (i, f) in self.fins.iter_mut().enumerate() {
+            let (control, log, port) = (&mut f.control, &mut f.params, &f.ports.params);
+            control.resume(f.k, values.get(i).map_or(&[], Vec::as_slice), |c| log.publish(port, &c, 0));
         }
     }
 
