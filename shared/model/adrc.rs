@@ -222,11 +222,18 @@ impl Adrc {
     /// One sample: the command for measurement `y_mm` and reference `z_d_mm`, then the
     /// observer update with that (clamped) command.
     pub fn step(&mut self, y_mm: f64, z_d_mm: f64) -> AdrcStep {
+        self.step_applying(y_mm, z_d_mm, None)
+    }
+
+    /// [`Adrc::step`], with the observer fed `applied_v` instead of the command it computed
+    /// when one is given: what went into the plant when the command was not this
+    /// controller's (an open-loop replay with other gains, `finstack replay --set`).
+    pub fn step_applying(&mut self, y_mm: f64, z_d_mm: f64, applied_v: Option<f64>) -> AdrcStep {
         let z1_hat_mm = self.eso.z1_hat_mm;
         let z2_hat = self.eso.z2_hat;
         let r_mm = z_d_mm - y_mm;
         let u_v = self.nlef.control_v(z2_hat, r_mm);
-        self.eso.update(u_v, y_mm);
+        self.eso.update(applied_v.unwrap_or(u_v), y_mm);
         AdrcStep { r_mm, u_v, z1_hat_mm, z2_hat }
     }
 }

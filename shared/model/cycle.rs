@@ -12,8 +12,20 @@ use crate::reference::Reference;
 
 /// Runs cycle `k` on measurement `y_mm`; returns the row (whose `u_v` is the command).
 pub fn control_cycle(ctl: &mut Adrc, reference: &Reference, k: u64, period_s: f64, y_mm: f64) -> TrajectoryRow {
+    control_cycle_applying(ctl, reference, k, period_s, y_mm, None)
+}
+
+/// [`control_cycle`], the observer fed `applied_v` when given ([`Adrc::step_applying`]).
+pub fn control_cycle_applying(
+    ctl: &mut Adrc,
+    reference: &Reference,
+    k: u64,
+    period_s: f64,
+    y_mm: f64,
+    applied_v: Option<f64>,
+) -> TrajectoryRow {
     let z_d_mm = reference.at_sample(k, period_s);
-    let step = ctl.step(y_mm, z_d_mm);
+    let step = ctl.step_applying(y_mm, z_d_mm, applied_v);
     TrajectoryRow {
         k,
         t_s: sample_time_s(k, period_s),
@@ -245,12 +257,18 @@ impl FinControl {
     /// Cycle `k` on a fresh measurement `y_mm`: one ADRC step. After a hold, a switch or a
     /// resume, ẑ1 is first re-seeded to y (ẑ2 kept), so control resumes without a kick.
     pub fn track(&mut self, k: u64, y_mm: f64) -> TrajectoryRow {
+        self.track_applying(k, y_mm, None)
+    }
+
+    /// [`FinControl::track`], with the observer fed `applied_v` (what went into the plant)
+    /// instead of its own command when given: `finstack replay --set`, open loop.
+    pub fn track_applying(&mut self, k: u64, y_mm: f64, applied_v: Option<f64>) -> TrajectoryRow {
         if self.mode != Mode::Tracking {
             let z2 = self.ctl.eso().z2_hat();
             self.ctl.eso_mut().set_estimates(y_mm, z2);
             self.mode = Mode::Tracking;
         }
-        control_cycle(&mut self.ctl, &self.reference, k, self.period_s, y_mm)
+        control_cycle_applying(&mut self.ctl, &self.reference, k, self.period_s, y_mm, applied_v)
     }
 
     /// Cycle `k` with no fresh state: u = 0, the observer frozen; `y_mm` is the newest

@@ -10,7 +10,8 @@
 //! replayed u is compared with the recorded command, bit for bit. On an unchanged run every
 //! difference is exactly 0 — the proof that the recording holds everything the controller
 //! depended on. With `--set` the replay starts from other parameters and shows what they
-//! would have commanded on the same measurements (open loop).
+//! would have commanded on the same measurements (open loop: the observer is then fed the
+//! recorded command, what went into the plant, so its estimates stay those of the fin).
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -223,9 +224,14 @@ fn incarnations(rec: &FinRecording) -> Vec<Incarnation> {
     out
 }
 
-/// Replays fin `fin` of the run in `dir` with `cfg` (the run's config, perhaps with `--set`
-/// changes made).
-fn replay_fin(dir: &Path, cfg: &Config, fin: u32) -> Result<(FinReplay, Vec<ReplayedCycle>), ReplayError> {
+/// Replays fin `fin` of the run in `dir` with `cfg` (the run's config, or with `--set` changes
+/// made: `open_loop`, the observer then fed the recorded command).
+fn replay_fin(
+    dir: &Path,
+    cfg: &Config,
+    fin: u32,
+    open_loop: bool,
+) -> Result<(FinReplay, Vec<ReplayedCycle>), ReplayError> {
     let rec = read_fin(dir, fin);
     if rec.telemetry.is_empty() {
         return Err(ReplayError::NoTelemetry { dir: dir.to_path_buf(), fin });
@@ -260,18 +266,6 @@ fn replay_fin(dir: &Path, cfg: &Config, fin: u32) -> Result<(FinReplay, Vec<Repl
             if t.flags & command_flags::SOURCE_SWITCH != 0 {
                 control.set_mode(Mode::Reseed);
             }
-            let row = if t.flags & command_flags::HOLD != 0 {
-                control.hold(t.k, t.y_mm)
-            } else {
-                let y = match rec.states.get(&(t.state_source_id, t.state_seq, t.state_sample_ns)) {
-                    Some(&y) => y,
-                    None => {
-                        states_missing += 1;
-                        t.y_mm
-                    }
-                };
-                control.track(t.k, y)
-            };
             let nth = used_commands.entry(t.k).or_insert(0);
             let recorded = match commands_by_k.get(&t.k).and_then(|v| v.get(*nth)) {
                 Some(&u) => {
@@ -282,6 +276,19 @@ fn replay_fin(dir: &Path, cfg: &Config, fin: u32) -> Result<(FinReplay, Vec<Repl
                     commands_missing += 1;
                     t.u_v
                 }
+            };
+            let row = if t.flags & command_flags::HOLD != 0 {
+                control.hold(t.k, t.y_mm)
+            } else {
+                let y = match rec.states.get(&(t.state_source_id, t.state_seq, t.state_sample_ns)) {
+                    Some(&y) => y,
+                    None => {
+                        states_missing += 1;
+                        t.y_mm
+                    }
+                };
+                // Open loop (other parameters): the observer sees what went into the plant.
+                control.track_applying(t.k, y, open_loop.then_some(recorded))
             };
             cycles.push(ReplayedCycle {
                 k: t.k,
@@ -397,7 +404,7 @@ pub fn replay(run_dir: &Path, set: &[ParamChange], out: Option<&Path>) -> Result
     std::fs::create_dir_all(&out).map_err(|e| write_err(&out)(e.to_string()))?;
     let mut fins = Vec::new();
     for fin in cfg.fin_ids() {
-        let (report, cycles) = replay_fin(&recording_dir(fin), &cfg, fin)?;
+        let (report, cycles) = replay_fin(&recording_dir(fin), &cfg, fin, !set.is_empty())?;
         write_csv(&out.join(&report.csv), &cycles)?;
         write_figure(&out, fin, cfg.is_multi_fin(), &cycles)?;
         fins.push(report);
