@@ -1,7 +1,7 @@
 //! Every hop takes samples from its sender's node only (`finstack::stack::origin`): strangers
-//! publishing with the stock `iox2` CLI on the fin's valve and state topics — under the CLI's
-//! own node name, and under the name of the stack's valve driver or plant — move no emulated
-//! fin, feed no controller, and are counted.
+//! publishing with the stock `iox2` CLI on the fin's valve, state and control topics — under
+//! the CLI's own node name, and under the name of the stack's valve driver, plant or operator
+//! tool — move no emulated fin, feed no controller, retune nothing, and are counted.
 
 mod common;
 
@@ -9,10 +9,13 @@ use std::process::Stdio;
 use std::time::Duration;
 
 use common::*;
-use finstack::wire::samples::{valve_flags, StateSample, ValveSample};
+use finstack::model::live::LiveParam;
+use finstack::wire::samples::{
+    control_commands, valve_flags, ControlSample, ParamValue, StateSample, ValveSample, MAX_PARAMS_PER_REQUEST,
+};
 
 #[test]
-fn strangers_on_the_valve_and_state_topics_move_no_fin_and_feed_no_controller() {
+fn strangers_on_the_valve_state_and_control_topics_move_no_fin_feed_no_controller_and_retune_nothing() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
     let cfg_path = write_cfg(dir.path(), "strangers", "[loop]\nduration_s = 4.0\n");
@@ -33,6 +36,16 @@ fn strangers_on_the_valve_and_state_topics_move_no_fin_and_feed_no_controller() 
         ..Default::default()
     };
     let state = StateSample { seq: 999_999, k: 150, y_mm: 50.0, source_id: 1, ..Default::default() };
+    // A live change that would retune the controller (k = 500) if it were taken.
+    let mut params = [ParamValue::default(); MAX_PARAMS_PER_REQUEST];
+    params[0] = ParamValue { param: LiveParam::K.code(), reserved: 0, value: 500.0 };
+    let set = ControlSample {
+        request_id: 77,
+        command: control_commands::SET_PARAMS,
+        n_params: 1,
+        params,
+        ..Default::default()
+    };
     let (reps, every_ms) = (200u32, 2u32);
     let cli = |node| Iox2 { dir: dir.path(), prefix: &pfx, node };
     let publishers = [
@@ -40,6 +53,8 @@ fn strangers_on_the_valve_and_state_topics_move_no_fin_and_feed_no_controller() 
         cli(Some("fin-valve-0")).publish("fin/0/valve", "finstack.ValveSample.v1", &valve, reps, every_ms),
         cli(None).publish("fin/0/state", "finstack.StateSample.v1", &state, reps, every_ms),
         cli(Some("fin-plant-0")).publish("fin/0/state", "finstack.StateSample.v1", &state, reps, every_ms),
+        cli(None).publish("fin/0/control", "finstack.ControlSample.v3", &set, reps, every_ms),
+        cli(Some("finstack-swap")).publish("fin/0/control", "finstack.ControlSample.v3", &set, reps, every_ms),
     ];
     for (i, p) in publishers.into_iter().enumerate() {
         finish_publisher(p, &format!("iox2 service publish #{i}"));
@@ -49,11 +64,13 @@ fn strangers_on_the_valve_and_state_topics_move_no_fin_and_feed_no_controller() 
     assert_eq!(
         std::fs::read(out.join("trajectory.csv")).unwrap(),
         sim_trajectory(&cfg_path, dir.path()),
-        "no stranger's valve sample moved the emulated fin, no stranger's state fed the controller"
+        "no stranger's valve sample moved the emulated fin, no stranger's state fed the controller, no stranger's set retuned it"
     );
-    let faults = &json(&out.join("summary.json"))["faults"];
+    let summary = json(&out.join("summary.json"));
+    assert!(summary.get("live_changes").is_none(), "no live change was applied: {}", summary["live_changes"]);
+    let faults = &summary["faults"];
     let sent = 2 * u64::from(reps);
-    for hop in ["valve/fin-plant", "valve/fin-controller", "state/fin-controller"] {
+    for hop in ["valve/fin-plant", "valve/fin-controller", "state/fin-controller", "control/fin-controller"] {
         let n = faults["foreign_publisher"][hop].as_u64().unwrap_or_else(|| panic!("{hop} counted: {faults}"));
         assert!(
             n > 0 && n <= sent,

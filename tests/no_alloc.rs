@@ -412,6 +412,8 @@ fn a_source_swap_allocates_from_the_system_only_when_the_tools_listener_joins() 
     let _g = serial();
     let mut cfg = config("sw", PlantMode::Freerun);
     cfg.controller.discretization = finstack::Discretization::Zoh;
+    // The test's tool node, registered as a lab registers its own operator tool.
+    cfg.controller.control_nodes = vec!["no-alloc-swap".into()];
     let prefix = cfg.ipc.prefix.clone();
     {
         let ipc = Ipc::open(&prefix, "no-alloc-test", 0).unwrap();
@@ -456,6 +458,8 @@ fn a_source_swap_allocates_from_the_system_only_when_the_tools_listener_joins() 
         let pool = rt_alloc::pool_blocks_in_use();
         let mut tally = Tally::default();
         let mut got = Vec::new();
+        // What identifying publishers cost the loop, after each cycle.
+        let mut lookups = Vec::new();
         for i in 0..WARM_UP + MEASURED {
             one.publish(10.0);
             two.publish(12.0);
@@ -482,6 +486,7 @@ fn a_source_swap_allocates_from_the_system_only_when_the_tools_listener_joins() 
                 tool.as_ref().unwrap().0.publish(c).unwrap();
             }
             tally.cycle(&mut control);
+            lookups.push(control.peer_lookups());
             valve.drain(|_| {}).unwrap();
             logger.drain(|_| {}).unwrap();
             if let Some((_, replies)) = &tool {
@@ -500,11 +505,20 @@ fn a_source_swap_allocates_from_the_system_only_when_the_tools_listener_joins() 
         assert_eq!(c.cycles, u64::from(WARM_UP + MEASURED), "{c:?}");
         let first_reply = requests[0].0;
         let publishes = |i: u32| 2 + requests.iter().find(|r| r.0 == i).map_or(0, |r| 1 + r.6);
+        // The first request makes the loop look the tool's publisher up (is it an operator
+        // tool?): exactly what the loop reports that look-up cost, beside the reply's scratch.
+        let (before, after) = (lookups[first_reply as usize - 1], lookups[first_reply as usize]);
+        assert!(after.allocations > before.allocations, "the first request looked the tool up: {after:?}");
+        let first = RtMemory {
+            allocations: NOTIFIER_SCRATCH.allocations + after.allocations - before.allocations,
+            frees: NOTIFIER_SCRATCH.frees + after.frees - before.frees,
+            pool_blocks: 0,
+        };
         check_cycles(
             &tally,
             |i| match i {
                 _ if i == tool_joins => Expect::Connects(publishes(i), NO_SYSTEM_CALL),
-                _ if i == first_reply => Expect::Connects(publishes(i), NOTIFIER_SCRATCH),
+                _ if i == first_reply => Expect::LooksUp(publishes(i), first),
                 _ => Expect::Publishes(publishes(i)),
             },
             |i| pool + u64::from(i >= tool_joins),

@@ -163,6 +163,10 @@ pub struct ControllerConfig {
     /// own state sources (`fin-plant-<fin>`, `fin-hw-<fins>`): a lab's own driver, registered
     /// on purpose. Empty by default: no other node's states are used.
     pub state_nodes: Vec<String>,
+    /// iceoryx2 node names whose operator commands (`fin/<id>/control`: swap, set) the
+    /// controller accepts besides the `finstack` command line's and the bridge's: a lab's own
+    /// operator tool, registered on purpose. Empty by default.
+    pub control_nodes: Vec<String>,
 }
 
 impl Default for ControllerConfig {
@@ -181,6 +185,7 @@ impl Default for ControllerConfig {
             stale_after_periods: 3,
             max_abs_y_mm: 250.0,
             state_nodes: Vec::new(),
+            control_nodes: Vec::new(),
         }
     }
 }

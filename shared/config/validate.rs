@@ -73,6 +73,15 @@ impl Config {
         if c.stale_after_periods == 0 {
             v.push("controller.stale_after_periods", "0", "must be at least 1");
         }
+        for name in &c.control_nodes {
+            if name.is_empty() || name.len() > 128 || !name.chars().all(|ch| ch.is_ascii_graphic()) {
+                v.push(
+                    "controller.control_nodes",
+                    name,
+                    "each must be an iceoryx2 node name: 1 to 128 printable ASCII characters, no spaces",
+                );
+            }
+        }
         for name in &c.state_nodes {
             let stack_role = ["fin-controller", "fin-valve", "fin-logger", "fin-sentinel", "fin-bridge"]
                 .iter()

@@ -223,7 +223,8 @@ pub struct FaultSection {
     pub rejected_states: RejectedStates,
     /// Samples every hop refused because their publisher was not the sender that hop takes
     /// them from (`finstack_stack::origin`), by `<topic>/<reader>`: `command/fin-valve`,
-    /// `valve/fin-plant`, `valve/fin-hw`, `valve/fin-controller`, `state/fin-controller`.
+    /// `valve/fin-plant`, `valve/fin-hw`, `valve/fin-controller`, `state/fin-controller`,
+    /// `control/fin-controller`.
     #[serde(default)]
     pub foreign_publisher: BTreeMap<String, u64>,
     /// Valve samples of the valve driver that the plant emulator or hardware driver refused

@@ -557,6 +557,7 @@ fn merge_in(
                 ("command/fin-valve".to_string(), valve.counters.foreign_publisher),
                 ("valve/fin-controller".to_string(), controller.counters.foreign_valve_samples),
                 ("state/fin-controller".to_string(), controller.counters.rejected_states.foreign_publisher),
+                ("control/fin-controller".to_string(), controller.counters.foreign_controls),
             ]);
             if let Some(p) = &plant {
                 m.insert("valve/fin-plant".to_string(), p.counters.foreign_publisher);

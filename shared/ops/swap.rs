@@ -83,7 +83,7 @@ pub fn new_request_id() -> u64 {
 /// request sent again with the same id gets the same answer.
 pub fn exchange(cfg: &Config, request: ControlSample, timeout: Duration) -> Result<ControlReply, SwapError> {
     let fin = cfg.fin.id;
-    let ipc = Ipc::open(&cfg.ipc.prefix, "finstack-swap", fin)?;
+    let ipc = Ipc::open(&cfg.ipc.prefix, finstack_stack::origin::OPERATOR_TOOL, fin)?;
     let replies = ipc.subscriber::<ControlReply>(64)?;
     let control = ipc.publisher::<ControlSample>()?;
     let end = Instant::now() + timeout;

@@ -43,7 +43,7 @@ use finstack_wire::zenoh::{open_session, session_err, Endpoint, Keys, Side, Zeno
 /// The report file in the run directory.
 pub const REPORT_FILE: &str = "bridge.json";
 /// iceoryx2 node name of the bridge.
-pub const NODE_NAME: &str = "fin-bridge";
+pub const NODE_NAME: &str = crate::origin::BRIDGE;
 /// How long a remote control request waits for the controller's answer.
 pub const CONTROL_TIMEOUT: Duration = Duration::from_secs(2);
 

@@ -7,6 +7,7 @@
 //! | `fin/<id>/valve` | plant emulator, hardware driver, controller | the fin's valve driver |
 //! | `fin/<id>/state` | controller | the fin's plant emulators and hardware driver, and the nodes an operator registered (`[controller] state_nodes`) |
 //! | `fin/<id>/telemetry` | logger (trajectory rows) | the fin's controller |
+//! | `fin/<id>/control` | controller (`swap`, `set`) | the `finstack` command line's tool node, the bridge, and the nodes an operator registered (`[controller] control_nodes`) |
 //!
 //! A node's name says which role it plays for which fins: `<role>-<id>` for one fin,
 //! `<role>-<first>-<last>` for a consecutive range ([`node_name`]). A node name is what its
@@ -33,6 +34,13 @@ pub const VALVE_DRIVER: &str = "fin-valve";
 pub const PLANT: &str = "fin-plant";
 /// Node-name prefix of a hardware driver.
 pub const HARDWARE: &str = "fin-hw";
+/// Node name of the `finstack` command line's operator tools (`finstack swap`, `finstack
+/// set`); its process is [`COMMAND_LINE`].
+pub const OPERATOR_TOOL: &str = "finstack-swap";
+/// Process name of the `finstack` command line.
+pub const COMMAND_LINE: &str = "finstack";
+/// Node name, and process name, of the Zenoh bridge (`fin-bridge`).
+pub const BRIDGE: &str = "fin-bridge";
 
 /// The node name of `role` serving the fins `ids`: `<role>-<id>` for one fin,
 /// `<role>-<first>-<last>` for a consecutive range (as `[fins]` gives a stack's fins), and
@@ -92,6 +100,12 @@ pub enum Sender {
         /// Registered node names, accepted as they are.
         registered: Vec<String>,
     },
+    /// Operator commands (`fin/<id>/control`): the `finstack` command line's tools, the bridge
+    /// (which forwards only with `--bridge-allow-control`), and the nodes named here.
+    Operator {
+        /// Registered node names, accepted as they are.
+        registered: Vec<String>,
+    },
 }
 
 impl Sender {
@@ -105,6 +119,10 @@ impl Sender {
     /// let states = Sender::StateSource { registered: vec!["lab-driver".into()] };
     /// assert!(states.is("fin-hw-0-11", "fin-hw", 3) && states.is("fin-plant-3", "fin-plant", 3));
     /// assert!(states.is("lab-driver", "python3", 3) && !states.is("fin-plant-4", "fin-plant", 3));
+    /// let operator = Sender::Operator { registered: Vec::new() };
+    /// assert!(operator.is("finstack-swap", "finstack", 0) && operator.is("fin-bridge", "fin-bridge", 0));
+    /// // the stock CLI under the tool's node name
+    /// assert!(!operator.is("finstack-swap", "iox2-service", 0));
     /// ```
     pub fn is(&self, name: &str, process: &str, fin: u32) -> bool {
         let role = |r: &str| serves_fin(name, r, fin) && process == r;
@@ -112,6 +130,11 @@ impl Sender {
             Sender::Controller => role(CONTROLLER),
             Sender::ValveDriver => role(VALVE_DRIVER),
             Sender::StateSource { registered } => role(PLANT) || role(HARDWARE) || registered.iter().any(|r| r == name),
+            Sender::Operator { registered } => {
+                (name == OPERATOR_TOOL && process == COMMAND_LINE)
+                    || (name == BRIDGE && process == BRIDGE)
+                    || registered.iter().any(|r| r == name)
+            }
         }
     }
 }

@@ -47,6 +47,8 @@ pub(super) struct FinLoop {
     pub(super) state_sources: Origins,
     /// Who may acknowledge its commands (its valve driver).
     pub(super) valve_drivers: Origins,
+    /// Who may send it operator commands (`finstack swap`, `finstack set`, the bridge).
+    pub(super) operators: Origins,
     pub(super) followed: Option<u32>,
     /// Where the followed source is shared with the controller's recorder thread.
     pub(super) followed_share: Option<Arc<RunStateShare>>,
@@ -102,6 +104,7 @@ impl FinLoop {
             sources: [None; MAX_SOURCES],
             state_sources: Origins::new(id, Sender::StateSource { registered: cfg.controller.state_nodes.clone() }),
             valve_drivers: Origins::new(id, Sender::ValveDriver),
+            operators: Origins::new(id, Sender::Operator { registered: cfg.controller.control_nodes.clone() }),
             followed: None,
             followed_share: None,
             initial_source: None,

@@ -63,6 +63,10 @@ pub struct ControllerCounters {
     pub foreign_valve_samples: u64,
     /// Swap requests refused (unknown or stale source, unknown command).
     pub refused_controls: u64,
+    /// Operator commands from a publisher that is not an operator tool (never answered or
+    /// applied).
+    #[serde(default)]
+    pub foreign_controls: u64,
     /// Cycles this controller instance skipped at its start because it resumed a run that
     /// an earlier instance began (`run-clock.json`), i.e. the cycle it resumed at.
     pub resumed_at_k: Option<u64>,

@@ -141,6 +141,7 @@ impl ControllerLoop {
         for f in &mut self.fins {
             f.valve_drivers.prime(&f.ports.valve);
             f.state_sources.prime(&f.ports.state);
+            f.operators.prime(&f.ports.control);
         }
     }
 
@@ -151,6 +152,7 @@ impl ControllerLoop {
         for f in &self.fins {
             c.add(f.state_sources.lookup_cost());
             c.add(f.valve_drivers.lookup_cost());
+            c.add(f.operators.lookup_cost());
         }
         c
     }
@@ -235,6 +237,7 @@ impl ControllerLoop {
             c.receive_errors += x.receive_errors;
             c.foreign_valve_samples += x.foreign_valve_samples;
             c.refused_controls += x.refused_controls;
+            c.foreign_controls += x.foreign_controls;
         }
         c.cycles = self.counters.cycles;
         c.misses = self.counters.misses;

@@ -61,9 +61,14 @@ impl FinLoop {
     pub(super) fn apply_control(&mut self, k: u64, release_ns: u64) {
         let mut requests = [ControlSample::default(); 4];
         let mut n = 0;
-        let drained = self.ports.control.drain(|c| {
-            requests[n % requests.len()] = c;
-            n += 1;
+        let (port, origins, foreign) = (&self.ports.control, &mut self.operators, &mut self.counters.foreign_controls);
+        let drained = port.drain_with_origin(|publisher, c| {
+            if origins.admits(publisher, port) {
+                requests[n % requests.len()] = c;
+                n += 1;
+            } else {
+                *foreign += 1;
+            }
         });
         self.counters.receive_errors += u64::from(drained.is_err());
         for c in requests.iter().take(n.min(requests.len())) {
