@@ -1,3 +1,4 @@
+// Long file: one proof, the controller cycle's allocator calls, over its scenarios, which share the tally and its expectations.
 //! The controller's cycle never calls the system allocator, neither to allocate nor to free
 //! (DESIGN.md §2: "no allocation").
 //!

@@ -1,3 +1,4 @@
+// Long file: the whole command line, every subcommand's arguments beside its few lines of dispatch, reads best as one table.
 //! The `finstack` command: check a config, simulate, run the stack, benchmark it, report.
 //! (`services/finstack/main.rs` only calls [`main`].)
 

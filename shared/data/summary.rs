@@ -1,3 +1,4 @@
+// Long file: one concept, the schema of summary.json, one struct per section.
 //! `summary.json` (DESIGN.md §6): what a run directory says about its run.
 
 use std::collections::BTreeMap;
