@@ -308,6 +308,16 @@ fn a_restarted_controller_takes_over_its_predecessors_live_parameters() {
         [(resumed_at, LiveParam::K.code().into(), 80.0, 3), (resumed_at, LiveParam::B0.code().into(), 7000.0, 3)]
     );
     assert!(!out.join("live-params.json").exists(), "the finished run removed its live parameters");
+    // The summary lists every change of both controllers (the first, killed, left no report):
+    // the operator's b0, the schedule's k, and the two taken over.
+    let listed: Vec<(u64, String, f64, String)> = changes(&summary(&out));
+    let want = [
+        (set_k, "controller.b0".to_string(), 7000.0, "operator".to_string()),
+        (scheduled_k, "controller.k".into(), 80.0, "schedule".into()),
+        (resumed_at, "controller.k".into(), 80.0, "resumed".into()),
+        (resumed_at, "controller.b0".into(), 7000.0, "resumed".into()),
+    ];
+    assert_eq!(listed, want);
     // ... and the replay, which re-seeds a fresh controller where the second took over,
     // reproduces every command of both.
     let replay = assert_replays_exactly(&out);

@@ -13,10 +13,11 @@ use finstack_config::Config;
 use finstack_data::attribution::{attribute_all, ByCause, Cause, CoreStalls};
 use finstack_data::recording::{segment_file, RecordedMessage};
 use finstack_data::summary::{
-    worst_tracking, DeadlineSection, FaultSection, FinSummary, HardwareSection, PlatformSection, RecordingGap,
-    RunSummary, SentinelWatch,
+    worst_tracking, DeadlineSection, FaultSection, FinSummary, HardwareSection, LiveChange, PlatformSection,
+    RecordingGap, RunSummary, SentinelWatch,
 };
 use finstack_data::trajectory::read_trajectory;
+use finstack_model::live::LiveParam;
 use finstack_model::metrics::TrackingFigures;
 use finstack_model::reference::Reference;
 use finstack_rt::latency::LatencyFigures;
@@ -27,7 +28,7 @@ use finstack_stack::logger::LoggerReport;
 use finstack_stack::plant::PlantReport;
 use finstack_stack::sentinel::{self, SentinelReport};
 use finstack_stack::valve_driver::ValveReport;
-use finstack_wire::samples::StallSample;
+use finstack_wire::samples::{ParamSample, StallSample};
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, RunError> {
     let text = std::fs::read_to_string(path).map_err(|e| output_err(path, e))?;
@@ -470,17 +471,17 @@ fn merge_in(
     } else {
         Vec::new()
     };
-    // What the merge reads of the recording: the stalls, the held cycles and, for a fault
-    // plan's reactions, everything. Without a plan only those messages are kept: a long run of
-    // many fins records tens of millions of samples.
+    // What the merge reads of the recording: the stalls, the held cycles, the live changes
+    // and, for a fault plan's reactions, everything. Without a plan only those messages are
+    // kept: a long run of many fins records tens of millions of samples.
     let recording = if events.is_empty() {
         let hold = u64::from(finstack_wire::samples::command_flags::HOLD);
         let mut kept = Vec::new();
         finstack_data::recording::for_each_recorded(
             dir,
-            |channel| channel.ends_with("/stall") || channel.ends_with("/telemetry"),
+            |channel| channel.ends_with("/stall") || channel.ends_with("/telemetry") || channel.ends_with("/params"),
             |m| {
-                if m.topic == "stall" || m.u64("flags") & hold != 0 {
+                if m.topic == "stall" || m.topic == "params" || m.u64("flags") & hold != 0 {
                     kept.push(m);
                 }
             },
@@ -647,6 +648,36 @@ fn merge_in(
         platform: Some(platform),
         hardware: HardwareSection::of_devices(hardware.into_iter().map(|(_, h)| h.into_device()).collect()),
         fins,
-        live_changes: controller.live_changes.clone(),
+        live_changes: recorded_live_changes(&recording),
     })
+}
+
+/// Every live change of the run, from the recording's `/fin/<id>/params` (every controller
+/// instance's: one killed by a fault left no report), in the order applied.
+fn recorded_live_changes(recording: &[RecordedMessage]) -> Vec<LiveChange> {
+    let mut seen = std::collections::BTreeSet::new();
+    let mut changes: Vec<(u64, LiveChange)> = recording
+        .iter()
+        .filter(|m| m.topic == "params")
+        .filter_map(|m| {
+            let p: ParamSample = serde_json::from_value(m.value.clone()).ok()?;
+            let param = LiveParam::from_code(p.param)?;
+            let origin = p.change_origin();
+            // A restarted logger is handed the last sample of each topic again.
+            seen.insert((m.fin, p.seq, p.applied_ns)).then_some(())?;
+            let change = LiveChange {
+                fin: m.fin?,
+                k: p.k,
+                param,
+                from: p.from,
+                to: p.to,
+                ramp_cycles: p.ramp_cycles,
+                origin,
+                request_id: p.request_id,
+            };
+            Some((p.applied_ns, change))
+        })
+        .collect();
+    changes.sort_by_key(|(applied_ns, c)| (*applied_ns, c.fin));
+    changes.into_iter().map(|(_, c)| c).collect()
 }

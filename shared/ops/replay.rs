@@ -25,7 +25,7 @@ use finstack_model::live::{ChangeOrigin, LiveParam, ParamChange};
 use finstack_model::reference::Reference;
 use finstack_view::plot::{time_series_plot, Panel, Series, TimeSeriesPlot};
 use finstack_wire::recording::fin_channel;
-use finstack_wire::samples::{command_flags, param_origin, CommandSample, ParamSample, StateSample, TelemetrySample};
+use finstack_wire::samples::{command_flags, CommandSample, ParamSample, StateSample, TelemetrySample};
 
 /// Why a replay could not be made.
 #[derive(Debug, thiserror::Error)]
@@ -213,11 +213,7 @@ fn incarnations(rec: &FinRecording) -> Vec<Incarnation> {
         let Some(param) = LiveParam::from_code(p.param) else { continue };
         let owner = out.iter_mut().find(|i| i.telemetry.last().is_some_and(|t| t.publish_ns >= p.applied_ns));
         if let Some(i) = owner {
-            let origin = match p.origin {
-                param_origin::SCHEDULE => ChangeOrigin::Schedule,
-                param_origin::RESUMED => ChangeOrigin::Resumed,
-                _ => ChangeOrigin::Operator,
-            };
+            let origin = p.change_origin();
             i.changes.entry(p.k).or_default().push((ParamChange { param, value: p.to }, p.ramp_cycles, origin));
         }
     }

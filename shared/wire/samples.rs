@@ -78,6 +78,16 @@ pub mod param_origin {
     pub const OPERATOR: u32 = 2;
     /// A restarted controller taking over its predecessor's values, at once.
     pub const RESUMED: u32 = 3;
+
+    /// The code of `origin`.
+    pub const fn of(origin: finstack_model::live::ChangeOrigin) -> u32 {
+        use finstack_model::live::ChangeOrigin;
+        match origin {
+            ChangeOrigin::Schedule => SCHEDULE,
+            ChangeOrigin::Operator => OPERATOR,
+            ChangeOrigin::Resumed => RESUMED,
+        }
+    }
 }
 
 /// Most parameters one [`ControlSample`] sets.
@@ -349,6 +359,18 @@ pub struct ControlReply {
     /// Padding.
     #[serde(default)]
     pub reserved: u32,
+}
+
+impl ParamSample {
+    /// Where the change came from ([`param_origin`]; an unknown code reads as an operator's).
+    pub fn change_origin(&self) -> finstack_model::live::ChangeOrigin {
+        use finstack_model::live::ChangeOrigin;
+        match self.origin {
+            param_origin::SCHEDULE => ChangeOrigin::Schedule,
+            param_origin::RESUMED => ChangeOrigin::Resumed,
+            _ => ChangeOrigin::Operator,
+        }
+    }
 }
 
 /// `fin/<id>/params`: one live-parameter change as the controller applied it — from a

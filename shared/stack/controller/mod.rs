@@ -27,7 +27,7 @@ use crate::origin::{Origins, Sender};
 use finstack_config::{Config, PlantMode};
 use finstack_data::summary::LiveChange;
 use finstack_model::cycle::TrajectoryRow;
-use finstack_model::live::{AppliedChange, ChangeOrigin, LiveError, LiveParam, ParamChange};
+use finstack_model::live::{AppliedChange, LiveError, LiveParam, ParamChange};
 use finstack_model::reference::Reference;
 use finstack_rt::alloc::SystemCalls;
 use finstack_rt::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};

@@ -45,11 +45,7 @@ impl ParamLog {
             to: c.to,
             ramp_cycles: c.ramp_cycles,
             param: c.param.code(),
-            origin: match c.origin {
-                ChangeOrigin::Schedule => param_origin::SCHEDULE,
-                ChangeOrigin::Operator => param_origin::OPERATOR,
-                ChangeOrigin::Resumed => param_origin::RESUMED,
-            },
+            origin: param_origin::of(c.origin),
             source_id: CONTROLLER_SOURCE_ID,
             reserved: 0,
         };
