@@ -173,7 +173,12 @@ fn across_the_veth_remote_record_top_python_client_and_refused_swap() {
     let _g = serial();
     let hosts = Hosts::up();
     let dir = tempfile::tempdir().unwrap();
-    let cfg_path = write_cfg(dir.path(), "bridge1", "[loop]\nduration_s = 6.0\n");
+    // As below: lockstep rides over a host stall of up to 50 periods.
+    let cfg_path = write_cfg(
+        dir.path(),
+        "bridge1",
+        "[loop]\nduration_s = 6.0\n[controller]\nstale_after_periods = 50\n[valve]\nwatchdog_periods = 50\n",
+    );
     let cfg = Config::load(Some(&cfg_path)).unwrap();
     let cycles = cfg.loop_.last_k() + 1;
     let (a_out, b_out) = (dir.path().join("a"), dir.path().join("b"));
@@ -289,7 +294,15 @@ fn bridge_killed_and_restarted_mid_run_remote_record_resumes_and_allowed_swap_wo
     let _g = serial();
     let hosts = Hosts::up();
     let dir = tempfile::tempdir().unwrap();
-    let cfg_path = write_cfg(dir.path(), "bridge2", "[loop]\nduration_s = 7.0\n");
+    // Lockstep rides over a host stall of up to 50 periods here (the default, 3, is 30 ms,
+    // shorter than this VM's vCPU stalls): a stall of the valve path as the second emulator
+    // joins once held the fin for a cycle (CI, 2026-12-18), and run ≡ sim is what this test
+    // checks, not the hold (tests/faults.rs does).
+    let cfg_path = write_cfg(
+        dir.path(),
+        "bridge2",
+        "[loop]\nduration_s = 7.0\n[controller]\nstale_after_periods = 50\n[valve]\nwatchdog_periods = 50\n",
+    );
     let cfg = Config::load(Some(&cfg_path)).unwrap();
     let period_ns = cfg.loop_.period_ns();
     let (kill_s, restart_s) = (2.0, 3.0);
