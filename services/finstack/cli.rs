@@ -643,6 +643,7 @@ pub fn main() -> ExitCode {
                 &out,
                 duration.map(std::time::Duration::from_secs_f64),
                 until_last,
+                cfg.recording.encoding,
             )
             .map_err(failure)?;
             let total: u64 = report.recorded.values().sum();

@@ -7,6 +7,10 @@ use clap::Parser;
 use finstack::stack::process::{ProcessArgs, Role};
 use finstack::stack::service::RoleArgs;
 
+/// Counts the drains' allocator calls (`logger.json`'s `drain`).
+#[global_allocator]
+static ALLOC: finstack::rt::alloc::RtAllocator = finstack::rt::alloc::RtAllocator;
+
 /// The logger: subscribes to state, command, valve and telemetry; writes recording.mcap,
 /// trajectory.csv and logger.json (a restarted logger: `recording.<n>.mcap`, …); flushes every
 /// 250 ms and on SIGINT/SIGTERM. Never blocks the others.

@@ -38,8 +38,8 @@ pub use hardware::{
 pub use live::{parse_assignment, ScheduleEntry};
 pub use reference_file::{ReferenceTable, TableColumns};
 pub use sections::{
-    ControllerConfig, FinConfig, FinsConfig, IpcConfig, LoopConfig, PlantConfig, PlantMode, ReferenceConfig, RtConfig,
-    SentinelConfig, ValveConfig, MAX_FINS,
+    ControllerConfig, FinConfig, FinsConfig, IpcConfig, LoopConfig, PlantConfig, PlantMode, RecordingConfig,
+    RecordingEncoding, ReferenceConfig, RtConfig, SentinelConfig, ValveConfig, MAX_FINS,
 };
 use validator::Validator;
 
@@ -83,6 +83,8 @@ pub struct Config {
     pub rt: RtConfig,
     /// The per-core stall sentinels that attribute each deadline miss.
     pub sentinel: SentinelConfig,
+    /// How the logger writes the recording.
+    pub recording: RecordingConfig,
     /// The hardware driver (`fin-hw`) and its device.
     pub hardware: HardwareConfig,
     /// Live-parameter changes at fixed times (`[[schedule]]`).
@@ -104,6 +106,7 @@ impl Default for Config {
             ipc: IpcConfig::default(),
             rt: RtConfig::default(),
             sentinel: SentinelConfig::default(),
+            recording: RecordingConfig::default(),
             hardware: HardwareConfig::default(),
             schedule: Vec::new(),
         }

@@ -416,6 +416,51 @@ impl RtConfig {
     }
 }
 
+/// How the recording encodes its messages (`[recording] encoding`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RecordingEncoding {
+    /// ROS 2 CDR with `ros2msg` schemas: compact, and read by Foxglove, PlotJuggler and PyPI
+    /// `mcap-ros2-support` as they are.
+    #[default]
+    Cdr,
+    /// JSON with JSON schemas, for people who grep.
+    Json,
+}
+
+/// `[recording]`: how the logger writes `recording.mcap`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordingConfig {
+    /// The messages' encoding.
+    pub encoding: RecordingEncoding,
+    /// zstd level of the MCAP chunks (1–19; 0: chunks are not compressed).
+    pub zstd_level: i32,
+    /// Start a new segment (`recording.<n>.mcap`, `trajectory.<n>.csv`, `logger.<n>.json`)
+    /// once the current recording holds this many MB (0: no size limit).
+    pub segment_mb: f64,
+    /// Start a new segment after this many seconds (0: no time limit).
+    pub segment_s: f64,
+}
+
+impl Default for RecordingConfig {
+    fn default() -> Self {
+        Self { encoding: RecordingEncoding::Cdr, zstd_level: 3, segment_mb: 0.0, segment_s: 0.0 }
+    }
+}
+
+impl RecordingConfig {
+    /// The size a segment is rotated at, bytes (`None`: never by size).
+    pub fn segment_bytes(&self) -> Option<u64> {
+        (self.segment_mb > 0.0).then(|| (self.segment_mb * 1e6) as u64)
+    }
+
+    /// The age a segment is rotated at (`None`: never by age).
+    pub fn segment_duration(&self) -> Option<std::time::Duration> {
+        (self.segment_s > 0.0).then(|| std::time::Duration::from_secs_f64(self.segment_s))
+    }
+}
+
 /// `[sentinel]`: one small process per core the stack uses, SCHED_FIFO above every stack
 /// process, waking at `rate_hz` on an absolute-time clock and recording each wake-up later
 /// than `threshold_us`: a stall of its core that the stack saw at the same moment.

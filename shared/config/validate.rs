@@ -147,6 +147,21 @@ impl Config {
         if rt.valve_priority >= rt.controller_priority {
             v.push("rt.valve_priority", &rt.valve_priority.to_string(), "must be below rt.controller_priority");
         }
+        let r = &self.recording;
+        if !(0..=19).contains(&r.zstd_level) {
+            v.push("recording.zstd_level", &r.zstd_level.to_string(), "must be in 0..=19 (0: uncompressed chunks)");
+        }
+        for (name, value) in [("recording.segment_mb", r.segment_mb), ("recording.segment_s", r.segment_s)] {
+            if !(value.is_finite() && value >= 0.0) {
+                v.push(name, &value.to_string(), "must be 0 (no limit) or a positive number");
+            }
+        }
+        if r.segment_mb > 0.0 && r.segment_mb < 1.0 {
+            v.push("recording.segment_mb", &r.segment_mb.to_string(), "must be at least 1 MB (or 0: no size limit)");
+        }
+        if r.segment_s > 0.0 && r.segment_s < 1.0 {
+            v.push("recording.segment_s", &r.segment_s.to_string(), "must be at least 1 s (or 0: no time limit)");
+        }
         let s = &self.sentinel;
         if v.positive("sentinel.rate_hz", s.rate_hz) && s.rate_hz > 1.0 / MIN_PERIOD_S {
             v.push("sentinel.rate_hz", &s.rate_hz.to_string(), "must be at most 10000 Hz");

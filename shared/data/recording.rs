@@ -1,7 +1,8 @@
 //! Reading a run's recording: its segments (`recording.mcap`, `recording.1.mcap`, …) and
 //! their messages, for the merge, the report, the export, the bench and the tests. The file
 //! is mapped and scanned, so a long run's recording is read in the memory of what the caller
-//! keeps.
+//! keeps. Both of the logger's encodings are read (`finstack_wire::encoding`): a CDR
+//! message is decoded by its schema's type and handed on in the same JSON form as a JSON one.
 
 use std::path::{Path, PathBuf};
 
@@ -25,7 +26,7 @@ pub fn is_finished_mcap(bytes: &[u8]) -> bool {
 }
 
 /// One recorded message: the topic (last component of the channel, e.g. `telemetry`) and its
-/// JSON payload.
+/// sample as JSON (serde field names; a non-finite float is `null`), whatever its encoding.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RecordedMessage {
     /// `state`, `command`, `valve` or `telemetry`.
@@ -69,9 +70,35 @@ fn for_each_message(path: &Path, keep: &dyn Fn(&str) -> bool, f: &mut dyn FnMut(
         }
         let topic = channel.rsplit('/').next().unwrap_or_default().to_string();
         let fin = channel.strip_prefix("/fin/").and_then(|r| r.split('/').next()).and_then(|id| id.parse().ok());
-        if let Ok(value) = serde_json::from_slice(&msg.data) {
+        let schema = msg.channel.schema.as_ref().map_or("", |s| s.name.as_str());
+        if let Some(value) = decode_value(&msg.channel.message_encoding, schema, &msg.data) {
             f(RecordedMessage { topic, fin, value });
         }
+    }
+}
+
+/// The JSON form of a recorded payload: JSON as it is; CDR decoded as the sample type its
+/// schema names (`finstack/msg/<Type>`). `None` for anything else.
+pub fn decode_value(message_encoding: &str, schema: &str, data: &[u8]) -> Option<serde_json::Value> {
+    use finstack_wire::encoding::{decode, Encodable};
+    use finstack_wire::recording::StealSample;
+    use finstack_wire::samples::*;
+    fn typed<T: Encodable>(enc: &str, data: &[u8]) -> Option<serde_json::Value> {
+        decode::<T>(data, enc).ok().and_then(|t| serde_json::to_value(t).ok())
+    }
+    match message_encoding {
+        "json" => serde_json::from_slice(data).ok(),
+        "cdr" => match schema {
+            StateSample::MESSAGE_TYPE => typed::<StateSample>("cdr", data),
+            CommandSample::MESSAGE_TYPE => typed::<CommandSample>("cdr", data),
+            ValveSample::MESSAGE_TYPE => typed::<ValveSample>("cdr", data),
+            TelemetrySample::MESSAGE_TYPE => typed::<TelemetrySample>("cdr", data),
+            ParamSample::MESSAGE_TYPE => typed::<ParamSample>("cdr", data),
+            StallSample::MESSAGE_TYPE => typed::<StallSample>("cdr", data),
+            StealSample::MESSAGE_TYPE => typed::<StealSample>("cdr", data),
+            _ => None,
+        },
+        _ => None,
     }
 }
 

@@ -15,12 +15,14 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 
+use finstack_config::RecordingEncoding;
 use finstack_data::trajectory::TRAJECTORY_HEADER;
 use finstack_rt::latency::{LatencyFigures, LatencyHistogram};
 use finstack_rt::{now_ns, termination_requested};
 use finstack_view::top::{TopError, TopState};
+use finstack_wire::encoding::{self, Encodable};
 use finstack_wire::ipc::TopicSample;
-use finstack_wire::recording::{epoch_offset_ns, fin_channel, json_schema, Recordable};
+use finstack_wire::recording::{epoch_offset_ns, fin_channel, Recordable};
 use finstack_wire::samples::{
     command_flags, CommandSample, ControlReply, ControlSample, ParamSample, StallSample, StateSample, TelemetrySample,
     ValveSample,
@@ -189,7 +191,8 @@ struct FinTrajectory {
 }
 
 /// `finstack record --connect <endpoint> --out DIR`: writes `recording.mcap` (the logger's
-/// channels and schemas, every message's payload as received: the recording's bytes) and
+/// channels and schemas, in `encoding`: each message received as JSON is decoded and
+/// written as the logger writes it, in zstd chunks) and
 /// `trajectory.csv` (`fins/<id>/trajectory.csv` for each fin when `fins` has more than one),
 /// plus `remote.json` and two latency `.hgrm`s. Prints `connected to <endpoint>` once the
 /// bridge is reached. Runs until SIGINT/SIGTERM, `duration`, or with `until_last` half a
@@ -200,6 +203,7 @@ pub fn record(
     out: &Path,
     duration: Option<Duration>,
     until_last: bool,
+    encoding: RecordingEncoding,
 ) -> Result<RemoteRecordReport, RemoteError> {
     let werr = |path: &Path| {
         let path = path.to_path_buf();
@@ -215,7 +219,8 @@ pub fn record(
     let mcap_path = out.join("recording.mcap");
     let file = File::create(&mcap_path).map_err(|e| werr(&mcap_path)(&e))?;
     let mut mcap = mcap::WriteOptions::new()
-        .profile("")
+        .profile(if encoding == RecordingEncoding::Cdr { "ros2" } else { "" })
+        .compression(Some(mcap::Compression::Zstd))
         .library("finstack (remote)")
         .create(BufWriter::new(file))
         .map_err(|e| werr(&mcap_path)(&e))?;
@@ -275,43 +280,46 @@ pub fn record(
         };
         // The recording holds these topics (control and control_reply are not recorded).
         let decoded = match topic {
-            StateSample::TOPIC => stamp::<StateSample>(&bytes).map(|(s, q)| (s, q, None)),
+            StateSample::TOPIC => reencode::<StateSample>(&bytes, encoding).map(|(s, q, b, m)| (s, q, None, b, m)),
             CommandSample::TOPIC => serde_json::from_slice::<CommandSample>(&bytes).ok().map(|c| {
                 if c.flags & command_flags::LAST != 0 {
                     last_seen.insert(key.id, Instant::now());
                 }
-                (c.stamp_ns(), c.seq, None)
+                (
+                    c.stamp_ns(),
+                    c.seq,
+                    None,
+                    encoding::encode(&c, encoding),
+                    encoding::schema::<CommandSample> as SchemaFn,
+                )
             }),
-            ValveSample::TOPIC => stamp::<ValveSample>(&bytes).map(|(s, q)| (s, q, None)),
-            TelemetrySample::TOPIC => {
-                serde_json::from_slice::<TelemetrySample>(&bytes).ok().map(|t| (t.stamp_ns(), t.seq, Some(t)))
-            }
-            StallSample::TOPIC => stamp::<StallSample>(&bytes).map(|(s, q)| (s, q, None)),
-            ParamSample::TOPIC => stamp::<ParamSample>(&bytes).map(|(s, q)| (s, q, None)),
+            ValveSample::TOPIC => reencode::<ValveSample>(&bytes, encoding).map(|(s, q, b, m)| (s, q, None, b, m)),
+            TelemetrySample::TOPIC => serde_json::from_slice::<TelemetrySample>(&bytes).ok().map(|t| {
+                (
+                    t.stamp_ns(),
+                    t.seq,
+                    Some(t),
+                    encoding::encode(&t, encoding),
+                    encoding::schema::<TelemetrySample> as SchemaFn,
+                )
+            }),
+            StallSample::TOPIC => reencode::<StallSample>(&bytes, encoding).map(|(s, q, b, m)| (s, q, None, b, m)),
+            ParamSample::TOPIC => reencode::<ParamSample>(&bytes, encoding).map(|(s, q, b, m)| (s, q, None, b, m)),
             ControlSample::TOPIC | ControlReply::TOPIC => continue,
             _ => None,
         };
-        let Some((stamp_ns, seq, telemetry)) = decoded else {
+        let Some((stamp_ns, seq, telemetry, payload, schema)) = decoded else {
             report.undecodable += 1;
             continue;
         };
         let id = match channels.get(&channel) {
             Some(id) => *id,
             None => {
-                let schema = match topic {
-                    StateSample::TOPIC => json_schema::<StateSample>(topic),
-                    CommandSample::TOPIC => json_schema::<CommandSample>(topic),
-                    ValveSample::TOPIC => json_schema::<ValveSample>(topic),
-                    TelemetrySample::TOPIC => json_schema::<TelemetrySample>(topic),
-                    ParamSample::TOPIC => json_schema::<ParamSample>(topic),
-                    _ => json_schema::<StallSample>(topic),
-                };
-                let name = format!("finstack.{topic}");
-                let schema_id = mcap
-                    .add_schema(&name, "jsonschema", schema.to_string().as_bytes())
-                    .map_err(|e| werr(&mcap_path)(&e))?;
+                let (schema_name, schema_encoding, schema_data) = schema(encoding);
+                let schema_id =
+                    mcap.add_schema(schema_name, schema_encoding, &schema_data).map_err(|e| werr(&mcap_path)(&e))?;
                 let id = mcap
-                    .add_channel(schema_id, &channel, "json", &BTreeMap::new())
+                    .add_channel(schema_id, &channel, encoding::message_encoding(encoding), &BTreeMap::new())
                     .map_err(|e| werr(&mcap_path)(&e))?;
                 channels.insert(channel.clone(), id);
                 id
@@ -323,7 +331,7 @@ pub fn record(
             log_time: received_ns + offset,
             publish_time: stamp_ns + offset,
         };
-        mcap.write_to_known_channel(&header, &bytes).map_err(|e| werr(&mcap_path)(&e))?;
+        mcap.write_to_known_channel(&header, &payload).map_err(|e| werr(&mcap_path)(&e))?;
         *report.recorded.entry(channel).or_default() += 1;
         if let Some(t) = telemetry {
             release_hist.record(received_ns.saturating_sub(t.release_ns));
@@ -351,8 +359,17 @@ pub fn record(
     Ok(report)
 }
 
-fn stamp<T: Recordable + for<'de> Deserialize<'de>>(bytes: &[u8]) -> Option<(u64, u64)> {
-    serde_json::from_slice::<T>(bytes).ok().map(|s| (s.stamp_ns(), s.seq()))
+/// A sample received as JSON: its stamp, its sequence number, its bytes in `encoding` and
+/// its schema.
+type Reencoded = (u64, u64, Vec<u8>, SchemaFn);
+
+/// A type's MCAP schema ([`encoding::schema`]).
+type SchemaFn = fn(RecordingEncoding) -> (&'static str, &'static str, Vec<u8>);
+
+fn reencode<T: Recordable + Encodable>(bytes: &[u8], encoding: RecordingEncoding) -> Option<Reencoded> {
+    serde_json::from_slice::<T>(bytes)
+        .ok()
+        .map(|s| (s.stamp_ns(), s.seq(), encoding::encode(&s, encoding), encoding::schema::<T> as SchemaFn))
 }
 
 /// `finstack swap --connect`: asks the bridge (a Zenoh query on `<ns>/fin/<fin>/control`) to
@@ -381,7 +398,7 @@ pub fn exchange(
     let (session, keys, ep) = remote.open()?;
     let end = Instant::now() + timeout;
     let request = ControlSample { issued_ns: now_ns(), ..request };
-    let payload = finstack_wire::recording::encode_message(&request);
+    let payload = finstack_wire::encoding::encode_json(&request);
     let no_answer = || RemoteError::NoAnswer { fin, endpoint: ep.to_string(), timeout };
     while Instant::now() < end {
         // Ask once the bridge is connected; a query nobody can answer yet ends without replies.

@@ -4,7 +4,7 @@
 //! An ordinary iceoryx2 subscriber of every topic of every fin (`cfg.fin_ids()`) and of the
 //! sentinels' `host/<core>/stall`, on the io core at SCHED_OTHER. Every `poll` it drains them
 //! and hands each sample, encoded exactly as the recording's MCAP message
-//! ([`finstack_wire::recording::encode_message`]), to a bounded queue; a second thread puts the
+//! ([`finstack_wire::encoding::encode_json`]), to a bounded queue; a second thread puts the
 //! queue on Zenoh under [`Keys`] (`<ns>/fin/<id>/<topic>`, `<ns>/host/<core>/stall`). When the
 //! network is slower than the stack the queue drops its **oldest** sample and counts it: the
 //! stack never waits for the bridge, and the bridge's iceoryx2 buffers (safe overflow) never
@@ -31,10 +31,10 @@ use zenoh::Wait;
 
 use finstack_config::Config;
 use finstack_rt::{now_ns, termination_requested};
+use finstack_wire::encoding::encode_json as encode_message;
 use finstack_wire::ipc::{
     Ipc, IpcError, PublisherId, TopicPublisher, TopicSample, TopicSubscriber, MAX_SUBSCRIBER_BUFFER,
 };
-use finstack_wire::recording::encode_message;
 use finstack_wire::samples::{
     CommandSample, ControlReply, ControlSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample,
 };

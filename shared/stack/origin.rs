@@ -32,6 +32,8 @@ pub const CONTROLLER: &str = "fin-controller";
 pub const VALVE_DRIVER: &str = "fin-valve";
 /// Node-name prefix of a plant emulator.
 pub const PLANT: &str = "fin-plant";
+/// Node-name prefix, and process name, of a core's stall sentinel.
+pub const SENTINEL: &str = "fin-sentinel";
 /// Node-name prefix of a hardware driver.
 pub const HARDWARE: &str = "fin-hw";
 /// Node name of the `finstack` command line's operator tools (`finstack swap`, `finstack
@@ -100,6 +102,8 @@ pub enum Sender {
         /// Registered node names, accepted as they are.
         registered: Vec<String>,
     },
+    /// A core's stall sentinel (`host/<core>/stall`; the "fin" is the core).
+    Sentinel,
     /// Operator commands (`fin/<id>/control`): the `finstack` command line's tools, the bridge
     /// (which forwards only with `--bridge-allow-control`), and the nodes named here.
     Operator {
@@ -130,6 +134,7 @@ impl Sender {
             Sender::Controller => role(CONTROLLER),
             Sender::ValveDriver => role(VALVE_DRIVER),
             Sender::StateSource { registered } => role(PLANT) || role(HARDWARE) || registered.iter().any(|r| r == name),
+            Sender::Sentinel => role(SENTINEL),
             Sender::Operator { registered } => {
                 (name == OPERATOR_TOOL && process == COMMAND_LINE)
                     || (name == BRIDGE && process == BRIDGE)

@@ -236,8 +236,7 @@ fn logger(args: &ProcessArgs) -> Result<(), ExitCode> {
     let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
     let Started { cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, args, Role::Logger)?;
     let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
-    let recorder =
-        Recorder::new(&ipc, &args.out, Some(rt_report), &cfg.fin_ids(), &cfg.rt.stack_cores()).map_err(|e| fail(&e))?;
+    let recorder = Recorder::new(&ipc, &args.out, Some(rt_report), &cfg).map_err(|e| fail(&e))?;
     process::announce_ready(NAME);
     recorder.run().map(|_| ()).map_err(|e| fail(&e))
 }

@@ -254,6 +254,10 @@ fn schema_columns(channel: &mcap::Channel) -> Result<Vec<String>, ExportError> {
         detail: format!("schema {:?}: {e}", schema.name),
     };
     let text = std::str::from_utf8(&schema.data).map_err(|e| err(e.to_string()))?;
+    if schema.encoding == "ros2msg" {
+        // `<type> <name>` per line
+        return Ok(text.lines().filter_map(|l| l.split_whitespace().nth(1)).map(str::to_string).collect());
+    }
     let properties = object_members(text).map_err(err)?.0.into_iter().find(|(k, _)| k == "properties");
     let Some((_, properties)) = properties else { return Ok(Vec::new()) };
     Ok(object_members(&properties).map_err(err)?.0.into_iter().map(|(k, _)| k).collect())
@@ -281,20 +285,37 @@ pub fn export_csv(run_dir: &Path) -> Result<Vec<PathBuf>, ExportError> {
 }
 
 fn export_segment(path: &Path, outputs: &mut Outputs<'_>) -> Result<(), ExportError> {
-    let bytes = std::fs::read(path).map_err(|source| ExportError::Read { path: path.to_path_buf(), source })?;
+    let file = std::fs::File::open(path).map_err(|source| ExportError::Read { path: path.to_path_buf(), source })?;
+    // SAFETY: a finished run's recording; mapped so that a long one is read in bounded memory.
+    let bytes = unsafe { memmap2::Mmap::map(&file) }
+        .map_err(|source| ExportError::Read { path: path.to_path_buf(), source })?;
     let mcap_err = |source| ExportError::Mcap { path: path.to_path_buf(), source };
     // A file cut short (a logger killed in the middle of a write, before the next logger
     // repaired it): export everything up to the last complete record.
     for message in mcap::MessageStream::new(&bytes).map_err(mcap_err)?.map_while(Result::ok) {
         let channel = &message.channel;
-        if channel.message_encoding != "json" {
-            return Err(ExportError::Encoding {
-                topic: channel.topic.clone(),
-                encoding: channel.message_encoding.clone(),
-            });
-        }
         let index = outputs.by_channel.get(&channel.id).map_or(0, |c| c.rows);
-        let fields = parse_fields(&channel.topic, index, &message.data)?;
+        // a CDR message is decoded by its schema's type into the JSON form a JSON one has
+        let cdr_json;
+        let data: &[u8] = match channel.message_encoding.as_str() {
+            "json" => &message.data,
+            "cdr" => {
+                let schema = channel.schema.as_ref().map_or("", |s| s.name.as_str());
+                let Some(value) = finstack_data::recording::decode_value("cdr", schema, &message.data) else {
+                    return Err(ExportError::Payload {
+                        topic: channel.topic.clone(),
+                        index,
+                        detail: format!("not a CDR message of a finstack schema ({schema:?})"),
+                    });
+                };
+                cdr_json = serde_json::to_vec(&value).expect("a JSON value serialises");
+                &cdr_json
+            }
+            other => {
+                return Err(ExportError::Encoding { topic: channel.topic.clone(), encoding: other.to_string() });
+            }
+        };
+        let fields = parse_fields(&channel.topic, index, data)?;
         let csv = outputs.get_or_create(channel, || fields.0.iter().map(|(k, _)| k.clone()).collect())?;
         csv.write_row(message.log_time, message.publish_time, &fields)?;
     }

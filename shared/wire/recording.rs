@@ -4,13 +4,15 @@
 
 use serde::Serialize;
 
+use crate::encoding::Encodable;
+
 use finstack_rt::now_ns;
 
 use crate::ipc::TopicSample;
 use crate::samples::{CommandSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample};
 
 /// How a sample type is recorded.
-pub trait Recordable: TopicSample + Serialize {
+pub trait Recordable: TopicSample + Encodable {
     /// Per-source sequence number.
     fn seq(&self) -> u64;
     /// Producer id.
@@ -44,6 +46,17 @@ recordable! {
     ParamSample => applied_ns,
 }
 
+/// Implements [`Encodable`]: the ROS 2 message type is `finstack/msg/<Type>`.
+macro_rules! encodable {
+    ($($ty:ident),* $(,)?) => {$(
+        impl Encodable for $ty {
+            const MESSAGE_TYPE: &'static str = concat!("finstack/msg/", stringify!($ty));
+        }
+    )*};
+}
+
+encodable!(StateSample, CommandSample, ValveSample, TelemetrySample, ParamSample, StallSample, StealSample);
+
 impl Recordable for StallSample {
     fn seq(&self) -> u64 {
         self.seq
@@ -74,32 +87,9 @@ pub struct StealSample {
     pub source_id: u32,
 }
 
-/// The payload of `sample`'s MCAP message: its JSON (serde field names; a non-finite float
-/// is `null`). The bridge publishes the same bytes on Zenoh.
-pub fn encode_message<T: Serialize>(sample: &T) -> Vec<u8> {
-    serde_json::to_vec(sample).expect("samples serialise")
-}
-
 /// The MCAP channel (topic) of a fin's topic: `/fin/<id>/<topic>`.
 pub fn fin_channel(fin: u32, topic: &str) -> String {
     format!("/fin/{fin}/{topic}")
-}
-
-/// A JSON schema for `T`, derived from the fields of its serialised default (integers and
-/// numbers), titled with the topic.
-pub fn json_schema<T: Serialize + Default>(topic: &str) -> serde_json::Value {
-    let sample = serde_json::to_value(T::default()).expect("samples serialise");
-    let mut properties = serde_json::Map::new();
-    for (name, value) in sample.as_object().expect("samples are structs") {
-        let ty = if value.is_f64() { "number" } else { "integer" };
-        properties.insert(name.clone(), serde_json::json!({ "type": ty }));
-    }
-    serde_json::json!({
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": format!("finstack {topic}"),
-        "type": "object",
-        "properties": properties,
-    })
 }
 
 /// UNIX-epoch time minus CLOCK_MONOTONIC, ns: converts monotonic stamps to wall time.

@@ -434,7 +434,12 @@ impl StallSample {
 }
 
 /// Reads an `f64` field of a sample's JSON: serde_json writes a non-finite float (a hardware
-/// state's `z_mm`, a held cycle's `r_mm`) as `null`, which reads back as NaN.
+/// state's `z_mm`, a held cycle's `r_mm`) as `null`, which reads back as NaN. A binary
+/// encoding (CDR) holds the float itself.
 fn f64_or_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
-    Ok(<Option<f64> as serde::Deserialize>::deserialize(d)?.unwrap_or(f64::NAN))
+    if d.is_human_readable() {
+        Ok(<Option<f64> as serde::Deserialize>::deserialize(d)?.unwrap_or(f64::NAN))
+    } else {
+        <f64 as serde::Deserialize>::deserialize(d)
+    }
 }

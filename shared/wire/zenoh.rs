@@ -6,7 +6,7 @@
 //! `control`, `control_reply`) is `<ns>/fin/<id>/<topic>`; a core's stall sentinel is
 //! `<ns>/host/<core>/stall`; the bridge's own counters are `<ns>/bridge/status`. The namespace
 //! defaults to [`DEFAULT_NAMESPACE`] (`finstack`). The payload of a sample is its JSON, byte for
-//! byte the message the recording holds for it ([`crate::recording::encode_message`]).
+//! byte the message the recording holds for it ([`crate::encoding::encode_json`]).
 //!
 //! **Security defaults.** Explicit endpoints only: the bridge listens on the one endpoint it is
 //! given and connects nowhere; a remote tool connects to the one endpoint it is given and

@@ -1,18 +1,22 @@
-//! `fin-logger`: records every sample of every topic of one fin (DESIGN.md §2, §6).
+//! `fin-logger`: records every sample of every topic of the stack's fins (DESIGN.md §2, §6).
 //!
 //! It is an ordinary subscriber with a deep buffer ([`finstack_wire::ipc::MAX_SUBSCRIBER_BUFFER`]
 //! samples per topic) that wakes on its own timer every [`DRAIN_INTERVAL`] (nobody notifies
 //! it: the controller's telemetry is sent without an event, which saves its cycle a
-//! cross-core wake-up) and drains all four topics and the sentinels' `host/<core>/stall`, so
-//! nothing is lost at 100 Hz or 1 kHz; safe overflow means a slow logger can never block a
+//! cross-core wake-up) and drains every fin's five topics and the sentinels' `host/<core>/stall`,
+//! so nothing is lost at 100 Hz or 1 kHz; safe overflow means a slow logger can never block a
 //! publisher. Once a second it also records each stack core's steal time from `/proc/stat`
 //! as `host/<core>/steal`. It writes
 //!
-//! - `trajectory.csv` from the telemetry (the same rows `finstack sim` writes);
-//! - `recording.mcap`: one JSON-encoded channel per topic with a JSON schema, log time =
-//!   receive time and publish time = the sample's own timestamp (both as UNIX-epoch ns), so
-//!   Foxglove and PlotJuggler open it as is;
-//! - `logger.json`: per topic and source, samples recorded and gaps in the sequence numbers.
+//! - `trajectory.csv` from the telemetry of the fin's own controller (the rows `finstack sim`
+//!   writes);
+//! - `recording.mcap`: one channel per fin and topic, in `[recording] encoding` (ROS 2 CDR
+//!   with `ros2msg` schemas by default, or JSON; `finstack_wire::encoding`), in
+//!   zstd-compressed chunks, log time = receive time (the drain's: a drain receives every
+//!   waiting sample at once) and publish time = the sample's own timestamp (both as
+//!   UNIX-epoch ns), so Foxglove and PlotJuggler open it as is;
+//! - `logger.json`: per topic and publisher, samples recorded and gaps in the sequence
+//!   numbers, and whether the publisher is the topic's own sender or a foreign one.
 //!
 //! **A finished file at every checkpoint.** Both files are written through a [`CommitFile`]:
 //! what the writers produce stays in memory until the checkpoint (every
@@ -22,10 +26,24 @@
 //! the file on disk is a finished MCAP that every standard reader opens (PyPI `mcap`'s
 //! `make_reader(f).iter_messages()` reads it linearly: no summary, no index); a SIGKILLed
 //! logger loses at most the samples since the last checkpoint, and its `logger.json` (written
-//! right after the commit) counts exactly what the file holds. The last end written, by a
-//! clean stop, is the crate's full summary with chunk indexes. A kill *during* the one write
-//! can leave a partial chunk after the last complete one: the next logger repairs it
+//! right after the commit) counts exactly what the file holds. One chunk per checkpoint is
+//! also the chunk size: at 1 kHz a chunk holds 1 250 messages of a fin (about 90 KB before
+//! zstd), enough for zstd to find the samples' repetition, and a reader decompresses at most
+//! a quarter second of the run to reach any message. The last end written, by a clean stop
+//! or a rotation, is the crate's full summary with chunk indexes. A kill *during* the one
+//! write can leave a partial chunk after the last complete one: the next logger repairs it
 //! ([`repair_segment`]) before it starts its own segment.
+//!
+//! **Rotation.** With `[recording] segment_mb` or `segment_s`, the checkpoint that finds the
+//! segment past its size or age finishes it (a clean stop's end, `logger.json` with
+//! `rotated`) and goes on in the next segment: `recording.<n>.mcap`, `trajectory.<n>.csv`,
+//! `logger.<n>.json`, as a restarted logger would, with nothing lost in between.
+//!
+//! **No allocation per message.** A drained sample is encoded into one reused buffer and
+//! counted in its publisher's entry, found by iceoryx2 id in a small table; the MCAP writer
+//! copies it into the open chunk. Only a new publisher (its look-up and entry) and the start
+//! of a chunk (the mcap crate's per-chunk state) allocate: `logger.json`'s `drain` counts the
+//! allocator calls of the drains against the messages they recorded.
 //!
 //! **Write errors never stop the logger.** The first failure (ENOSPC on a full disk, EIO…)
 //! is reported once on stderr with the file and its filesystem; the file is cut back to its
@@ -39,21 +57,25 @@ use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::rc::Rc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use std::os::unix::fs::FileExt;
 
+use finstack_config::{Config, RecordingConfig, RecordingEncoding};
 use finstack_data::recording::{next_segment, segment_file};
 use finstack_data::trajectory::TRAJECTORY_HEADER;
-use finstack_rt::{now_ns, termination_requested};
+use finstack_rt::{alloc as rt_alloc, now_ns, termination_requested};
+use finstack_wire::encoding::{self, Encodable};
 use finstack_wire::ipc::{Ipc, PublisherId, TopicSample, TopicSubscriber, MAX_SUBSCRIBER_BUFFER};
-use finstack_wire::recording::{encode_message, epoch_offset_ns, fin_channel, json_schema, Recordable, StealSample};
+use finstack_wire::recording::{epoch_offset_ns, fin_channel, Recordable, StealSample};
 use finstack_wire::samples::{CommandSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample};
+
+use crate::origin::{Origins, Sender};
 
 mod commit_file;
 mod report;
 pub use commit_file::{mcap_end_without_summary, repair_segment, CommitFile, SharedFile};
-pub use report::{FinTrajectoryFile, LoggerReport, RecorderError, SourceCounts};
+pub use report::{DrainCost, FinTrajectoryFile, LoggerReport, RecorderError, SourceCounts};
 
 /// Longest time between two drains.
 pub const DRAIN_INTERVAL: Duration = Duration::from_millis(10);
@@ -64,9 +86,23 @@ pub const CHECKPOINT_INTERVAL: Duration = Duration::from_millis(250);
 /// How often the steal time is sampled.
 pub const STEAL_INTERVAL: Duration = Duration::from_secs(1);
 
+/// Publishers of one channel whose counts a table holds (a restart adds one; older ones stay).
+const PUBLISHERS_PER_CHANNEL: usize = 32;
+
+/// One subscription, its MCAP channel in the current segment, and each publisher's counts.
 struct Channel<T: Recordable> {
     sub: TopicSubscriber<T>,
     id: u16,
+    /// Whose samples are the topic's own.
+    origins: Origins,
+    /// Per publisher instance, in order of appearance.
+    counts: Vec<(PublisherId, SourceCounts)>,
+}
+
+impl<T: Recordable> Channel<T> {
+    fn new(sub: TopicSubscriber<T>, fin: u32, sender: Sender) -> Self {
+        Self { sub, id: 0, origins: Origins::new(fin, sender), counts: Vec::with_capacity(PUBLISHERS_PER_CHANNEL) }
+    }
 }
 
 struct StealChannel {
@@ -75,9 +111,23 @@ struct StealChannel {
     start_ns: u64,
     last_ns: u64,
     seq: u64,
+    /// This segment's counts (one "publisher" per core and segment).
+    counts: Option<SourceCounts>,
 }
 
-/// One fin's five subscriptions and its trajectory file.
+/// One fin's trajectory file of the current segment.
+struct TrajectoryFile {
+    file: CommitFile,
+    path: PathBuf,
+    /// The file relative to the run directory.
+    name: String,
+    rows: u64,
+    /// `rows` as of the last commit.
+    committed_rows: u64,
+    unwritten_rows: u64,
+}
+
+/// One fin's five subscriptions.
 struct FinRecording {
     id: u32,
     state: Channel<StateSample>,
@@ -86,37 +136,40 @@ struct FinRecording {
     telemetry: Channel<TelemetrySample>,
     /// The controller's live-parameter changes.
     params: Channel<ParamSample>,
-    trajectory: CommitFile,
-    trajectory_path: PathBuf,
-    /// The file relative to the run directory.
-    trajectory_name: String,
-    rows: u64,
-    /// `rows` as of the last trajectory commit.
-    committed_rows: u64,
-    unwritten_rows: u64,
-    /// Which telemetry publishers are the fin's controller: only theirs become rows.
-    controllers: crate::origin::Origins,
-    /// Telemetry samples of any other publisher.
+    trajectory: TrajectoryFile,
+    /// Telemetry samples of any other publisher than the fin's controller, this segment.
     foreign_telemetry: u64,
 }
 
-/// The logger: each fin's four subscriptions and trajectory file, the sentinels' stalls and
-/// the MCAP writer.
-pub struct Recorder {
-    fins: Vec<FinRecording>,
-    /// One per core the stack uses: its sentinel's stalls.
-    stalls: Vec<Channel<StallSample>>,
-    /// One per core the stack uses: (core, MCAP channel, the steal time at the start, the
-    /// last sample's, samples written).
-    steal: Vec<StealChannel>,
+/// What a segment writes to: the MCAP, its report, and when it began.
+struct Segment {
     mcap: mcap::Writer<SharedFile>,
-    mcap_file: SharedFile,
-    mcap_path: PathBuf,
+    file: SharedFile,
+    path: PathBuf,
     report_path: PathBuf,
-    epoch_offset_ns: u64,
     report: LoggerReport,
     /// `report.topics` as of the last MCAP commit: what the file holds.
     committed_topics: BTreeMap<String, Vec<SourceCounts>>,
+    started: Instant,
+}
+
+/// The logger: each fin's subscriptions and trajectory file, the sentinels' stalls and the
+/// current segment's MCAP writer.
+pub struct Recorder {
+    dir: PathBuf,
+    settings: RecordingConfig,
+    rt: Option<finstack_rt::RtReport>,
+    fins: Vec<FinRecording>,
+    /// One per core the stack uses: its sentinel's stalls.
+    stalls: Vec<Channel<StallSample>>,
+    /// One per core the stack uses: its steal time.
+    steal: Vec<StealChannel>,
+    seg: Segment,
+    epoch_offset_ns: u64,
+    /// Every message is encoded into this buffer.
+    buf: Vec<u8>,
+    /// The drains' allocator calls, over the whole logger.
+    drain: DrainCost,
     /// Whether the report could not be written (reported once).
     report_failed: bool,
 }
@@ -125,23 +178,25 @@ fn write_err(path: &Path, e: impl std::fmt::Display) -> RecorderError {
     RecorderError::Write { path: path.to_path_buf(), detail: e.to_string() }
 }
 
+/// The MCAP channel ids of one segment, in the order the recorder opens them.
+struct ChannelIds {
+    /// Per fin: state, command, valve, telemetry, params.
+    fins: Vec<[u16; 5]>,
+    /// Per core: stall, steal.
+    cores: Vec<[u16; 2]>,
+}
+
 impl Recorder {
-    /// Opens the four subscriptions of each fin of `fins` (all without a listener: the
-    /// logger drains on its own timer) and those of the sentinels of `cores`, and creates the
-    /// next segment's files in `dir`: `recording.mcap` and `trajectory.csv` for the first
-    /// logger of a run, `recording.<n>.mcap` and `trajectory.<n>.csv` for a restarted one;
-    /// for several fins each fin's trajectory is `fins/<id>/trajectory[.<n>].csv`.
-    pub fn new(
-        ipc: &Ipc,
-        dir: &Path,
-        rt: Option<finstack_rt::RtReport>,
-        fins: &[u32],
-        cores: &[usize],
-    ) -> Result<Self, RecorderError> {
+    /// Opens the five subscriptions of each of `cfg`'s fins (all without a listener: the
+    /// logger drains on its own timer) and those of the sentinels of its cores, and creates
+    /// the next segment's files in `dir`: `recording.mcap` and `trajectory.csv` for the first
+    /// logger of a run, `recording.<n>.mcap` and `trajectory.<n>.csv` after a restart or a
+    /// rotation; for several fins each fin's trajectory is `fins/<id>/trajectory[.<n>].csv`.
+    pub fn new(ipc: &Ipc, dir: &Path, rt: Option<finstack_rt::RtReport>, cfg: &Config) -> Result<Self, RecorderError> {
         std::fs::create_dir_all(dir).map_err(|e| write_err(dir, e))?;
-        let segment = next_segment(dir);
-        for n in 0..segment {
-            let path = dir.join(segment_file("recording", "mcap", n));
+        let n = next_segment(dir);
+        for earlier in 0..n {
+            let path = dir.join(segment_file("recording", "mcap", earlier));
             match repair_segment(&path) {
                 Ok(Some(kept)) => {
                     eprintln!("fin-logger: {} was not a finished MCAP: repaired, {kept} messages kept", path.display())
@@ -150,147 +205,121 @@ impl Recorder {
                 Err(e) => eprintln!("fin-logger: warning: could not repair {}: {e}", path.display()),
             }
         }
-        let mcap_path = dir.join(segment_file("recording", "mcap", segment));
-        let mcap_file = SharedFile(Rc::new(RefCell::new(
-            CommitFile::create(&mcap_path, mcap_end_without_summary()).map_err(|e| write_err(&mcap_path, e))?,
-        )));
-        // One chunk per checkpoint (chunk_size None), held in memory until then
-        // (disable_seeking): the file on disk changes only at a commit.
-        let mut mcap = mcap::WriteOptions::new()
-            .chunk_size(None)
-            .disable_seeking(true)
-            .profile("")
-            .library("finstack")
-            .create(mcap_file.clone())
-            .map_err(|e| write_err(&mcap_path, e))?;
-        // One schema per topic, one channel per fin and topic.
-        let mut schemas: BTreeMap<&str, u16> = BTreeMap::new();
-        let mut open = |path: String, topic: &'static str, schema: serde_json::Value| {
-            let schema_id = match schemas.get(topic) {
-                Some(&id) => id,
-                None => {
-                    let name = format!("finstack.{topic}");
-                    let id = mcap
-                        .add_schema(&name, "jsonschema", schema.to_string().as_bytes())
-                        .map_err(|e| write_err(&mcap_path, e))?;
-                    schemas.insert(topic, id);
-                    id
-                }
-            };
-            mcap.add_channel(schema_id, &path, "json", &BTreeMap::new()).map_err(|e| write_err(&mcap_path, e))
-        };
+        let fin_ids = cfg.fin_ids();
+        let cores = cfg.rt.stack_cores();
+        let (seg, ids) = open_segment(dir, n, &cfg.recording, rt.clone(), &fin_ids, &cores)?;
         let buf = MAX_SUBSCRIBER_BUFFER;
-        let several = fins.len() > 1;
-        let mut recordings = Vec::new();
-        for &fin in fins {
-            let fin_path = |topic: &str| fin_channel(fin, topic);
-            let state = open(fin_path(StateSample::TOPIC), StateSample::TOPIC, json_schema::<StateSample>("state"))?;
-            let command =
-                open(fin_path(CommandSample::TOPIC), CommandSample::TOPIC, json_schema::<CommandSample>("command"))?;
-            let valve = open(fin_path(ValveSample::TOPIC), ValveSample::TOPIC, json_schema::<ValveSample>("valve"))?;
-            let telemetry = open(
-                fin_path(TelemetrySample::TOPIC),
-                TelemetrySample::TOPIC,
-                json_schema::<TelemetrySample>("telemetry"),
-            )?;
-            let params = open(fin_path(ParamSample::TOPIC), ParamSample::TOPIC, json_schema::<ParamSample>("params"))?;
-            let name = segment_file("trajectory", "csv", segment);
-            let trajectory_name = if several { format!("fins/{fin}/{name}") } else { name };
-            let trajectory_path = dir.join(&trajectory_name);
-            if let Some(parent) = trajectory_path.parent() {
-                std::fs::create_dir_all(parent).map_err(|e| write_err(parent, e))?;
-            }
-            let mut trajectory =
-                CommitFile::create(&trajectory_path, Vec::new()).map_err(|e| write_err(&trajectory_path, e))?;
-            writeln!(trajectory, "{TRAJECTORY_HEADER}").map_err(|e| write_err(&trajectory_path, e))?;
-            recordings.push(FinRecording {
+        let states = Sender::StateSource { registered: cfg.controller.state_nodes.clone() };
+        let several = fin_ids.len() > 1;
+        let mut fins = Vec::new();
+        for (&fin, ids) in fin_ids.iter().zip(&ids.fins) {
+            let mut f = FinRecording {
                 id: fin,
-                state: Channel { sub: ipc.quiet_subscriber_at(fin, buf)?, id: state },
-                command: Channel { sub: ipc.quiet_subscriber_at(fin, buf)?, id: command },
-                valve: Channel { sub: ipc.quiet_subscriber_at(fin, buf)?, id: valve },
-                telemetry: Channel { sub: ipc.quiet_subscriber_at(fin, buf)?, id: telemetry },
-                params: Channel { sub: ipc.quiet_subscriber_at(fin, buf)?, id: params },
-                trajectory,
-                trajectory_path,
-                trajectory_name,
-                rows: 0,
-                committed_rows: 0,
-                unwritten_rows: 0,
-                controllers: crate::origin::Origins::new(fin, crate::origin::Sender::Controller),
+                state: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, states.clone()),
+                command: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, Sender::Controller),
+                valve: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, Sender::ValveDriver),
+                telemetry: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, Sender::Controller),
+                params: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, Sender::Controller),
+                trajectory: open_trajectory(dir, fin, n, several)?,
                 foreign_telemetry: 0,
-            });
+            };
+            f.set_ids(ids);
+            fins.push(f);
         }
         let steal_now = finstack_rt::platform::steal_ns_per_cpu();
         let mut stalls = Vec::new();
         let mut steal = Vec::new();
-        for &core in cores {
-            let id = open(format!("/host/{core}/stall"), "stall", json_schema::<StallSample>("stall"))?;
-            stalls.push(Channel { sub: ipc.quiet_subscriber_at(core as u32, MAX_SUBSCRIBER_BUFFER)?, id });
-            let id = open(format!("/host/{core}/steal"), "steal", json_schema::<StealSample>("steal"))?;
+        for (&core, &[stall, steal_id]) in cores.iter().zip(&ids.cores) {
+            let sub = ipc.quiet_subscriber_at(core as u32, MAX_SUBSCRIBER_BUFFER)?;
+            let mut ch = Channel::new(sub, core as u32, Sender::Sentinel);
+            ch.id = stall;
+            stalls.push(ch);
             let start_ns = steal_now.get(&core).copied().unwrap_or(0);
-            steal.push(StealChannel { core, id, start_ns, last_ns: start_ns, seq: 0 });
+            steal.push(StealChannel { core, id: steal_id, start_ns, last_ns: start_ns, seq: 0, counts: None });
         }
-        let trajectory = recordings.first().map(|r| r.trajectory_name.clone()).unwrap_or_default();
         let mut recorder = Self {
-            fins: recordings,
+            dir: dir.to_path_buf(),
+            settings: cfg.recording.clone(),
+            rt,
+            fins,
             stalls,
             steal,
-            mcap,
-            mcap_file,
-            mcap_path,
-            report_path: dir.join(segment_file("logger", "json", segment)),
+            seg,
             epoch_offset_ns: epoch_offset_ns(),
-            report: LoggerReport {
-                rt,
-                segment,
-                recording: segment_file("recording", "mcap", segment),
-                trajectory,
-                ..LoggerReport::default()
-            },
-            committed_topics: BTreeMap::new(),
+            buf: Vec::with_capacity(1024),
+            drain: DrainCost::default(),
             report_failed: false,
         };
-        recorder.sync_trajectory_report();
+        recorder.sync_report();
         Ok(recorder)
     }
 
-    /// Copies each fin's trajectory counts into the report.
-    fn sync_trajectory_report(&mut self) {
-        let r = &mut self.report;
-        r.trajectory_rows = self.fins.iter().map(|f| f.rows).sum();
-        r.unwritten_trajectory_rows = self.fins.iter().map(|f| f.unwritten_rows).sum();
+    /// Copies the live counts into the report: each fin's trajectory counts, every channel's
+    /// publishers (while the recording is written: after a write failure the report keeps
+    /// what the file holds).
+    fn sync_report(&mut self) {
+        let several = self.fins.len() > 1;
+        let r = &mut self.seg.report;
+        r.trajectory_rows = self.fins.iter().map(|f| f.trajectory.rows).sum();
+        r.unwritten_trajectory_rows = self.fins.iter().map(|f| f.trajectory.unwritten_rows).sum();
         r.foreign_telemetry = self.fins.iter().map(|f| f.foreign_telemetry).sum();
-        if self.fins.len() > 1 {
+        r.drain = Some(self.drain);
+        if several {
             r.fins = self
                 .fins
                 .iter()
                 .map(|f| FinTrajectoryFile {
                     id: f.id,
-                    trajectory: f.trajectory_name.clone(),
-                    trajectory_rows: f.rows,
-                    unwritten_trajectory_rows: f.unwritten_rows,
+                    trajectory: f.trajectory.name.clone(),
+                    trajectory_rows: f.trajectory.rows,
+                    unwritten_trajectory_rows: f.trajectory.unwritten_rows,
                 })
                 .collect();
         }
+        if self.seg.file.0.borrow().failed().is_some() {
+            return;
+        }
+        let mut topics: BTreeMap<String, Vec<SourceCounts>> = BTreeMap::new();
+        fn add<T: Recordable>(topics: &mut BTreeMap<String, Vec<SourceCounts>>, ch: &Channel<T>) {
+            if !ch.counts.is_empty() {
+                topics.entry(T::TOPIC.to_string()).or_default().extend(ch.counts.iter().map(|(_, c)| c.clone()));
+            }
+        }
+        for ch in &self.stalls {
+            add(&mut topics, ch);
+        }
+        for f in &self.fins {
+            add(&mut topics, &f.state);
+            add(&mut topics, &f.command);
+            add(&mut topics, &f.valve);
+            add(&mut topics, &f.telemetry);
+            add(&mut topics, &f.params);
+        }
+        for ch in &self.steal {
+            if let Some(c) = &ch.counts {
+                topics.entry("steal".to_string()).or_default().push(c.clone());
+            }
+        }
+        r.topics = topics;
     }
 
     /// Records until SIGINT/SIGTERM, then drains once more, closes the files and writes the
     /// segment's `logger.json`. Only a failing subscription ends it early; write errors are
     /// reported and counted (see the module documentation).
     pub fn run(mut self) -> Result<LoggerReport, RecorderError> {
-        let mut last_checkpoint = std::time::Instant::now();
-        let mut last_steal = std::time::Instant::now();
-        self.checkpoint();
+        let mut last_checkpoint = Instant::now();
+        let mut last_steal = Instant::now();
+        self.checkpoint()?;
         while !termination_requested() {
             std::thread::sleep(DRAIN_INTERVAL);
             self.drain_all()?;
             if last_steal.elapsed() >= STEAL_INTERVAL {
                 self.record_steal()?;
-                last_steal = std::time::Instant::now();
+                last_steal = Instant::now();
             }
             if last_checkpoint.elapsed() >= CHECKPOINT_INTERVAL {
-                self.checkpoint();
-                last_checkpoint = std::time::Instant::now();
+                self.checkpoint()?;
+                last_checkpoint = Instant::now();
             }
         }
         self.drain_all()?;
@@ -298,62 +327,109 @@ impl Recorder {
     }
 
     /// Commits both files (each a complete file afterwards) and rewrites the report to
-    /// match them (atomically). A failure is reported once and ends writing that file.
-    pub fn checkpoint(&mut self) {
+    /// match them (atomically); then, when the segment is past `segment_mb` or `segment_s`,
+    /// finishes it and opens the next. A write failure is reported once and ends writing
+    /// that file; only failing to create the next segment's files is an error.
+    pub fn checkpoint(&mut self) -> Result<(), RecorderError> {
+        self.sync_report();
         if !self.mcap_failed() {
-            let flushed = self.mcap.flush().map_err(|e| e.to_string());
-            match flushed.and_then(|()| self.mcap_file.0.borrow_mut().commit().map_err(|e| e.to_string())) {
-                Ok(()) => self.committed_topics.clone_from(&self.report.topics),
+            let flushed = self.seg.mcap.flush().map_err(|e| e.to_string());
+            match flushed.and_then(|()| self.seg.file.0.borrow_mut().commit().map_err(|e| e.to_string())) {
+                Ok(()) => self.seg.committed_topics.clone_from(&self.seg.report.topics),
                 Err(e) => self.mcap_write_failed(&e),
             }
         }
-        self.commit_trajectory(false);
+        self.commit_trajectories(false);
         self.write_report_or_warn();
+        if self.segment_full() {
+            self.rotate()?;
+        }
+        Ok(())
+    }
+
+    /// Whether the current segment is past its size or its age.
+    fn segment_full(&self) -> bool {
+        let size = self.seg.file.0.borrow().position();
+        self.settings.segment_bytes().is_some_and(|max| size >= max)
+            || self.settings.segment_duration().is_some_and(|max| self.seg.started.elapsed() >= max)
+    }
+
+    /// Finishes the current segment (as a clean stop does) and goes on in the next one.
+    fn rotate(&mut self) -> Result<(), RecorderError> {
+        self.seg.report.rotated = true;
+        self.close_segment();
+        let n = self.seg.report.segment + 1;
+        let fin_ids: Vec<u32> = self.fins.iter().map(|f| f.id).collect();
+        let cores: Vec<usize> = self.steal.iter().map(|s| s.core).collect();
+        let (seg, ids) = open_segment(&self.dir, n, &self.settings, self.rt.clone(), &fin_ids, &cores)?;
+        self.seg = seg;
+        let several = self.fins.len() > 1;
+        for (f, ids) in self.fins.iter_mut().zip(&ids.fins) {
+            f.trajectory = open_trajectory(&self.dir, f.id, n, several)?;
+            f.foreign_telemetry = 0;
+            f.set_ids(ids);
+            f.state.counts.clear();
+            f.command.counts.clear();
+            f.valve.counts.clear();
+            f.telemetry.counts.clear();
+            f.params.counts.clear();
+        }
+        for ((stall, steal), &[stall_id, steal_id]) in self.stalls.iter_mut().zip(&mut self.steal).zip(&ids.cores) {
+            stall.id = stall_id;
+            stall.counts.clear();
+            steal.id = steal_id;
+            steal.counts = None;
+        }
+        self.sync_report();
+        self.write_report_or_warn();
+        Ok(())
     }
 
     fn mcap_failed(&self) -> bool {
-        self.mcap_file.0.borrow().failed().is_some()
+        self.seg.file.0.borrow().failed().is_some()
     }
 
     /// The recording ends at its last commit: what was counted since then is unwritten.
     fn mcap_write_failed(&mut self, e: &str) {
-        report_write_error(&self.mcap_path, e);
+        report_write_error(&self.seg.path, e);
+        let seg = &mut self.seg;
         let total = |t: &BTreeMap<String, Vec<SourceCounts>>, topic: &str| -> u64 {
             t.get(topic).map_or(0, |v| v.iter().map(|c| c.recorded).sum())
         };
-        for topic in self.report.topics.keys() {
-            let n = total(&self.report.topics, topic) - total(&self.committed_topics, topic);
+        for topic in seg.report.topics.keys() {
+            let n = total(&seg.report.topics, topic) - total(&seg.committed_topics, topic);
             if n > 0 {
-                *self.report.unwritten.entry(topic.clone()).or_default() += n;
+                *seg.report.unwritten.entry(topic.clone()).or_default() += n;
             }
         }
-        self.report.topics.clone_from(&self.committed_topics);
-        self.report.write_errors.push(format!("{}: {e}", self.report.recording));
+        seg.report.topics.clone_from(&seg.committed_topics);
+        seg.report.write_errors.push(format!("{}: {e}", seg.report.recording));
     }
 
-    fn commit_trajectory(&mut self, last: bool) {
+    fn commit_trajectories(&mut self, last: bool) {
         for f in &mut self.fins {
-            if f.trajectory.failed().is_some() {
+            let t = &mut f.trajectory;
+            if t.file.failed().is_some() {
                 continue;
             }
-            let r = if last { f.trajectory.commit_final() } else { f.trajectory.commit() };
+            let r = if last { t.file.commit_final() } else { t.file.commit() };
             match r {
-                Ok(()) => f.committed_rows = f.rows,
+                Ok(()) => t.committed_rows = t.rows,
                 Err(e) => {
-                    report_write_error(&f.trajectory_path, &e.to_string());
-                    f.unwritten_rows += f.rows - f.committed_rows;
-                    f.rows = f.committed_rows;
-                    self.report.write_errors.push(format!("{}: {e}", f.trajectory_name));
+                    report_write_error(&t.path, &e.to_string());
+                    t.unwritten_rows += t.rows - t.committed_rows;
+                    t.rows = t.committed_rows;
+                    self.seg.report.write_errors.push(format!("{}: {e}", t.name));
                 }
             }
         }
-        self.sync_trajectory_report();
+        self.sync_report();
     }
 
     fn write_report_or_warn(&mut self) {
         if let Err(e) = self.write_report() {
             if !self.report_failed {
-                eprintln!("fin-logger: {e}{}", filesystem_note(&self.report_path));
+                eprintln!("fin-logger: {e}{}", filesystem_note(&self.seg.report_path));
             }
             self.report_failed = true;
         }
@@ -364,17 +440,18 @@ impl Recorder {
     /// `logger.json` in place instead: a report of a few KiB fits in the blocks the previous
     /// one holds.
     fn write_report(&self) -> Result<(), RecorderError> {
-        let tmp = self.report_path.with_extension("json.tmp");
-        let text = serde_json::to_string_pretty(&self.report).expect("report serialises") + "\n";
-        match std::fs::write(&tmp, &text).and_then(|()| std::fs::rename(&tmp, &self.report_path)) {
+        let path = &self.seg.report_path;
+        let tmp = path.with_extension("json.tmp");
+        let text = serde_json::to_string_pretty(&self.seg.report).expect("report serialises") + "\n";
+        match std::fs::write(&tmp, &text).and_then(|()| std::fs::rename(&tmp, path)) {
             Ok(()) => Ok(()),
             Err(e) => {
                 let _ = std::fs::remove_file(&tmp);
-                let in_place = File::options().write(true).open(&self.report_path).and_then(|f| {
+                let in_place = File::options().write(true).open(path).and_then(|f| {
                     f.write_all_at(text.as_bytes(), 0)?;
                     f.set_len(text.len() as u64)
                 });
-                in_place.map_err(|e2| write_err(&self.report_path, format!("{e}; in place: {e2}")))
+                in_place.map_err(|e2| write_err(path, format!("{e}; in place: {e2}")))
             }
         }
     }
@@ -386,6 +463,7 @@ impl Recorder {
         }
         let now = finstack_rt::platform::steal_ns_per_cpu();
         let stamp = now_ns();
+        let segment = self.seg.report.segment;
         for ch in &mut self.steal {
             let Some(&total) = now.get(&ch.core) else { continue };
             let sample = StealSample {
@@ -402,83 +480,217 @@ impl Recorder {
                 log_time: stamp + self.epoch_offset_ns,
                 publish_time: stamp + self.epoch_offset_ns,
             };
-            let data = encode_message(&sample);
-            self.mcap.write_to_known_channel(&header, &data).map_err(|e| write_err(&self.mcap_path, e))?;
-            // counted like a topic, so that logger.json says what the file holds
-            let counts = self.report.topics.entry("steal".to_string()).or_default();
-            // one "publisher" per core and logger segment: a restarted logger counts afresh
-            let publisher = format!("proc-stat-cpu{}-segment{}", ch.core, self.report.segment);
-            let i = match counts.iter().position(|c| c.publisher == publisher) {
-                Some(i) => i,
-                None => {
-                    let first = SourceCounts {
-                        source_id: sample.source_id,
-                        publisher,
-                        first_seq: sample.seq,
-                        first_stamp_ns: stamp,
-                        ..SourceCounts::default()
-                    };
-                    counts.push(first);
-                    counts.len() - 1
-                }
-            };
-            counts[i].recorded += 1;
-            counts[i].last_seq = sample.seq;
-            counts[i].last_stamp_ns = stamp;
+            encoding::encode_into(&sample, self.settings.encoding, &mut self.buf);
+            self.seg.mcap.write_to_known_channel(&header, &self.buf).map_err(|e| write_err(&self.seg.path, e))?;
+            // counted like a topic, so that logger.json says what the file holds; one
+            // "publisher" per core and logger segment: a restarted logger counts afresh
+            let counts = ch.counts.get_or_insert_with(|| SourceCounts {
+                source_id: sample.source_id,
+                publisher: format!("proc-stat-cpu{}-segment{segment}", ch.core),
+                first_seq: sample.seq,
+                first_stamp_ns: stamp,
+                ..SourceCounts::default()
+            });
+            counts.recorded += 1;
+            counts.last_seq = sample.seq;
+            counts.last_stamp_ns = stamp;
             ch.seq += 1;
             ch.last_ns = total;
         }
         Ok(())
     }
 
-    /// Drains every topic of every fin once, and the sentinels' stalls.
+    /// Drains every topic of every fin once, and the sentinels' stalls; counts its own
+    /// allocator calls ([`DrainCost`]).
     pub fn drain_all(&mut self) -> Result<(), RecorderError> {
-        let offset = self.epoch_offset_ns;
-        let writing = !self.mcap_failed();
-        let Self { fins, stalls, mcap, mcap_path, report, .. } = self;
-        let mut out = Sink { mcap, mcap_path, report, epoch_offset_ns: offset, writing };
-        for stall in stalls.iter_mut() {
-            drain_channel(stall, &mut out, |_, _, _| {})?;
+        let before = rt_alloc::stats().unwrap_or_default();
+        let lookups_before = self.lookup_allocations();
+        rt_alloc::enter_rt();
+        let result = self.drain_all_counted();
+        rt_alloc::leave_rt();
+        let after = rt_alloc::stats().unwrap_or_default();
+        let messages = result.as_ref().map_or(0, |n| *n);
+        self.drain.drains += 1;
+        self.drain.messages += messages;
+        self.drain.system_allocations += after.rt_system_allocations - before.rt_system_allocations;
+        self.drain.pool_allocations += after.pool_allocations - before.pool_allocations;
+        self.drain.lookup_allocations += self.lookup_allocations() - lookups_before;
+        result.map(drop)
+    }
+
+    /// System-allocator calls of the publishers' look-ups so far (iceoryx2's registry).
+    fn lookup_allocations(&self) -> u64 {
+        let fins = self.fins.iter().flat_map(|f| {
+            [
+                f.state.origins.lookup_cost(),
+                f.command.origins.lookup_cost(),
+                f.valve.origins.lookup_cost(),
+                f.telemetry.origins.lookup_cost(),
+                f.params.origins.lookup_cost(),
+            ]
+        });
+        fins.chain(self.stalls.iter().map(|s| s.origins.lookup_cost())).map(|c| c.allocations).sum()
+    }
+
+    fn drain_all_counted(&mut self) -> Result<u64, RecorderError> {
+        let mut out = Sink {
+            mcap: &mut self.seg.mcap,
+            mcap_path: &self.seg.path,
+            report: &mut self.seg.report,
+            log_time_ns: now_ns() + self.epoch_offset_ns,
+            epoch_offset_ns: self.epoch_offset_ns,
+            writing: self.seg.file.0.borrow().failed().is_none(),
+            encoding: self.settings.encoding,
+            buf: &mut self.buf,
+            messages: 0,
+        };
+        for stall in &mut self.stalls {
+            drain_channel(stall, &mut out, |_, _| {})?;
         }
-        for f in fins.iter_mut() {
-            drain_channel(&mut f.state, &mut out, |_, _, _| {})?;
-            drain_channel(&mut f.command, &mut out, |_, _, _| {})?;
-            drain_channel(&mut f.valve, &mut out, |_, _, _| {})?;
-            drain_channel(&mut f.params, &mut out, |_, _, _| {})?;
-            let writing_rows = f.trajectory.failed().is_none();
-            let (trajectory, rows, unwritten) = (&mut f.trajectory, &mut f.rows, &mut f.unwritten_rows);
-            let (controllers, foreign) = (&mut f.controllers, &mut f.foreign_telemetry);
-            drain_channel(&mut f.telemetry, &mut out, |sub, origin, t: &TelemetrySample| {
-                if !controllers.admits(origin, sub) {
+        for f in &mut self.fins {
+            drain_channel(&mut f.state, &mut out, |_, _| {})?;
+            drain_channel(&mut f.command, &mut out, |_, _| {})?;
+            drain_channel(&mut f.valve, &mut out, |_, _| {})?;
+            drain_channel(&mut f.params, &mut out, |_, _| {})?;
+            let t = &mut f.trajectory;
+            let writing_rows = t.file.failed().is_none();
+            let foreign = &mut f.foreign_telemetry;
+            drain_channel(&mut f.telemetry, &mut out, |own, s: &TelemetrySample| {
+                if !own {
                     *foreign += 1;
                 } else if writing_rows {
                     // in memory until the commit: cannot fail
-                    let _ = finstack_data::trajectory::write_row(trajectory, &t.trajectory_row());
-                    *rows += 1;
+                    let _ = finstack_data::trajectory::write_row(&mut t.file, &s.trajectory_row());
+                    t.rows += 1;
                 } else {
-                    *unwritten += 1;
+                    t.unwritten_rows += 1;
                 }
             })?;
         }
-        self.sync_trajectory_report();
-        Ok(())
+        Ok(out.messages)
+    }
+
+    /// Closes the current segment's files (the MCAP with its full summary) and writes its
+    /// final report.
+    fn close_segment(&mut self) {
+        self.sync_report();
+        if !self.mcap_failed() {
+            let finished = self.seg.mcap.finish().map_err(|e| e.to_string());
+            match finished.and_then(|_| self.seg.file.0.borrow_mut().commit_final().map_err(|e| e.to_string())) {
+                Ok(()) => self.seg.committed_topics.clone_from(&self.seg.report.topics),
+                Err(e) => self.mcap_write_failed(&e),
+            }
+        }
+        self.commit_trajectories(true);
+        self.seg.report.finished = true;
+        self.write_report_or_warn();
     }
 
     /// Closes the files (the MCAP with its full summary), writes the report; returns it. Only
     /// a report that cannot be written is an error.
     pub fn finish(mut self) -> Result<LoggerReport, RecorderError> {
-        if !self.mcap_failed() {
-            let finished = self.mcap.finish().map_err(|e| e.to_string());
-            match finished.and_then(|_| self.mcap_file.0.borrow_mut().commit_final().map_err(|e| e.to_string())) {
-                Ok(()) => self.committed_topics.clone_from(&self.report.topics),
-                Err(e) => self.mcap_write_failed(&e),
-            }
-        }
-        self.commit_trajectory(true);
-        self.report.finished = true;
-        self.write_report().inspect_err(|e| eprintln!("fin-logger: {e}{}", filesystem_note(&self.report_path)))?;
-        Ok(self.report)
+        self.close_segment();
+        self.write_report().inspect_err(|e| eprintln!("fin-logger: {e}{}", filesystem_note(&self.seg.report_path)))?;
+        Ok(self.seg.report)
     }
+}
+
+impl FinRecording {
+    fn set_ids(&mut self, ids: &[u16; 5]) {
+        [self.state.id, self.command.id, self.valve.id, self.telemetry.id, self.params.id] = *ids;
+    }
+}
+
+/// Creates segment `n`'s MCAP in `dir` with every channel, and its report.
+fn open_segment(
+    dir: &Path,
+    n: u32,
+    settings: &RecordingConfig,
+    rt: Option<finstack_rt::RtReport>,
+    fins: &[u32],
+    cores: &[usize],
+) -> Result<(Segment, ChannelIds), RecorderError> {
+    let path = dir.join(segment_file("recording", "mcap", n));
+    let file = SharedFile(Rc::new(RefCell::new(
+        CommitFile::create(&path, mcap_end_without_summary()).map_err(|e| write_err(&path, e))?,
+    )));
+    let compression = (settings.zstd_level > 0).then_some(mcap::Compression::Zstd);
+    // One chunk per checkpoint (chunk_size None), held in memory until then
+    // (disable_seeking): the file on disk changes only at a commit.
+    let mut mcap = mcap::WriteOptions::new()
+        .chunk_size(None)
+        .disable_seeking(true)
+        .compression(compression)
+        .compression_level(settings.zstd_level.max(0) as u32)
+        .compression_threads(0)
+        // Message indexes would add 16 uncompressed bytes per message (a third of the file);
+        // readers find every message through the chunk indexes of the summary.
+        .emit_message_indexes(false)
+        .profile(if settings.encoding == RecordingEncoding::Cdr { "ros2" } else { "" })
+        .library("finstack")
+        .create(file.clone())
+        .map_err(|e| write_err(&path, e))?;
+    let encoding = settings.encoding;
+    let mut schemas: BTreeMap<&str, u16> = BTreeMap::new();
+    let mut open = |channel: String, (name, schema_encoding, data): (&'static str, &'static str, Vec<u8>)| {
+        let schema_id = match schemas.get(name) {
+            Some(&id) => id,
+            None => {
+                let id = mcap.add_schema(name, schema_encoding, &data).map_err(|e| write_err(&path, e))?;
+                schemas.insert(name, id);
+                id
+            }
+        };
+        mcap.add_channel(schema_id, &channel, encoding::message_encoding(encoding), &BTreeMap::new())
+            .map_err(|e| write_err(&path, e))
+    };
+    let mut ids = ChannelIds { fins: Vec::new(), cores: Vec::new() };
+    for &fin in fins {
+        let ch = |topic: &str| fin_channel(fin, topic);
+        ids.fins.push([
+            open(ch(StateSample::TOPIC), encoding::schema::<StateSample>(encoding))?,
+            open(ch(CommandSample::TOPIC), encoding::schema::<CommandSample>(encoding))?,
+            open(ch(ValveSample::TOPIC), encoding::schema::<ValveSample>(encoding))?,
+            open(ch(TelemetrySample::TOPIC), encoding::schema::<TelemetrySample>(encoding))?,
+            open(ch(ParamSample::TOPIC), encoding::schema::<ParamSample>(encoding))?,
+        ]);
+    }
+    for &core in cores {
+        ids.cores.push([
+            open(format!("/host/{core}/stall"), encoding::schema::<StallSample>(encoding))?,
+            open(format!("/host/{core}/steal"), encoding::schema::<StealSample>(encoding))?,
+        ]);
+    }
+    let several = fins.len() > 1;
+    let trajectory = segment_file("trajectory", "csv", n);
+    let report = LoggerReport {
+        rt,
+        segment: n,
+        recording: segment_file("recording", "mcap", n),
+        trajectory: match fins.first() {
+            Some(id) if several => format!("fins/{id}/{trajectory}"),
+            _ => trajectory,
+        },
+        encoding: Some(encoding::message_encoding(encoding).to_string()),
+        ..LoggerReport::default()
+    };
+    let report_path = dir.join(segment_file("logger", "json", n));
+    let seg =
+        Segment { mcap, file, path, report_path, report, committed_topics: BTreeMap::new(), started: Instant::now() };
+    Ok((seg, ids))
+}
+
+/// Creates fin `fin`'s trajectory file of segment `n` with its header.
+fn open_trajectory(dir: &Path, fin: u32, n: u32, several: bool) -> Result<TrajectoryFile, RecorderError> {
+    let file = segment_file("trajectory", "csv", n);
+    let name = if several { format!("fins/{fin}/{file}") } else { file };
+    let path = dir.join(&name);
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent).map_err(|e| write_err(parent, e))?;
+    }
+    let mut file = CommitFile::create(&path, Vec::new()).map_err(|e| write_err(&path, e))?;
+    writeln!(file, "{TRAJECTORY_HEADER}").map_err(|e| write_err(&path, e))?;
+    Ok(TrajectoryFile { file, path, name, rows: 0, committed_rows: 0, unwritten_rows: 0 })
 }
 
 /// The one stderr line of a write failure: the file, the error and its filesystem.
@@ -505,47 +717,53 @@ struct Sink<'a> {
     mcap: &'a mut mcap::Writer<SharedFile>,
     mcap_path: &'a Path,
     report: &'a mut LoggerReport,
+    /// The drain's time, UNIX-epoch ns: every message it records was received by then
+    /// (one value per drain also compresses to almost nothing).
+    log_time_ns: u64,
     epoch_offset_ns: u64,
     /// false once writing the recording failed: samples are only counted as unwritten.
     writing: bool,
+    encoding: RecordingEncoding,
+    buf: &'a mut Vec<u8>,
+    /// Messages recorded by this drain.
+    messages: u64,
 }
 
-/// Records every sample waiting on `ch`, and hands each recorded one to `also` with its
-/// subscriber and publisher.
-fn drain_channel<T: Recordable>(
+/// Records every sample waiting on `ch` and hands each to `also`, with whether its publisher
+/// is the topic's own sender.
+fn drain_channel<T: Recordable + Encodable>(
     ch: &mut Channel<T>,
     out: &mut Sink<'_>,
-    mut also: impl FnMut(&TopicSubscriber<T>, PublisherId, &T),
+    mut also: impl FnMut(bool, &T),
 ) -> Result<(), RecorderError> {
     let mut result = Ok(());
-    let Sink { mcap, mcap_path, report, epoch_offset_ns, writing } = out;
-    if !*writing {
+    let Channel { sub, id, origins, counts } = ch;
+    let mut table = ChannelCounts { sub, origins, counts };
+    if !out.writing {
         let mut n = 0u64;
-        let sub = &ch.sub;
+        let sub = table.sub;
         sub.drain_with_origin(|publisher, sample| {
             n += 1;
-            also(sub, publisher, &sample);
+            let own = !table.counts_of(publisher, sample.source_id()).foreign;
+            also(own, &sample);
         })?;
         if n > 0 {
-            *report.unwritten.entry(T::TOPIC.to_string()).or_default() += n;
+            match out.report.unwritten.get_mut(T::TOPIC) {
+                Some(v) => *v += n,
+                None => {
+                    out.report.unwritten.insert(T::TOPIC.to_string(), n);
+                }
+            }
         }
         return Ok(());
     }
-    let topic_counts = report.topics.entry(T::TOPIC.to_string()).or_default();
-    let sub = &ch.sub;
+    let channel_id = *id;
+    let sub = table.sub;
     sub.drain_with_origin(|origin, sample| {
         if result.is_err() {
             return;
         }
-        let publisher = origin.to_string();
-        let idx = match topic_counts.iter().position(|c| c.publisher == publisher) {
-            Some(i) => i,
-            None => {
-                topic_counts.push(SourceCounts { source_id: sample.source_id(), publisher, ..Default::default() });
-                topic_counts.len() - 1
-            }
-        };
-        let counts = &mut topic_counts[idx];
+        let counts = table.counts_of(origin, sample.source_id());
         let seq = sample.seq();
         if counts.recorded == 0 {
             counts.first_seq = seq;
@@ -558,22 +776,44 @@ fn drain_channel<T: Recordable>(
         counts.recorded += 1;
         counts.last_seq = seq;
         counts.last_stamp_ns = sample.stamp_ns();
+        let own = !counts.foreign;
         let header = mcap::records::MessageHeader {
-            channel_id: ch.id,
+            channel_id,
             sequence: seq as u32,
-            log_time: now_ns() + *epoch_offset_ns,
-            publish_time: sample.stamp_ns() + *epoch_offset_ns,
+            log_time: out.log_time_ns,
+            publish_time: sample.stamp_ns() + out.epoch_offset_ns,
         };
-        let data = encode_message(&sample);
+        encoding::encode_into(&sample, out.encoding, out.buf);
         // in memory until the checkpoint (the sink only fails at a commit)
-        result = mcap.write_to_known_channel(&header, &data).map_err(|e| write_err(mcap_path, e));
+        result = out.mcap.write_to_known_channel(&header, out.buf).map_err(|e| write_err(out.mcap_path, e));
         if result.is_ok() {
-            also(sub, origin, &sample);
+            out.messages += 1;
+            also(own, &sample);
         }
     })?;
-    // a topic that has had no sample (a core without a sentinel) is not in the report
-    if report.topics.get(T::TOPIC).is_some_and(Vec::is_empty) {
-        report.topics.remove(T::TOPIC);
-    }
     result
+}
+
+/// A channel's publisher table, borrowed apart from its subscriber.
+struct ChannelCounts<'a, T: Recordable> {
+    sub: &'a TopicSubscriber<T>,
+    origins: &'a mut Origins,
+    counts: &'a mut Vec<(PublisherId, SourceCounts)>,
+}
+
+impl<T: Recordable> ChannelCounts<'_, T> {
+    /// The counts of publisher `p`: found by id, or a new entry (the one allocation a new
+    /// publisher costs, with its look-up).
+    fn counts_of(&mut self, p: PublisherId, source_id: u32) -> &mut SourceCounts {
+        let i = match self.counts.iter().position(|(id, _)| *id == p) {
+            Some(i) => i,
+            None => {
+                let foreign = !self.origins.admits(p, self.sub);
+                self.counts
+                    .push((p, SourceCounts { source_id, publisher: p.to_string(), foreign, ..Default::default() }));
+                self.counts.len() - 1
+            }
+        };
+        &mut self.counts[i].1
+    }
 }

@@ -46,6 +46,27 @@ pub struct SourceCounts {
     pub first_stamp_ns: u64,
     /// Timestamp of the last sample recorded, ns.
     pub last_stamp_ns: u64,
+    /// The publisher is not the topic's own sender (a stranger's samples, or a controller
+    /// elsewhere that a tunnel relays): recorded, but counted apart from the fin's producers.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub foreign: bool,
+}
+
+/// What the logger's drains cost in allocator calls (the logger's own allocation proof): the
+/// drains run as the controller's loop does, inside `finstack_rt::alloc::enter_rt`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DrainCost {
+    /// Drains run.
+    pub drains: u64,
+    /// Messages they recorded.
+    pub messages: u64,
+    /// System-allocator calls they made, publisher look-ups included.
+    pub system_allocations: u64,
+    /// Small allocations they took from the fixed pool.
+    pub pool_allocations: u64,
+    /// Of `system_allocations`, those of the look-ups of new publishers (iceoryx2's
+    /// registry): a peer change, not a message.
+    pub lookup_allocations: u64,
 }
 
 /// What `fin-logger` writes to `logger.json`.
@@ -82,6 +103,18 @@ pub struct LoggerReport {
     /// report left by a killed logger says that samples after its last checkpoint are missing.
     #[serde(default)]
     pub finished: bool,
+    /// The segment was finished because it reached `[recording] segment_mb` or `segment_s`;
+    /// the next segment goes on from its last sample.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub rotated: bool,
+    /// The recording's message encoding (`cdr` or `json`; absent: `json`, as before it could
+    /// be chosen).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub encoding: Option<String>,
+    /// The drains' allocator calls, the whole logger's so far (absent without the counting
+    /// allocator).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drain: Option<DrainCost>,
     /// Several fins: each fin's trajectory file of this segment (`fins/<id>/trajectory.csv`,
     /// `fins/<id>/trajectory.<n>.csv`) and its rows; `trajectory` and `trajectory_rows` above
     /// are then the first fin's file and the rows of all. Empty for one fin.

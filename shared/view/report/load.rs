@@ -13,7 +13,7 @@ use finstack_data::summary::RunSummary;
 use finstack_data::trajectory::read_trajectory;
 use finstack_model::cycle::TrajectoryRow;
 use finstack_rt::latency::{parse_hgrm, Hgrm};
-use finstack_wire::samples::command_flags;
+use finstack_wire::samples::{command_flags, TelemetrySample};
 
 /// The `response` of one cycle, from the telemetry of `recording.mcap`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -311,15 +311,24 @@ fn read_hgrms(dir: &Path) -> Result<Vec<(String, Hgrm)>, ReportError> {
 
 /// The `response` of every cycle of every `/fin/<id>/telemetry` channel of an MCAP file.
 fn read_telemetry(path: &Path) -> Result<BTreeMap<String, Vec<CycleResponse>>, ReportError> {
-    let bytes = std::fs::read(path).map_err(|source| ReportError::Read { path: path.to_path_buf(), source })?;
+    let file = std::fs::File::open(path).map_err(|source| ReportError::Read { path: path.to_path_buf(), source })?;
+    // SAFETY: a finished run's recording; mapped so that a long one is read in bounded memory.
+    let bytes = unsafe { memmap2::Mmap::map(&file) }
+        .map_err(|source| ReportError::Read { path: path.to_path_buf(), source })?;
     let mut out: BTreeMap<String, Vec<CycleResponse>> = BTreeMap::new();
     // A file cut short in the middle of a write: read up to the last complete record.
     for msg in mcap::MessageStream::new(&bytes).map_err(|e| parse_err(path, e))?.map_while(Result::ok) {
-        if !msg.channel.topic.ends_with("/telemetry") || msg.channel.message_encoding != "json" {
+        if !msg.channel.topic.ends_with("/telemetry") {
             continue;
         }
-        let t: TelemetryTiming = serde_json::from_slice(&msg.data)
-            .map_err(|e| parse_err(path, format!("{} message {}: {e}", msg.channel.topic, msg.sequence)))?;
+        let bad = |e: String| parse_err(path, format!("{} message {}: {e}", msg.channel.topic, msg.sequence));
+        let t: TelemetryTiming = match msg.channel.message_encoding.as_str() {
+            "json" => serde_json::from_slice(&msg.data).map_err(|e| bad(e.to_string()))?,
+            "cdr" => finstack_wire::encoding::decode::<TelemetrySample>(&msg.data, "cdr")
+                .map(|t| TelemetryTiming { k: t.k, release_ns: t.release_ns, publish_ns: t.publish_ns, flags: t.flags })
+                .map_err(|e| bad(e.to_string()))?,
+            _ => continue,
+        };
         out.entry(msg.channel.topic.clone()).or_default().push(CycleResponse {
             k: t.k,
             response_us: t.publish_ns.saturating_sub(t.release_ns) as f64 / 1000.0,
