@@ -198,12 +198,12 @@ fn a_sigkilled_logger_without_restart_leaves_a_segment_pypi_mcap_opens() {
 /// A tmpfs mounted for the test, unmounted when dropped.
 struct Tmpfs(PathBuf);
 
-/// A 300 KiB tmpfs at `dir/small` (the test needs root): a disk that fills within seconds.
+/// A 120 KiB tmpfs at `dir/small` (the test needs root): a disk that fills within seconds.
 fn small_tmpfs(dir: &Path) -> (PathBuf, Tmpfs) {
     let mnt = dir.join("small");
     std::fs::create_dir(&mnt).unwrap();
     let ok = std::process::Command::new("mount")
-        .args(["-t", "tmpfs", "-o", "size=300k", "tmpfs"])
+        .args(["-t", "tmpfs", "-o", "size=120k", "tmpfs"])
         .arg(&mnt)
         .status()
         .is_ok_and(|s| s.success());
@@ -222,7 +222,8 @@ fn a_full_disk_never_stops_the_stack_and_what_was_written_stays_readable() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
     let (mnt, _mounted) = small_tmpfs(dir.path());
-    // ~60 KiB/s of recording at 100 Hz: 300 KiB is full after a few seconds
+    // ~14 KiB/s of compressed recording plus ~13 KiB/s of trajectory.csv at 100 Hz: 120 KiB
+    // is full within 5 s of the 8
     let (cfg_path, cfg) = sine_cfg(dir.path(), "diskfull", 8.0);
     let pfx = prefix("df");
     let rest = dir.path().join("rest");

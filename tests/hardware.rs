@@ -185,7 +185,9 @@ fn fin_messages(path: &Path) -> Vec<(Option<u32>, String, serde_json::Value)> {
     for msg in mcap::MessageStream::new(&bytes).unwrap().map_while(Result::ok) {
         let parts: Vec<&str> = msg.channel.topic.rsplit('/').collect();
         let fin = (parts.len() >= 3 && parts[2].ends_with("fin")).then(|| parts[1].parse().ok()).flatten();
-        out.push((fin, parts[0].to_string(), serde_json::from_slice(&msg.data).expect("JSON payload")));
+        let schema = msg.channel.schema.as_ref().map_or("", |s| s.name.as_str());
+        let value = finstack::data::recording::decode_value(&msg.channel.message_encoding, schema, &msg.data);
+        out.push((fin, parts[0].to_string(), value.expect("a finstack sample")));
     }
     out
 }

@@ -80,25 +80,72 @@ fn for_each_message(path: &Path, keep: &dyn Fn(&str) -> bool, f: &mut dyn FnMut(
 /// The JSON form of a recorded payload: JSON as it is; CDR decoded as the sample type its
 /// schema names (`finstack/msg/<Type>`). `None` for anything else.
 pub fn decode_value(message_encoding: &str, schema: &str, data: &[u8]) -> Option<serde_json::Value> {
+    match message_encoding {
+        "json" => serde_json::from_slice(data).ok(),
+        _ => with_sample(message_encoding, schema, data, |s| s.to_value().ok()),
+    }
+}
+
+/// The payload as JSON text, fields in the sample's order (for CSV columns): JSON as it is;
+/// CDR decoded as [`decode_value`] does, then written as JSON.
+pub fn decode_json_text<'a>(
+    message_encoding: &str,
+    schema: &str,
+    data: &'a [u8],
+) -> Option<std::borrow::Cow<'a, [u8]>> {
+    match message_encoding {
+        "json" => Some(std::borrow::Cow::Borrowed(data)),
+        _ => with_sample(message_encoding, schema, data, |s| s.to_vec().ok()).map(std::borrow::Cow::Owned),
+    }
+}
+
+/// Decodes a CDR payload as the sample type `schema` names and hands it to `f`.
+fn with_sample<R>(
+    message_encoding: &str,
+    schema: &str,
+    data: &[u8],
+    f: impl Fn(&dyn erased::Sample) -> Option<R>,
+) -> Option<R> {
     use finstack_wire::encoding::{decode, Encodable};
     use finstack_wire::recording::StealSample;
     use finstack_wire::samples::*;
-    fn typed<T: Encodable>(enc: &str, data: &[u8]) -> Option<serde_json::Value> {
-        decode::<T>(data, enc).ok().and_then(|t| serde_json::to_value(t).ok())
+    fn typed<T: Encodable + serde::Serialize + 'static, R>(
+        data: &[u8],
+        f: &dyn Fn(&dyn erased::Sample) -> Option<R>,
+    ) -> Option<R> {
+        decode::<T>(data, "cdr").ok().and_then(|t| f(&t))
     }
-    match message_encoding {
-        "json" => serde_json::from_slice(data).ok(),
-        "cdr" => match schema {
-            StateSample::MESSAGE_TYPE => typed::<StateSample>("cdr", data),
-            CommandSample::MESSAGE_TYPE => typed::<CommandSample>("cdr", data),
-            ValveSample::MESSAGE_TYPE => typed::<ValveSample>("cdr", data),
-            TelemetrySample::MESSAGE_TYPE => typed::<TelemetrySample>("cdr", data),
-            ParamSample::MESSAGE_TYPE => typed::<ParamSample>("cdr", data),
-            StallSample::MESSAGE_TYPE => typed::<StallSample>("cdr", data),
-            StealSample::MESSAGE_TYPE => typed::<StealSample>("cdr", data),
-            _ => None,
-        },
+    if message_encoding != "cdr" {
+        return None;
+    }
+    match schema {
+        StateSample::MESSAGE_TYPE => typed::<StateSample, R>(data, &f),
+        CommandSample::MESSAGE_TYPE => typed::<CommandSample, R>(data, &f),
+        ValveSample::MESSAGE_TYPE => typed::<ValveSample, R>(data, &f),
+        TelemetrySample::MESSAGE_TYPE => typed::<TelemetrySample, R>(data, &f),
+        ParamSample::MESSAGE_TYPE => typed::<ParamSample, R>(data, &f),
+        StallSample::MESSAGE_TYPE => typed::<StallSample, R>(data, &f),
+        StealSample::MESSAGE_TYPE => typed::<StealSample, R>(data, &f),
         _ => None,
+    }
+}
+
+/// A decoded sample of any recorded type, as `serde_json` serialises it.
+mod erased {
+    /// Any serialisable sample.
+    pub trait Sample {
+        /// Its JSON value.
+        fn to_value(&self) -> Result<serde_json::Value, serde_json::Error>;
+        /// Its JSON text.
+        fn to_vec(&self) -> Result<Vec<u8>, serde_json::Error>;
+    }
+    impl<T: serde::Serialize> Sample for T {
+        fn to_value(&self) -> Result<serde_json::Value, serde_json::Error> {
+            serde_json::to_value(self)
+        }
+        fn to_vec(&self) -> Result<Vec<u8>, serde_json::Error> {
+            serde_json::to_vec(self)
+        }
     }
 }
 

@@ -246,8 +246,13 @@ pub struct FaultSection {
     pub injected: Vec<FaultReaction>,
     /// Samples missing from the recording, per topic.
     pub lost_samples: BTreeMap<String, u64>,
-    /// Samples recorded, per topic.
+    /// Samples recorded, per topic: of the fin's own producers only.
     pub recorded_samples: BTreeMap<String, u64>,
+    /// Samples recorded from foreign publishers (not the topic's own sender: a stranger, or
+    /// a controller elsewhere relayed by a tunnel), per topic: in the recording, counted
+    /// apart from `recorded_samples`.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub foreign_samples: BTreeMap<String, u64>,
     /// Lockstep: valve samples that did not match the plant's step.
     pub out_of_step: u64,
     /// Samples published after the last logger's last checkpoint when it was killed and not

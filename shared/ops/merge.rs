@@ -60,8 +60,10 @@ fn read_report<T: serde::de::DeserializeOwned>(
 struct MergedSegments {
     /// The segments' reports, in order.
     segments: Vec<LoggerReport>,
-    /// topic → (recorded, lost).
+    /// topic → (recorded, lost), of the topic's own producers.
     per_topic: BTreeMap<String, (u64, u64)>,
+    /// topic → samples recorded from foreign publishers (counted apart).
+    foreign: BTreeMap<String, u64>,
     /// The holes between segments.
     gaps: Vec<RecordingGap>,
     /// Segments that left no report, one line each.
@@ -98,12 +100,18 @@ fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
         }
     }
     let mut per_topic: BTreeMap<String, (u64, u64)> = BTreeMap::new();
+    let mut foreign: BTreeMap<String, u64> = BTreeMap::new();
     let mut gaps = Vec::new();
     for topic in ["state", "command", "valve", "telemetry", "params", "control", "stall", "steal"] {
         // One producer instance (publisher) may span several logger segments.
         let mut by_publisher: BTreeMap<String, Vec<finstack_stack::logger::SourceCounts>> = BTreeMap::new();
         for seg in &segments {
             for c in seg.topics.get(topic).into_iter().flatten() {
+                if c.foreign {
+                    // a stranger's samples are in the file, but are no producer's of this fin
+                    *foreign.entry(topic.to_string()).or_default() += c.recorded;
+                    continue;
+                }
                 by_publisher.entry(c.publisher.clone()).or_default().push(c.clone());
             }
         }
@@ -138,7 +146,7 @@ fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
             per_topic.insert(topic.to_string(), (recorded, lost));
         }
     }
-    Ok(MergedSegments { segments, per_topic, gaps, notes })
+    Ok(MergedSegments { segments, per_topic, foreign, gaps, notes })
 }
 
 /// The trajectory rows of all logger segments, one per cycle, in k order: of the one fin, or
@@ -399,6 +407,9 @@ pub fn merge_per_fin_results(
             for (t, n) in &other.recorded_samples {
                 *f.recorded_samples.entry(t.clone()).or_default() += n;
             }
+            for (t, n) in &other.foreign_samples {
+                *f.foreign_samples.entry(t.clone()).or_default() += n;
+            }
             for (t, n) in &other.lost_samples {
                 *f.lost_samples.entry(t.clone()).or_default() += n;
             }
@@ -424,7 +435,7 @@ fn merge_in(
     let mut missing = Vec::new();
     let controller: ControllerReport = read_report(dir, "controller.json", printed, &mut missing)?;
     let valve: ValveReport = read_report(dir, "valve.json", printed, &mut missing)?;
-    let MergedSegments { segments, mut per_topic, gaps, notes } = merge_logger_segments(dir)?;
+    let MergedSegments { segments, mut per_topic, foreign, gaps, notes } = merge_logger_segments(dir)?;
     missing.extend(notes);
     // The plant emulators' reports: the one fin's, or each fin's in `fins/<id>/` (summed).
     let plant_file = format!("plant-{}.json", cfg.plant.source_id);
@@ -573,6 +584,7 @@ fn merge_in(
         watchdog_trips: valve.counters.watchdog_trips,
         source_switches: controller.counters.source_switches,
         recorded_samples: per_topic.iter().map(|(t, (r, _))| (t.clone(), *r)).collect(),
+        foreign_samples: foreign,
         injected: {
             let mut injected = crate::faults::analyse(events, &recording, &lost_samples);
             crate::faults::classify_stalls(&mut injected, events, &deadline);

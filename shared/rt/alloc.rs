@@ -183,6 +183,11 @@ pub fn rt_system_allocations() -> u64 {
     RT_SYSTEM_ALLOCATIONS.load(Ordering::Relaxed)
 }
 
+/// Allocations RT threads made so far, from the system allocator and from the pool.
+pub fn rt_allocations() -> u64 {
+    RT_SYSTEM_ALLOCATIONS.load(Ordering::Relaxed) + POOL_ALLOCATIONS.load(Ordering::Relaxed)
+}
+
 /// Blocks of system memory freed by RT threads so far.
 pub fn rt_system_frees() -> u64 {
     RT_SYSTEM_FREES.load(Ordering::Relaxed)

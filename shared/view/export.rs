@@ -296,25 +296,19 @@ fn export_segment(path: &Path, outputs: &mut Outputs<'_>) -> Result<(), ExportEr
         let channel = &message.channel;
         let index = outputs.by_channel.get(&channel.id).map_or(0, |c| c.rows);
         // a CDR message is decoded by its schema's type into the JSON form a JSON one has
-        let cdr_json;
-        let data: &[u8] = match channel.message_encoding.as_str() {
-            "json" => &message.data,
-            "cdr" => {
-                let schema = channel.schema.as_ref().map_or("", |s| s.name.as_str());
-                let Some(value) = finstack_data::recording::decode_value("cdr", schema, &message.data) else {
-                    return Err(ExportError::Payload {
-                        topic: channel.topic.clone(),
-                        index,
-                        detail: format!("not a CDR message of a finstack schema ({schema:?})"),
-                    });
-                };
-                cdr_json = serde_json::to_vec(&value).expect("a JSON value serialises");
-                &cdr_json
-            }
-            other => {
-                return Err(ExportError::Encoding { topic: channel.topic.clone(), encoding: other.to_string() });
-            }
+        let schema = channel.schema.as_ref().map_or("", |s| s.name.as_str());
+        let encoding = channel.message_encoding.as_str();
+        if encoding != "json" && encoding != "cdr" {
+            return Err(ExportError::Encoding { topic: channel.topic.clone(), encoding: encoding.to_string() });
+        }
+        let Some(text) = finstack_data::recording::decode_json_text(encoding, schema, &message.data) else {
+            return Err(ExportError::Payload {
+                topic: channel.topic.clone(),
+                index,
+                detail: format!("not a CDR message of a finstack schema ({schema:?})"),
+            });
         };
+        let data: &[u8] = &text;
         let fields = parse_fields(&channel.topic, index, data)?;
         let csv = outputs.get_or_create(channel, || fields.0.iter().map(|(k, _)| k.clone()).collect())?;
         csv.write_row(message.log_time, message.publish_time, &fields)?;

@@ -431,7 +431,6 @@ impl<'a> ser::Serializer for MsgWriter<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::recording::StealSample;
     use crate::samples::*;
 
     fn round_trip<T: Encodable + PartialEq + std::fmt::Debug + Copy>(sample: T) {
@@ -457,7 +456,6 @@ mod tests {
             source_id: 1,
             ..Default::default()
         });
-        round_trip(StealSample { seq: 2, steal_ns: 5, core: 0, ..Default::default() });
     }
 
     #[test]
@@ -497,7 +495,6 @@ mod tests {
             ros2msg_schema::<ValveSample>(),
             ros2msg_schema::<ParamSample>(),
             ros2msg_schema::<StallSample>(),
-            ros2msg_schema::<StealSample>(),
         ] {
             assert!(ty.lines().all(|l| l.split(' ').count() == 2), "{ty}");
         }

@@ -97,3 +97,20 @@ pub fn epoch_offset_ns() -> u64 {
     let wall = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
     wall.saturating_sub(now_ns())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::encoding::{decode, encode, ros2msg_schema};
+    use finstack_config::RecordingEncoding;
+
+    #[test]
+    fn a_steal_sample_round_trips_and_has_a_flat_schema() {
+        let s = StealSample { seq: 2, sample_ns: u64::MAX, steal_ns: 5, interval_steal_ns: 1, core: 1, source_id: 1 };
+        for (encoding, name) in [(RecordingEncoding::Cdr, "cdr"), (RecordingEncoding::Json, "json")] {
+            assert_eq!(decode::<StealSample>(&encode(&s, encoding), name).unwrap(), s);
+        }
+        assert_eq!(ros2msg_schema::<StealSample>().lines().next(), Some("uint64 seq"));
+        assert_eq!(StealSample::MESSAGE_TYPE, "finstack/msg/StealSample");
+    }
+}

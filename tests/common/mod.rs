@@ -88,16 +88,23 @@ pub fn shm_left(prefix: &str) -> Vec<String> {
     left
 }
 
-/// Every message of an MCAP file as (topic, JSON payload), checking channel metadata.
+/// Every message of an MCAP file as (topic, the sample as JSON), checking channel metadata:
+/// CDR with a `ros2msg` schema (the default) or JSON with a JSON schema.
 pub fn mcap_messages(path: &Path) -> Vec<(String, serde_json::Value)> {
     let bytes = std::fs::read(path).unwrap();
     let mut out = Vec::new();
     for msg in mcap::MessageStream::new(&bytes).unwrap().map_while(Result::ok) {
         let topic = msg.channel.topic.rsplit('/').next().unwrap().to_string();
         let schema = msg.channel.schema.as_ref().expect("every channel has a schema");
-        assert_eq!(schema.encoding, "jsonschema");
-        assert_eq!(msg.channel.message_encoding, "json");
-        out.push((topic, serde_json::from_slice(&msg.data).expect("JSON payload")));
+        let encoding = msg.channel.message_encoding.as_str();
+        match encoding {
+            "cdr" => assert_eq!(schema.encoding, "ros2msg"),
+            "json" => assert_eq!(schema.encoding, "jsonschema"),
+            other => panic!("{}: message encoding {other}", msg.channel.topic),
+        }
+        let value = finstack::data::recording::decode_value(encoding, &schema.name, &msg.data)
+            .unwrap_or_else(|| panic!("{}: an undecodable {encoding} payload", msg.channel.topic));
+        out.push((topic, value));
     }
     out
 }
@@ -163,9 +170,10 @@ pub fn python() -> String {
 /// Runs `script` with [`python`] and `args`; its stdout must be one JSON value. A missing
 /// module is a test failure naming what to install, never a skip.
 pub fn run_python(script: &str, args: &[&Path]) -> serde_json::Value {
+    let script = format!("{PY_DECODE}\n{script}");
     let out = Command::new(python())
         .arg("-c")
-        .arg(script)
+        .arg(&script)
         .args(args)
         .output()
         .unwrap_or_else(|e| panic!("cannot run {} (set FINSTACK_PYTHON): {e}", python()));
@@ -181,9 +189,25 @@ pub fn run_python(script: &str, args: &[&Path]) -> serde_json::Value {
         .unwrap_or_else(|e| panic!("python printed no JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
 }
 
-/// Reads MCAP files with PyPI `mcap` (`make_reader(f).iter_messages()`, as a user would):
-/// per file, `{"summary": bool, "messages": {topic: [[source_id, seq], …]}}` (topic = last
-/// path component).
+/// Python that decodes a message as a user would: JSON with `json`, CDR with PyPI
+/// `mcap-ros2-support`'s decoder of the channel's `ros2msg` schema; `decoded(schema, channel,
+/// message)` is a dict of the sample's fields.
+pub const PY_DECODE: &str = r#"
+import json
+from mcap_ros2.decoder import DecoderFactory
+_factory, _decoders = DecoderFactory(), {}
+def decoded(schema, channel, message):
+    if channel.message_encoding == "json":
+        return json.loads(message.data)
+    if channel.id not in _decoders:
+        _decoders[channel.id] = _factory.decoder_for(channel.message_encoding, schema)
+    m = _decoders[channel.id](message.data)
+    return {k: getattr(m, k) for k in m.__slots__}
+"#;
+
+/// Reads MCAP files with PyPI `mcap` (`make_reader(f).iter_messages()`, as a user would, and
+/// [`PY_DECODE`]): per file, `{"summary": bool, "messages": {topic: [[source_id, seq], …]}}`
+/// (topic = last path component).
 pub const PY_MCAP: &str = r#"
 import json, sys
 from mcap.reader import make_reader
@@ -192,8 +216,8 @@ for path in sys.argv[1:]:
     with open(path, "rb") as f:
         reader = make_reader(f)
         msgs = {}
-        for _schema, channel, message in reader.iter_messages(log_time_order=False):
-            v = json.loads(message.data)
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            v = decoded(schema, channel, message)
             msgs.setdefault(channel.topic.rsplit("/", 1)[-1], []).append([v["source_id"], v["seq"]])
         out[path] = {"summary": reader.get_summary() is not None, "messages": msgs}
 print(json.dumps(out))
@@ -319,11 +343,13 @@ pub fn assert_replays_exactly(out: &Path) -> serde_json::Value {
     let stdout = String::from_utf8_lossy(&res.stdout);
     assert!(res.status.success(), "replay of {}: {stdout}{}", out.display(), String::from_utf8_lossy(&res.stderr));
     let report = json(&out.join("replay").join("replay.json"));
-    let bytes = std::fs::read(out.join("recording.mcap")).unwrap();
     let mut telemetry: std::collections::BTreeMap<String, std::collections::BTreeSet<(u64, u64)>> = Default::default();
-    for msg in mcap::MessageStream::new(&bytes).unwrap().map_while(Result::ok) {
+    let segments = finstack::data::recording::recording_segments(out);
+    let files: Vec<Vec<u8>> = segments.iter().map(|p| std::fs::read(p).unwrap()).collect();
+    for msg in files.iter().flat_map(|bytes| mcap::MessageStream::new(bytes).unwrap().map_while(Result::ok)) {
         if msg.channel.topic.ends_with("/telemetry") {
-            let t: serde_json::Value = serde_json::from_slice(&msg.data).unwrap();
+            let schema = msg.channel.schema.as_ref().map_or("", |s| s.name.as_str());
+            let t = finstack::data::recording::decode_value(&msg.channel.message_encoding, schema, &msg.data).unwrap();
             let key = (t["seq"].as_u64().unwrap(), t["publish_ns"].as_u64().unwrap());
             telemetry.entry(msg.channel.topic.clone()).or_default().insert(key);
         }

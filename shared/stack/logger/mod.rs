@@ -51,29 +51,27 @@
 //! stops, and the logger keeps draining every topic and counting what it could not write
 //! (`unwritten`, `unwritten_trajectory_rows`); on exit it still tries to write its report.
 
-use std::cell::RefCell;
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::rc::Rc;
 use std::time::{Duration, Instant};
 
 use std::os::unix::fs::FileExt;
 
-use finstack_config::{Config, RecordingConfig, RecordingEncoding};
+use finstack_config::{Config, RecordingConfig};
 use finstack_data::recording::{next_segment, segment_file};
-use finstack_data::trajectory::TRAJECTORY_HEADER;
 use finstack_rt::{alloc as rt_alloc, now_ns, termination_requested};
-use finstack_wire::encoding::{self, Encodable};
-use finstack_wire::ipc::{Ipc, PublisherId, TopicSample, TopicSubscriber, MAX_SUBSCRIBER_BUFFER};
-use finstack_wire::recording::{epoch_offset_ns, fin_channel, Recordable, StealSample};
+use finstack_wire::encoding;
+use finstack_wire::ipc::{Ipc, MAX_SUBSCRIBER_BUFFER};
+use finstack_wire::recording::{epoch_offset_ns, Recordable, StealSample};
 use finstack_wire::samples::{CommandSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample};
 
-use crate::origin::{Origins, Sender};
+use crate::origin::Sender;
 
 mod commit_file;
+mod drain;
 mod report;
+mod segment;
 pub use commit_file::{mcap_end_without_summary, repair_segment, CommitFile, SharedFile};
 pub use report::{DrainCost, FinTrajectoryFile, LoggerReport, RecorderError, SourceCounts};
 
@@ -86,24 +84,8 @@ pub const CHECKPOINT_INTERVAL: Duration = Duration::from_millis(250);
 /// How often the steal time is sampled.
 pub const STEAL_INTERVAL: Duration = Duration::from_secs(1);
 
-/// Publishers of one channel whose counts a table holds (a restart adds one; older ones stay).
-const PUBLISHERS_PER_CHANNEL: usize = 32;
-
-/// One subscription, its MCAP channel in the current segment, and each publisher's counts.
-struct Channel<T: Recordable> {
-    sub: TopicSubscriber<T>,
-    id: u16,
-    /// Whose samples are the topic's own.
-    origins: Origins,
-    /// Per publisher instance, in order of appearance.
-    counts: Vec<(PublisherId, SourceCounts)>,
-}
-
-impl<T: Recordable> Channel<T> {
-    fn new(sub: TopicSubscriber<T>, fin: u32, sender: Sender) -> Self {
-        Self { sub, id: 0, origins: Origins::new(fin, sender), counts: Vec::with_capacity(PUBLISHERS_PER_CHANNEL) }
-    }
-}
+use drain::{drain_channel, Channel, Sink};
+use segment::{open_segment, open_trajectory, write_err, Segment, TrajectoryFile};
 
 struct StealChannel {
     core: usize,
@@ -113,18 +95,6 @@ struct StealChannel {
     seq: u64,
     /// This segment's counts (one "publisher" per core and segment).
     counts: Option<SourceCounts>,
-}
-
-/// One fin's trajectory file of the current segment.
-struct TrajectoryFile {
-    file: CommitFile,
-    path: PathBuf,
-    /// The file relative to the run directory.
-    name: String,
-    rows: u64,
-    /// `rows` as of the last commit.
-    committed_rows: u64,
-    unwritten_rows: u64,
 }
 
 /// One fin's five subscriptions.
@@ -139,18 +109,6 @@ struct FinRecording {
     trajectory: TrajectoryFile,
     /// Telemetry samples of any other publisher than the fin's controller, this segment.
     foreign_telemetry: u64,
-}
-
-/// What a segment writes to: the MCAP, its report, and when it began.
-struct Segment {
-    mcap: mcap::Writer<SharedFile>,
-    file: SharedFile,
-    path: PathBuf,
-    report_path: PathBuf,
-    report: LoggerReport,
-    /// `report.topics` as of the last MCAP commit: what the file holds.
-    committed_topics: BTreeMap<String, Vec<SourceCounts>>,
-    started: Instant,
 }
 
 /// The logger: each fin's subscriptions and trajectory file, the sentinels' stalls and the
@@ -172,18 +130,6 @@ pub struct Recorder {
     drain: DrainCost,
     /// Whether the report could not be written (reported once).
     report_failed: bool,
-}
-
-fn write_err(path: &Path, e: impl std::fmt::Display) -> RecorderError {
-    RecorderError::Write { path: path.to_path_buf(), detail: e.to_string() }
-}
-
-/// The MCAP channel ids of one segment, in the order the recorder opens them.
-struct ChannelIds {
-    /// Per fin: state, command, valve, telemetry, params.
-    fins: Vec<[u16; 5]>,
-    /// Per core: stall, steal.
-    cores: Vec<[u16; 2]>,
 }
 
 impl Recorder {
@@ -504,7 +450,6 @@ impl Recorder {
     /// allocator calls ([`DrainCost`]).
     pub fn drain_all(&mut self) -> Result<(), RecorderError> {
         let before = rt_alloc::stats().unwrap_or_default();
-        let lookups_before = self.lookup_allocations();
         rt_alloc::enter_rt();
         let result = self.drain_all_counted();
         rt_alloc::leave_rt();
@@ -514,22 +459,7 @@ impl Recorder {
         self.drain.messages += messages;
         self.drain.system_allocations += after.rt_system_allocations - before.rt_system_allocations;
         self.drain.pool_allocations += after.pool_allocations - before.pool_allocations;
-        self.drain.lookup_allocations += self.lookup_allocations() - lookups_before;
         result.map(drop)
-    }
-
-    /// System-allocator calls of the publishers' look-ups so far (iceoryx2's registry).
-    fn lookup_allocations(&self) -> u64 {
-        let fins = self.fins.iter().flat_map(|f| {
-            [
-                f.state.origins.lookup_cost(),
-                f.command.origins.lookup_cost(),
-                f.valve.origins.lookup_cost(),
-                f.telemetry.origins.lookup_cost(),
-                f.params.origins.lookup_cost(),
-            ]
-        });
-        fins.chain(self.stalls.iter().map(|s| s.origins.lookup_cost())).map(|c| c.allocations).sum()
     }
 
     fn drain_all_counted(&mut self) -> Result<u64, RecorderError> {
@@ -543,6 +473,7 @@ impl Recorder {
             encoding: self.settings.encoding,
             buf: &mut self.buf,
             messages: 0,
+            new_publisher_allocations: &mut self.drain.new_publisher_allocations,
         };
         for stall in &mut self.stalls {
             drain_channel(stall, &mut out, |_, _| {})?;
@@ -601,98 +532,6 @@ impl FinRecording {
     }
 }
 
-/// Creates segment `n`'s MCAP in `dir` with every channel, and its report.
-fn open_segment(
-    dir: &Path,
-    n: u32,
-    settings: &RecordingConfig,
-    rt: Option<finstack_rt::RtReport>,
-    fins: &[u32],
-    cores: &[usize],
-) -> Result<(Segment, ChannelIds), RecorderError> {
-    let path = dir.join(segment_file("recording", "mcap", n));
-    let file = SharedFile(Rc::new(RefCell::new(
-        CommitFile::create(&path, mcap_end_without_summary()).map_err(|e| write_err(&path, e))?,
-    )));
-    let compression = (settings.zstd_level > 0).then_some(mcap::Compression::Zstd);
-    // One chunk per checkpoint (chunk_size None), held in memory until then
-    // (disable_seeking): the file on disk changes only at a commit.
-    let mut mcap = mcap::WriteOptions::new()
-        .chunk_size(None)
-        .disable_seeking(true)
-        .compression(compression)
-        .compression_level(settings.zstd_level.max(0) as u32)
-        .compression_threads(0)
-        // Message indexes would add 16 uncompressed bytes per message (a third of the file);
-        // readers find every message through the chunk indexes of the summary.
-        .emit_message_indexes(false)
-        .profile(if settings.encoding == RecordingEncoding::Cdr { "ros2" } else { "" })
-        .library("finstack")
-        .create(file.clone())
-        .map_err(|e| write_err(&path, e))?;
-    let encoding = settings.encoding;
-    let mut schemas: BTreeMap<&str, u16> = BTreeMap::new();
-    let mut open = |channel: String, (name, schema_encoding, data): (&'static str, &'static str, Vec<u8>)| {
-        let schema_id = match schemas.get(name) {
-            Some(&id) => id,
-            None => {
-                let id = mcap.add_schema(name, schema_encoding, &data).map_err(|e| write_err(&path, e))?;
-                schemas.insert(name, id);
-                id
-            }
-        };
-        mcap.add_channel(schema_id, &channel, encoding::message_encoding(encoding), &BTreeMap::new())
-            .map_err(|e| write_err(&path, e))
-    };
-    let mut ids = ChannelIds { fins: Vec::new(), cores: Vec::new() };
-    for &fin in fins {
-        let ch = |topic: &str| fin_channel(fin, topic);
-        ids.fins.push([
-            open(ch(StateSample::TOPIC), encoding::schema::<StateSample>(encoding))?,
-            open(ch(CommandSample::TOPIC), encoding::schema::<CommandSample>(encoding))?,
-            open(ch(ValveSample::TOPIC), encoding::schema::<ValveSample>(encoding))?,
-            open(ch(TelemetrySample::TOPIC), encoding::schema::<TelemetrySample>(encoding))?,
-            open(ch(ParamSample::TOPIC), encoding::schema::<ParamSample>(encoding))?,
-        ]);
-    }
-    for &core in cores {
-        ids.cores.push([
-            open(format!("/host/{core}/stall"), encoding::schema::<StallSample>(encoding))?,
-            open(format!("/host/{core}/steal"), encoding::schema::<StealSample>(encoding))?,
-        ]);
-    }
-    let several = fins.len() > 1;
-    let trajectory = segment_file("trajectory", "csv", n);
-    let report = LoggerReport {
-        rt,
-        segment: n,
-        recording: segment_file("recording", "mcap", n),
-        trajectory: match fins.first() {
-            Some(id) if several => format!("fins/{id}/{trajectory}"),
-            _ => trajectory,
-        },
-        encoding: Some(encoding::message_encoding(encoding).to_string()),
-        ..LoggerReport::default()
-    };
-    let report_path = dir.join(segment_file("logger", "json", n));
-    let seg =
-        Segment { mcap, file, path, report_path, report, committed_topics: BTreeMap::new(), started: Instant::now() };
-    Ok((seg, ids))
-}
-
-/// Creates fin `fin`'s trajectory file of segment `n` with its header.
-fn open_trajectory(dir: &Path, fin: u32, n: u32, several: bool) -> Result<TrajectoryFile, RecorderError> {
-    let file = segment_file("trajectory", "csv", n);
-    let name = if several { format!("fins/{fin}/{file}") } else { file };
-    let path = dir.join(&name);
-    if let Some(parent) = path.parent() {
-        std::fs::create_dir_all(parent).map_err(|e| write_err(parent, e))?;
-    }
-    let mut file = CommitFile::create(&path, Vec::new()).map_err(|e| write_err(&path, e))?;
-    writeln!(file, "{TRAJECTORY_HEADER}").map_err(|e| write_err(&path, e))?;
-    Ok(TrajectoryFile { file, path, name, rows: 0, committed_rows: 0, unwritten_rows: 0 })
-}
-
 /// The one stderr line of a write failure: the file, the error and its filesystem.
 fn report_write_error(path: &Path, e: &str) {
     eprintln!(
@@ -710,110 +549,4 @@ fn filesystem_note(path: &Path) -> String {
     let free = st.f_bavail * st.f_frsize;
     let total = st.f_blocks * st.f_frsize;
     format!(" (filesystem of {}: {} of {} KiB free)", dir.display(), free / 1024, total / 1024)
-}
-
-/// Where drained samples go.
-struct Sink<'a> {
-    mcap: &'a mut mcap::Writer<SharedFile>,
-    mcap_path: &'a Path,
-    report: &'a mut LoggerReport,
-    /// The drain's time, UNIX-epoch ns: every message it records was received by then
-    /// (one value per drain also compresses to almost nothing).
-    log_time_ns: u64,
-    epoch_offset_ns: u64,
-    /// false once writing the recording failed: samples are only counted as unwritten.
-    writing: bool,
-    encoding: RecordingEncoding,
-    buf: &'a mut Vec<u8>,
-    /// Messages recorded by this drain.
-    messages: u64,
-}
-
-/// Records every sample waiting on `ch` and hands each to `also`, with whether its publisher
-/// is the topic's own sender.
-fn drain_channel<T: Recordable + Encodable>(
-    ch: &mut Channel<T>,
-    out: &mut Sink<'_>,
-    mut also: impl FnMut(bool, &T),
-) -> Result<(), RecorderError> {
-    let mut result = Ok(());
-    let Channel { sub, id, origins, counts } = ch;
-    let mut table = ChannelCounts { sub, origins, counts };
-    if !out.writing {
-        let mut n = 0u64;
-        let sub = table.sub;
-        sub.drain_with_origin(|publisher, sample| {
-            n += 1;
-            let own = !table.counts_of(publisher, sample.source_id()).foreign;
-            also(own, &sample);
-        })?;
-        if n > 0 {
-            match out.report.unwritten.get_mut(T::TOPIC) {
-                Some(v) => *v += n,
-                None => {
-                    out.report.unwritten.insert(T::TOPIC.to_string(), n);
-                }
-            }
-        }
-        return Ok(());
-    }
-    let channel_id = *id;
-    let sub = table.sub;
-    sub.drain_with_origin(|origin, sample| {
-        if result.is_err() {
-            return;
-        }
-        let counts = table.counts_of(origin, sample.source_id());
-        let seq = sample.seq();
-        if counts.recorded == 0 {
-            counts.first_seq = seq;
-            counts.first_stamp_ns = sample.stamp_ns();
-        } else if seq > counts.last_seq + 1 {
-            counts.lost += seq - counts.last_seq - 1;
-        } else if seq <= counts.last_seq {
-            counts.out_of_order += 1;
-        }
-        counts.recorded += 1;
-        counts.last_seq = seq;
-        counts.last_stamp_ns = sample.stamp_ns();
-        let own = !counts.foreign;
-        let header = mcap::records::MessageHeader {
-            channel_id,
-            sequence: seq as u32,
-            log_time: out.log_time_ns,
-            publish_time: sample.stamp_ns() + out.epoch_offset_ns,
-        };
-        encoding::encode_into(&sample, out.encoding, out.buf);
-        // in memory until the checkpoint (the sink only fails at a commit)
-        result = out.mcap.write_to_known_channel(&header, out.buf).map_err(|e| write_err(out.mcap_path, e));
-        if result.is_ok() {
-            out.messages += 1;
-            also(own, &sample);
-        }
-    })?;
-    result
-}
-
-/// A channel's publisher table, borrowed apart from its subscriber.
-struct ChannelCounts<'a, T: Recordable> {
-    sub: &'a TopicSubscriber<T>,
-    origins: &'a mut Origins,
-    counts: &'a mut Vec<(PublisherId, SourceCounts)>,
-}
-
-impl<T: Recordable> ChannelCounts<'_, T> {
-    /// The counts of publisher `p`: found by id, or a new entry (the one allocation a new
-    /// publisher costs, with its look-up).
-    fn counts_of(&mut self, p: PublisherId, source_id: u32) -> &mut SourceCounts {
-        let i = match self.counts.iter().position(|(id, _)| *id == p) {
-            Some(i) => i,
-            None => {
-                let foreign = !self.origins.admits(p, self.sub);
-                self.counts
-                    .push((p, SourceCounts { source_id, publisher: p.to_string(), foreign, ..Default::default() }));
-                self.counts.len() - 1
-            }
-        };
-        &mut self.counts[i].1
-    }
 }

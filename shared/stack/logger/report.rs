@@ -60,13 +60,14 @@ pub struct DrainCost {
     pub drains: u64,
     /// Messages they recorded.
     pub messages: u64,
-    /// System-allocator calls they made, publisher look-ups included.
+    /// System-allocator calls they made.
     pub system_allocations: u64,
     /// Small allocations they took from the fixed pool.
     pub pool_allocations: u64,
-    /// Of `system_allocations`, those of the look-ups of new publishers (iceoryx2's
-    /// registry): a peer change, not a message.
-    pub lookup_allocations: u64,
+    /// Of both, those made for a publisher seen for the first time (its look-up in
+    /// iceoryx2's registry and its entry): a peer change, not a message. The rest is the
+    /// start of each chunk (the mcap crate's per-chunk state): a few per checkpoint.
+    pub new_publisher_allocations: u64,
 }
 
 /// What `fin-logger` writes to `logger.json`.
