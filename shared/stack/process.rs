@@ -125,6 +125,9 @@ pub enum Role {
     Hardware,
     /// `fin-bridge`: the stack on Zenoh, `[rt] io_core`, SCHED_OTHER (`finstack run --bridge`).
     Bridge,
+    /// `fin-foxglove`: the live view's WebSocket server, `[rt] io_core`, SCHED_OTHER
+    /// (`finstack run --foxglove`); never on the controller's core.
+    Foxglove,
 }
 
 impl Role {
@@ -142,6 +145,7 @@ impl Role {
             Role::Sentinel => "fin-sentinel",
             Role::Hardware => "fin-hw",
             Role::Bridge => "fin-bridge",
+            Role::Foxglove => "fin-foxglove",
         }
     }
 
@@ -155,12 +159,16 @@ impl Role {
             Role::Sentinel => "sentinel",
             Role::Hardware => "hardware",
             Role::Bridge => "bridge",
+            Role::Foxglove => "foxglove",
         }
     }
 
     /// The role of a process name (`fin-plant` → `Plant`).
     pub fn from_process_name(name: &str) -> Option<Role> {
-        Self::START_ORDER.into_iter().chain([Role::Hardware, Role::Bridge]).find(|r| r.process_name() == name)
+        Self::START_ORDER
+            .into_iter()
+            .chain([Role::Hardware, Role::Bridge, Role::Foxglove])
+            .find(|r| r.process_name() == name)
     }
 
     /// The real-time request of this role under `cfg` (a sentinel's: the one on the
@@ -174,8 +182,9 @@ impl Role {
             Role::Logger => rt_request(cfg, rt.io_core, None),
             Role::Hardware => rt_request(cfg, rt.io_core, Some(rt.hardware_priority)),
             Role::Sentinel => crate::sentinel::rt_request(cfg, rt.controller_core),
-            // An ordinary process: no FIFO, no memory lock (Zenoh's runtime maps as it goes).
-            Role::Bridge => {
+            // Ordinary processes: no FIFO, no memory lock (Zenoh's and the WebSocket server's
+            // runtimes map as they go).
+            Role::Bridge | Role::Foxglove => {
                 RtRequest { lock_memory: false, prefault_stack_bytes: 0, ..rt_request(cfg, rt.io_core, None) }
             }
         }

@@ -62,6 +62,7 @@ pub fn run(role: Role, args: &ProcessArgs, extra: RoleArgs) -> ExitCode {
         Role::Sentinel => sentinel(args, extra.core),
         Role::Hardware => hardware(args),
         Role::Bridge => bridge(args, &crate::bridge::BridgeArgs::default()),
+        Role::Foxglove => foxglove(args, &crate::foxglove::FoxgloveArgs::default()),
     };
     result.err().unwrap_or(ExitCode::SUCCESS)
 }
@@ -298,4 +299,35 @@ fn bridge(args: &ProcessArgs, bridge_args: &crate::bridge::BridgeArgs) -> Result
     let bridge = crate::bridge::Bridge::new(&cfg, bridge_args).map_err(|e| fail(&e))?;
     process::announce_ready(NAME);
     bridge.run(&args.out, Some(rt_report)).map(drop).map_err(|e| fail(&e))
+}
+
+/// Runs `finstack service foxglove` / `fin-foxglove` with its own option, returning its exit
+/// code.
+pub fn run_foxglove(args: &ProcessArgs, fox: &crate::foxglove::FoxgloveArgs) -> ExitCode {
+    set_process_name(Role::Foxglove.process_name());
+    foxglove(args, fox).err().unwrap_or(ExitCode::SUCCESS)
+}
+
+fn foxglove(args: &ProcessArgs, fox: &crate::foxglove::FoxgloveArgs) -> Result<(), ExitCode> {
+    const NAME: &str = "fin-foxglove";
+    let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
+    let usage = |e: &dyn std::fmt::Display| {
+        eprintln!("{NAME}: {e}");
+        ExitCode::from(2)
+    };
+    let addr = fox.address().map_err(|e| usage(&format!("--ws-listen: {e}")))?;
+    // Never on the controller's core: refused before anything is pinned there.
+    let cfg = args.load_or_exit(NAME)?;
+    if cfg.rt.io_core == cfg.rt.controller_core {
+        return Err(usage(&crate::foxglove::FoxgloveError::ControllerCore { core: cfg.rt.io_core }));
+    }
+    // Pinned before the WebSocket server starts its threads: they inherit the io core.
+    let Started { cfg, rt: rt_report, guard: _rt_guard } = process::start(NAME, args, Role::Foxglove)?;
+    let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
+    let mut feed = crate::foxglove::feed::LocalFeed::new(&cfg, ipc, &addr).map_err(|e| fail(&e))?;
+    eprintln!("{NAME}: {} {}", crate::foxglove::SERVING, feed.url());
+    // The report first (with the URL): the launcher reads it once the process is ready.
+    feed.checkpoint(&args.out, false);
+    process::announce_ready(NAME);
+    feed.run(&args.out, Some(rt_report)).map(drop).map_err(|e| fail(&e))
 }
