@@ -95,6 +95,8 @@ enum Cmd {
         plant: finstack::ops::launcher::PlantSource,
         #[command(flatten)]
         bridge: finstack::stack::bridge::RunBridgeArgs,
+        #[command(flatten)]
+        foxglove: finstack::stack::foxglove::RunFoxgloveArgs,
     },
     /// Make a fin's controller follow another state source (hot swap), at a cycle boundary.
     /// Refused (exit 1, with the reason) when that source is not delivering valid, fresh
@@ -198,6 +200,26 @@ enum Cmd {
         #[arg(long)]
         until_last: bool,
     },
+    /// Live view of a remote stack in Foxglove, through its bridge: the same read-only
+    /// WebSocket server as `finstack run --foxglove` (channels `/fin/<id>/<topic>`,
+    /// `/fin/<id>/deadline_miss`, `/host/<core>/stall`, CDR with the recording's schemas).
+    /// Prints `finstack foxglove: serving ws://HOST:PORT` on stderr.
+    Foxglove {
+        #[command(flatten)]
+        cfg: ConfigArg,
+        #[command(flatten)]
+        remote: finstack::ops::remote::RemoteArgs,
+        /// Address of the WebSocket server, `<ip>:<port>` (port 0: the system picks one).
+        #[arg(long, value_name = "ADDR", default_value = finstack::stack::foxglove::DEFAULT_ADDR)]
+        listen: String,
+        /// The fins to show, e.g. `--fin 0 --fin 1` or `--fin 0,1` (default: the config's,
+        /// `[fin] id` and `[fins] count`).
+        #[arg(long, value_delimiter = ',', value_name = "N")]
+        fin: Vec<u32>,
+        /// Stop after this many seconds (default: at SIGINT/SIGTERM).
+        #[arg(long, value_name = "SECONDS")]
+        duration: Option<f64>,
+    },
     /// Export a run directory's recording for other tools.
     Export {
         /// The run directory (holding recording.mcap).
@@ -268,6 +290,8 @@ enum Cmd {
         core: Option<usize>,
         #[command(flatten)]
         bridge: finstack::stack::bridge::BridgeArgs,
+        #[command(flatten)]
+        foxglove: finstack::stack::foxglove::FoxgloveArgs,
     },
     /// Receiver side of the IPC hop comparison (started by `finstack bench`).
     #[command(hide = true)]
@@ -407,6 +431,9 @@ pub fn main() -> ExitCode {
         Cmd::Service { role: finstack::stack::process::Role::Bridge, args, bridge, .. } => {
             return finstack::stack::service::run_bridge(&args, &bridge)
         }
+        Cmd::Service { role: finstack::stack::process::Role::Foxglove, args, foxglove, .. } => {
+            return finstack::stack::service::run_foxglove(&args, &foxglove)
+        }
         Cmd::Service { role, args, source_id, core, .. } => {
             return finstack::stack::service::run(role, &args, finstack::stack::service::RoleArgs { source_id, core })
         }
@@ -424,7 +451,19 @@ pub fn main() -> ExitCode {
             Ok(())
         }),
         Cmd::Report { dir } => report(&dir),
-        Cmd::Run { cfg, out, fins, per_fin_processes, quiet, no_report, faults, keep_going, plant, bridge } => {
+        Cmd::Run {
+            cfg,
+            out,
+            fins,
+            per_fin_processes,
+            quiet,
+            no_report,
+            faults,
+            keep_going,
+            plant,
+            bridge,
+            foxglove,
+        } => {
             load_fins(&cfg, fins).and_then(|cfg| {
                 let runs = |process: &str| match process {
                     "fin-hw" => plant.has_hardware(),
@@ -433,6 +472,11 @@ pub fn main() -> ExitCode {
                 };
                 finstack::ops::faults::check_plan(&cfg, &faults, runs).map_err(|e| usage_error(&e.to_string()))?;
                 let bridge = bridge.bridge_args().map_err(|e| usage_error(&e.to_string()))?;
+                let foxglove = foxglove.address().map_err(|e| usage_error(&format!("--foxglove: {e}")))?;
+                if foxglove.is_some() && cfg.rt.io_core == cfg.rt.controller_core {
+                    let e = finstack::stack::foxglove::FoxgloveError::ControllerCore { core: cfg.rt.io_core };
+                    return Err(usage_error(&format!("--foxglove: {e}")));
+                }
                 if let Some(f) = faults.iter().find(|f| f.process == "fin-bridge" && bridge.is_none()) {
                     return Err(usage_error(&format!("--fault {f}: this run has no fin-bridge (see --bridge)")));
                 }
@@ -449,6 +493,7 @@ pub fn main() -> ExitCode {
                     plant,
                     per_fin_processes,
                     bridge,
+                    foxglove,
                 };
                 let summary = finstack::ops::launcher::run_stack(&cfg, &opts).map_err(|e| match e {
                     finstack::ops::launcher::RunError::RtRequired(_)
@@ -648,6 +693,27 @@ pub fn main() -> ExitCode {
             .map_err(failure)?;
             let total: u64 = report.recorded.values().sum();
             println!("recorded {total} messages from {} into {}", report.endpoint, out.display());
+            Ok(())
+        }),
+        Cmd::Foxglove { cfg, remote, listen, fin, duration } => load(&cfg).and_then(|cfg| {
+            if remote.connect.is_none() {
+                return Err(usage_error(
+                    "finstack foxglove: --connect <endpoint> is required (the bridge of the stack to view; \
+                     for this machine's stack: finstack run --foxglove ADDR)",
+                ));
+            }
+            let listen: finstack::stack::foxglove::LiveAddr =
+                listen.parse().map_err(|e| usage_error(&format!("--listen: {e}")))?;
+            if let Some(d) = duration.filter(|d| !(d.is_finite() && *d > 0.0)) {
+                return Err(usage_error(&format!("--duration = {d}: must be > 0 seconds")));
+            }
+            let fins = if fin.is_empty() { cfg.fin_ids() } else { fin };
+            let duration = duration.map(std::time::Duration::from_secs_f64);
+            let report = finstack::ops::foxglove_remote::serve(&remote, &fins, &listen, duration).map_err(failure)?;
+            println!(
+                "served {} messages to {} client(s) ({} undecodable) from {}",
+                report.served, report.clients_seen, report.undecodable, report.source
+            );
             Ok(())
         }),
         Cmd::Export { dir, csv } => {

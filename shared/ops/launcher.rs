@@ -7,7 +7,8 @@
 //! every port exists before the first release. An unexpected exit stops the rest (controller
 //! first, so the valves vent) and fails the run. SIGINT/SIGTERM stops everything in order —
 //! controller, valve driver (vents), plant, logger (flushes), sentinels last — and still
-//! writes the summary.
+//! writes the summary. The bridge (`--bridge`) and the live view (`--foxglove`) start after
+//! the sentinels; their exits are reported, never fatal.
 
 use std::io::{BufRead, BufReader};
 use std::os::fd::RawFd;
@@ -81,6 +82,9 @@ pub struct RunOptions {
     /// `--bridge …`: start `fin-bridge` with these options (it is not needed by the loop: its
     /// exit is reported, never fatal).
     pub bridge: Option<finstack_stack::bridge::BridgeArgs>,
+    /// `--foxglove ADDR`: start `fin-foxglove` serving the live view there (not needed by the
+    /// loop: its exit is reported, never fatal).
+    pub foxglove: Option<finstack_stack::foxglove::LiveAddr>,
 }
 
 struct Proc {
@@ -139,6 +143,9 @@ impl Launch<'_> {
         }
         if let (Role::Bridge, Some(b)) = (role, &self.opts.bridge) {
             cmd.args(b.to_args());
+        }
+        if let (Role::Foxglove, Some(addr)) = (role, &self.opts.foxglove) {
+            cmd.arg("--ws-listen").arg(addr.to_string());
         }
         cmd.stdout(Stdio::piped()).stdin(Stdio::null());
         let fds: Vec<String> = self.claims.iter().map(ToString::to_string).collect();
@@ -232,10 +239,27 @@ impl Launch<'_> {
         if self.opts.bridge.is_some() {
             procs.push(self.start_one(Role::Bridge)?);
         }
+        if self.opts.foxglove.is_some() {
+            procs.push(self.start_one(Role::Foxglove)?);
+            self.echo_foxglove_url();
+        }
         for role in start_order(self.opts.plant) {
             self.start_role(role, None, procs)?;
         }
         Ok(())
+    }
+
+    /// Says where the live view is (from the `foxglove.json` it wrote before it was ready),
+    /// unless quiet.
+    fn echo_foxglove_url(&self) {
+        let path = self.opts.out.join(finstack_stack::foxglove::REPORT_FILE);
+        let url = std::fs::read_to_string(path)
+            .ok()
+            .and_then(|t| serde_json::from_str::<finstack_stack::foxglove::FoxgloveReport>(&t).ok())
+            .map(|r| r.url);
+        if let (true, Some(url)) = (self.opts.progress, url) {
+            eprintln!("finstack: live view at {url} (Foxglove or Lichtblick: Open connection → Foxglove WebSocket)");
+        }
     }
 
     /// Carries out one fault-plan step.
@@ -363,6 +387,10 @@ impl Launch<'_> {
             } else if p.name == "fin-bridge" {
                 // Only remote viewers lose their feed; the loop never waits on the bridge.
                 eprintln!("finstack: fin-bridge exited ({status}); the stack runs on without it");
+                p.planned_exit = true;
+            } else if p.name == "fin-foxglove" {
+                // Only the live view goes; the loop never waits on it.
+                eprintln!("finstack: fin-foxglove exited ({status}); the stack runs on without the live view");
                 p.planned_exit = true;
             } else if self.opts.keep_going && p.name != "fin-controller" {
                 eprintln!("finstack: {} exited ({status}); keeping the stack running (--keep-going)", p.name);
@@ -494,7 +522,16 @@ fn sample_cpu(procs: &mut [Proc]) {
 /// Stops the started processes in shutdown order: controller, valve, plant or hardware
 /// driver, logger, and the sentinels last, so that they watch the whole run.
 fn stop_all(procs: &mut [Proc]) {
-    for name in ["fin-controller", "fin-valve", "fin-plant", "fin-hw", "fin-logger", "fin-bridge", "fin-sentinel"] {
+    for name in [
+        "fin-controller",
+        "fin-valve",
+        "fin-plant",
+        "fin-hw",
+        "fin-logger",
+        "fin-bridge",
+        "fin-foxglove",
+        "fin-sentinel",
+    ] {
         for p in procs.iter_mut().filter(|p| p.name == name) {
             if let Stopped::Killed(_) = child::stop(&mut p.child, Target::Process, STOP_TIMEOUT) {
                 eprintln!("finstack: {} did not stop within {STOP_TIMEOUT:?}; killing it", p.name);

@@ -5,6 +5,7 @@ pub mod baseline;
 pub mod bench;
 pub mod child;
 pub mod faults;
+pub mod foxglove_remote;
 pub mod ipc_bench;
 pub mod launcher;
 pub mod merge;

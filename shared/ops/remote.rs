@@ -87,7 +87,7 @@ impl RemoteArgs {
         self.namespace.as_deref().map_or_else(|| Ok(Keys::default()), Keys::new)
     }
 
-    fn open(&self) -> Result<(zenoh::Session, Keys, &Endpoint), RemoteError> {
+    pub(crate) fn open(&self) -> Result<(zenoh::Session, Keys, &Endpoint), RemoteError> {
         let keys = self.keys()?;
         let ep = self.connect.as_ref().ok_or(ZenohError::Endpoint {
             value: String::new(),
