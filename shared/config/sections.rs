@@ -452,7 +452,7 @@ impl Default for RecordingConfig {
 impl RecordingConfig {
     /// The size a segment is rotated at, bytes (`None`: never by size).
     pub fn segment_bytes(&self) -> Option<u64> {
-        (self.segment_mb > 0.0).then(|| (self.segment_mb * 1e6) as u64)
+        (self.segment_mb > 0.0).then_some((self.segment_mb * 1e6) as u64)
     }
 
     /// The age a segment is rotated at (`None`: never by age).
