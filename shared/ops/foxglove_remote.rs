@@ -69,7 +69,8 @@ impl FinChannels {
     }
 }
 
-/// Serves `bytes`, the JSON of a `T`, on `ch`; false when it is not.
+/// Serves `bytes`, the JSON of a `T`, on `ch`, and returns the sample; `None` when it is not
+/// a `T`'s JSON.
 fn serve_json<T: Recordable>(server: &mut LiveServer, ch: ChannelIdx, bytes: &[u8]) -> Option<T> {
     let sample = serde_json::from_slice::<T>(bytes).ok()?;
     server.serve(ch, &sample);

@@ -1,3 +1,4 @@
+// Long file: the launcher is one supervision story (spawn and readiness, the fault plan, exits, the stop order, the run) that reads best in one place.
 //! `finstack run`: starts the processes of one fin from one config, with a stall sentinel on
 //! each core they use, supervises them and stops them; [`crate::merge`] then turns what
 //! they measured into `summary.json` (DESIGN.md §2, §6).
@@ -241,25 +242,16 @@ impl Launch<'_> {
         }
         if self.opts.foxglove.is_some() {
             procs.push(self.start_one(Role::Foxglove)?);
-            self.echo_foxglove_url();
+            if let Some(url) = finstack_stack::foxglove::served_url(&self.opts.out).filter(|_| self.opts.progress) {
+                eprintln!(
+                    "finstack: live view at {url} (Foxglove or Lichtblick: Open connection → Foxglove WebSocket)"
+                );
+            }
         }
         for role in start_order(self.opts.plant) {
             self.start_role(role, None, procs)?;
         }
         Ok(())
-    }
-
-    /// Says where the live view is (from the `foxglove.json` it wrote before it was ready),
-    /// unless quiet.
-    fn echo_foxglove_url(&self) {
-        let path = self.opts.out.join(finstack_stack::foxglove::REPORT_FILE);
-        let url = std::fs::read_to_string(path)
-            .ok()
-            .and_then(|t| serde_json::from_str::<finstack_stack::foxglove::FoxgloveReport>(&t).ok())
-            .map(|r| r.url);
-        if let (true, Some(url)) = (self.opts.progress, url) {
-            eprintln!("finstack: live view at {url} (Foxglove or Lichtblick: Open connection → Foxglove WebSocket)");
-        }
     }
 
     /// Carries out one fault-plan step.
@@ -384,13 +376,9 @@ impl Launch<'_> {
                 // controlled to the end of the run. The summary lists the loss.
                 eprintln!("finstack: fin-logger exited ({status}); the stack runs on without a recording");
                 p.planned_exit = true;
-            } else if p.name == "fin-bridge" {
-                // Only remote viewers lose their feed; the loop never waits on the bridge.
-                eprintln!("finstack: fin-bridge exited ({status}); the stack runs on without it");
-                p.planned_exit = true;
-            } else if p.name == "fin-foxglove" {
-                // Only the live view goes; the loop never waits on it.
-                eprintln!("finstack: fin-foxglove exited ({status}); the stack runs on without the live view");
+            } else if p.name == "fin-bridge" || p.name == "fin-foxglove" {
+                // Only remote viewers or the live view lose their feed; the loop never waits on them.
+                eprintln!("finstack: {} exited ({status}); the stack runs on without it", p.name);
                 p.planned_exit = true;
             } else if self.opts.keep_going && p.name != "fin-controller" {
                 eprintln!("finstack: {} exited ({status}); keeping the stack running (--keep-going)", p.name);

@@ -14,8 +14,9 @@
 //!
 //! **Channels.** One per fin and topic, `/fin/<id>/<topic>` (`state`, `command`, `valve`,
 //! `telemetry`, `params`), `/fin/<id>/deadline_miss` (the telemetry of every cycle flagged
-//! [`command_flags::DEADLINE_MISS`], as it happens) and `/host/<core>/stall`. Message encoding
-//! `cdr`, schema `finstack/msg/<Type>` in `ros2msg`: the recording's
+//! [`DEADLINE_MISS`](finstack_wire::samples::command_flags::DEADLINE_MISS), as it happens)
+//! and `/host/<core>/stall`. Message encoding `cdr`, schema `finstack/msg/<Type>` in
+//! `ros2msg`: the recording's
 //! ([`finstack_wire::encoding`]). A message's log time is the sample's own stamp
 //! ([`Recordable::stamp_ns`]) as UNIX-epoch ns.
 //!
@@ -38,8 +39,6 @@ use finstack_config::RecordingEncoding;
 use finstack_wire::encoding::{self, Encodable};
 use finstack_wire::ipc::IpcError;
 use finstack_wire::recording::{epoch_offset_ns, fin_channel, Recordable};
-#[cfg(doc)]
-use finstack_wire::samples::command_flags;
 
 pub mod feed;
 
@@ -51,6 +50,13 @@ pub const DEADLINE_MISS_TOPIC: &str = "deadline_miss";
 pub const DEFAULT_ADDR: &str = "127.0.0.1:8765";
 /// The stderr line's prefix before the URL: `<process>: serving ws://HOST:PORT`.
 pub const SERVING: &str = "serving";
+
+/// The URL the live view of the run directory `dir` serves, from its `foxglove.json` (which
+/// `fin-foxglove` writes before it is ready).
+pub fn served_url(dir: &std::path::Path) -> Option<String> {
+    let text = std::fs::read_to_string(dir.join(REPORT_FILE)).ok()?;
+    serde_json::from_str::<FoxgloveReport>(&text).ok().map(|r| r.url)
+}
 
 /// The address the WebSocket server binds: an IP address and a port (0: the system picks).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
