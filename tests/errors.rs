@@ -83,4 +83,13 @@ fn each_kind_of_error_prints_one_readable_line_with_its_cause() {
     // a device that fails (the loop's Copy error, by the I/O error's kind)
     let e = DeviceError::Io(std::io::ErrorKind::ConnectionRefused);
     readable(&e, &["I/O error", "refused"]);
+
+    // the live view: an address that is a name, a port another socket holds
+    use finstack::stack::foxglove::{LiveAddr, LiveServer};
+    let e = "localhost:8765".parse::<LiveAddr>().unwrap_err();
+    readable(&e, &["localhost:8765", "<ip>:<port>"]);
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr: LiveAddr = taken.local_addr().unwrap().to_string().parse().unwrap();
+    let e = LiveServer::start(&addr).err().expect("the port is taken");
+    readable(&e, &[&addr.to_string()]);
 }
