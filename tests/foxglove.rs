@@ -209,6 +209,10 @@ fn a_run_serves_every_topic_to_a_foxglove_client_and_its_telemetry_is_the_trajec
     let served = report["channels"]["/fin/0/telemetry"]["served"].as_u64().unwrap();
     assert!(served >= telemetry.len() as u64, "{report}");
     assert_eq!(report["foreign_dropped"].as_u64(), Some(0), "{report}");
+    // an ordinary process on the I/O core, never the controller's
+    assert_eq!(report["rt"]["policy"], "SCHED_OTHER", "{report}");
+    assert_eq!(report["rt"]["core"].as_u64(), Some(cfg.rt.io_core as u64), "{report}");
+    assert_ne!(cfg.rt.io_core, cfg.rt.controller_core);
     assert_eq!(shm_left(&pfx), Vec::<String>::new());
 }
 
@@ -337,6 +341,12 @@ fn the_bind_address_defaults_to_localhost_and_a_bad_one_is_a_usage_error() {
     let stderr = String::from_utf8_lossy(&res.stderr);
     assert_eq!(res.status.code(), Some(2), "{stderr}");
     assert!(stderr.trim_end().lines().count() == 1 && stderr.contains("--listen") && stderr.contains("\"8765\""));
+    // never on the controller's core: refused before anything starts
+    let same = write_cfg(dir.path(), "fox3same", "[loop]\nduration_s = 1.0\n[rt]\nio_core = 1\ncontroller_core = 1\n");
+    let res = run_cmd(&same, &out, &prefix("fx3c")).args(["--foxglove", "127.0.0.1:0"]).output().unwrap();
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert_eq!(res.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("rt.io_core") && stderr.contains("controller"), "{stderr}");
     let res = finstack(&["foxglove"]).output().unwrap();
     assert_eq!(res.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&res.stderr).contains("--connect"));
