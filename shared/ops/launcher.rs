@@ -1,3 +1,4 @@
+// Long file: the launcher is one supervision story (spawn and readiness, the fault plan, exits, the stop order, the run) that reads best in one place.
 //! `finstack run`: starts the processes of one fin from one config, with a stall sentinel on
 //! each core they use, supervises them and stops them; [`crate::merge`] then turns what
 //! they measured into `summary.json` (DESIGN.md §2, §6).
@@ -7,7 +8,8 @@
 //! every port exists before the first release. An unexpected exit stops the rest (controller
 //! first, so the valves vent) and fails the run. SIGINT/SIGTERM stops everything in order —
 //! controller, valve driver (vents), plant, logger (flushes), sentinels last — and still
-//! writes the summary.
+//! writes the summary. The bridge (`--bridge`) and the live view (`--foxglove`) start after
+//! the sentinels; their exits are reported, never fatal.
 
 use std::io::{BufRead, BufReader};
 use std::os::fd::RawFd;
@@ -81,6 +83,9 @@ pub struct RunOptions {
     /// `--bridge …`: start `fin-bridge` with these options (it is not needed by the loop: its
     /// exit is reported, never fatal).
     pub bridge: Option<finstack_stack::bridge::BridgeArgs>,
+    /// `--foxglove ADDR`: start `fin-foxglove` serving the live view there (not needed by the
+    /// loop: its exit is reported, never fatal).
+    pub foxglove: Option<finstack_stack::foxglove::LiveAddr>,
 }
 
 struct Proc {
@@ -139,6 +144,9 @@ impl Launch<'_> {
         }
         if let (Role::Bridge, Some(b)) = (role, &self.opts.bridge) {
             cmd.args(b.to_args());
+        }
+        if let (Role::Foxglove, Some(addr)) = (role, &self.opts.foxglove) {
+            cmd.arg("--ws-listen").arg(addr.to_string());
         }
         cmd.stdout(Stdio::piped()).stdin(Stdio::null());
         let fds: Vec<String> = self.claims.iter().map(ToString::to_string).collect();
@@ -231,6 +239,14 @@ impl Launch<'_> {
         }
         if self.opts.bridge.is_some() {
             procs.push(self.start_one(Role::Bridge)?);
+        }
+        if self.opts.foxglove.is_some() {
+            procs.push(self.start_one(Role::Foxglove)?);
+            if let Some(url) = finstack_stack::foxglove::served_url(&self.opts.out).filter(|_| self.opts.progress) {
+                eprintln!(
+                    "finstack: live view at {url} (Foxglove or Lichtblick: Open connection → Foxglove WebSocket)"
+                );
+            }
         }
         for role in start_order(self.opts.plant) {
             self.start_role(role, None, procs)?;
@@ -360,9 +376,9 @@ impl Launch<'_> {
                 // controlled to the end of the run. The summary lists the loss.
                 eprintln!("finstack: fin-logger exited ({status}); the stack runs on without a recording");
                 p.planned_exit = true;
-            } else if p.name == "fin-bridge" {
-                // Only remote viewers lose their feed; the loop never waits on the bridge.
-                eprintln!("finstack: fin-bridge exited ({status}); the stack runs on without it");
+            } else if p.name == "fin-bridge" || p.name == "fin-foxglove" {
+                // Only remote viewers or the live view lose their feed; the loop never waits on them.
+                eprintln!("finstack: {} exited ({status}); the stack runs on without it", p.name);
                 p.planned_exit = true;
             } else if self.opts.keep_going && p.name != "fin-controller" {
                 eprintln!("finstack: {} exited ({status}); keeping the stack running (--keep-going)", p.name);
@@ -494,7 +510,16 @@ fn sample_cpu(procs: &mut [Proc]) {
 /// Stops the started processes in shutdown order: controller, valve, plant or hardware
 /// driver, logger, and the sentinels last, so that they watch the whole run.
 fn stop_all(procs: &mut [Proc]) {
-    for name in ["fin-controller", "fin-valve", "fin-plant", "fin-hw", "fin-logger", "fin-bridge", "fin-sentinel"] {
+    for name in [
+        "fin-controller",
+        "fin-valve",
+        "fin-plant",
+        "fin-hw",
+        "fin-logger",
+        "fin-bridge",
+        "fin-foxglove",
+        "fin-sentinel",
+    ] {
         for p in procs.iter_mut().filter(|p| p.name == name) {
             if let Stopped::Killed(_) = child::stop(&mut p.child, Target::Process, STOP_TIMEOUT) {
                 eprintln!("finstack: {} did not stop within {STOP_TIMEOUT:?}; killing it", p.name);
