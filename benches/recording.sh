@@ -33,12 +33,13 @@ watch_cpu() {
 rm -f "$out.cpu" "$out.cpu.stop"
 watch_cpu &
 watcher=$!
-/usr/bin/time -f '%M' -o "$out.rss" "$bin" run --quiet --no-report --config "$cfg" --out "$out" "$@" > /dev/null
+# a run with deadline misses still measures the recording
+/usr/bin/time -f '%M' -o "$out.rss" "$bin" run --quiet --no-report --config "$cfg" --out "$out" "$@" > /dev/null || true
 touch "$out.cpu.stop"
 wait "$watcher"
 ticks=$(cat "$out.cpu")
 hz=$(getconf CLK_TCK)
-bytes=$(cat "$out"/recording*.mcap "$out"/fins/*/recording*.mcap 2>/dev/null | wc -c)
+bytes=$(find "$out" -name 'recording*.mcap' -printf '%s\n' | awk '{s += $1} END {print s}')
 messages=$(python3 - "$out" <<'EOF'
 import json, sys, glob, os
 total = 0

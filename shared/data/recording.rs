@@ -25,6 +25,31 @@ pub fn is_finished_mcap(bytes: &[u8]) -> bool {
     mcap::read::footer(bytes).is_ok()
 }
 
+/// Whether the file at `path` is a finished MCAP, from its first and last bytes only (a
+/// long run's recording is GBs). An unreadable file is not.
+pub fn is_finished_mcap_file(path: &Path) -> bool {
+    use std::io::{Read, Seek, SeekFrom};
+    const TAIL: u64 = 64; // footer record (29 bytes) and magic (8), with room
+    let Ok(mut file) = std::fs::File::open(path) else { return false };
+    let Ok(len) = file.metadata().map(|m| m.len()) else { return false };
+    let mut bytes = Vec::new();
+    if len <= 8 + TAIL {
+        return file.read_to_end(&mut bytes).is_ok() && is_finished_mcap(&bytes);
+    }
+    let mut head = [0u8; 8];
+    let mut tail = vec![0u8; TAIL as usize];
+    let read = file
+        .read_exact(&mut head)
+        .and_then(|()| file.seek(SeekFrom::End(-(TAIL as i64))))
+        .and_then(|_| file.read_exact(&mut tail));
+    if read.is_err() {
+        return false;
+    }
+    bytes.extend_from_slice(&head);
+    bytes.extend_from_slice(&tail);
+    is_finished_mcap(&bytes)
+}
+
 /// One recorded message: the topic (last component of the channel, e.g. `telemetry`) and its
 /// sample as JSON (serde field names; a non-finite float is `null`), whatever its encoding.
 #[derive(Debug, Clone, PartialEq)]
@@ -54,16 +79,14 @@ pub fn read_recording(path: &Path) -> Vec<RecordedMessage> {
 }
 
 /// Calls `f` with each message of the MCAP file at `path` whose channel topic `keep` admits,
-/// in file order, as [`read_recording`] reads them. The file is mapped, not read into memory,
-/// and a payload is parsed only for a channel `keep` admits: a long run's recording of many
-/// fins (GBs) is scanned in the memory of what `f` keeps.
+/// in file order, as [`read_recording`] reads them. The file is streamed through the mcap
+/// crate's `io::MessageReader` (one chunk in memory at a time), and a payload is decoded only
+/// for a channel `keep` admits: a long run's recording of many fins (GBs) is scanned in the
+/// memory of what `f` keeps.
 fn for_each_message(path: &Path, keep: &dyn Fn(&str) -> bool, f: &mut dyn FnMut(RecordedMessage)) {
     let Ok(file) = std::fs::File::open(path) else { return };
-    // SAFETY: a recording is read after its logger has stopped writing it (the run's merge,
-    // the bench, the tests); a file truncated while mapped would fault, not be misread.
-    let Ok(bytes) = (unsafe { memmap2::Mmap::map(&file) }) else { return };
-    let Ok(stream) = mcap::MessageStream::new(&bytes) else { return };
-    for msg in stream.map_while(Result::ok) {
+    let reader = mcap::io::MessageReader::new(std::io::BufReader::with_capacity(1 << 20, file));
+    for msg in reader.map_while(Result::ok) {
         let channel = &msg.channel.topic;
         if !keep(channel) {
             continue;

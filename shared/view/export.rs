@@ -286,13 +286,17 @@ pub fn export_csv(run_dir: &Path) -> Result<Vec<PathBuf>, ExportError> {
 
 fn export_segment(path: &Path, outputs: &mut Outputs<'_>) -> Result<(), ExportError> {
     let file = std::fs::File::open(path).map_err(|source| ExportError::Read { path: path.to_path_buf(), source })?;
-    // SAFETY: a finished run's recording; mapped so that a long one is read in bounded memory.
-    let bytes = unsafe { memmap2::Mmap::map(&file) }
-        .map_err(|source| ExportError::Read { path: path.to_path_buf(), source })?;
     let mcap_err = |source| ExportError::Mcap { path: path.to_path_buf(), source };
-    // A file cut short (a logger killed in the middle of a write, before the next logger
-    // repaired it): export everything up to the last complete record.
-    for message in mcap::MessageStream::new(&bytes).map_err(mcap_err)?.map_while(Result::ok) {
+    // Streamed, one chunk in memory at a time. A file cut short (a logger killed in the
+    // middle of a write, before the next logger repaired it): export everything up to the
+    // last complete record.
+    let reader = mcap::io::MessageReader::new(std::io::BufReader::with_capacity(1 << 20, &file));
+    for (i, message) in reader.enumerate() {
+        let message = match message {
+            Ok(m) => m,
+            Err(e) if i == 0 => return Err(mcap_err(e)),
+            Err(_) => break,
+        };
         let channel = &message.channel;
         let index = outputs.by_channel.get(&channel.id).map_or(0, |c| c.rows);
         // a CDR message is decoded by its schema's type into the JSON form a JSON one has
@@ -313,7 +317,11 @@ fn export_segment(path: &Path, outputs: &mut Outputs<'_>) -> Result<(), ExportEr
         let csv = outputs.get_or_create(channel, || fields.0.iter().map(|(k, _)| k.clone()).collect())?;
         csv.write_row(message.log_time, message.publish_time, &fields)?;
     }
-    // (a segment finished at a checkpoint has no summary section)
+    // (a segment finished at a checkpoint has no summary section); mapped: only the
+    // footer and the summary are read
+    // SAFETY: a finished run's recording, not written while it is exported.
+    let bytes = unsafe { memmap2::Mmap::map(&file) }
+        .map_err(|source| ExportError::Read { path: path.to_path_buf(), source })?;
     if let Some(summary) = mcap::Summary::read(&bytes).ok().flatten() {
         let mut silent: Vec<_> =
             summary.channels.values().filter(|c| !outputs.by_channel.contains_key(&c.id)).collect();

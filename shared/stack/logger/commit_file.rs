@@ -10,7 +10,7 @@ use std::os::unix::fs::FileExt;
 use std::path::Path;
 use std::rc::Rc;
 
-use finstack_data::recording::is_finished_mcap;
+use finstack_data::recording::{is_finished_mcap, is_finished_mcap_file};
 
 /// A file written in commits. Bytes written to it are kept in memory; [`CommitFile::commit`]
 /// puts them on disk in one positioned write at the end of what was committed before,
@@ -155,6 +155,10 @@ pub fn mcap_end_without_summary() -> Vec<u8> {
 /// every complete chunk are re-written into a finished file that replaces it. Returns the
 /// number of messages kept, or `None` when the file was already finished.
 pub fn repair_segment(path: &Path) -> io::Result<Option<u64>> {
+    // a finished file is told by its ends, without reading it (a long run's is GBs)
+    if is_finished_mcap_file(path) {
+        return Ok(None);
+    }
     let bytes = std::fs::read(path)?;
     if is_finished_mcap(&bytes) {
         return Ok(None);

@@ -312,12 +312,16 @@ fn read_hgrms(dir: &Path) -> Result<Vec<(String, Hgrm)>, ReportError> {
 /// The `response` of every cycle of every `/fin/<id>/telemetry` channel of an MCAP file.
 fn read_telemetry(path: &Path) -> Result<BTreeMap<String, Vec<CycleResponse>>, ReportError> {
     let file = std::fs::File::open(path).map_err(|source| ReportError::Read { path: path.to_path_buf(), source })?;
-    // SAFETY: a finished run's recording; mapped so that a long one is read in bounded memory.
-    let bytes = unsafe { memmap2::Mmap::map(&file) }
-        .map_err(|source| ReportError::Read { path: path.to_path_buf(), source })?;
     let mut out: BTreeMap<String, Vec<CycleResponse>> = BTreeMap::new();
-    // A file cut short in the middle of a write: read up to the last complete record.
-    for msg in mcap::MessageStream::new(&bytes).map_err(|e| parse_err(path, e))?.map_while(Result::ok) {
+    // Streamed, one chunk in memory at a time; a file cut short in the middle of a write is
+    // read up to the last complete record.
+    let reader = mcap::io::MessageReader::new(std::io::BufReader::with_capacity(1 << 20, file));
+    for (i, msg) in reader.enumerate() {
+        let msg = match msg {
+            Ok(m) => m,
+            Err(e) if i == 0 => return Err(parse_err(path, e)),
+            Err(_) => break,
+        };
         if !msg.channel.topic.ends_with("/telemetry") {
             continue;
         }
