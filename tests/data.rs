@@ -240,16 +240,7 @@ fn a_full_disk_never_stops_the_stack_and_what_was_written_stays_readable() {
     };
     let largs = args(&mnt);
     let rargs = args(&rest);
-    let mut logger = std::process::Command::new(bin("fin-logger"))
-        .args(os(&largs))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    std::io::BufRead::read_line(&mut std::io::BufReader::new(logger.stdout.take().unwrap()), &mut line).unwrap();
-    assert!(line.starts_with("READY"), "{line:?}");
-    let logger = Guard(logger);
+    let logger = start_logger(&os(&largs));
     let plant = start_process("fin-plant", &os(&rargs));
     let valve = start_process("fin-valve", &os(&rargs));
     let mut controller =

@@ -5,8 +5,8 @@
 //! apart.
 
 use std::collections::BTreeMap;
+use std::ffi::OsStr;
 use std::path::Path;
-use std::process::Stdio;
 use std::time::Duration;
 
 use finstack::config::Config;
@@ -59,24 +59,6 @@ fn special(i: u64) -> f64 {
     [f64::NAN, -0.0, 5e-324, f64::MAX, -1.0 / 3.0, 1e-300, std::f64::consts::PI][(i % 7) as usize] / (i as f64 + 1.0)
 }
 
-/// Starts `fin-logger` for `cfg` into `out` on `pfx` and waits for its READY line.
-fn start_logger(cfg: &Path, out: &Path, pfx: &str) -> Guard {
-    let mut logger = std::process::Command::new(bin("fin-logger"))
-        .arg("--config")
-        .arg(cfg)
-        .arg("--out")
-        .arg(out)
-        .args(["--ipc-prefix", pfx])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    std::io::BufRead::read_line(&mut std::io::BufReader::new(logger.stdout.take().unwrap()), &mut line).unwrap();
-    assert!(line.starts_with("READY"), "{line:?}");
-    Guard(logger)
-}
-
 fn stop(mut p: Guard, what: &str) -> String {
     signal(&p.0, libc::SIGTERM);
     let status = wait_exit(&mut p.0, Duration::from_secs(30));
@@ -100,7 +82,15 @@ fn pypi_mcap_ros2_decodes_every_recorded_sample_equal_to_the_one_published() {
     let config = Config::load(Some(&cfg)).unwrap();
     let core = config.rt.stack_cores()[0];
     let (out, pfx) = (dir.path().join("rec"), prefix("fld"));
-    let logger = start_logger(&cfg, &out, &pfx);
+    let args = [
+        OsStr::new("--config"),
+        cfg.as_os_str(),
+        OsStr::new("--out"),
+        out.as_os_str(),
+        OsStr::new("--ipc-prefix"),
+        OsStr::new(&pfx),
+    ];
+    let logger = start_logger(&args);
     let ipc = Ipc::open(&pfx, "recording-test", config.fin.id).unwrap();
     let state = ipc.publisher_at::<StateSample>(config.fin.id).unwrap();
     let command = ipc.publisher_at::<CommandSample>(config.fin.id).unwrap();

@@ -140,6 +140,16 @@ pub fn start_process(name: &str, args: &[&std::ffi::OsStr]) -> Guard {
     guard
 }
 
+/// Starts `fin-logger` with `args` (stdout and stderr piped) and waits for its READY line.
+pub fn start_logger(args: &[&std::ffi::OsStr]) -> Guard {
+    let mut logger =
+        Command::new(bin("fin-logger")).args(args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(logger.stdout.take().unwrap()), &mut line).unwrap();
+    assert!(line.starts_with("READY"), "{line:?}");
+    Guard(logger)
+}
+
 /// Sends `sig` (a `libc::SIG*` number) to a child.
 pub fn signal(child: &Child, sig: i32) {
     let sig = child::Signal::from_named_raw(sig).unwrap_or_else(|| panic!("{sig} is not a signal"));

@@ -10,7 +10,7 @@ use std::os::unix::fs::FileExt;
 use std::path::Path;
 use std::rc::Rc;
 
-use finstack_data::recording::{is_finished_mcap, is_finished_mcap_file};
+use finstack_data::recording::is_finished_mcap_file;
 
 /// A file written in commits. Bytes written to it are kept in memory; [`CommitFile::commit`]
 /// puts them on disk in one positioned write at the end of what was committed before,
@@ -160,9 +160,6 @@ pub fn repair_segment(path: &Path) -> io::Result<Option<u64>> {
         return Ok(None);
     }
     let bytes = std::fs::read(path)?;
-    if is_finished_mcap(&bytes) {
-        return Ok(None);
-    }
     let tmp = path.with_extension("mcap.repair");
     let mut w = mcap::WriteOptions::new()
         .profile("")
