@@ -24,12 +24,9 @@ use finstack_wire::recording::{fin_channel, Recordable};
 use finstack_wire::samples::{
     command_flags, CommandSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample,
 };
-use finstack_wire::zenoh::{session_err, ZenohError};
+use finstack_wire::zenoh::ZenohError;
 
 use crate::remote::{RemoteArgs, RemoteError};
-
-/// Samples the subscription may hold before Zenoh's receive path waits for this reader.
-const RECEIVE_QUEUE: usize = 1 << 16;
 
 /// Why the remote live view failed.
 #[derive(Debug, thiserror::Error)]
@@ -91,12 +88,7 @@ pub fn serve(
     for &fin in fins {
         channels.insert(fin, FinChannels::add(&mut server, fin)?);
     }
-    let (session, keys, ep) = remote.open()?;
-    let sub = session
-        .declare_subscriber(keys.all())
-        .with(zenoh::handlers::FifoChannel::new(RECEIVE_QUEUE))
-        .wait()
-        .map_err(session_err("subscribe"))?;
+    let (session, keys, ep, sub) = remote.subscribe_all()?;
     eprintln!("finstack foxglove: {SERVING} {}", server.url());
     let mut report = FoxgloveReport {
         source: format!("zenoh {ep} ({})", keys.namespace()),

@@ -95,7 +95,22 @@ impl RemoteArgs {
         })?;
         Ok((open_session(Side::Connect, ep, self.zenoh_config.as_deref(), false)?, keys, ep))
     }
+
+    /// [`RemoteArgs::open`], subscribed to every key of the bridge (`keys.all()`) through a
+    /// queue of [`RECEIVE_QUEUE`] samples: what `record` and `foxglove --connect` read.
+    pub(crate) fn subscribe_all(&self) -> Result<(zenoh::Session, Keys, &Endpoint, AllKeys), RemoteError> {
+        let (session, keys, ep) = self.open()?;
+        let sub = session
+            .declare_subscriber(keys.all())
+            .with(zenoh::handlers::FifoChannel::new(RECEIVE_QUEUE))
+            .wait()
+            .map_err(session_err("subscribe"))?;
+        Ok((session, keys, ep, sub))
+    }
 }
+
+/// A subscription to every key of a bridge ([`RemoteArgs::subscribe_all`]).
+pub(crate) type AllKeys = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
 
 /// `finstack top --connect`: the same view as `finstack top`, fed from the bridge's
 /// `<ns>/fin/<id>/telemetry` and `<ns>/host/<controller core>/stall`. With `snapshot`, no
@@ -210,12 +225,7 @@ pub fn record(
         move |e: &dyn std::fmt::Display| RemoteError::Write { path: path.clone(), detail: e.to_string() }
     };
     std::fs::create_dir_all(out).map_err(|e| werr(out)(&e))?;
-    let (session, keys, ep) = remote.open()?;
-    let sub = session
-        .declare_subscriber(keys.all())
-        .with(zenoh::handlers::FifoChannel::new(RECEIVE_QUEUE))
-        .wait()
-        .map_err(session_err("subscribe"))?;
+    let (session, keys, ep, sub) = remote.subscribe_all()?;
     let mcap_path = out.join("recording.mcap");
     let file = File::create(&mcap_path).map_err(|e| werr(&mcap_path)(&e))?;
     let mut mcap = mcap::WriteOptions::new()
