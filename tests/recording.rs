@@ -138,6 +138,7 @@ fn pypi_mcap_ros2_decodes_every_recorded_sample_equal_to_the_one_published() {
             seq: i,
             release_ns: i << 40,
             late_ns: 200_000 + i,
+            prev_wake_ns: (i << 40).saturating_sub(250_000 + i),
             core: core as u32,
             source_id: core as u32,
         };

@@ -384,6 +384,10 @@ pub struct RtConfig {
     pub require_rt: bool,
     /// SCHED_FIFO priority of the hardware driver (1..=99, below the valve driver's).
     pub hardware_priority: i32,
+    /// Move every interrupt and the unbound workqueues off `controller_core` for the run,
+    /// and put them back afterwards (root; what the kernel refuses is recorded in the
+    /// summary's `platform.settings.isolate`).
+    pub isolate: bool,
 }
 
 impl Default for RtConfig {
@@ -397,6 +401,7 @@ impl Default for RtConfig {
             plant_priority: 60,
             require_rt: false,
             hardware_priority: 65,
+            isolate: false,
         }
     }
 }
@@ -469,7 +474,10 @@ impl RecordingConfig {
 pub struct SentinelConfig {
     /// Start the sentinels with the stack (`finstack run`).
     pub enabled: bool,
-    /// Wake-ups per second.
+    /// Wake-ups per second. The resolution of a stall's length is one period: a stall that
+    /// begins just after a wake-up is seen up to a period short (its bound, from the previous
+    /// wake-up, up to a period long). 4 kHz (250 µs) resolves the overrun of a 1 kHz loop's
+    /// 1 ms deadline; at 1 kHz a sentinel could miss most of a 1.2 ms stall.
     pub rate_hz: f64,
     /// A wake-up later than this is a stall, µs.
     pub threshold_us: f64,
@@ -479,7 +487,7 @@ pub struct SentinelConfig {
 
 impl Default for SentinelConfig {
     fn default() -> Self {
-        Self { enabled: true, rate_hz: 1000.0, threshold_us: 200.0, priority: 99 }
+        Self { enabled: true, rate_hz: 4000.0, threshold_us: 200.0, priority: 99 }
     }
 }
 

@@ -1,26 +1,60 @@
-//! Whose was each miss: the stack's, or the platform's. A miss is the platform's when a
-//! sentinel ([`finstack_stack::sentinel`]) — a timer loop above every stack process on the
-//! same core — was itself held off for at least as long as the stack overran, at a moment
-//! inside the miss: then nothing of the stack's could have run on that core either. Every
-//! other miss is the stack's own, including those on a core no sentinel watched.
+//! Whose was each miss: the platform's, the stack's, or unexplained — each with its
+//! evidence, and never a default.
+//!
+//! The primary evidence is the late thread's own record of its cycle
+//! ([`finstack_rt::evidence::CycleEvidence`]): where the time from release to publish went.
+//! Each part is charged to one bucket:
+//!
+//! | part of the response | measured as | bucket, kind or reason |
+//! |---|---|---|
+//! | woken, waiting for the CPU | run delay from the wake-up to running | platform, `preempted` |
+//! | runnable in the cycle, not running | run delay in the cycle | platform, `preempted` |
+//! | current but not running, no voluntary switch | cycle − CPU − run delay | platform, `stolen` |
+//! | the thread's own CPU time | `CLOCK_THREAD_CPUTIME_ID` | stack, `compute` |
+//! | asleep in the lockstep wait for the plant | wall time of the wait | stack, `waiting` |
+//! | asleep otherwise (a voluntary switch) | cycle − CPU − run delay − wait | stack, `blocked` |
+//! | the timer's interrupt late (asleep past the release, not yet woken) | wake lateness − its run delay | platform, `timer_late`, as far as a sentinel stall of the core covers it; unexplained beyond |
+//!
+//! The miss goes to the bucket with the most time; a tie, or a miss without evidence that
+//! no sentinel stall covers, is `unexplained`. A miss with no evidence of its own (the valve
+//! driver's actuation, a miss past the kept events) is the platform's (`core_stalled`) when
+//! the sentinels' stalls on its cores cover its overrun, and unexplained otherwise.
+//!
+//! A sentinel ([`finstack_stack::sentinel`]) is a timer loop above every stack process on a
+//! core: a stall it saw means the core ran nothing of lower priority meanwhile. Its stall is
+//! certain from its release to its late wake-up, and may have begun as early as its previous
+//! wake-up; overlaps with a miss window are measured and summed, with that bound.
+//!
+//! A kernel trace (`finstack run --trace`, [`TraceVerdict`]) names who held the core: a
+//! process of the stack's own makes a preemption the stack's (`own_process`); another
+//! names the preemptor.
 //!
 //! ```
-//! use finstack_data::attribution::{attribute, Cause, CoreStalls};
+//! use finstack_data::attribution::{attribute, Cause, CoreStalls, PlatformKind, StackReason};
+//! use finstack_rt::evidence::CycleEvidence;
 //! use finstack_rt::latency::Outlier;
-//! use finstack_wire::samples::StallSample;
-//! // A 14 ms response at a 10 ms deadline: overran by 4 ms.
-//! let miss = Outlier { k: 7, release_ns: 1_000_000_000, value_ns: 14_000_000 };
-//! let stall = StallSample { seq: 0, release_ns: 1_002_000_000, late_ns: 11_000_000, core: 1, source_id: 1 };
-//! let stalls = CoreStalls::from_samples([stall]);
-//! assert_eq!(attribute(&miss, 10_000_000, &[1], &stalls).cause, Cause::Platform);
-//! // The same miss on core 0, which did not stall: the stack's.
-//! assert_eq!(attribute(&miss, 10_000_000, &[0], &stalls).cause, Cause::Stack);
+//! // A 14 ms response at a 10 ms deadline: woken on time, then 13 ms runnable behind another task.
+//! let evidence = CycleEvidence {
+//!     measured: true, wake_late_ns: 13_050_000, wake_run_delay_ns: 13_000_000,
+//!     cycle_ns: 950_000, cpu_ns: 40_000, ..Default::default()
+//! };
+//! let miss = Outlier::new(7, 1_000_000_000, 14_000_000).with_evidence(evidence);
+//! let e = attribute(&miss, 10_000_000, &[1], &CoreStalls::default());
+//! assert_eq!((e.cause, e.kind), (Cause::Platform, Some(PlatformKind::Preempted)));
+//! // The same response spent computing: the stack's.
+//! let evidence = CycleEvidence { measured: true, cycle_ns: 14_000_000, cpu_ns: 13_990_000, ..Default::default() };
+//! let e = attribute(&miss.with_evidence(evidence), 10_000_000, &[1], &CoreStalls::default());
+//! assert_eq!((e.cause, e.reason), (Cause::Stack, Some(StackReason::Compute)));
+//! // No evidence and no stall: unexplained, never the stack's by default.
+//! let e = attribute(&Outlier::new(7, 1_000_000_000, 14_000_000), 10_000_000, &[1], &CoreStalls::default());
+//! assert_eq!(e.cause, Cause::Unexplained);
 //! ```
 
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
+use finstack_rt::evidence::CycleEvidence;
 use finstack_rt::latency::Outlier;
 use finstack_wire::samples::StallSample;
 
@@ -28,25 +62,94 @@ use finstack_wire::samples::StallSample;
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Cause {
-    /// Its core stalled for at least the overrun, as a higher-priority timer saw.
+    /// The platform's: the core was taken from the stack (with a [`PlatformKind`]).
     Platform,
-    /// No such stall: the stack's own.
-    #[default]
+    /// The stack's own (with a [`StackReason`]).
     Stack,
+    /// No evidence shows whose: kept apart, never merged into either.
+    #[default]
+    Unexplained,
 }
 
 impl Cause {
-    /// `platform` or `stack`.
+    /// `platform`, `stack` or `unexplained`.
     pub fn name(self) -> &'static str {
         match self {
             Cause::Platform => "platform",
             Cause::Stack => "stack",
+            Cause::Unexplained => "unexplained",
         }
     }
 }
 
+/// How the platform took the time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlatformKind {
+    /// The vCPU was not running: the thread was current but got no CPU time.
+    Stolen,
+    /// Another task ran while the thread was runnable.
+    Preempted,
+    /// Interrupt handlers ran in the window (seen in a kernel trace).
+    Interrupts,
+    /// The timer's interrupt came late, and a sentinel saw the core stalled then.
+    TimerLate,
+    /// A sentinel saw the core taken from every task; nothing finer is known.
+    CoreStalled,
+}
+
+impl PlatformKind {
+    /// The name in `summary.json`.
+    pub fn name(self) -> &'static str {
+        match self {
+            PlatformKind::Stolen => "stolen",
+            PlatformKind::Preempted => "preempted",
+            PlatformKind::Interrupts => "interrupts",
+            PlatformKind::TimerLate => "timer_late",
+            PlatformKind::CoreStalled => "core_stalled",
+        }
+    }
+}
+
+/// What of the stack's own took the time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StackReason {
+    /// The controller's own CPU time.
+    Compute,
+    /// It slept inside its cycle (a voluntary switch).
+    Blocked,
+    /// In lockstep, it waited for the plant's state.
+    Waiting,
+    /// Another process of the stack held the core (seen in a kernel trace).
+    OwnProcess,
+}
+
+impl StackReason {
+    /// The name in `summary.json`.
+    pub fn name(self) -> &'static str {
+        match self {
+            StackReason::Compute => "compute",
+            StackReason::Blocked => "blocked",
+            StackReason::Waiting => "waiting",
+            StackReason::OwnProcess => "own_process",
+        }
+    }
+}
+
+/// A miss's time, ns, by the bucket each part was charged to.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Shares {
+    /// The platform's parts.
+    pub platform_ns: u64,
+    /// The stack's parts.
+    pub stack_ns: u64,
+    /// Parts no evidence explains.
+    pub unexplained_ns: u64,
+}
+
 /// One miss (or skip), with its cause and the evidence.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct MissEvent {
     /// Cycle index.
     pub k: u64,
@@ -57,12 +160,33 @@ pub struct MissEvent {
     /// Whose it was.
     #[serde(default)]
     pub cause: Cause,
-    /// The longest sentinel stall on the miss's cores that overlaps the miss, ns (0: none).
+    /// The platform's: how.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kind: Option<PlatformKind>,
+    /// The stack's: why.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<StackReason>,
+    /// Who held the core, when a kernel trace named it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub by: Option<String>,
+    /// The kernel trace's verdict on the window (`misses/k<k>.txt`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub verdict: Option<String>,
+    /// The time charged to each bucket.
+    #[serde(default)]
+    pub shares: Shares,
+    /// Sentinel stalls on the miss's cores inside the miss, summed, ns: certain…
     #[serde(default)]
     pub core_stall_ns: u64,
-    /// The core of that stall, or the late process's core when none.
+    /// … and at most (from each stall's previous sentinel wake-up).
+    #[serde(default)]
+    pub core_stall_bound_ns: u64,
+    /// The core of those stalls, or the late process's core when none.
     #[serde(default)]
     pub core: Option<u32>,
+    /// The late thread's own record of the cycle.
+    #[serde(default, skip_serializing_if = "CycleEvidence::is_unmeasured")]
+    pub evidence: CycleEvidence,
 }
 
 impl MissEvent {
@@ -70,15 +194,27 @@ impl MissEvent {
     pub fn overrun_ns(&self, limit_ns: u64) -> u64 {
         self.value_ns.saturating_sub(limit_ns)
     }
+
+    /// `platform/<kind>`, `stack/<reason>` or `unexplained`.
+    pub fn detail(&self) -> String {
+        match (self.cause, self.kind, self.reason) {
+            (Cause::Platform, Some(k), _) => format!("platform/{}", k.name()),
+            (Cause::Stack, _, Some(r)) => format!("stack/{}", r.name()),
+            (c, _, _) => c.name().to_string(),
+        }
+    }
 }
 
-/// Misses by cause; `platform + stack` is the number of misses attributed.
+/// Misses by cause; `platform + stack + unexplained` is the number attributed.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ByCause {
     /// The platform's.
     pub platform: u64,
     /// The stack's own.
     pub stack: u64,
+    /// Neither shown.
+    #[serde(default)]
+    pub unexplained: u64,
 }
 
 impl ByCause {
@@ -96,25 +232,45 @@ impl ByCause {
         match cause {
             Cause::Platform => self.platform += n,
             Cause::Stack => self.stack += n,
+            Cause::Unexplained => self.unexplained += n,
         }
     }
 
-    /// The sum of both.
+    /// The sum of all three.
     pub fn total(&self) -> u64 {
-        self.platform + self.stack
+        self.platform + self.stack + self.unexplained
     }
 
     /// Adds another count.
     pub fn merge(&mut self, other: &ByCause) {
         self.platform += other.platform;
         self.stack += other.stack;
+        self.unexplained += other.unexplained;
     }
+}
+
+/// `events` counted by [`MissEvent::detail`].
+pub fn by_detail<'a>(events: impl IntoIterator<Item = &'a MissEvent>) -> BTreeMap<String, u64> {
+    let mut m = BTreeMap::new();
+    for e in events {
+        *m.entry(e.detail()).or_insert(0) += 1;
+    }
+    m
 }
 
 /// The sentinels' stalls, by core, in time order.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct CoreStalls {
     by_core: BTreeMap<u32, Vec<StallSample>>,
+}
+
+/// Sentinel stalls inside a window, summed, ns.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StallOverlap {
+    /// Certainly stalled (release to late wake-up).
+    pub certain_ns: u64,
+    /// At most (from the previous wake-up).
+    pub bound_ns: u64,
 }
 
 impl CoreStalls {
@@ -137,18 +293,29 @@ impl CoreStalls {
         self.by_core.get(&core).map_or(&[], Vec::as_slice)
     }
 
-    /// The longest stall on `core` overlapping `[from_ns, to_ns]`.
-    pub fn longest_overlapping(&self, core: u32, from_ns: u64, to_ns: u64) -> Option<&StallSample> {
+    /// The stalls of `core` inside `[from_ns, to_ns]`, summed. One sentinel's stalls never
+    /// overlap each other (each ends at a wake-up, the next begins after it).
+    pub fn overlap(&self, core: u32, from_ns: u64, to_ns: u64) -> StallOverlap {
         let stalls = self.of(core);
         // stalls that start after to_ns cannot overlap; those before may be long: scan back
         // from the first that starts after the window's end
         let end = stalls.partition_point(|s| s.release_ns <= to_ns);
-        stalls[..end]
+        let mut o = StallOverlap::default();
+        for s in stalls[..end].iter().rev().take_while(|s| s.release_ns + MAX_STALL_NS >= from_ns) {
+            o.certain_ns += s.overlap_ns(from_ns, to_ns);
+            o.bound_ns += s.overlap_bound_ns(from_ns, to_ns);
+        }
+        o
+    }
+
+    /// The stalls inside the window on the core of `cores` where they cover most, with it.
+    fn best_overlap(&self, cores: &[u32], from_ns: u64, to_ns: u64) -> (Option<u32>, StallOverlap) {
+        cores
             .iter()
-            .rev()
-            .take_while(|s| s.release_ns + MAX_STALL_NS >= from_ns)
-            .filter(|s| s.overlaps(from_ns, to_ns))
-            .max_by_key(|s| s.late_ns)
+            .map(|&c| (Some(c), self.overlap(c, from_ns, to_ns)))
+            .max_by_key(|(_, o)| (o.bound_ns, o.certain_ns))
+            .filter(|(_, o)| o.bound_ns > 0)
+            .unwrap_or((cores.first().copied(), StallOverlap::default()))
     }
 }
 
@@ -157,24 +324,224 @@ impl CoreStalls {
 const MAX_STALL_NS: u64 = 60_000_000_000;
 
 /// Attributes `miss` (over `limit_ns`: the deadline, or the period for a skip) on the cores
-/// its chain ran on (the late process's first): the platform's when a stall on one of them
-/// overlaps the miss and lasted at least the overrun; the stack's otherwise.
+/// its chain ran on (the late process's first), by the rules of this module.
 pub fn attribute(miss: &Outlier, limit_ns: u64, cores: &[u32], stalls: &CoreStalls) -> MissEvent {
     let (from, to) = (miss.release_ns, miss.release_ns + miss.value_ns);
-    let overrun = miss.value_ns.saturating_sub(limit_ns);
-    let longest = cores.iter().filter_map(|&c| stalls.longest_overlapping(c, from, to)).max_by_key(|s| s.late_ns);
-    let platform = longest.is_some_and(|s| s.late_ns >= overrun);
-    MissEvent {
+    let (core, overlap) = stalls.best_overlap(cores, from, to);
+    let mut event = MissEvent {
         k: miss.k,
         release_ns: miss.release_ns,
         value_ns: miss.value_ns,
-        cause: if platform { Cause::Platform } else { Cause::Stack },
-        core_stall_ns: longest.map_or(0, |s| s.late_ns),
-        core: longest.map(|s| s.core).or(cores.first().copied()),
+        cause: Cause::Unexplained,
+        kind: None,
+        reason: None,
+        by: None,
+        verdict: None,
+        shares: Shares::default(),
+        core_stall_ns: overlap.certain_ns,
+        core_stall_bound_ns: overlap.bound_ns,
+        core,
+        evidence: miss.evidence,
+    };
+    let e = &miss.evidence;
+    if !e.measured {
+        let overrun = miss.value_ns.saturating_sub(limit_ns);
+        if overrun > 0 && overlap.bound_ns >= overrun {
+            event.cause = Cause::Platform;
+            event.kind = Some(PlatformKind::CoreStalled);
+            event.shares.platform_ns = overlap.bound_ns.min(miss.value_ns);
+        }
+        event.shares.unexplained_ns = miss.value_ns - event.shares.platform_ns;
+        return event;
     }
+    // the wake-up: asleep past the release until the timer's interrupt woke it, then runnable
+    let timer_late = e.wake_late_ns.saturating_sub(e.wake_run_delay_ns);
+    let wake_stall = core.map_or_else(StallOverlap::default, |c| stalls.overlap(c, from, from + timer_late));
+    let timer_late_shown = timer_late.min(wake_stall.bound_ns);
+    // the cycle: on the CPU, runnable, or neither (asleep with a voluntary switch, else stolen)
+    let off = e.off_cpu_ns();
+    let (waiting, blocked, stolen) = if e.voluntary_switches == 0 {
+        (0, 0, off)
+    } else {
+        let waiting = e.lockstep_wait_ns.min(off);
+        (waiting, off - waiting, 0)
+    };
+    let platform = [
+        (PlatformKind::Preempted, e.wake_run_delay_ns + e.run_delay_ns),
+        (PlatformKind::Stolen, stolen),
+        (PlatformKind::TimerLate, timer_late_shown),
+    ];
+    let stack = [(StackReason::Compute, e.cpu_ns), (StackReason::Waiting, waiting), (StackReason::Blocked, blocked)];
+    event.shares = Shares {
+        platform_ns: platform.iter().map(|p| p.1).sum(),
+        stack_ns: stack.iter().map(|p| p.1).sum(),
+        unexplained_ns: timer_late - timer_late_shown,
+    };
+    let s = event.shares;
+    if s.platform_ns > s.stack_ns && s.platform_ns > s.unexplained_ns {
+        event.cause = Cause::Platform;
+        event.kind = platform.iter().max_by_key(|p| p.1).map(|p| p.0);
+    } else if s.stack_ns > s.platform_ns && s.stack_ns > s.unexplained_ns {
+        event.cause = Cause::Stack;
+        event.reason = stack.iter().max_by_key(|p| p.1).map(|p| p.0);
+    }
+    event
 }
 
 /// [`attribute`] for each of `misses`.
 pub fn attribute_all(misses: &[Outlier], limit_ns: u64, cores: &[u32], stalls: &CoreStalls) -> Vec<MissEvent> {
     misses.iter().map(|m| attribute(m, limit_ns, cores, stalls)).collect()
+}
+
+/// What a kernel trace showed on a miss's core ([`apply_verdict`]).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TraceVerdict {
+    /// Cycle index of the miss.
+    pub k: u64,
+    /// The core traced.
+    pub core: u32,
+    /// The one-line verdict.
+    pub verdict: String,
+    /// The task that held the core longest while the late thread was runnable or woken
+    /// late, with its time there, ns.
+    pub holder: Option<TraceHolder>,
+    /// Interrupt handlers (hard and soft) in the window, ns.
+    pub interrupts_ns: u64,
+}
+
+/// A task that held a core.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TraceHolder {
+    /// Its command name.
+    pub comm: String,
+    /// Its thread id.
+    pub pid: u32,
+    /// Whether it is a process of the stack's own (launcher, logger, bridge, tools).
+    pub own: bool,
+    /// How long it held the core in the window, ns.
+    pub ns: u64,
+}
+
+/// Refines `event` with the trace's `verdict` on its window: a preemption by a process of the
+/// stack's own becomes the stack's (`own_process`); another names its preemptor; interrupt
+/// time that covers the overrun, charged to the thread's CPU time (this kernel accounts
+/// interrupts to the task they interrupt), makes a compute miss the platform's (`interrupts`).
+pub fn apply_verdict(event: &mut MissEvent, limit_ns: u64, verdict: &TraceVerdict) {
+    event.verdict = Some(verdict.verdict.clone());
+    let overrun = event.overrun_ns(limit_ns);
+    if let Some(h) = &verdict.holder {
+        event.by = Some(format!("{} ({})", h.comm, h.pid));
+        let preempted = event.kind == Some(PlatformKind::Preempted) || event.cause == Cause::Unexplained;
+        if h.own && preempted && h.ns >= overrun {
+            event.cause = Cause::Stack;
+            event.kind = None;
+            event.reason = Some(StackReason::OwnProcess);
+        }
+    }
+    if event.reason == Some(StackReason::Compute) && overrun > 0 && verdict.interrupts_ns >= overrun {
+        event.cause = Cause::Platform;
+        event.reason = None;
+        event.kind = Some(PlatformKind::Interrupts);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: u64 = 1_000_000;
+
+    fn stall(release_ns: u64, late_ns: u64, prev_wake_ns: u64) -> StallSample {
+        StallSample { seq: 0, release_ns, late_ns, prev_wake_ns, core: 1, source_id: 1 }
+    }
+
+    fn measured(f: impl FnOnce(&mut CycleEvidence)) -> CycleEvidence {
+        let mut e = CycleEvidence { measured: true, ..Default::default() };
+        f(&mut e);
+        e
+    }
+
+    #[test]
+    fn overlapping_stalls_are_summed_and_bounded_by_the_previous_wake() {
+        // two stalls inside a 10 ms window: 2 ms and 3 ms certain, each may have begun 0.25 ms earlier
+        let stalls = CoreStalls::from_samples([
+            stall(101 * MS, 2 * MS, 100 * MS + MS * 3 / 4),
+            stall(105 * MS, 3 * MS, 104 * MS + MS * 3 / 4),
+        ]);
+        let o = stalls.overlap(1, 100 * MS, 110 * MS);
+        assert_eq!(o.certain_ns, 5 * MS);
+        assert_eq!(o.bound_ns, 5 * MS + MS / 2);
+        // a stall ending just inside the window counts only its part inside
+        let o = stalls.overlap(1, 102 * MS, 110 * MS);
+        assert_eq!(o.certain_ns, MS + 3 * MS);
+    }
+
+    #[test]
+    fn a_sleep_in_the_cycle_is_blocked_and_a_lockstep_wait_is_waiting() {
+        let miss = Outlier::new(3, 0, 15 * MS);
+        let sleep = measured(|e| {
+            e.cycle_ns = 15 * MS;
+            e.cpu_ns = MS / 10;
+            e.voluntary_switches = 1;
+        });
+        let e = attribute(&miss.with_evidence(sleep), 10 * MS, &[1], &CoreStalls::default());
+        assert_eq!((e.cause, e.reason), (Cause::Stack, Some(StackReason::Blocked)));
+        let wait = CycleEvidence { lockstep_wait_ns: 14 * MS, ..sleep };
+        let e = attribute(&miss.with_evidence(wait), 10 * MS, &[1], &CoreStalls::default());
+        assert_eq!((e.cause, e.reason), (Cause::Stack, Some(StackReason::Waiting)));
+        // the same off-CPU time without a voluntary switch was stolen
+        let stolen = CycleEvidence { voluntary_switches: 0, ..sleep };
+        let e = attribute(&miss.with_evidence(stolen), 10 * MS, &[1], &CoreStalls::default());
+        assert_eq!((e.cause, e.kind), (Cause::Platform, Some(PlatformKind::Stolen)));
+    }
+
+    #[test]
+    fn a_late_timer_is_the_platform_s_only_as_far_as_a_stall_shows_it() {
+        // woken 1.1 ms late at a 1 ms deadline, straight onto the CPU
+        let late = measured(|e| {
+            e.wake_late_ns = 1_100_000;
+            e.cycle_ns = 100_000;
+            e.cpu_ns = 100_000;
+        });
+        let miss = Outlier::new(3, 100 * MS, 1_200_000).with_evidence(late);
+        let e = attribute(&miss, MS, &[1], &CoreStalls::default());
+        assert_eq!(e.cause, Cause::Unexplained, "{e:?}");
+        assert_eq!(e.shares.unexplained_ns, 1_100_000);
+        // a sentinel stall over the same time: certain from 100.4 ms, possibly from 100.15 ms
+        let stalls = CoreStalls::from_samples([stall(100 * MS + 400_000, 700_000, 100 * MS + 150_000)]);
+        let e = attribute(&miss, MS, &[1], &stalls);
+        assert_eq!((e.cause, e.kind), (Cause::Platform, Some(PlatformKind::TimerLate)), "{e:?}");
+        assert_eq!(e.core_stall_ns, 700_000);
+    }
+
+    #[test]
+    fn without_evidence_a_stall_covering_the_overrun_is_needed() {
+        let miss = Outlier::new(3, 100 * MS, 14 * MS);
+        let short = CoreStalls::from_samples([stall(103 * MS, 2 * MS, 102 * MS + 750_000)]);
+        assert_eq!(attribute(&miss, 10 * MS, &[1], &short).cause, Cause::Unexplained);
+        let long = CoreStalls::from_samples([stall(103 * MS, 5 * MS, 102 * MS + 750_000)]);
+        let e = attribute(&miss, 10 * MS, &[0, 1], &long);
+        assert_eq!((e.cause, e.kind, e.core), (Cause::Platform, Some(PlatformKind::CoreStalled), Some(1)));
+    }
+
+    #[test]
+    fn a_trace_showing_a_stack_process_makes_a_preemption_the_stack_s() {
+        let evidence = measured(|e| {
+            e.wake_late_ns = 3 * MS;
+            e.wake_run_delay_ns = 3 * MS;
+            e.cycle_ns = 50_000;
+            e.cpu_ns = 50_000;
+        });
+        let miss = Outlier::new(574, 0, 3 * MS + 50_000).with_evidence(evidence);
+        let mut e = attribute(&miss, MS, &[1], &CoreStalls::default());
+        assert_eq!(e.kind, Some(PlatformKind::Preempted));
+        let holder = |own| TraceHolder { comm: "finstack".into(), pid: 42, own, ns: 2_260_000 };
+        let verdict =
+            |own| TraceVerdict { k: 574, core: 1, verdict: "…".into(), holder: Some(holder(own)), interrupts_ns: 0 };
+        let mut foreign = e.clone();
+        apply_verdict(&mut foreign, MS, &verdict(false));
+        assert_eq!((foreign.cause, foreign.by.as_deref()), (Cause::Platform, Some("finstack (42)")));
+        apply_verdict(&mut e, MS, &verdict(true));
+        assert_eq!((e.cause, e.reason), (Cause::Stack, Some(StackReason::OwnProcess)));
+    }
 }

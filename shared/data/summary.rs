@@ -160,10 +160,14 @@ pub struct DeadlineSection {
     pub response_misses: u64,
     /// … of which by `actuation` (valve driver).
     pub actuation_misses: u64,
-    /// `misses` by cause ([`crate::attribution`]); adds up to `misses` (a miss beyond
-    /// the events kept counts as the stack's).
+    /// `misses` by cause ([`crate::attribution`]): platform, stack, unexplained (a miss
+    /// beyond the events kept has no evidence: unexplained).
     #[serde(default)]
     pub by_cause: ByCause,
+    /// The attributed misses (response and actuation) by `platform/<kind>`,
+    /// `stack/<reason>` and `unexplained`.
+    #[serde(default)]
+    pub by_detail: BTreeMap<String, u64>,
     /// Releases never run.
     pub skipped_periods: u64,
     /// The skip events by cause.
@@ -293,6 +297,10 @@ pub struct PlatformSection {
     /// before the stack stops.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub cpu_ms_per_s: BTreeMap<String, f64>,
+    /// The platform's own settings for the controller's core (preemption model, interrupts,
+    /// workqueues, `[rt] isolate`), read by the launcher as the run began.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub settings: Option<finstack_rt::platform::PlatformSettings>,
 }
 
 /// What one real-time loop called of the system allocator (`platform.rt_loops`).

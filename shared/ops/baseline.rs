@@ -53,7 +53,7 @@ pub fn run_timer_baseline(
                         samples.push((r.release_ns, late));
                     }
                     if late > deadline_ns {
-                        events.push(Outlier { k, release_ns: r.release_ns, value_ns: late });
+                        events.push(Outlier::new(k, r.release_ns, late));
                     }
                     clock.finish(now_ns());
                 }

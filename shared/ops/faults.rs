@@ -94,13 +94,19 @@ pub struct Fault {
     /// The one fin whose process it acts on (`plant/<fin>`); `None`: every fin's.
     #[serde(default)]
     pub fin: Option<u32>,
+    /// A hog's SCHED_FIFO priority (`:fifo<P>`); `None`: the sentinels' own.
+    #[serde(default)]
+    pub priority: Option<i32>,
+    /// A stall asleep (`:sleep`, a blocking call inside the cycle) rather than burning CPU.
+    #[serde(default)]
+    pub sleep: bool,
 }
 
 impl FromStr for Fault {
     type Err = String;
 
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let rule = "must look like kill:plant@2.5 (actions kill, term, restart, and unplug, replug of hardware; processes plant, plant/<fin>, valve, controller, logger, hardware, hardware/<fin>; seconds >= 0), hog:core1@2+50ms or stall:controller@2+30ms";
+        let rule = "must look like kill:plant@2.5 (actions kill, term, restart, and unplug, replug of hardware; processes plant, plant/<fin>, valve, controller, logger, hardware, hardware/<fin>; seconds >= 0), hog:core1@2+50ms[:fifo<1..=99>] or stall:controller@2+30ms[:sleep]";
         let bad = || format!("--fault {s:?}: {rule}");
         let (action, rest) = s.split_once(':').ok_or_else(bad)?;
         let (target, when) = rest.split_once('@').ok_or_else(bad)?;
@@ -120,6 +126,23 @@ impl FromStr for Fault {
             _ => return Err(bad()),
         };
         let timed = matches!(action, FaultAction::Hog | FaultAction::Stall);
+        let (when, option) = match when.split_once(':') {
+            Some((w, o)) if timed => (w, Some(o)),
+            Some(_) => return Err(bad()),
+            None => (when, None),
+        };
+        let (priority, sleep) = match (action, option) {
+            (_, None) => (None, false),
+            (FaultAction::Stall, Some("sleep")) => (None, true),
+            (FaultAction::Hog, Some(o)) => {
+                let p = o.strip_prefix("fifo").and_then(|p| p.parse::<i32>().ok()).ok_or_else(bad)?;
+                if !(1..=99).contains(&p) {
+                    return Err(bad());
+                }
+                (Some(p), false)
+            }
+            _ => return Err(bad()),
+        };
         let (at, duration_ms) = if timed {
             let (at, length) = when.split_once('+').ok_or_else(bad)?;
             let ms: f64 = length.strip_suffix("ms").and_then(|v| v.parse().ok()).ok_or_else(bad)?;
@@ -152,7 +175,7 @@ impl FromStr for Fault {
         if !(at_s.is_finite() && at_s >= 0.0) {
             return Err(bad());
         }
-        Ok(Self { at_s, action, process, core, duration_ms, fin })
+        Ok(Self { at_s, action, process, core, duration_ms, fin, priority, sleep })
     }
 }
 
@@ -173,8 +196,19 @@ impl std::fmt::Display for Fault {
             None => process.to_string(),
         };
         match (self.action, self.core) {
-            (FaultAction::Hog, Some(core)) => write!(f, "{a}:core{core}@{}+{}ms", self.at_s, self.duration_ms),
-            (FaultAction::Stall, _) => write!(f, "{a}:{process}@{}+{}ms", self.at_s, self.duration_ms),
+            (FaultAction::Hog, Some(core)) => {
+                write!(f, "{a}:core{core}@{}+{}ms", self.at_s, self.duration_ms)?;
+                self.priority.map_or(Ok(()), |p| write!(f, ":fifo{p}"))
+            }
+            (FaultAction::Stall, _) => {
+                write!(
+                    f,
+                    "{a}:{process}@{}+{}ms{}",
+                    self.at_s,
+                    self.duration_ms,
+                    if self.sleep { ":sleep" } else { "" }
+                )
+            }
             _ => write!(f, "{a}:{process}@{}", self.at_s),
         }
     }
@@ -356,10 +390,11 @@ pub fn classify_stalls(reactions: &mut [FaultReaction], events: &[FaultEvent], d
         if let Some(first) = hit.iter().min_by_key(|m| m.release_ns) {
             r.latency_ms = Some(ms(from, first.release_ns + first.value_ns));
             r.reaction = format!(
-                "{} misses and skips in the stall's window: {} the platform's, {} the stack's",
+                "{} misses and skips in the stall's window: {} the platform's, {} the stack's, {} unexplained",
                 hit.len(),
                 by.platform,
-                by.stack
+                by.stack,
+                by.unexplained
             );
         }
     }
@@ -441,7 +476,7 @@ pub fn check_plan(cfg: &Config, faults: &[Fault], runs: impl Fn(&str) -> bool) -
         }
         match f.action {
             FaultAction::Hog => {
-                let cores = std::thread::available_parallelism().map_or(1, usize::from);
+                let cores = finstack_rt::platform::online_cores();
                 if f.core.is_some_and(|c| c >= cores) {
                     return Err(PlanError::NoSuchCore { fault, last_core: cores - 1 });
                 }

@@ -295,7 +295,7 @@ impl Launch<'_> {
             }
             FaultAction::Stall => {
                 let pid = current.map(|i| procs[i].child.id());
-                match pid.map(|pid| finstack_rt::request_stall(pid, (fault.duration_ms * 1e6) as u64)) {
+                match pid.map(|pid| finstack_rt::request_stall(pid, (fault.duration_ms * 1e6) as u64, fault.sleep)) {
                     Some(Ok(())) => {}
                     Some(Err(e)) => eprintln!("finstack: fault {fault}: {e}"),
                     None => eprintln!("finstack: fault {fault}: no controller running"),
@@ -304,7 +304,8 @@ impl Launch<'_> {
             }
             FaultAction::Hog => {
                 let core = fault.core.expect("a hog names its core");
-                hog_core(cfg, core, Duration::from_secs_f64(fault.duration_ms / 1e3));
+                let priority = fault.priority.unwrap_or(cfg.sentinel.priority);
+                hog_core(core, priority, Duration::from_secs_f64(fault.duration_ms / 1e3));
                 None
             }
         };
@@ -391,19 +392,21 @@ impl Launch<'_> {
     }
 }
 
-/// `hog:core<N>`: a thread pinned to `core` at the sentinels' SCHED_FIFO priority spins for
-/// `length`, so that nothing of the stack's — nor the sentinel, of equal priority and FIFO —
-/// runs there meanwhile. Started in the background; the launcher goes on supervising.
-fn hog_core(cfg: &Config, core: usize, length: Duration) {
+/// `hog:core<N>`: a thread named `hog-core<N>`, pinned to `core` at SCHED_FIFO `priority`
+/// (the sentinels' by default), spins for `length`, so that nothing of the stack's below it —
+/// nor the sentinel, at equal priority and FIFO — runs there meanwhile. Started in the
+/// background; the launcher goes on supervising.
+fn hog_core(core: usize, priority: i32, length: Duration) {
     let request = finstack_rt::RtRequest {
         core: Some(core),
-        fifo_priority: Some(cfg.sentinel.priority),
+        fifo_priority: Some(priority),
         lock_memory: false,
         prefault_stack_bytes: 0,
         cpu_dma_latency_zero: false,
         require: false,
     };
-    std::thread::spawn(move || {
+    let hog = std::thread::Builder::new().name(format!("hog-core{core}"));
+    let _ = hog.spawn(move || {
         match finstack_rt::setup(&request) {
             Ok((report, _guard)) if report.warnings.is_empty() => {}
             Ok((report, _guard)) => {
@@ -554,6 +557,16 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
             return Err(RunError::DeviceUnreachable { device: device.describe().to_string(), why });
         }
     }
+    // The launcher, and whatever it starts that takes no core of its own (the tracer, the
+    // tools), stay on the I/O core: off the controller's, where a process of the stack's own
+    // in kernel code would hold the controller off (this kernel does not preempt kernel code).
+    let _pinned = match finstack_rt::ProcessPin::to_core(cfg.rt.io_core) {
+        Ok(p) => Some(p),
+        Err(e) => {
+            eprintln!("finstack: WARNING: pinning the launcher to the I/O core {}: {e}", cfg.rt.io_core);
+            None
+        }
+    };
     std::fs::create_dir_all(&opts.out).map_err(|e| output_err(&opts.out, e))?;
     let config_path = opts.out.join("config.toml");
     std::fs::write(&config_path, cfg.to_toml_string()).map_err(|e| output_err(&config_path, e))?;
@@ -575,12 +588,20 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
         follow,
         hardware_devices: if cfg.is_multi_fin() { devices.into_iter().map(|d| d.fins).collect() } else { Vec::new() },
     };
+    let mut settings = finstack_rt::platform::PlatformSettings::read(cfg.rt.controller_core);
+    let isolation = cfg.rt.isolate.then(|| finstack_rt::platform::Isolation::apply(cfg.rt.controller_core));
+    if let Some(i) = &isolation {
+        for r in &i.outcome().refused {
+            eprintln!("finstack: WARNING: [rt] isolate: refused: {r}");
+        }
+    }
     let mut procs: Vec<Proc> = Vec::new();
     let steal_before = finstack_rt::platform::steal_ns_per_cpu();
     let started = Instant::now();
     let outcome = launch.start_all(cfg, &mut procs).and_then(|()| launch.supervise(cfg, &mut procs));
     let cpu = cpu_use(&mut procs, started.elapsed());
     stop_all(&mut procs);
+    settings.isolate = isolation.map(finstack_rt::platform::Isolation::restore);
     let steal = finstack_rt::platform::steal_delta(&steal_before, &finstack_rt::platform::steal_ns_per_cpu());
     // iceoryx2's per-prefix management segment goes only if finstack created it: with the
     // default prefix it may be shared with every other iceoryx2 application on the host.
@@ -597,6 +618,7 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     };
     if let Some(p) = summary.platform.as_mut() {
         p.cpu_ms_per_s = cpu;
+        p.settings = Some(settings);
     }
     if let Some(d) = summary.deadline.as_mut() {
         let cores: Vec<String> = cfg.rt.stack_cores().iter().map(ToString::to_string).collect();

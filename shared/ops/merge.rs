@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use crate::faults::{Fault, FaultAction, FaultEvent};
 use crate::run_error::{output_err, RunError};
 use finstack_config::Config;
-use finstack_data::attribution::{attribute_all, ByCause, Cause, CoreStalls};
+use finstack_data::attribution::{attribute, attribute_all, by_detail, ByCause, Cause, CoreStalls, MissEvent};
 use finstack_data::recording::{segment_file, RecordedMessage};
 use finstack_data::summary::{
     worst_tracking, DeadlineSection, FaultSection, FinSummary, HardwareSection, LiveChange, PlatformSection,
@@ -298,19 +298,33 @@ fn attributed_deadline(
     let deadline_ns = controller.deadline_ns;
     let period_ns = cfg.loop_.period_ns();
     let miss_events = attribute_all(&controller.miss_events, deadline_ns, &[controller_core], &stalls);
-    let actuation_miss_events = attribute_all(&valve.miss_events, deadline_ns, &[valve_core, controller_core], &stalls);
+    // A late command makes a late actuation: an actuation miss of a cycle whose response
+    // missed takes that miss's cause; the others have only the sentinels' evidence.
+    let actuation_miss_events: Vec<MissEvent> = valve
+        .miss_events
+        .iter()
+        .map(|m| {
+            let mut e = attribute(m, deadline_ns, &[valve_core, controller_core], &stalls);
+            if let Some(r) = miss_events.iter().find(|r| r.k == m.k) {
+                (e.cause, e.kind, e.reason, e.shares) = (r.cause, r.kind, r.reason, r.shares);
+            }
+            e
+        })
+        .collect();
     let skip_events = attribute_all(&controller.skip_events, period_ns, &[controller_core], &stalls);
     let misses = controller.counters.misses + valve.counters.misses;
     let mut by_cause = ByCause::of(&miss_events);
     by_cause.merge(&ByCause::of(&actuation_miss_events));
-    // misses beyond the events kept cannot be shown to be the platform's
-    by_cause.add(Cause::Stack, misses.saturating_sub(by_cause.total()));
+    // misses beyond the events kept have no evidence: unexplained
+    by_cause.add(Cause::Unexplained, misses.saturating_sub(by_cause.total()));
+    let by_detail = by_detail(miss_events.iter().chain(&actuation_miss_events));
     DeadlineSection {
         deadline_ns,
         misses,
         response_misses: controller.counters.misses,
         actuation_misses: valve.counters.misses,
         by_cause,
+        by_detail,
         skipped_periods: controller.counters.skipped_periods,
         skips_by_cause: ByCause::of(&skip_events),
         miss_events,
@@ -391,6 +405,9 @@ pub fn merge_per_fin_results(
             d.response_misses += other.response_misses;
             d.actuation_misses += other.actuation_misses;
             d.by_cause.merge(&other.by_cause);
+            for (detail, n) in &other.by_detail {
+                *d.by_detail.entry(detail.clone()).or_insert(0) += n;
+            }
             d.skipped_periods += other.skipped_periods;
             d.skips_by_cause.merge(&other.skips_by_cause);
             d.miss_events.extend(other.miss_events.iter().cloned());
@@ -648,6 +665,7 @@ fn merge_in(
         loop_allocations_in_sends: controller.counters.allocations_in_sends,
         rt_loops,
         cpu_ms_per_s: BTreeMap::new(),
+        settings: None,
     };
     Ok(RunSummary {
         name: cfg.name.clone(),

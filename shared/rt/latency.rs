@@ -14,6 +14,8 @@ use std::io::{self, Write};
 use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
 
+use crate::evidence::CycleEvidence;
+
 /// Smallest recordable value, ns.
 pub const LOWEST_NS: u64 = 1;
 /// Largest recordable value: 60 s in ns. Larger values are clamped to it (and still counted).
@@ -227,6 +229,22 @@ pub struct Outlier {
     pub release_ns: u64,
     /// The measured value (response or lateness), ns.
     pub value_ns: u64,
+    /// Where the cycle's time went, from the late thread's own clocks (unmeasured when it
+    /// has none: a bare timer loop, the valve driver, an older report).
+    #[serde(default, skip_serializing_if = "CycleEvidence::is_unmeasured")]
+    pub evidence: CycleEvidence,
+}
+
+impl Outlier {
+    /// An outlier without evidence.
+    pub fn new(k: u64, release_ns: u64, value_ns: u64) -> Self {
+        Self { k, release_ns, value_ns, evidence: CycleEvidence::default() }
+    }
+
+    /// The same outlier with the cycle's `evidence`.
+    pub fn with_evidence(self, evidence: CycleEvidence) -> Self {
+        Self { evidence, ..self }
+    }
 }
 
 /// A preallocated list of outliers: `push` never allocates; past its capacity it only counts.

@@ -14,6 +14,7 @@
 //! ```
 
 pub mod alloc;
+pub mod evidence;
 pub mod latency;
 pub mod platform;
 
@@ -169,8 +170,8 @@ extern "C" fn on_stall_request(_sig: libc::c_int, info: *mut libc::siginfo_t, _c
 pub const STALL_SIGNAL: libc::c_int = libc::SIGUSR1;
 
 /// Fault rehearsal (`--fault stall:controller@…`): installs the handler through which
-/// [`request_stall`] asks this process to burn CPU inside its next cycle
-/// ([`take_stall_request_ns`]). `SA_RESTART`, so it interrupts nothing.
+/// [`request_stall`] asks this process to burn CPU, or sleep, inside its next cycle
+/// ([`take_stall_request`]). `SA_RESTART`, so it interrupts nothing.
 pub fn install_stall_injection() {
     // SAFETY: the handler only reads its siginfo and stores to an atomic.
     unsafe {
@@ -182,10 +183,12 @@ pub fn install_stall_injection() {
     }
 }
 
-/// Asks process `pid` (which called [`install_stall_injection`]) to burn `duration_ns` of
-/// CPU inside its next cycle: `sigqueue(2)` with the length in µs as the signal's value.
-pub fn request_stall(pid: u32, duration_ns: u64) -> std::io::Result<()> {
-    let value = libc::sigval { sival_ptr: (duration_ns / 1000) as usize as *mut libc::c_void };
+/// Asks process `pid` (which called [`install_stall_injection`]) to stall `duration_ns`
+/// inside its next cycle, burning CPU or (`sleep`) asleep: `sigqueue(2)` with the length in
+/// µs as the signal's value, its top bit set for a sleep.
+pub fn request_stall(pid: u32, duration_ns: u64, sleep: bool) -> std::io::Result<()> {
+    let us = (duration_ns / 1000) | if sleep { STALL_SLEEP_BIT } else { 0 };
+    let value = libc::sigval { sival_ptr: us as usize as *mut libc::c_void };
     // SAFETY: sigqueue takes a pid, a signal number and a plain value.
     if unsafe { libc::sigqueue(pid as libc::pid_t, STALL_SIGNAL, value) } == 0 {
         Ok(())
@@ -194,10 +197,37 @@ pub fn request_stall(pid: u32, duration_ns: u64) -> std::io::Result<()> {
     }
 }
 
-/// The stall asked for since the last call, ns (0: none); clears it. Lock- and
+/// The flag of a sleeping stall in [`request_stall`]'s value.
+const STALL_SLEEP_BIT: u64 = 1 << 63;
+
+/// A stall asked for by [`request_stall`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StallRequest {
+    /// How long, ns (0: none asked for).
+    pub ns: u64,
+    /// Asleep (a blocking call inside the cycle) rather than burning CPU.
+    pub sleep: bool,
+}
+
+impl StallRequest {
+    /// Stalls as asked: burns the CPU, or sleeps, that long; nothing when none was asked.
+    pub fn carry_out(self) {
+        if self.ns == 0 {
+            return;
+        }
+        if self.sleep {
+            sleep_until_ns(now_ns() + self.ns);
+        } else {
+            burn_until_ns(now_ns() + self.ns);
+        }
+    }
+}
+
+/// The stall asked for since the last call (`ns` 0: none); clears it. Lock- and
 /// allocation-free: called in the real-time cycle.
-pub fn take_stall_request_ns() -> u64 {
-    STALL_REQUEST_US.swap(0, Ordering::Relaxed) * 1000
+pub fn take_stall_request() -> StallRequest {
+    let v = STALL_REQUEST_US.swap(0, Ordering::Relaxed);
+    StallRequest { ns: (v & !STALL_SLEEP_BIT) * 1000, sleep: v & STALL_SLEEP_BIT != 0 }
 }
 
 /// Spins on the CPU until CLOCK_MONOTONIC reaches `t_ns` (a stall the caller is asked to
@@ -434,6 +464,45 @@ pub fn setup(req: &RtRequest) -> Result<(RtReport, RtGuard), RtSetupError> {
         return Err(RtSetupError::Refused { warnings });
     }
     Ok((report, RtGuard { _dma: dma }))
+}
+
+/// Every thread of this process pinned to `core` for as long as it lives, and each put back
+/// on the cores it had when it is dropped: the launcher of a stack, so that it and whatever it
+/// starts without a core of its own stay off the controller's core.
+#[derive(Debug)]
+pub struct ProcessPin {
+    previous: Vec<(rustix::process::Pid, rustix::thread::CpuSet)>,
+}
+
+impl ProcessPin {
+    /// Pins every thread of this process (`/proc/self/task`) to `core`; threads and child
+    /// processes created later inherit it. A thread that refuses keeps its cores.
+    pub fn to_core(core: usize) -> std::io::Result<Self> {
+        let mut set = rustix::thread::CpuSet::new();
+        set.set(core);
+        let mut previous = Vec::new();
+        for entry in std::fs::read_dir("/proc/self/task")? {
+            let Some(tid) = entry?.file_name().to_str().and_then(|t| t.parse::<i32>().ok()) else { continue };
+            let Some(pid) = rustix::process::Pid::from_raw(tid) else { continue };
+            if let Ok(before) = rustix::thread::sched_getaffinity(Some(pid)) {
+                if rustix::thread::sched_setaffinity(Some(pid), &set).is_ok() {
+                    previous.push((pid, before));
+                }
+            }
+        }
+        if previous.is_empty() {
+            return Err(std::io::Error::other(format!("no thread of this process could be pinned to core {core}")));
+        }
+        Ok(Self { previous })
+    }
+}
+
+impl Drop for ProcessPin {
+    fn drop(&mut self) {
+        for (pid, set) in &self.previous {
+            let _ = rustix::thread::sched_setaffinity(Some(*pid), set);
+        }
+    }
 }
 
 /// `CAP_SYS_NICE`: SCHED_FIFO at any priority.

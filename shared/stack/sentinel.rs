@@ -48,6 +48,16 @@ pub fn rt_request(cfg: &Config, core: usize) -> RtRequest {
     }
 }
 
+/// The sentinel's first release after `now_ns`: its releases fall half a period off every
+/// multiple of its period, t = (n + ½)·period on CLOCK_MONOTONIC. The controller's releases
+/// fall on multiples of the loop period (`fin-controller` aligns its t₀), so when the loop
+/// period is a multiple of the sentinel's (4 kHz against 100 Hz or 1 kHz) the two are never
+/// due together: one timer interrupt never wakes both, and the sentinel (above the
+/// controller) never runs in front of it at a release.
+pub fn first_release_ns(now_ns: u64, period_ns: u64) -> u64 {
+    (now_ns / period_ns + 1) * period_ns + period_ns / 2
+}
+
 /// What a sentinel leaves in the run directory.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SentinelReport {
@@ -137,7 +147,7 @@ impl Sentinel {
     /// Wakes every period until SIGINT/SIGTERM. Nothing in the loop allocates: the stall list
     /// is allocated in [`Sentinel::new`], the histogram's counts before the first record.
     pub fn run(&mut self) {
-        let mut clock = PeriodicClock::new(now_ns() + self.period_ns, self.period_ns);
+        let mut clock = PeriodicClock::new(first_release_ns(now_ns(), self.period_ns), self.period_ns);
         finstack_rt::alloc::enter_rt();
         loop {
             let r = clock.wait();
@@ -158,12 +168,13 @@ impl Sentinel {
             self.first_wake_ns = wake_ns;
         }
         self.wakes += 1;
-        self.last_wake_ns = wake_ns;
+        let prev_wake_ns = std::mem::replace(&mut self.last_wake_ns, wake_ns);
         if late <= self.threshold_ns {
             return;
         }
         let seq = self.stalls.len() as u64 + self.dropped;
-        let stall = StallSample { seq, release_ns, late_ns: late, core: self.core as u32, source_id: self.core as u32 };
+        let (core, source_id) = (self.core as u32, self.core as u32);
+        let stall = StallSample { seq, release_ns, late_ns: late, prev_wake_ns, core, source_id };
         if self.stalls.len() < self.stalls.capacity() {
             self.stalls.push(stall);
         } else {

@@ -144,7 +144,10 @@ fn controller(args: &ProcessArgs) -> Result<(), ExitCode> {
             // A new run: whatever an earlier run left in this directory is not this run's.
             FollowedSources::finish(&args.out);
             LiveValues::finish(&args.out);
-            let t0 = rt::now_ns() + cfg.loop_.period_ns();
+            // On a multiple of the period: the sentinels' releases fall between
+            // ([`crate::sentinel::first_release_ns`]).
+            let period = cfg.loop_.period_ns();
+            let t0 = (rt::now_ns() / period + 2) * period;
             RunEpoch::begin(&args.out, &cfg, t0).unwrap_or_else(|e| {
                 eprintln!(
                     "{NAME}: WARNING: writing {RUN_CLOCK_FILE} in {}: {e} — a restarted controller could not resume this run",

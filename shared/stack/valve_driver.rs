@@ -215,7 +215,7 @@ impl ValveDriver {
         self.actuation.record(actuation);
         if actuation > self.deadline_ns {
             self.counters.misses += 1;
-            self.miss_events.push(Outlier { k: c.k, release_ns: c.release_ns, value_ns: actuation });
+            self.miss_events.push(Outlier::new(c.k, c.release_ns, actuation));
         }
         Some(actuation)
     }
@@ -375,7 +375,7 @@ impl ValveDrivers {
             self.actuation.record(a);
             if a > self.deadline_ns {
                 self.misses += 1;
-                self.miss_events.push(Outlier { k: c.k, release_ns: c.release_ns, value_ns: a });
+                self.miss_events.push(Outlier::new(c.k, c.release_ns, a));
             }
         }
         Ok(())

@@ -3,7 +3,7 @@
 
 use std::fmt::Write as _;
 
-use finstack_data::attribution::{Cause, MissEvent};
+use finstack_data::attribution::MissEvent;
 use finstack_data::summary::{DeadlineSection, HardwareSection, RunSummary};
 
 /// A short human-readable tracking table. For a step reference it leads with the steps
@@ -159,46 +159,63 @@ pub fn run_table(summary: &RunSummary) -> String {
     s
 }
 
-/// The deadline proof in one line: `N cycles, M misses, of which S were the stack's own;
-/// each of the other P came with a stall of its core that a higher-priority timer saw
-/// too`, and the skipped periods.
+/// The deadline proof in one line: `N cycles, M misses: U unexplained, P the platform's,
+/// S the stack's (kinds and reasons)`, and the skipped periods. The unexplained count comes
+/// first: it is the figure of merit.
 pub fn deadline_headline(d: &DeadlineSection, cycles: u64) -> String {
-    let others = if d.by_cause.platform == 0 {
-        String::new()
-    } else {
-        format!(
-            "; each of the other {} came with a stall of its core that a higher-priority timer saw too",
-            d.by_cause.platform
-        )
-    };
-    let watched = if d.sentinels.is_empty() { " (no sentinel watched: every miss counts as the stack's)" } else { "" };
+    let b = &d.by_cause;
+    let details = if d.by_detail.is_empty() { String::new() } else { format!(" ({})", details_text(&d.by_detail)) };
+    let watched = if d.sentinels.is_empty() { " (no sentinel watched)" } else { "" };
     format!(
-        "deadline {:.3} ms: {cycles} cycles, {} misses (response {}, actuation {}), of which {} were the stack's own{others}; {} skipped periods in {} skips, {} of them the stack's{watched}",
+        "deadline {:.3} ms: {cycles} cycles, {} misses (response {}, actuation {}): {} unexplained, {} the platform's, {} the stack's{details}; {} skipped periods in {} skips ({} platform, {} stack, {} unexplained){watched}",
         d.deadline_ns as f64 / 1e6,
         d.misses,
         d.response_misses,
         d.actuation_misses,
-        d.by_cause.stack,
+        b.unexplained,
+        b.platform,
+        b.stack,
         d.skipped_periods,
         d.skips_by_cause.total(),
+        d.skips_by_cause.platform,
         d.skips_by_cause.stack,
+        d.skips_by_cause.unexplained,
     )
 }
 
-/// One event as the run table lists it: `k=750 13.60 ms [platform: core 1 stalled 13.6 ms]`.
+/// `platform/preempted 3, stack/compute 1`: counts by kind and reason.
+pub fn details_text(by_detail: &std::collections::BTreeMap<String, u64>) -> String {
+    if by_detail.is_empty() {
+        return "none".to_string();
+    }
+    by_detail.iter().map(|(d, n)| format!("{d} {n}")).collect::<Vec<_>>().join(", ")
+}
+
+/// One event as the run table lists it:
+/// `k=750 13.60 ms [platform/preempted by hog-core1 (812): 13.2 ms platform, 0.1 ms stack]`.
 fn event_text(e: &MissEvent) -> String {
-    let why = match e.cause {
-        Cause::Platform => format!(
-            "platform: core {} stalled {:.1} ms",
+    let ms = |ns: u64| ns as f64 / 1e6;
+    let by = e.by.as_ref().map_or(String::new(), |b| format!(" by {b}"));
+    let stall = if e.core_stall_bound_ns > 0 {
+        format!(
+            "; core {} stalled {:.2}–{:.2} ms",
             e.core.map_or("?".to_string(), |c| c.to_string()),
-            e.core_stall_ns as f64 / 1e6
-        ),
-        Cause::Stack if e.core_stall_ns > 0 => {
-            format!("stack: its core stalled only {:.2} ms", e.core_stall_ns as f64 / 1e6)
-        }
-        Cause::Stack => "stack".to_string(),
+            ms(e.core_stall_ns),
+            ms(e.core_stall_bound_ns)
+        )
+    } else {
+        String::new()
     };
-    format!("k={} {:.2} ms [{why}]", e.k, e.value_ns as f64 / 1e6)
+    let s = &e.shares;
+    format!(
+        "k={} {:.2} ms [{}{by}: {:.2} ms platform, {:.2} ms stack, {:.2} ms unexplained{stall}]",
+        e.k,
+        ms(e.value_ns),
+        e.detail(),
+        ms(s.platform_ns),
+        ms(s.stack_ns),
+        ms(s.unexplained_ns)
+    )
 }
 
 /// The lines `finstack run` prints about the device.

@@ -448,7 +448,7 @@ mod tests {
         round_trip(ValveSample { lower_v: 4.25, upper_v: 0.0, flags: 9, ..Default::default() });
         round_trip(TelemetrySample { k: 42, y_mm: 2.5, r_mm: -1.0, reserved: 0, misses: 3, ..Default::default() });
         round_trip(ParamSample { param: 4, from: 50.0, to: 60.0, ramp_cycles: 20, ..Default::default() });
-        round_trip(StallSample { seq: 1, release_ns: 10, late_ns: 2_000_000, core: 1, source_id: 1 });
+        round_trip(StallSample { seq: 1, release_ns: 10, late_ns: 2_000_000, prev_wake_ns: 5, core: 1, source_id: 1 });
     }
 
     #[test]

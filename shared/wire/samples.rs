@@ -218,7 +218,7 @@ pub struct ValveSample {
 /// field by field, and it keeps the pure model free of wire derives;
 /// [`TelemetrySample::trajectory_row`] is the one place that maps between them.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, serde::Deserialize)]
-#[type_name("finstack.TelemetrySample.v1")]
+#[type_name("finstack.TelemetrySample.v2")]
 #[repr(C)]
 pub struct TelemetrySample {
     /// Cycles run before this one, from 0 (contiguous: a gap is a lost sample).
@@ -269,11 +269,49 @@ pub struct TelemetrySample {
     pub state_source_id: u32,
     /// [`command_flags`].
     pub flags: u32,
+    /// The controller thread's CPU time from wake to publish, ns (saturates; the evidence
+    /// of `finstack_rt::evidence`, the same for every fin of a release).
+    pub cpu_ns: u32,
+    /// Time runnable but not running from wake to publish, ns.
+    pub run_delay_ns: u32,
+    /// Time runnable but not running between the timer's wake-up and the thread running, ns.
+    pub wake_run_delay_ns: u32,
+    /// Voluntary context switches from wake to publish (it slept).
+    pub voluntary_switches: u16,
+    /// Involuntary context switches from wake to publish (the CPU was taken).
+    pub involuntary_switches: u16,
     /// Padding to a multiple of 8 bytes.
     pub reserved: u32,
 }
 
 impl TelemetrySample {
+    /// The cycle's evidence as stored (the lockstep wait is not stored: 0); unmeasured when
+    /// no CPU time was (a cycle always takes some).
+    pub fn evidence(&self) -> finstack_rt::evidence::CycleEvidence {
+        finstack_rt::evidence::CycleEvidence {
+            measured: self.cpu_ns > 0,
+            wake_late_ns: self.wake_ns.saturating_sub(self.release_ns),
+            wake_run_delay_ns: u64::from(self.wake_run_delay_ns),
+            cycle_ns: self.publish_ns.saturating_sub(self.wake_ns),
+            cpu_ns: u64::from(self.cpu_ns),
+            run_delay_ns: u64::from(self.run_delay_ns),
+            voluntary_switches: u64::from(self.voluntary_switches),
+            involuntary_switches: u64::from(self.involuntary_switches),
+            lockstep_wait_ns: 0,
+        }
+    }
+
+    /// Stores the cycle's `evidence` (saturating each figure to its field).
+    pub fn set_evidence(&mut self, e: &finstack_rt::evidence::CycleEvidence) {
+        let ns = |v: u64| u32::try_from(v).unwrap_or(u32::MAX);
+        let n = |v: u64| u16::try_from(v).unwrap_or(u16::MAX);
+        self.cpu_ns = ns(e.cpu_ns);
+        self.run_delay_ns = ns(e.run_delay_ns);
+        self.wake_run_delay_ns = ns(e.wake_run_delay_ns);
+        self.voluntary_switches = n(e.voluntary_switches);
+        self.involuntary_switches = n(e.involuntary_switches);
+    }
+
     /// The trajectory row this telemetry sample records.
     pub fn trajectory_row(&self) -> finstack_model::cycle::TrajectoryRow {
         finstack_model::cycle::TrajectoryRow {
@@ -407,9 +445,12 @@ pub struct ParamSample {
 
 /// `host/<core>/stall`: one stall of a core, seen by its `fin-sentinel` — a wake-up of a
 /// SCHED_FIFO timer loop above every stack process that came later than the threshold. The
-/// core could run nothing of the stack's for at least `late_ns` from `release_ns` on.
+/// core could run nothing of the stack's for at least `late_ns` from `release_ns` on, and the
+/// stall began no earlier than `prev_wake_ns`, the sentinel's previous wake-up: the stall is
+/// `[release_ns, release_ns + late_ns]` for certain, and at most
+/// `[prev_wake_ns, release_ns + late_ns]`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend, Serialize, serde::Deserialize)]
-#[type_name("finstack.StallSample.v1")]
+#[type_name("finstack.StallSample.v2")]
 #[repr(C)]
 pub struct StallSample {
     /// Per-sentinel sequence number, from 0 (contiguous: a gap is a lost sample).
@@ -419,6 +460,10 @@ pub struct StallSample {
     pub release_ns: u64,
     /// How late it woke, ns: the stall lasted at least this long.
     pub late_ns: u64,
+    /// The sentinel's wake-up before this one, CLOCK_MONOTONIC ns (0: none): the stall began
+    /// after it.
+    #[serde(default)]
+    pub prev_wake_ns: u64,
     /// The core.
     pub core: u32,
     /// Producer id: the core again (every sample names its producer; a core has one
@@ -427,9 +472,35 @@ pub struct StallSample {
 }
 
 impl StallSample {
+    /// When the sentinel woke, ending the stall, ns.
+    pub fn end_ns(&self) -> u64 {
+        self.release_ns + self.late_ns
+    }
+
+    /// The earliest the stall can have begun: the previous wake-up (the release when there
+    /// was none).
+    pub fn earliest_start_ns(&self) -> u64 {
+        if self.prev_wake_ns == 0 {
+            self.release_ns
+        } else {
+            self.prev_wake_ns.min(self.release_ns)
+        }
+    }
+
     /// Whether the stall overlaps the interval `[from_ns, to_ns]`.
     pub fn overlaps(&self, from_ns: u64, to_ns: u64) -> bool {
-        self.release_ns <= to_ns && self.release_ns + self.late_ns >= from_ns
+        self.release_ns <= to_ns && self.end_ns() >= from_ns
+    }
+
+    /// How much of `[from_ns, to_ns]` the stall covered for certain, ns.
+    pub fn overlap_ns(&self, from_ns: u64, to_ns: u64) -> u64 {
+        self.end_ns().min(to_ns).saturating_sub(self.release_ns.max(from_ns))
+    }
+
+    /// How much of `[from_ns, to_ns]` the stall can have covered, ns: from the previous
+    /// wake-up on.
+    pub fn overlap_bound_ns(&self, from_ns: u64, to_ns: u64) -> u64 {
+        self.end_ns().min(to_ns).saturating_sub(self.earliest_start_ns().max(from_ns))
     }
 }
 

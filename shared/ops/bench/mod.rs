@@ -339,8 +339,8 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
     Ok(report)
 }
 
-/// The stack's own misses and the platform's over every stack phase (of kind `stack`, or
-/// both variants of a `--compare`), beside the bare timer loop's.
+/// The unexplained misses, the stack's own and the platform's over every stack phase (of
+/// kind `stack`, or both variants of a `--compare`), beside the bare timer loop's.
 fn headline(results: &Results, table: &BTreeMap<String, BTreeMap<String, MeasureFigures>>) -> Option<Headline> {
     if results.stack_cycles == 0 {
         return None;
@@ -352,6 +352,8 @@ fn headline(results: &Results, table: &BTreeMap<String, BTreeMap<String, Measure
     let per_million = |n: u64| n as f64 * 1e6 / results.stack_cycles as f64;
     Some(Headline {
         cycles: results.stack_cycles,
+        unexplained_misses: by.unexplained,
+        unexplained_misses_per_million: per_million(by.unexplained),
         stack_misses: by.stack,
         stack_misses_per_million: per_million(by.stack),
         platform_misses: by.platform,

@@ -11,7 +11,7 @@ use super::schema::{MeasureFigures, PairRatios, Phase};
 use super::{out_err, Bench, BenchError, StackVariant};
 use crate::baseline::{run_timer_baseline, BaselineResult};
 use crate::launcher::{run_stack, RunOptions};
-use finstack_data::attribution::{ByCause, Cause, MissEvent};
+use finstack_data::attribution::{attribute, ByCause, Cause, CoreStalls, MissEvent, PlatformKind, Shares};
 use finstack_data::summary::DeadlineSection;
 use finstack_rt::latency::{read_hist_file, write_hgrm_files, LatencyFigures, LatencyHistogram};
 use finstack_rt::RtReport;
@@ -62,12 +62,10 @@ pub(super) fn baseline_phase(b: &Bench, pair: u32, results: &mut Results) -> Res
         .miss_events
         .iter()
         .map(|o| MissEvent {
-            k: o.k,
-            release_ns: o.release_ns,
-            value_ns: o.value_ns,
             cause: Cause::Platform,
-            core_stall_ns: o.value_ns,
-            core: Some(core),
+            kind: Some(PlatformKind::TimerLate),
+            shares: Shares { platform_ns: o.value_ns, ..Shares::default() },
+            ..attribute(o, b.deadline_ns, &[core], &CoreStalls::default())
         })
         .collect();
     results.phases.push(Phase {
@@ -166,7 +164,7 @@ pub(super) fn stack_phase(
     for (measure, events) in [("response", &deadline.miss_events), ("actuation", &deadline.actuation_miss_events)] {
         let mut by = ByCause::of(events);
         let counted = if measure == "response" { deadline.response_misses } else { deadline.actuation_misses };
-        by.add(Cause::Stack, counted.saturating_sub(by.total()));
+        by.add(Cause::Unexplained, counted.saturating_sub(by.total()));
         if let Some(m) = measures.get_mut(measure) {
             m.by_cause = Some(by);
         }

@@ -188,17 +188,23 @@ pub struct GrowthRow {
     pub compute_added_per_fin_p50_ns: Option<f64>,
 }
 
-/// The headline of `bench.json`: the stack's own misses per million cycles, with what the
-/// machine itself lost beside it.
+/// The headline of `bench.json`: the misses no evidence explains (the figure of merit), the
+/// stack's own and the platform's, per million cycles.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Headline {
     /// Cycles run by the stack phases.
     pub cycles: u64,
+    /// Response and actuation misses no evidence explains.
+    #[serde(default)]
+    pub unexplained_misses: u64,
+    /// … per million cycles.
+    #[serde(default)]
+    pub unexplained_misses_per_million: f64,
     /// Response and actuation misses that were the stack's own.
     pub stack_misses: u64,
     /// … per million cycles.
     pub stack_misses_per_million: f64,
-    /// Misses that came with a stall of their core (the platform's).
+    /// Misses the platform's evidence covers (preempted, stolen, a late timer a sentinel saw).
     pub platform_misses: u64,
     /// … per million cycles.
     pub platform_misses_per_million: f64,

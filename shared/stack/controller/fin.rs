@@ -28,6 +28,8 @@ impl LoopSettings {
 #[derive(Debug)]
 pub(super) struct FinLoop {
     pub(super) id: u32,
+    /// Wall time spent waiting for the lockstep plant's state since the loop last took it.
+    pub(super) lockstep_wait_ns: u64,
     pub(super) settings: LoopSettings,
     /// Its controller, reference, mode and live parameters.
     pub(super) control: FinControl,
@@ -112,6 +114,7 @@ impl FinLoop {
             started_ns: 0,
             last_used_seq: None,
             consecutive_stalls: 0,
+            lockstep_wait_ns: 0,
             switch_unannounced: false,
             sent: false,
             command_seq: 0,
@@ -144,17 +147,20 @@ impl FinLoop {
     /// In lockstep, waits for the state of cycle `k` until `limit_ns`; returns whether it
     /// arrived.
     pub(super) fn wait_for_lockstep_state(&mut self, k: u64, limit_ns: u64) -> Result<bool, IpcError> {
-        let mut waited = false;
+        let mut waited = None;
         while self.newest.is_none_or(|s| s.k < k) {
             let now = now_ns();
             if now >= limit_ns || termination_requested() {
                 break;
             }
-            waited = true;
+            waited.get_or_insert(now);
             self.ports.state.wait(Duration::from_nanos(limit_ns - now))?;
             self.drain_states()?;
         }
-        self.counters.lockstep_waits += u64::from(waited);
+        if let Some(from) = waited {
+            self.counters.lockstep_waits += 1;
+            self.lockstep_wait_ns += now_ns() - from;
+        }
         Ok(self.newest.is_some_and(|s| s.k >= k))
     }
 
@@ -252,7 +258,7 @@ impl FinLoop {
         }
         if missed {
             self.counters.misses += 1;
-            self.miss_events.push(Outlier { k, release_ns: rel.release_ns, value_ns: response });
+            self.miss_events.push(Outlier::new(k, rel.release_ns, response));
         }
         let telemetry = TelemetrySample {
             seq,
@@ -275,7 +281,8 @@ impl FinLoop {
             source_id: CONTROLLER_SOURCE_ID,
             state_source_id: state.map_or(0, |s| s.source_id),
             flags: flags | if missed { command_flags::DEADLINE_MISS } else { 0 },
-            reserved: 0,
+            // the cycle's evidence: the loop's, set when every fin has stepped
+            ..Default::default()
         };
         self.counters.cycles += 1;
         self.k = k + 1;

@@ -30,6 +30,7 @@ use finstack_model::cycle::TrajectoryRow;
 use finstack_model::live::{AppliedChange, LiveError, LiveParam, ParamChange};
 use finstack_model::reference::Reference;
 use finstack_rt::alloc::SystemCalls;
+use finstack_rt::evidence::{CycleEvidence, ThreadClock, ThreadTimes};
 use finstack_rt::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
 use finstack_rt::{now_ns, termination_requested, PeriodicClock, Release, RtReport};
 use finstack_wire::ipc::{Ipc, IpcError, PublisherId, TopicPublisher, TopicSubscriber};

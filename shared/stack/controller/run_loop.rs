@@ -24,6 +24,12 @@ pub struct ControllerLoop {
     pub(super) resumed: Vec<FinResume>,
     /// A resumed run: each fin's live values to take over (`live-params.json`).
     pub(super) resumed_live: Vec<Vec<ParamChange>>,
+    /// The loop thread's own clocks (opened by `start`, on the thread that runs the loop).
+    pub(super) thread_clock: Option<ThreadClock>,
+    /// Those clocks when the last cycle's commands were out.
+    pub(super) last_times: Option<ThreadTimes>,
+    /// Where the last cycle's time went.
+    pub(super) last_evidence: CycleEvidence,
 }
 
 impl ControllerLoop {
@@ -68,6 +74,9 @@ impl ControllerLoop {
             done: false,
             resumed: Vec::new(),
             resumed_live: Vec::new(),
+            thread_clock: None,
+            last_times: None,
+            last_evidence: CycleEvidence::default(),
         }
     }
 
@@ -182,6 +191,7 @@ impl ControllerLoop {
 
     /// Sets the first release t_0.
     pub fn start(&mut self, t0_ns: u64) {
+        self.thread_clock = Some(ThreadClock::for_current_thread());
         self.fins.iter_mut().for_each(|f| f.started_ns = t0_ns);
         self.clock = Some(PeriodicClock::new(t0_ns, self.settings.period_ns));
     }
@@ -194,6 +204,7 @@ impl ControllerLoop {
         if epoch.t0_ns > now {
             return self.start(epoch.t0_ns);
         }
+        self.thread_clock = Some(ThreadClock::for_current_thread());
         let next = epoch.next_index_after(now);
         let started_ns = epoch.t0_ns + next * epoch.period_ns;
         self.clock = Some(PeriodicClock::starting_at(epoch.t0_ns, epoch.period_ns, next));
@@ -276,11 +287,9 @@ impl ControllerLoop {
     /// telemetry, then the loop's measures. `run_cycle` is `wait` + this; the criterion bench
     /// times this alone.
     pub fn run_released(&mut self, rel: Release) -> Result<(), IpcError> {
+        let wake_times = self.thread_clock.as_ref().map(ThreadClock::read);
         // Fault rehearsal: a stall of the stack's own, asked for by `--fault stall:…`.
-        let stall_ns = finstack_rt::take_stall_request_ns();
-        if stall_ns > 0 {
-            finstack_rt::burn_until_ns(now_ns() + stall_ns);
-        }
+        finstack_rt::take_stall_request().carry_out();
         let skipped = self.counters.skipped_periods;
         // The cycle index of this release: the emulated sample index of the first fin in
         // lockstep, the release index in freerun.
@@ -291,10 +300,12 @@ impl ControllerLoop {
         for (fin, step) in self.fins.iter_mut().zip(self.steps.iter_mut()) {
             *step = fin.step(&rel, skipped)?;
         }
+        let evidence = self.take_evidence(&rel, wake_times);
         self.fins.iter_mut().for_each(FinLoop::notify_command);
         let mut last_publish_ns = None;
         for (fin, step) in self.fins.iter_mut().zip(self.steps.iter()) {
-            if let FinStep::Ran { publish_ns, telemetry } = *step {
+            if let FinStep::Ran { publish_ns, mut telemetry } = *step {
+                telemetry.set_evidence(&evidence);
                 fin.send_telemetry(telemetry);
                 last_publish_ns = last_publish_ns.max(Some(publish_ns));
                 if telemetry.state_sample_ns != 0 {
@@ -309,13 +320,30 @@ impl ControllerLoop {
             self.hist.response.record(response);
             if response > self.settings.deadline_ns {
                 self.counters.misses += 1;
-                self.miss_events.push(Outlier { k: cycle_k, release_ns: rel.release_ns, value_ns: response });
+                self.miss_events.push(Outlier::new(cycle_k, rel.release_ns, response).with_evidence(evidence));
             }
             self.counters.cycles += 1;
         }
         self.done = self.fins.iter().all(|f| f.done);
         self.finish_cycle(cycle_k, &rel);
         Ok(())
+    }
+
+    /// Where this cycle's time went, from the thread's clocks at the wake-up (`wake`) and
+    /// now, with every command out; the lockstep waits of every fin. Unmeasured without a
+    /// thread clock (a loop not started: the criterion bench).
+    fn take_evidence(&mut self, rel: &Release, wake: Option<ThreadTimes>) -> CycleEvidence {
+        let lockstep_wait_ns = self.fins.iter_mut().map(|f| std::mem::take(&mut f.lockstep_wait_ns)).sum();
+        let (Some(clock), Some(wake)) = (self.thread_clock.as_ref(), wake) else {
+            return CycleEvidence::default();
+        };
+        let publish = clock.read();
+        let mut e = CycleEvidence::between(rel.release_ns, self.last_times.as_ref(), &wake, &publish);
+        e.wake_late_ns = rel.wake_ns.saturating_sub(rel.release_ns);
+        e.lockstep_wait_ns = lockstep_wait_ns;
+        self.last_times = Some(publish);
+        self.last_evidence = e;
+        e
     }
 
     /// Ends the cycle `k` released at `rel`: the next release is the first still to come;
@@ -325,7 +353,8 @@ impl ControllerLoop {
         let skipped = self.clock.as_mut().expect("started").finish(end_ns);
         if skipped > 0 {
             self.counters.skipped_periods += skipped;
-            self.skip_events.push(Outlier { k, release_ns: rel.release_ns, value_ns: end_ns - rel.release_ns });
+            self.skip_events
+                .push(Outlier::new(k, rel.release_ns, end_ns - rel.release_ns).with_evidence(self.last_evidence));
         }
     }
 

@@ -277,8 +277,10 @@ fn deadline_html(run: &RunData) -> String {
         ("misses", d.misses.to_string()),
         ("… by response (controller)", d.response_misses.to_string()),
         ("… by actuation (valve driver)", d.actuation_misses.to_string()),
+        ("… the platform's", d.by_cause.platform.to_string()),
         ("… the stack's own", d.by_cause.stack.to_string()),
-        ("… the platform's (its core stalled too)", d.by_cause.platform.to_string()),
+        ("… unexplained", d.by_cause.unexplained.to_string()),
+        ("… by kind and reason", crate::summary_text::details_text(&d.by_detail)),
         ("skipped periods", d.skipped_periods.to_string()),
     ];
     let mut s = format!(

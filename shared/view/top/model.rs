@@ -264,8 +264,8 @@ impl FinView {
         (n > 0).then(|| sum / f64::from(n))
     }
 
-    /// The response misses received since `top` started, by cause (the platform's when the
-    /// sentinel of the controller's core saw a stall as long, [`finstack_data::attribution`]).
+    /// The response misses received since `top` started, by cause, from each cycle's own
+    /// evidence and the sentinel's stalls ([`finstack_data::attribution`]).
     pub fn seen_misses(&self) -> ByCause {
         self.seen_misses
     }
@@ -371,7 +371,7 @@ impl TopState {
         let cause = (sample.flags & command_flags::DEADLINE_MISS != 0).then(|| {
             let stalls = CoreStalls::from_samples(self.stalls.iter().copied());
             let response = sample.publish_ns.saturating_sub(sample.release_ns);
-            let miss = Outlier { k: sample.k, release_ns: sample.release_ns, value_ns: response };
+            let miss = Outlier::new(sample.k, sample.release_ns, response).with_evidence(sample.evidence());
             attribute(&miss, self.deadline_ns, &[self.controller_core], &stalls).cause
         });
         let Some(fin) = self.fins.iter_mut().find(|f| f.fin_id == fin_id) else { return false };

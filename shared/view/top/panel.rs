@@ -85,7 +85,7 @@ fn counters_line(fin: &FinView) -> String {
     let causes = if seen.total() == 0 {
         String::new()
     } else {
-        format!(" (seen: {} stack, {} platform)", seen.stack, seen.platform)
+        format!(" (seen: {} platform, {} stack, {} unexplained)", seen.platform, seen.stack, seen.unexplained)
     };
     format!(
         "cycles {}  recv {}  lost {}  {:.1} Hz  misses {misses}{causes}  skipped {skipped}  state src {state_src}{swaps}{}",
