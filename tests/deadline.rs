@@ -1,16 +1,18 @@
-//! The deadline proof with ground truth: misses whose cause is known in advance, and the
-//! sentinels' attribution of them.
+//! The deadline proof with ground truth: misses whose cause is known in advance, and their
+//! attribution ([`finstack::data::attribution`]) by the controller's own clocks, the
+//! sentinels and the kernel trace (`--trace`, root and tracefs).
 //!
-//! - `hog:core<N>` takes the controller's core with a SCHED_FIFO spinner at the sentinels'
-//!   priority: the platform's by construction, so every miss it causes must say `platform`;
-//! - `stall:controller` makes the controller burn inside one cycle while its core is free:
-//!   the stack's own, so every miss it causes must say `stack`.
+//! - `hog:core<N>…:fifo90` takes the controller's core with a SCHED_FIFO spinner between
+//!   the controller (80) and the sentinel (99): the platform's, preempted, by `hog-core<N>`;
+//! - `hog:core<N>` at the sentinels' priority: the platform's;
+//! - `stall:controller…:sleep` makes the controller sleep inside one cycle: the stack's, blocked;
+//! - `stall:controller` makes it burn inside one cycle: the stack's, compute.
 //!
-//! The tests assert causes, counts and files, never a latency.
+//! Each test asserts causes, counts and files, never a latency. Each classifier was broken by
+//! hand once (see the README's "Deadline proof") to see these fail.
 
 use std::path::Path;
 
-use finstack::data::attribution::Cause;
 use finstack::{Config, RunSummary};
 
 mod common;
@@ -24,8 +26,17 @@ fn freerun_cfg(dir: &Path, name: &str, duration_s: f64) -> (std::path::PathBuf, 
 }
 
 fn run(cfg: &Path, out: &Path, pfx: &str, faults: &[&str]) -> RunSummary {
-    let mut cmd = finstack(&["run", "--quiet", "--no-report", "--ipc-prefix", pfx, "--config"]);
-    cmd.arg(cfg).arg("--out").arg(out);
+    run_with(cfg, out, pfx, faults, &[])
+}
+
+/// [`run`] with `--trace`.
+fn run_traced(cfg: &Path, out: &Path, pfx: &str, faults: &[&str]) -> RunSummary {
+    run_with(cfg, out, pfx, faults, &["--trace"])
+}
+
+fn run_with(cfg: &Path, out: &Path, pfx: &str, faults: &[&str], extra: &[&str]) -> RunSummary {
+    let mut cmd = finstack(&["run", "--quiet", "--no-report", "--ipc-prefix", pfx]);
+    cmd.args(extra).arg("--config").arg(cfg).arg("--out").arg(out);
     for f in faults {
         cmd.args(["--fault", f]);
     }
@@ -33,64 +44,164 @@ fn run(cfg: &Path, out: &Path, pfx: &str, faults: &[&str]) -> RunSummary {
     RunSummary::read(&out.join("summary.json")).unwrap()
 }
 
+/// The attributed misses and skips inside fault `i`'s window: `(detail, count)` each, and
+/// the preemptors the trace named.
+fn in_window(summary: &RunSummary, i: usize) -> (Vec<(String, u64)>, Vec<String>) {
+    let r = &summary.faults.as_ref().expect("a faults section").injected[i];
+    (r.details.iter().map(|(d, n)| (d.clone(), *n)).collect(), r.by.clone())
+}
+
 #[test]
-fn a_hog_of_the_core_is_the_platform_s_and_a_stall_of_the_controller_the_stack_s() {
+fn each_known_cause_is_attributed_as_it_was_caused() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
-    let (cfg_path, cfg) = freerun_cfg(dir.path(), "groundtruth", 6.0);
+    let (cfg_path, cfg) = freerun_cfg(dir.path(), "groundtruth", 6.5);
     let out = dir.path().join("run");
-    let hog = format!("hog:core{}@2+60ms", cfg.rt.controller_core);
-    let summary = run(&cfg_path, &out, &prefix("gt"), &[&hog, "stall:controller@4+40ms"]);
-    let d = summary.deadline.as_ref().expect("a run has a deadline section");
-    let f = summary.faults.as_ref().unwrap();
-
-    // each fault caused misses, and each was classified as its ground truth says
-    let [hog_r, stall_r] = &f.injected[..] else { panic!("two injected faults: {:?}", f.injected) };
-    let hog_causes = hog_r.causes.expect("a hog is classified");
-    assert!(hog_causes.platform >= 1, "the 60 ms hog caused a miss: {hog_r:?}");
-    assert_eq!(hog_causes.stack, 0, "every miss of the hog is the platform's: {hog_r:?}\n{d:#?}");
-    let stall_causes = stall_r.causes.expect("a stall is classified");
-    assert!(stall_causes.stack >= 1, "the 40 ms stall caused a miss: {stall_r:?}");
-    assert_eq!(stall_causes.platform, 0, "every miss of the stall is the stack's: {stall_r:?}\n{d:#?}");
-
-    // every miss is attributed, and the causes add up
-    assert_eq!(d.by_cause.total(), d.misses, "by_cause adds up to misses");
-    assert_eq!(d.miss_events.len() as u64, d.response_misses);
-    for e in d.miss_events.iter().chain(&d.actuation_miss_events) {
-        if e.cause == Cause::Platform {
+    let core = cfg.rt.controller_core;
+    let faults = [
+        format!("hog:core{core}@1.5+40ms:fifo90"),
+        "stall:controller@2.5+40ms:sleep".to_string(),
+        "stall:controller@3.5+40ms".to_string(),
+        format!("hog:core{core}@4.5+60ms"),
+    ];
+    let refs: Vec<&str> = faults.iter().map(String::as_str).collect();
+    let summary = run_traced(&cfg_path, &out, &prefix("gt"), &refs);
+    let tracer = json(&out.join("tracer.json"));
+    assert_eq!(tracer["available"], true, "this machine traces (root, tracefs): {tracer}");
+    let hog_name = format!("hog-core{core}");
+    let expected = [
+        ("platform/preempted", Some(hog_name.as_str())),
+        ("stack/blocked", None),
+        ("stack/compute", None),
+        ("platform/preempted", Some(hog_name.as_str())),
+    ];
+    for (i, (detail, by)) in expected.iter().enumerate() {
+        let (seen, who) = in_window(&summary, i);
+        assert!(!seen.is_empty(), "{}: the fault caused a miss", faults[i]);
+        for (d, _) in &seen {
+            assert_eq!(d, detail, "{}: every miss in its window: {seen:?}", faults[i]);
+        }
+        if let Some(name) = by {
             assert!(
-                e.core_stall_ns >= e.overrun_ns(d.deadline_ns),
-                "a platform miss has a stall >= its overrun: {e:?}"
+                !who.is_empty() && who.iter().all(|w| w.starts_with(name)),
+                "{}: the preemptor is named: {who:?}",
+                faults[i]
             );
         }
     }
-    // the platform's evidence: the sentinel of the hogged core saw the hog
-    let watched: Vec<u32> = d.sentinels.iter().map(|w| w.core).collect();
-    let cores: Vec<u32> = cfg.rt.stack_cores().iter().map(|&c| c as u32).collect();
-    assert_eq!(watched, cores, "a sentinel on every core the stack uses");
-    let hogged = d.sentinels.iter().find(|w| w.core == cfg.rt.controller_core as u32).unwrap();
-    assert!(hogged.longest_stall_ns >= 40_000_000, "the sentinel saw the 60 ms hog: {hogged:?}");
-    assert!(d.sentinels.iter().all(|w| w.source == "report" && w.wakes > 0));
-    assert_eq!(d.steal_ns_by_core.len(), cores.len(), "steal time per core: {:?}", d.steal_ns_by_core);
+    // one miss file per miss the tracer saw, each with a verdict line
+    let d = summary.deadline.as_ref().unwrap();
+    assert_eq!(tracer["misses_written"].as_u64(), tracer["misses_seen"].as_u64());
+    for e in &d.miss_events {
+        let text = std::fs::read_to_string(out.join("misses").join(format!("k{}.txt", e.k)))
+            .unwrap_or_else(|err| panic!("misses/k{}.txt: {err}", e.k));
+        assert!(text.lines().any(|l| l.starts_with("verdict: ")), "k{}: {text}", e.k);
+        assert_eq!(e.verdict.as_deref(), text.lines().find_map(|l| l.strip_prefix("verdict: ")));
+    }
+    // the run table shows the kinds and reasons
+    let table = finstack::view::summary_text::run_table(&summary);
+    assert!(table.contains("[platform/preempted by hog-core") && table.contains("[stack/blocked"), "{table}");
+    // summary.json names the platform's settings of the controller's core
+    let settings = summary.platform.as_ref().and_then(|p| p.settings.as_ref()).expect("platform.settings");
+    assert_eq!(settings.controller_core, core);
+    let irqs: Vec<u32> = std::fs::read_dir("/proc/irq")
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().to_str()?.parse().ok())
+        .filter(|irq| {
+            std::fs::read_to_string(format!("/proc/irq/{irq}/smp_affinity_list"))
+                .is_ok_and(|l| finstack::rt::platform::cpu_list_contains(&l, core))
+        })
+        .collect();
+    let named: Vec<u32> = settings.irqs_on_controller_core.iter().map(|i| i.irq).collect();
+    assert!(named.iter().all(|i| irqs.contains(i)), "named {named:?}, allowed on core {core}: {irqs:?}");
+    assert!(!named.is_empty() || irqs.is_empty(), "the IRQs allowed on core {core} are named: {irqs:?}");
+}
 
-    // summary.json carries the keys by name
-    let raw = json(&out.join("summary.json"));
-    for key in ["miss_events", "actuation_miss_events", "skip_events"] {
-        for e in raw["deadline"][key].as_array().unwrap() {
-            assert!(e["cause"] == "platform" || e["cause"] == "stack", "{key}: {e}");
-            assert!(e["core_stall_ns"].is_u64(), "{key}: {e}");
+#[test]
+fn short_stalls_at_1_khz_are_the_platform_s_not_the_stack_s() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_cfg(
+        dir.path(),
+        "short",
+        "[loop]\nduration_s = 5.0\nperiod_s = 0.001\n[plant]\nmode = \"freerun\"\nrate_hz = 1000.0\n",
+    );
+    let cfg = Config::load(Some(&path)).unwrap();
+    let out = dir.path().join("run");
+    // six 1.6 ms hogs above the sentinel's priority: each starts at a random phase of the
+    // 1 ms period, and misses the next deadline unless it began in the first 0.35 ms of a cycle
+    let faults: Vec<String> =
+        (0..6).map(|i| format!("hog:core{}@{}+1.6ms", cfg.rt.controller_core, 1.0 + 0.5 * i as f64)).collect();
+    let refs: Vec<&str> = faults.iter().map(String::as_str).collect();
+    let summary = run(&path, &out, &prefix("sh"), &refs);
+    let mut seen = Vec::new();
+    for i in 0..faults.len() {
+        seen.extend(in_window(&summary, i).0);
+    }
+    assert!(!seen.is_empty(), "a short hog caused a miss");
+    assert!(
+        seen.iter().all(|(d, _)| d.starts_with("platform/")),
+        "every miss of a short hog is the platform's: {seen:?}"
+    );
+}
+
+#[test]
+fn no_process_of_the_stack_but_the_controller_and_its_sentinel_runs_on_the_controller_s_core() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let (cfg_path, cfg) = freerun_cfg(dir.path(), "offcore", 6.0);
+    let out = dir.path().join("run");
+    let mut cmd = finstack(&["run", "--quiet", "--no-report", "--trace", "--ipc-prefix", &prefix("oc"), "--config"]);
+    cmd.arg(&cfg_path).arg("--out").arg(&out);
+    let mut launcher = cmd.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    // once every process is up: the controller's report of readiness is its first telemetry
+    std::thread::sleep(std::time::Duration::from_secs(3));
+    let tree = process_tree(launcher.id());
+    let core = cfg.rt.controller_core;
+    let mut on_core = Vec::new();
+    let mut names = std::collections::BTreeSet::new();
+    for pid in &tree {
+        for task in std::fs::read_dir(format!("/proc/{pid}/task")).into_iter().flatten().flatten() {
+            let base = task.path();
+            let Ok(status) = std::fs::read_to_string(base.join("status")) else { continue };
+            let field = |k: &str| status.lines().find_map(|l| l.strip_prefix(k)).unwrap_or("").trim().to_string();
+            let (name, allowed) = (field("Name:"), field("Cpus_allowed_list:"));
+            names.insert(name.clone());
+            if finstack::rt::platform::cpu_list_contains(&allowed, core) {
+                on_core.push(name);
+            }
         }
     }
-    assert_eq!(
-        raw["deadline"]["by_cause"]["platform"].as_u64().unwrap()
-            + raw["deadline"]["by_cause"]["stack"].as_u64().unwrap(),
-        raw["deadline"]["misses"].as_u64().unwrap()
-    );
-    // the run table shows the causes
-    let table = finstack::view::summary_text::run_table(&summary);
-    // (a stack miss says "[stack]", or "[stack: its core stalled only …]" when the noisy host
-    // stalled the core a little at the same time)
-    assert!(table.contains("[platform: core") && table.contains("[stack"), "{table}");
+    assert!(launcher.wait().unwrap().success());
+    for expected in ["finstack", "fin-logger", "fin-tracer", "fin-plant", "fin-valve", "fin-controller", "fin-sentinel"]
+    {
+        assert!(names.contains(expected), "{expected} was running: {names:?}");
+    }
+    // the controller's loop and its sentinel (the controller's file-writing thread,
+    // fin-ctl-state, is on the I/O core)
+    on_core.sort();
+    on_core.dedup();
+    assert_eq!(on_core, ["fin-controller", "fin-sentinel"], "threads allowed on core {core}");
+}
+
+/// The pids of `root` and every process below it.
+fn process_tree(root: u32) -> Vec<u32> {
+    let mut tree = vec![root];
+    let mut i = 0;
+    while i < tree.len() {
+        let parent = tree[i];
+        for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+            let Some(pid) = entry.file_name().to_str().and_then(|p| p.parse::<u32>().ok()) else { continue };
+            let ppid = std::fs::read_to_string(format!("/proc/{pid}/stat"))
+                .ok()
+                .and_then(|s| s.rsplit_once(") ").and_then(|(_, rest)| rest.split(' ').nth(1)?.parse::<u32>().ok()));
+            if ppid == Some(parent) && !tree.contains(&pid) {
+                tree.push(pid);
+            }
+        }
+        i += 1;
+    }
+    tree
 }
 
 #[test]
@@ -147,7 +258,7 @@ fn the_sentinels_stalls_reach_the_recording_and_their_histograms_standard_reader
 }
 
 #[test]
-fn without_sentinels_every_miss_is_the_stack_s() {
+fn without_sentinels_the_controller_s_own_clocks_still_show_a_preemption() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
     let path = write_cfg(
@@ -159,12 +270,14 @@ fn without_sentinels_every_miss_is_the_stack_s() {
     let out = dir.path().join("run");
     let hog = format!("hog:core{}@1+50ms", cfg.rt.controller_core);
     let summary = run(&path, &out, &prefix("nw"), &[&hog]);
-    let d = summary.deadline.unwrap();
+    let d = summary.deadline.as_ref().unwrap();
     assert!(d.sentinels.is_empty());
     assert!(!out.join(format!("sentinel-{}.json", cfg.rt.controller_core)).exists());
-    assert!(d.misses >= 1, "the hog caused a miss");
-    assert_eq!(d.by_cause.platform, 0, "nothing can show a miss to be the platform's: {d:#?}");
-    assert_eq!(d.by_cause.stack, d.misses);
+    let (seen, _) = in_window(&summary, 0);
+    assert!(!seen.is_empty(), "the hog caused a miss");
+    assert!(seen.iter().all(|(d, _)| d == "platform/preempted"), "{seen:?}");
+    // the actuation misses have no clocks of their own: they take the response's cause
+    assert_eq!(d.actuation_miss_events.len() as u64, d.actuation_misses);
 }
 
 #[test]

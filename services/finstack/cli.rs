@@ -93,6 +93,11 @@ enum Cmd {
         /// `finstack swap --to <hardware.source_id>`). `hardware` and `both` run freerun.
         #[arg(long, value_enum, default_value_t = finstack::ops::launcher::PlantSource::Emulator)]
         plant: finstack::ops::launcher::PlantSource,
+        /// Record the kernel's trace of every miss (`[trace] enabled`; root and tracefs):
+        /// `fin-tracer` writes `misses/k<k>.txt` with a verdict, and the verdicts feed each
+        /// miss's cause. Without tracefs it says so and the run goes on.
+        #[arg(long)]
+        trace: bool,
         #[command(flatten)]
         bridge: finstack::stack::bridge::RunBridgeArgs,
         #[command(flatten)]
@@ -461,10 +466,12 @@ pub fn main() -> ExitCode {
             faults,
             keep_going,
             plant,
+            trace,
             bridge,
             foxglove,
         } => {
-            load_fins(&cfg, fins).and_then(|cfg| {
+            load_fins(&cfg, fins).and_then(|mut cfg| {
+                cfg.trace.enabled |= trace;
                 let runs = |process: &str| match process {
                     "fin-hw" => plant.has_hardware(),
                     "fin-plant" => plant.has_emulator(),

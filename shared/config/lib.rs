@@ -39,7 +39,7 @@ pub use live::{parse_assignment, ScheduleEntry};
 pub use reference_file::{ReferenceTable, TableColumns};
 pub use sections::{
     ControllerConfig, FinConfig, FinsConfig, IpcConfig, LoopConfig, PlantConfig, PlantMode, RecordingConfig,
-    RecordingEncoding, ReferenceConfig, RtConfig, SentinelConfig, ValveConfig, MAX_FINS,
+    RecordingEncoding, ReferenceConfig, RtConfig, SentinelConfig, TraceConfig, ValveConfig, MAX_FINS,
 };
 use validator::Validator;
 
@@ -83,6 +83,8 @@ pub struct Config {
     pub rt: RtConfig,
     /// The per-core stall sentinels that attribute each deadline miss.
     pub sentinel: SentinelConfig,
+    /// The kernel trace of each miss.
+    pub trace: TraceConfig,
     /// How the logger writes the recording.
     pub recording: RecordingConfig,
     /// The hardware driver (`fin-hw`) and its device.
@@ -106,6 +108,7 @@ impl Default for Config {
             ipc: IpcConfig::default(),
             rt: RtConfig::default(),
             sentinel: SentinelConfig::default(),
+            trace: TraceConfig::default(),
             recording: RecordingConfig::default(),
             hardware: HardwareConfig::default(),
             schedule: Vec::new(),

@@ -466,6 +466,15 @@ impl RecordingConfig {
     }
 }
 
+/// `[trace]`: the kernel's record of each miss (`fin-tracer`, [`finstack run --trace`]).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TraceConfig {
+    /// Start `fin-tracer` with the stack (root and tracefs; without them it says so and the
+    /// run goes on).
+    pub enabled: bool,
+}
+
 /// `[sentinel]`: one small process per core the stack uses, SCHED_FIFO above every stack
 /// process, waking at `rate_hz` on an absolute-time clock and recording each wake-up later
 /// than `threshold_us`: a stall of its core that the stack saw at the same moment.

@@ -423,15 +423,20 @@ pub struct TraceHolder {
 }
 
 /// Refines `event` with the trace's `verdict` on its window: a preemption by a process of the
-/// stack's own becomes the stack's (`own_process`); another names its preemptor; interrupt
+/// stack's own that covers the overrun becomes the stack's (`own_process`); a preemption names
+/// its preemptor when it held the core for at least half the preempted time; interrupt
 /// time that covers the overrun, charged to the thread's CPU time (this kernel accounts
 /// interrupts to the task they interrupt), makes a compute miss the platform's (`interrupts`).
 pub fn apply_verdict(event: &mut MissEvent, limit_ns: u64, verdict: &TraceVerdict) {
     event.verdict = Some(verdict.verdict.clone());
     let overrun = event.overrun_ns(limit_ns);
     if let Some(h) = &verdict.holder {
-        event.by = Some(format!("{} ({})", h.comm, h.pid));
         let preempted = event.kind == Some(PlatformKind::Preempted) || event.cause == Cause::Unexplained;
+        let e = &event.evidence;
+        let preempted_ns = if e.measured { e.wake_run_delay_ns + e.run_delay_ns } else { overrun };
+        if preempted && h.ns >= preempted_ns / 2 {
+            event.by = Some(format!("{} ({})", h.comm, h.pid));
+        }
         if h.own && preempted && h.ns >= overrun {
             event.cause = Cause::Stack;
             event.kind = None;

@@ -407,6 +407,12 @@ pub struct FaultReaction {
     /// A hog or stall: the misses and skips in its window, by cause.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub causes: Option<ByCause>,
+    /// … by `platform/<kind>`, `stack/<reason>` and `unexplained`.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub details: BTreeMap<String, u64>,
+    /// … and who held the core, as the kernel trace named them.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub by: Vec<String>,
 }
 
 /// The `hardware` section of `summary.json`: the hardware drivers `fin-hw` and their devices,

@@ -291,6 +291,8 @@ pub fn analyse(
                     latency_ms: None,
                     cycles: None,
                     causes: Some(ByCause::default()),
+                    details: BTreeMap::new(),
+                    by: Vec::new(),
                 };
             }
             let (observed, seen, missing) = match (fault.action, fault.process) {
@@ -336,6 +338,8 @@ pub fn analyse(
                         latency_ms: None,
                         cycles: None,
                         causes: None,
+                        details: BTreeMap::new(),
+                        by: Vec::new(),
                     };
                 }
                 (FaultAction::Restart, "fin-controller") => (
@@ -356,6 +360,8 @@ pub fn analyse(
                         latency_ms: None,
                         cycles: None,
                         causes: None,
+                        details: BTreeMap::new(),
+                        by: Vec::new(),
                     };
                 }
             };
@@ -365,6 +371,8 @@ pub fn analyse(
                 latency_ms: observed.map(|(t, _)| ms(t0, t)),
                 cycles: observed.and_then(|(_, k)| k),
                 causes: None,
+                details: BTreeMap::new(),
+                by: Vec::new(),
             }
         })
         .collect()
@@ -387,6 +395,10 @@ pub fn classify_stalls(reactions: &mut [FaultReaction], events: &[FaultEvent], d
         let mut by = ByCause::default();
         hit.iter().for_each(|m| by.add(m.cause, 1));
         r.causes = Some(by);
+        r.details = finstack_data::attribution::by_detail(hit.iter().copied());
+        r.by = hit.iter().filter_map(|m| m.by.clone()).collect();
+        r.by.sort();
+        r.by.dedup();
         if let Some(first) = hit.iter().min_by_key(|m| m.release_ns) {
             r.latency_ms = Some(ms(from, first.release_ns + first.value_ns));
             r.reaction = format!(

@@ -237,6 +237,9 @@ impl Launch<'_> {
                 procs.push(self.start_one_with(Role::Sentinel, None, &["--core".to_string(), core.to_string()])?);
             }
         }
+        if cfg.trace.enabled {
+            procs.push(self.start_one(Role::Tracer)?);
+        }
         if self.opts.bridge.is_some() {
             procs.push(self.start_one(Role::Bridge)?);
         }
@@ -377,7 +380,7 @@ impl Launch<'_> {
                 // controlled to the end of the run. The summary lists the loss.
                 eprintln!("finstack: fin-logger exited ({status}); the stack runs on without a recording");
                 p.planned_exit = true;
-            } else if p.name == "fin-bridge" || p.name == "fin-foxglove" {
+            } else if p.name == "fin-bridge" || p.name == "fin-foxglove" || p.name == "fin-tracer" {
                 // Only remote viewers or the live view lose their feed; the loop never waits on them.
                 eprintln!("finstack: {} exited ({status}); the stack runs on without it", p.name);
                 p.planned_exit = true;
@@ -522,6 +525,7 @@ fn stop_all(procs: &mut [Proc]) {
         "fin-bridge",
         "fin-foxglove",
         "fin-sentinel",
+        "fin-tracer",
     ] {
         for p in procs.iter_mut().filter(|p| p.name == name) {
             if let Stopped::Killed(_) = child::stop(&mut p.child, Target::Process, STOP_TIMEOUT) {

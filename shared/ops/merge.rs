@@ -10,7 +10,9 @@ use std::path::{Path, PathBuf};
 use crate::faults::{Fault, FaultAction, FaultEvent};
 use crate::run_error::{output_err, RunError};
 use finstack_config::Config;
-use finstack_data::attribution::{attribute, attribute_all, by_detail, ByCause, Cause, CoreStalls, MissEvent};
+use finstack_data::attribution::{
+    apply_verdict, attribute, attribute_all, by_detail, ByCause, Cause, CoreStalls, MissEvent,
+};
 use finstack_data::recording::{segment_file, RecordedMessage};
 use finstack_data::summary::{
     worst_tracking, DeadlineSection, FaultSection, FinSummary, HardwareSection, LiveChange, PlatformSection,
@@ -288,6 +290,7 @@ fn sentinel_stalls(
 fn attributed_deadline(
     cfg: &Config,
     sentinel_reports: &BTreeMap<usize, SentinelReport>,
+    tracer: Option<&finstack_stack::tracer::TracerReport>,
     controller: &ControllerReport,
     valve: &ValveReport,
     recording: &[RecordedMessage],
@@ -297,7 +300,17 @@ fn attributed_deadline(
     let (stalls, sentinels) = sentinel_stalls(sentinel_reports, &cfg.rt.stack_cores(), recording);
     let deadline_ns = controller.deadline_ns;
     let period_ns = cfg.loop_.period_ns();
-    let miss_events = attribute_all(&controller.miss_events, deadline_ns, &[controller_core], &stalls);
+    let mut miss_events = attribute_all(&controller.miss_events, deadline_ns, &[controller_core], &stalls);
+    let mut skip_events = attribute_all(&controller.skip_events, period_ns, &[controller_core], &stalls);
+    // the kernel trace's verdict on each miss window (`finstack run --trace`)
+    for v in tracer.map_or(&[][..], |t| t.verdicts.as_slice()) {
+        for e in miss_events.iter_mut().filter(|e| e.k == v.k) {
+            apply_verdict(e, deadline_ns, v);
+        }
+        for e in skip_events.iter_mut().filter(|e| e.k == v.k) {
+            apply_verdict(e, period_ns, v);
+        }
+    }
     // A late command makes a late actuation: an actuation miss of a cycle whose response
     // missed takes that miss's cause; the others have only the sentinels' evidence.
     let actuation_miss_events: Vec<MissEvent> = valve
@@ -311,7 +324,6 @@ fn attributed_deadline(
             e
         })
         .collect();
-    let skip_events = attribute_all(&controller.skip_events, period_ns, &[controller_core], &stalls);
     let misses = controller.counters.misses + valve.counters.misses;
     let mut by_cause = ByCause::of(&miss_events);
     by_cause.merge(&ByCause::of(&actuation_miss_events));
@@ -564,7 +576,8 @@ fn merge_in(
         }
     }
     let sentinel_reports = read_sentinel_reports(sentinel_dir, &cfg.rt.stack_cores());
-    let deadline = attributed_deadline(cfg, &sentinel_reports, &controller, &valve, &recording);
+    let tracer = finstack_stack::tracer::TracerReport::read(sentinel_dir);
+    let deadline = attributed_deadline(cfg, &sentinel_reports, tracer.as_ref(), &controller, &valve, &recording);
     let tail = unrecorded_tail(&segments, &per_topic, events, &controller, &valve, plant.as_ref());
     for (topic, n) in &tail {
         per_topic.entry(topic.clone()).or_default().1 += n;

@@ -14,4 +14,5 @@ pub mod plant;
 pub mod process;
 pub mod sentinel;
 pub mod service;
+pub mod tracer;
 pub mod valve_driver;

@@ -128,6 +128,9 @@ pub enum Role {
     /// `fin-foxglove`: the live view's WebSocket server, `[rt] io_core`, SCHED_OTHER
     /// (`finstack run --foxglove`); never on the controller's core.
     Foxglove,
+    /// `fin-tracer`: the kernel trace of each miss, `[rt] io_core`, SCHED_OTHER
+    /// (`finstack run --trace`, [`crate::tracer`]).
+    Tracer,
 }
 
 impl Role {
@@ -146,6 +149,7 @@ impl Role {
             Role::Hardware => "fin-hw",
             Role::Bridge => "fin-bridge",
             Role::Foxglove => "fin-foxglove",
+            Role::Tracer => "fin-tracer",
         }
     }
 
@@ -160,6 +164,7 @@ impl Role {
             Role::Hardware => "hardware",
             Role::Bridge => "bridge",
             Role::Foxglove => "foxglove",
+            Role::Tracer => "tracer",
         }
     }
 
@@ -167,7 +172,7 @@ impl Role {
     pub fn from_process_name(name: &str) -> Option<Role> {
         Self::START_ORDER
             .into_iter()
-            .chain([Role::Hardware, Role::Bridge, Role::Foxglove])
+            .chain([Role::Hardware, Role::Bridge, Role::Foxglove, Role::Tracer])
             .find(|r| r.process_name() == name)
     }
 
@@ -184,7 +189,7 @@ impl Role {
             Role::Sentinel => crate::sentinel::rt_request(cfg, rt.controller_core),
             // Ordinary processes: no FIFO, no memory lock (Zenoh's and the WebSocket server's
             // runtimes map as they go).
-            Role::Bridge | Role::Foxglove => {
+            Role::Bridge | Role::Foxglove | Role::Tracer => {
                 RtRequest { lock_memory: false, prefault_stack_bytes: 0, ..rt_request(cfg, rt.io_core, None) }
             }
         }

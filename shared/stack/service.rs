@@ -63,6 +63,7 @@ pub fn run(role: Role, args: &ProcessArgs, extra: RoleArgs) -> ExitCode {
         Role::Hardware => hardware(args),
         Role::Bridge => bridge(args, &crate::bridge::BridgeArgs::default()),
         Role::Foxglove => foxglove(args, &crate::foxglove::FoxgloveArgs::default()),
+        Role::Tracer => tracer(args),
     };
     result.err().unwrap_or(ExitCode::SUCCESS)
 }
@@ -232,6 +233,32 @@ fn sentinel(args: &ProcessArgs, core: Option<usize>) -> Result<(), ExitCode> {
     let hist_name = format!("sentinel-{core}");
     let written = process::write_report(&args.out, &crate::sentinel::report_file(core), &report)
         .and(latency::write_hgrm_files(&args.out, &[(hist_name.as_str(), sentinel.wake().clone())]));
+    finish(NAME, args, written, Ok(()))
+}
+
+/// `fin-tracer`: without root or tracefs it says why, in `tracer.json` and on stderr, and
+/// waits for the stop like a tracer would (the stack runs on without a trace).
+fn tracer(args: &ProcessArgs) -> Result<(), ExitCode> {
+    const NAME: &str = "fin-tracer";
+    let fail = |e: &dyn std::fmt::Display| process::fail(NAME, e);
+    let Started { cfg, rt: _rt_report, guard: _rt_guard } = process::start(NAME, args, Role::Tracer)?;
+    let ipc = Ipc::open(&cfg.ipc.prefix, NAME, cfg.fin.id).map_err(|e| fail(&e))?;
+    let report = match crate::tracer::Tracer::start(&cfg, &ipc, &args.out) {
+        Ok(mut tracer) => {
+            process::announce_ready(NAME);
+            tracer.run();
+            tracer.report()
+        }
+        Err(e) => {
+            eprintln!("{NAME}: WARNING: no kernel trace: {e}; misses are attributed without it");
+            process::announce_ready(NAME);
+            while !rt::termination_requested() {
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            }
+            crate::tracer::unavailable(&cfg, &e)
+        }
+    };
+    let written = process::write_report(&args.out, crate::tracer::REPORT_FILE, &report);
     finish(NAME, args, written, Ok(()))
 }
 
