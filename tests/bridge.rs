@@ -297,7 +297,10 @@ fn bridge_killed_and_restarted_mid_run_remote_record_resumes_and_allowed_swap_wo
     // Lockstep rides over a host stall of up to 50 periods here (the default, 3, is 30 ms,
     // shorter than this VM's vCPU stalls): a stall of the valve path as the second emulator
     // joins once held the fin for a cycle (CI, 2026-12-18), and run ≡ sim is what this test
-    // checks, not the hold (tests/faults.rs does).
+    // checks, not the hold (tests/faults.rs does). (The 3 s holds of 1 run in 4 seen later
+    // that day were a state refused as "from the future": the controller's drain took over
+    // 1 ms connecting the joining emulator's publisher, and judged plant 1's state by the
+    // clock read before it. Fixed in `accept_state`.)
     let cfg_path = write_cfg(
         dir.path(),
         "bridge2",

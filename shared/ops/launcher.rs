@@ -564,7 +564,7 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     // The launcher, and whatever it starts that takes no core of its own (the tracer, the
     // tools), stay on the I/O core: off the controller's, where a process of the stack's own
     // in kernel code would hold the controller off (this kernel does not preempt kernel code).
-    let _pinned = match finstack_rt::ProcessPin::to_core(cfg.rt.io_core) {
+    let _pinned = match finstack_rt::pin::ProcessPin::to_core(cfg.rt.io_core) {
         Ok(p) => Some(p),
         Err(e) => {
             eprintln!("finstack: WARNING: pinning the launcher to the I/O core {}: {e}", cfg.rt.io_core);

@@ -52,7 +52,10 @@ impl Results {
 pub(super) fn baseline_phase(b: &Bench, pair: u32, results: &mut Results) -> Result<LatencyFigures, BenchError> {
     let dir = b.opts.out.join(format!("pair-{pair}-baseline"));
     std::fs::create_dir_all(&dir).map_err(|e| out_err(&dir, e))?;
-    let base = run_timer_baseline(&b.request, b.period_ns, b.deadline_ns, b.baseline_cycles)?;
+    let sentinels = BesideSentinels::start(b, &dir)?;
+    let base = run_timer_baseline(&b.request, b.period_ns, b.deadline_ns, b.baseline_cycles);
+    drop(sentinels);
+    let base = base?;
     write_baseline_files(&dir, pair, &base)?;
     results.scheduling.insert("baseline".to_string(), base.rt.clone());
     results.merge("wake", "baseline", &base.wake);
@@ -86,6 +89,7 @@ pub(super) fn baseline_phase(b: &Bench, pair: u32, results: &mut Results) -> Res
 pub(super) fn cyclictest_phase(b: &Bench, pair: u32, results: &mut Results) -> Result<(), BenchError> {
     let dir = b.opts.out.join(format!("pair-{pair}-cyclictest"));
     std::fs::create_dir_all(&dir).map_err(|e| out_err(&dir, e))?;
+    let _sentinels = BesideSentinels::start(b, &dir)?;
     let Some(mut ct) =
         Cyclictest::start(&b.cfg, b.period_ns, b.opts.baseline_duration_s(), &dir.join("cyclictest.json"))
     else {
@@ -106,6 +110,52 @@ pub(super) fn cyclictest_phase(b: &Bench, pair: u32, results: &mut Results) -> R
         dir: dir.display().to_string(),
     });
     Ok(())
+}
+
+/// The stack's sentinels (one per core it uses, as `finstack run` starts them) running beside
+/// a baseline or cyclictest phase, so that the platform is measured as the stack meets it: a
+/// core whose sentinel wakes every 250 µs never drops into deep idle, and the sentinel's own
+/// wake-ups are there to interfere. None when `[sentinel] enabled = false`. Stopped (SIGTERM,
+/// then waited for) when dropped; their reports go to the phase's directory.
+struct BesideSentinels(Vec<std::process::Child>);
+
+impl BesideSentinels {
+    fn start(b: &Bench, dir: &Path) -> Result<Self, BenchError> {
+        let mut me = Self(Vec::new());
+        if !b.cfg.sentinel.enabled {
+            return Ok(me);
+        }
+        let config = b.opts.out.join("config.toml");
+        let prefix = format!("fbase{}_", std::process::id());
+        for core in b.cfg.rt.stack_cores() {
+            let mut cmd = std::process::Command::new(&b.opts.finstack_exe);
+            cmd.args(["service", "sentinel", "--core", &core.to_string(), "--ipc-prefix", &prefix, "--config"])
+                .arg(&config)
+                .arg("--out")
+                .arg(dir)
+                .stdin(std::process::Stdio::null())
+                .stdout(std::process::Stdio::piped());
+            let mut child = crate::child::spawn(&mut cmd, crate::child::Signal::TERM)
+                .map_err(|e| out_err(&b.opts.finstack_exe, e))?;
+            // its READY line: the sentinel's loop is about to start
+            let mut line = String::new();
+            let stdout = child.stdout.take().expect("piped");
+            let _ = std::io::BufRead::read_line(&mut std::io::BufReader::new(stdout), &mut line);
+            me.0.push(child);
+        }
+        Ok(me)
+    }
+}
+
+impl Drop for BesideSentinels {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = crate::child::stop(c, crate::child::Target::Process, std::time::Duration::from_secs(5));
+        }
+        if let Some(prefix) = (!self.0.is_empty()).then(|| format!("fbase{}_", std::process::id())) {
+            let _ = finstack_wire::ipc::clean_up_domain(&prefix);
+        }
+    }
 }
 
 /// `wake.hgrm` and the 1 s interval log `wake.hlog`.

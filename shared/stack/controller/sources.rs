@@ -168,7 +168,11 @@ pub(super) fn accept_state(
         rejected.out_of_range += 1;
         return;
     }
-    if s.sample_time_ns > now_ns.saturating_add(FUTURE_TOLERANCE_NS) {
+    // `now_ns` was read before the drain, and a drain that connects a publisher which just
+    // joined (a second emulator) can take longer than the tolerance: a state published
+    // meanwhile is not from the future. The clock is read again before refusing one.
+    let future = |now: u64| s.sample_time_ns > now.saturating_add(FUTURE_TOLERANCE_NS);
+    if future(now_ns) && future(finstack_rt::now_ns()) {
         rejected.from_future += 1;
         return;
     }
