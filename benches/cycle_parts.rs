@@ -6,6 +6,8 @@
 //! - `step`: one ADRC step with its reference and trajectory row (`control_cycle`);
 //! - `loan_write_send`: loan, write and send one command sample to two subscribers (the valve
 //!   driver's and the logger's), without the event;
+//! - `evidence/thread_clock_read`: one read of the loop thread's own clocks (CPU time,
+//!   schedstat run delay, getrusage switches), made twice per cycle;
 //! - `notify/no_listener`: the command topic's notify with no listener attached;
 //! - `notify/listener_blocked_other_core`: the same notify while a listener in another process
 //!   (`finstack ipc-hop-receiver`, the valve driver's wait: core 0, SCHED_FIFO 70) is blocked
@@ -28,6 +30,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion};
+use finstack::rt::evidence::ThreadClock;
 use finstack::rt::latency::LatencyHistogram;
 use finstack::rt::now_ns;
 use finstack::stack::controller::ControllerPorts;
@@ -201,6 +204,14 @@ fn cycle_parts(c: &mut Criterion) {
         };
         let hist = tails.hist("loan_write_send (2 subscribers)");
         group.bench_function("loan_write_send", |b| b.iter_custom(|iters| timed(iters, hist, || {}, &mut send, take)));
+
+        // The cycle's evidence (`finstack_rt::evidence`): one read of the thread's clocks, as
+        // the loop makes at the wake-up and again with every command out.
+        let clock = ThreadClock::for_current_thread();
+        let hist = tails.hist("evidence/thread_clock_read");
+        group.bench_function("evidence/thread_clock_read", |b| {
+            b.iter_custom(|iters| timed(iters, hist, || {}, || clock.read(), || {}))
+        });
         group.finish();
 
         // The same parts on waking from a sleep, as the controller runs them.

@@ -281,6 +281,52 @@ fn without_sentinels_the_controller_s_own_clocks_still_show_a_preemption() {
 }
 
 #[test]
+fn isolate_moves_or_records_each_setting_and_puts_everything_back() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_cfg(
+        dir.path(),
+        "isolate",
+        "[loop]\nduration_s = 1.0\n[plant]\nmode = \"freerun\"\n[rt]\nisolate = true\n",
+    );
+    let cfg = Config::load(Some(&path)).unwrap();
+    let core = cfg.rt.controller_core;
+    let affinities = || -> Vec<(String, String)> {
+        let mut v: Vec<(String, String)> = std::fs::read_dir("/proc/irq")
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter_map(|e| {
+                let list = std::fs::read_to_string(e.path().join("smp_affinity_list")).ok()?;
+                Some((e.file_name().to_string_lossy().into_owned(), list.trim().to_string()))
+            })
+            .collect();
+        v.sort();
+        v.push((
+            "workqueue".into(),
+            std::fs::read_to_string("/sys/devices/virtual/workqueue/cpumask").unwrap_or_default(),
+        ));
+        v
+    };
+    let before = affinities();
+    let out = dir.path().join("run");
+    let summary = run(&path, &out, &prefix("is"), &[]);
+    assert_eq!(affinities(), before, "every affinity and the workqueue cpumask are as they were");
+    let settings = summary.platform.and_then(|p| p.settings).expect("platform.settings");
+    let isolate = settings.isolate.expect("platform.settings.isolate");
+    // every IRQ allowed on the controller's core was moved or its refusal recorded
+    for irq in &settings.irqs_on_controller_core {
+        let what = format!("irq {}", irq.irq);
+        let seen = isolate.moved.contains(&what) || isolate.refused.iter().any(|r| r.starts_with(&format!("{what}:")));
+        assert!(seen, "{what} (on core {core}) moved or refused: {isolate:?}");
+    }
+    if settings.workqueue_cpumask.is_some() {
+        let wq = isolate.moved.iter().chain(&isolate.refused).any(|m| m.starts_with("workqueue cpumask"));
+        assert!(wq, "the workqueue cpumask moved or refused: {isolate:?}");
+    }
+    assert!(isolate.restored, "{isolate:?}");
+}
+
+#[test]
 fn a_sentinel_must_rank_above_the_stack() {
     let dir = tempfile::tempdir().unwrap();
     let path = write_cfg(dir.path(), "lowsentinel", "[sentinel]\npriority = 80\n");

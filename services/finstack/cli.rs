@@ -249,8 +249,8 @@ enum Cmd {
         #[arg(long)]
         baseline_duration: Option<f64>,
         /// Instead of baseline/stack pairs, A/B pairs of two stack variants: `sentinel` (with
-        /// and without the sentinels: their cost) or `valve-placement` (valve driver on the I/O
-        /// core or on the controller's).
+        /// and without the sentinels: their cost), `valve-placement` (valve driver on the I/O
+        /// core or on the controller's) or `trace` (without and with `fin-tracer`: its cost).
         #[arg(long, value_enum)]
         compare: Option<finstack::ops::bench::Compare>,
         /// Loop rate, Hz (the plant emulator free-runs at the same rate).

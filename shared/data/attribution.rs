@@ -372,10 +372,13 @@ pub fn attribute(miss: &Outlier, limit_ns: u64, cores: &[u32], stalls: &CoreStal
         (PlatformKind::TimerLate, timer_late_shown),
     ];
     let stack = [(StackReason::Compute, e.cpu_ns), (StackReason::Waiting, waiting), (StackReason::Blocked, blocked)];
+    // A skip's value runs to the cycle's end, past the publish the record ends at: that
+    // part has no evidence.
+    let unrecorded = miss.value_ns.saturating_sub(e.wake_late_ns + e.cycle_ns);
     event.shares = Shares {
         platform_ns: platform.iter().map(|p| p.1).sum(),
         stack_ns: stack.iter().map(|p| p.1).sum(),
-        unexplained_ns: timer_late - timer_late_shown,
+        unexplained_ns: timer_late - timer_late_shown + unrecorded,
     };
     let s = event.shares;
     if s.platform_ns > s.stack_ns && s.platform_ns > s.unexplained_ns {
@@ -407,6 +410,9 @@ pub struct TraceVerdict {
     pub holder: Option<TraceHolder>,
     /// Interrupt handlers (hard and soft) in the window, ns.
     pub interrupts_ns: u64,
+    /// The longest stretch of the window with no event at all on the core, ns.
+    #[serde(default)]
+    pub silence_ns: u64,
 }
 
 /// A task that held a core.
@@ -424,7 +430,9 @@ pub struct TraceHolder {
 
 /// Refines `event` with the trace's `verdict` on its window: a preemption by a process of the
 /// stack's own that covers the overrun becomes the stack's (`own_process`); a preemption names
-/// its preemptor when it held the core for at least half the preempted time; interrupt
+/// its preemptor when it held the core for at least half the preempted time; an unexplained
+/// miss becomes the platform's when another task held the core, or the core recorded nothing
+/// at all, for the overrun; interrupt
 /// time that covers the overrun, charged to the thread's CPU time (this kernel accounts
 /// interrupts to the task they interrupt), makes a compute miss the platform's (`interrupts`).
 pub fn apply_verdict(event: &mut MissEvent, limit_ns: u64, verdict: &TraceVerdict) {
@@ -441,7 +449,17 @@ pub fn apply_verdict(event: &mut MissEvent, limit_ns: u64, verdict: &TraceVerdic
             event.cause = Cause::Stack;
             event.kind = None;
             event.reason = Some(StackReason::OwnProcess);
+        } else if !h.own && event.cause == Cause::Unexplained && overrun > 0 && h.ns >= overrun {
+            event.cause = Cause::Platform;
+            event.kind = Some(PlatformKind::Preempted);
+            event.by = Some(format!("{} ({})", h.comm, h.pid));
         }
+    }
+    // a core with no event at all (no interrupt, no switch) for the overrun, though the
+    // controller's timer was due: the vCPU was not running
+    if event.cause == Cause::Unexplained && overrun > 0 && verdict.silence_ns >= overrun {
+        event.cause = Cause::Platform;
+        event.kind = Some(PlatformKind::TimerLate);
     }
     if event.reason == Some(StackReason::Compute) && overrun > 0 && verdict.interrupts_ns >= overrun {
         event.cause = Cause::Platform;
@@ -541,12 +559,54 @@ mod tests {
         let mut e = attribute(&miss, MS, &[1], &CoreStalls::default());
         assert_eq!(e.kind, Some(PlatformKind::Preempted));
         let holder = |own| TraceHolder { comm: "finstack".into(), pid: 42, own, ns: 2_260_000 };
-        let verdict =
-            |own| TraceVerdict { k: 574, core: 1, verdict: "…".into(), holder: Some(holder(own)), interrupts_ns: 0 };
+        let verdict = |own| TraceVerdict {
+            k: 574,
+            core: 1,
+            verdict: "…".into(),
+            holder: Some(holder(own)),
+            interrupts_ns: 0,
+            silence_ns: 0,
+        };
         let mut foreign = e.clone();
         apply_verdict(&mut foreign, MS, &verdict(false));
         assert_eq!((foreign.cause, foreign.by.as_deref()), (Cause::Platform, Some("finstack (42)")));
         apply_verdict(&mut e, MS, &verdict(true));
         assert_eq!((e.cause, e.reason), (Cause::Stack, Some(StackReason::OwnProcess)));
+    }
+
+    #[test]
+    fn a_trace_turns_an_unexplained_miss_into_the_platform_s_only_with_evidence() {
+        // woken 1.1 ms late at a 1 ms deadline, no sentinel stall: unexplained by the clocks
+        let late = measured(|e| {
+            e.wake_late_ns = 1_100_000;
+            e.cycle_ns = 100_000;
+            e.cpu_ns = 100_000;
+        });
+        let miss = attribute(&Outlier::new(9, 0, 1_200_000).with_evidence(late), MS, &[1], &CoreStalls::default());
+        assert_eq!(miss.cause, Cause::Unexplained);
+        let verdict = |holder, silence_ns| TraceVerdict {
+            k: 9,
+            core: 1,
+            verdict: "…".into(),
+            holder,
+            interrupts_ns: 0,
+            silence_ns,
+        };
+        // a silence shorter than the overrun shows nothing
+        let mut e = miss.clone();
+        apply_verdict(&mut e, MS, &verdict(None, 150_000));
+        assert_eq!(e.cause, Cause::Unexplained);
+        // no event at all on the core for longer than the overrun: the vCPU was gone
+        let mut e = miss.clone();
+        apply_verdict(&mut e, MS, &verdict(None, 1_050_000));
+        assert_eq!((e.cause, e.kind), (Cause::Platform, Some(PlatformKind::TimerLate)));
+        // another task held the core for the overrun
+        let kdamond = TraceHolder { comm: "kdamond.0".into(), pid: 344, own: false, ns: 977_000 };
+        let mut e = miss.clone();
+        apply_verdict(&mut e, MS, &verdict(Some(kdamond), 0));
+        assert_eq!(
+            (e.cause, e.kind, e.by.as_deref()),
+            (Cause::Platform, Some(PlatformKind::Preempted), Some("kdamond.0 (344)"))
+        );
     }
 }

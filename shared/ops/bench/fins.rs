@@ -19,6 +19,7 @@ pub(super) fn variants(fins: u32, pair: u32) -> [StackVariant; 2] {
         valve_on_controller_core: false,
         fins,
         per_fin_processes: false,
+        trace: None,
     };
     let per_fin = StackVariant { kind: format!("fins-{fins}-per-fin"), per_fin_processes: true, ..grouped.clone() };
     if pair % 2 == 1 {

@@ -54,6 +54,9 @@ pub enum Compare {
     /// below the controller's priority (`stack-valve-same-core`): a same-core wake needs no
     /// cross-core interrupt.
     ValvePlacement,
+    /// The stack without the kernel trace (`stack`) and with it (`stack-traced`, `fin-tracer`):
+    /// what tracing the stack's cores costs it.
+    Trace,
 }
 
 impl Compare {
@@ -62,6 +65,7 @@ impl Compare {
         match self {
             Compare::Sentinel => "sentinel",
             Compare::ValvePlacement => "valve-placement",
+            Compare::Trace => "trace",
         }
     }
 
@@ -75,6 +79,10 @@ impl Compare {
             Compare::ValvePlacement => [
                 StackVariant::named("stack-valve-io-core"),
                 StackVariant { valve_on_controller_core: true, ..StackVariant::named("stack-valve-same-core") },
+            ],
+            Compare::Trace => [
+                StackVariant::named("stack"),
+                StackVariant { trace: Some(true), ..StackVariant::named("stack-traced") },
             ],
         }
     }
@@ -93,6 +101,8 @@ pub(crate) struct StackVariant {
     pub fins: u32,
     /// One process set per fin instead of one controller for all.
     pub per_fin_processes: bool,
+    /// `[trace] enabled` for this phase (`None`: the config's).
+    pub trace: Option<bool>,
 }
 
 impl StackVariant {
@@ -104,6 +114,7 @@ impl StackVariant {
             valve_on_controller_core: false,
             fins: 0,
             per_fin_processes: false,
+            trace: None,
         }
     }
 
@@ -114,6 +125,9 @@ impl StackVariant {
         }
         if self.fins > 0 {
             cfg.fins.count = self.fins;
+        }
+        if let Some(trace) = self.trace {
+            cfg.trace.enabled = trace;
         }
     }
 }

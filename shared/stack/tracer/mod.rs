@@ -54,6 +54,8 @@ pub const EVENTS: [&str; 8] = [
 const CONTROLLER: &str = "fin-controller";
 /// How long a miss waits for the trace to pass its end before it is written with what there is.
 const MISS_WAIT: Duration = Duration::from_millis(500);
+/// One read of the trace pipe, bytes: the page the kernel formats per read.
+const READ_BYTES: usize = 4096;
 /// Per-CPU ring buffer, KiB.
 const BUFFER_KB: u32 = 8192;
 
@@ -262,9 +264,10 @@ impl Tracer {
         self.write_due(true);
     }
 
-    /// Reads what the pipe holds; returns the bytes read.
+    /// Reads what the pipe holds, a page at a time (the kernel formats at most a page of text
+    /// per read of `trace_pipe`); returns the bytes read.
     fn read_trace(&mut self) -> usize {
-        let mut buf = [0u8; 64 * 1024];
+        let mut buf = [0u8; READ_BYTES];
         let mut total = 0;
         loop {
             match self.pipe.read(&mut buf) {

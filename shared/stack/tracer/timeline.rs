@@ -207,7 +207,7 @@ impl WindowAnalysis {
                 ms(self.silence_ns)
             )
         };
-        TraceVerdict { k, core, verdict: text, holder, interrupts_ns: self.interrupts_ns }
+        TraceVerdict { k, core, verdict: text, holder, interrupts_ns: self.interrupts_ns, silence_ns: self.silence_ns }
     }
 }
 
