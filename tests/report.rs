@@ -257,12 +257,11 @@ fn run_report_adds_latency_percentiles_and_the_response_timeline() {
     // each response miss marked by its cause, as summary.json attributes it
     let stack =
         format!("miss, the stack's own ({})", finstack::data::attribution::ByCause::of(&deadline.miss_events).stack);
-    let platform = format!(
-        "miss, the platform's (its core stalled) ({})",
-        finstack::data::attribution::ByCause::of(&deadline.miss_events).platform
-    );
+    let by = finstack::data::attribution::ByCause::of(&deadline.miss_events);
+    let platform = format!("miss, the platform's ({})", by.platform);
+    let unexplained = format!("miss, unexplained ({})", by.unexplained);
     assert!(
-        timeline.contains(&stack) && timeline.contains(&platform),
+        timeline.contains(&stack) && timeline.contains(&platform) && timeline.contains(&unexplained),
         "timeline marks the {} response misses of summary.json by cause",
         deadline.response_misses
     );

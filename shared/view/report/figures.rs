@@ -245,20 +245,23 @@ fn timeline_figure(run: &RunData, dir: &Path) -> Result<FigureFile, ReportError>
         })
         .collect();
     // Each miss marked by its cause (summary.json's attribution): the stack's own in red, the
-    // platform's — its core stalled too — in grey.
-    let platform: std::collections::BTreeSet<u64> = run
+    // platform's in grey, the unexplained in violet (a miss without an attributed event, one
+    // past the kept ones, counts as unexplained).
+    let cause_of: std::collections::BTreeMap<u64, Cause> = run
         .summary
         .as_ref()
         .and_then(|s| s.deadline.as_ref())
-        .map(|d| d.miss_events.iter().filter(|e| e.cause == Cause::Platform).map(|e| e.k).collect())
+        .map(|d| d.miss_events.iter().map(|e| (e.k, e.cause)).collect())
         .unwrap_or_default();
-    let (platform_marks, stack_marks): (Vec<Point>, Vec<Point>) = run
-        .telemetry
-        .values()
-        .flatten()
-        .filter(|c| c.miss)
-        .map(|c| (c.k as f64, c.response_us))
-        .partition(|(k, _)| platform.contains(&(*k as u64)));
+    let (mut stack_marks, mut platform_marks, mut unexplained_marks) = (Vec::new(), Vec::new(), Vec::new());
+    for c in run.telemetry.values().flatten().filter(|c| c.miss) {
+        let point: Point = (c.k as f64, c.response_us);
+        match cause_of.get(&c.k).copied().unwrap_or_default() {
+            Cause::Stack => stack_marks.push(point),
+            Cause::Platform => platform_marks.push(point),
+            Cause::Unexplained => unexplained_marks.push(point),
+        }
+    }
     let deadline = run.deadline_us();
     let deadline_label = deadline.map(|d| format!("deadline {}", format_us(d))).unwrap_or_default();
     let title = format!("{}: response per cycle (publish − release)", run.name);
@@ -270,7 +273,8 @@ fn timeline_figure(run: &RunData, dir: &Path) -> Result<FigureFile, ReportError>
             series: points.iter().map(|(label, points)| TimelineSeries { label, points }).collect(),
             marks: vec![
                 TimelineMarks { label: "miss, the stack's own", points: &stack_marks },
-                TimelineMarks { label: "miss, the platform's (its core stalled)", points: &platform_marks },
+                TimelineMarks { label: "miss, the platform's", points: &platform_marks },
+                TimelineMarks { label: "miss, unexplained", points: &unexplained_marks },
             ],
             threshold: deadline.map(|y| RefLine { label: &deadline_label, y }),
             log_y: true,
