@@ -104,13 +104,10 @@ fn each_known_cause_is_attributed_as_it_was_caused() {
     // summary.json names the platform's settings of the controller's core
     let settings = summary.platform.as_ref().and_then(|p| p.settings.as_ref()).expect("platform.settings");
     assert_eq!(settings.controller_core, core);
-    let irqs: Vec<u32> = std::fs::read_dir("/proc/irq")
-        .unwrap()
-        .filter_map(|e| e.ok()?.file_name().to_str()?.parse().ok())
-        .filter(|irq| {
-            std::fs::read_to_string(format!("/proc/irq/{irq}/smp_affinity_list"))
-                .is_ok_and(|l| finstack::rt::platform::cpu_list_contains(&l, core))
-        })
+    let irqs: Vec<u32> = irq_affinities()
+        .into_iter()
+        .filter(|(_, list)| finstack::rt::platform::cpu_list_contains(list, core))
+        .map(|(irq, _)| irq)
         .collect();
     let named: Vec<u32> = settings.irqs_on_controller_core.iter().map(|i| i.irq).collect();
     assert!(named.iter().all(|i| irqs.contains(i)), "named {named:?}, allowed on core {core}: {irqs:?}");
@@ -182,6 +179,21 @@ fn no_process_of_the_stack_but_the_controller_and_its_sentinel_runs_on_the_contr
     on_core.sort();
     on_core.dedup();
     assert_eq!(on_core, ["fin-controller", "fin-sentinel"], "threads allowed on core {core}");
+}
+
+/// Every IRQ's `/proc/irq/<n>/smp_affinity_list`, by IRQ number.
+fn irq_affinities() -> Vec<(u32, String)> {
+    let mut v: Vec<(u32, String)> = std::fs::read_dir("/proc/irq")
+        .unwrap()
+        .filter_map(|e| {
+            let e = e.ok()?;
+            let irq = e.file_name().to_str()?.parse().ok()?;
+            let list = std::fs::read_to_string(e.path().join("smp_affinity_list")).ok()?;
+            Some((irq, list.trim().to_string()))
+        })
+        .collect();
+    v.sort();
+    v
 }
 
 /// The pids of `root` and every process below it.
@@ -292,15 +304,7 @@ fn isolate_moves_or_records_each_setting_and_puts_everything_back() {
     let cfg = Config::load(Some(&path)).unwrap();
     let core = cfg.rt.controller_core;
     let affinities = || -> Vec<(String, String)> {
-        let mut v: Vec<(String, String)> = std::fs::read_dir("/proc/irq")
-            .unwrap()
-            .filter_map(|e| e.ok())
-            .filter_map(|e| {
-                let list = std::fs::read_to_string(e.path().join("smp_affinity_list")).ok()?;
-                Some((e.file_name().to_string_lossy().into_owned(), list.trim().to_string()))
-            })
-            .collect();
-        v.sort();
+        let mut v: Vec<(String, String)> = irq_affinities().into_iter().map(|(irq, l)| (irq.to_string(), l)).collect();
         v.push((
             "workqueue".into(),
             std::fs::read_to_string("/sys/devices/virtual/workqueue/cpumask").unwrap_or_default(),

@@ -487,11 +487,6 @@ impl StallSample {
         }
     }
 
-    /// Whether the stall overlaps the interval `[from_ns, to_ns]`.
-    pub fn overlaps(&self, from_ns: u64, to_ns: u64) -> bool {
-        self.release_ns <= to_ns && self.end_ns() >= from_ns
-    }
-
     /// How much of `[from_ns, to_ns]` the stall covered for certain, ns.
     pub fn overlap_ns(&self, from_ns: u64, to_ns: u64) -> u64 {
         self.end_ns().min(to_ns).saturating_sub(self.release_ns.max(from_ns))

@@ -117,19 +117,22 @@ pub(super) fn cyclictest_phase(b: &Bench, pair: u32, results: &mut Results) -> R
 /// core whose sentinel wakes every 250 µs never drops into deep idle, and the sentinel's own
 /// wake-ups are there to interfere. None when `[sentinel] enabled = false`. Stopped (SIGTERM,
 /// then waited for) when dropped; their reports go to the phase's directory.
-struct BesideSentinels(Vec<std::process::Child>);
+struct BesideSentinels {
+    children: Vec<std::process::Child>,
+    /// Their iceoryx2 prefix, of this bench process alone.
+    prefix: String,
+}
 
 impl BesideSentinels {
     fn start(b: &Bench, dir: &Path) -> Result<Self, BenchError> {
-        let mut me = Self(Vec::new());
+        let mut me = Self { children: Vec::new(), prefix: format!("fbase{}_", std::process::id()) };
         if !b.cfg.sentinel.enabled {
             return Ok(me);
         }
         let config = b.opts.out.join("config.toml");
-        let prefix = format!("fbase{}_", std::process::id());
         for core in b.cfg.rt.stack_cores() {
             let mut cmd = std::process::Command::new(&b.opts.finstack_exe);
-            cmd.args(["service", "sentinel", "--core", &core.to_string(), "--ipc-prefix", &prefix, "--config"])
+            cmd.args(["service", "sentinel", "--core", &core.to_string(), "--ipc-prefix", &me.prefix, "--config"])
                 .arg(&config)
                 .arg("--out")
                 .arg(dir)
@@ -141,7 +144,7 @@ impl BesideSentinels {
             let mut line = String::new();
             let stdout = child.stdout.take().expect("piped");
             let _ = std::io::BufRead::read_line(&mut std::io::BufReader::new(stdout), &mut line);
-            me.0.push(child);
+            me.children.push(child);
         }
         Ok(me)
     }
@@ -149,11 +152,11 @@ impl BesideSentinels {
 
 impl Drop for BesideSentinels {
     fn drop(&mut self) {
-        for c in &mut self.0 {
+        for c in &mut self.children {
             let _ = crate::child::stop(c, crate::child::Target::Process, std::time::Duration::from_secs(5));
         }
-        if let Some(prefix) = (!self.0.is_empty()).then(|| format!("fbase{}_", std::process::id())) {
-            let _ = finstack_wire::ipc::clean_up_domain(&prefix);
+        if !self.children.is_empty() {
+            let _ = finstack_wire::ipc::clean_up_domain(&self.prefix);
         }
     }
 }
