@@ -258,6 +258,10 @@ pub struct Ipc {
     node: Node<ipc::Service>,
     fin_id: u32,
     prefix: String,
+    node_name: String,
+    /// This node's tally page ([`crate::tally`]), made with its first publisher: `None` when
+    /// tmpfs refused it (the publishers then go uncounted, and the merge says so).
+    tally: std::sync::OnceLock<Option<std::sync::Arc<crate::tally::Tally>>>,
 }
 
 static LOGGING: std::sync::Once = std::sync::Once::new();
@@ -300,7 +304,15 @@ impl Ipc {
             .create::<ipc::Service>()
             .map_err(|source| IpcError::Node { node: node_name.into(), source })?;
         let _ = node.try_cleanup_dead_nodes();
-        Ok(Self { node, fin_id, prefix: prefix.into() })
+        Ok(Self { node, fin_id, prefix: prefix.into(), node_name: node_name.into(), tally: Default::default() })
+    }
+
+    /// A counter of the samples `publisher` sends on `topic`/`id`, in this node's tally page.
+    fn tally_counter(&self, topic: &str, id: u32, publisher: &PublisherId) -> Option<crate::tally::TallyCounter> {
+        let tally = self.tally.get_or_init(|| {
+            crate::tally::Tally::create(&crate::tally::dir_for(&self.prefix), &self.node_name, self.fin_id).ok()
+        });
+        tally.as_ref()?.entry(topic, id, &publisher.to_string())
     }
 
     /// The node.
@@ -380,7 +392,8 @@ impl Ipc {
             .notifier_builder()
             .create()
             .map_err(|source| IpcError::Notifier { service: s.service.clone(), source })?;
-        Ok(TopicPublisher { publisher, notifier, topic: T::TOPIC })
+        let tally = self.tally_counter(T::TOPIC, id, &publisher.id());
+        Ok(TopicPublisher { publisher, notifier, topic: T::TOPIC, tally })
     }
 
     /// A subscriber (with its listener) for `T`'s topic holding up to `buffer` unread samples
@@ -438,6 +451,8 @@ pub struct TopicPublisher<T: TopicSample> {
     publisher: Publisher<ipc::Service, T, ()>,
     notifier: Notifier<ipc::Service>,
     topic: &'static str,
+    /// Counts every sample sent ([`crate::tally`]).
+    tally: Option<crate::tally::TallyCounter>,
 }
 
 impl<T: TopicSample> TopicPublisher<T> {
@@ -458,7 +473,11 @@ impl<T: TopicSample> TopicPublisher<T> {
     pub fn send(&self, value: T) -> Result<usize, IpcError> {
         let topic = self.topic;
         let sample = self.publisher.loan_uninit().map_err(|source| IpcError::Loan { topic, source })?;
-        sample.write_payload(value).send().map_err(|source| IpcError::Send { topic, source })
+        let reached = sample.write_payload(value).send().map_err(|source| IpcError::Send { topic, source })?;
+        if let Some(t) = &self.tally {
+            t.bump();
+        }
+        Ok(reached)
     }
 
     /// The second half of [`TopicPublisher::publish`]: notifies the topic's listeners (a

@@ -5,4 +5,5 @@ pub mod encoding;
 pub mod ipc;
 pub mod recording;
 pub mod samples;
+pub mod tally;
 pub mod zenoh;
