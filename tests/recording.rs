@@ -11,7 +11,10 @@ use std::time::Duration;
 
 use finstack::config::Config;
 use finstack::wire::ipc::Ipc;
-use finstack::wire::samples::{CommandSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample};
+use finstack::wire::samples::{
+    CommandSample, ControlReply, ControlSample, ParamSample, ParamValue, StallSample, StateSample, TelemetrySample,
+    ValveSample,
+};
 
 mod common;
 use common::*;
@@ -21,36 +24,55 @@ use common::*;
 const PY_FIELDS: &str = r#"
 import json, struct, sys
 from mcap.reader import make_reader
+def plain(v):
+    # floats by their bits; arrays and nested messages (a request's parameters) field by field
+    if isinstance(v, float):
+        return {"bits": struct.unpack("<Q", struct.pack("<d", v))[0]}
+    if isinstance(v, (list, tuple)):
+        return [plain(x) for x in v]
+    if hasattr(v, "__slots__"):
+        return {k: plain(getattr(v, k)) for k in v.__slots__}
+    return v
 out = []
 with open(sys.argv[1], "rb") as f:
     for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
-        fields = {}
-        for k, v in decoded(schema, channel, message).items():
-            fields[k] = {"bits": struct.unpack("<Q", struct.pack("<d", v))[0]} if isinstance(v, float) else v
+        fields = {k: plain(v) for k, v in decoded(schema, channel, message).items()}
         out.append([channel.topic, channel.message_encoding, schema.encoding, fields])
 print(json.dumps(out))
 "#;
 
 /// Whether Python's decoded `fields` equal `sample` field by field: integers exactly, floats
-/// bit for bit (a NaN as a NaN: JSON has none to compare its bits with).
+/// bit for bit (a NaN as a NaN: JSON has none to compare its bits with), arrays and nested
+/// messages element by element.
 fn assert_fields_equal<T: serde::Serialize + Copy>(topic: &str, fields: &serde_json::Value, sample: &T) {
     // the JSON form keeps every finite f64 exactly (−0 included) and makes NaN null
-    let expected = serde_json::to_value(sample).unwrap();
-    let expected = expected.as_object().unwrap();
-    let got = fields.as_object().unwrap();
-    assert_eq!(got.len(), expected.len(), "{topic}: the decoded fields are the sample's: {got:?}");
-    for (name, want) in expected {
-        let have = &got[name];
-        match have.get("bits").and_then(serde_json::Value::as_u64) {
-            Some(b) => match want.as_f64() {
-                Some(w) => assert_eq!(b, w.to_bits(), "{topic}.{name}: {} ≠ {w}", f64::from_bits(b)),
+    assert_value_equal(topic, fields, &serde_json::to_value(sample).unwrap());
+}
+
+fn assert_value_equal(path: &str, have: &serde_json::Value, want: &serde_json::Value) {
+    use serde_json::Value;
+    match (have, want) {
+        (Value::Object(h), _) if h.contains_key("bits") => {
+            let b = h["bits"].as_u64().unwrap();
+            match want.as_f64() {
+                Some(w) => assert_eq!(b, w.to_bits(), "{path}: {} ≠ {w}", f64::from_bits(b)),
                 // JSON's null: the sample's float was not finite
-                None => {
-                    assert!(!f64::from_bits(b).is_finite(), "{topic}.{name}: not finite, got {}", f64::from_bits(b))
-                }
-            },
-            None => assert_eq!(have, want, "{topic}.{name}"),
+                None => assert!(!f64::from_bits(b).is_finite(), "{path}: not finite, got {}", f64::from_bits(b)),
+            }
         }
+        (Value::Object(h), Value::Object(w)) => {
+            assert_eq!(h.len(), w.len(), "{path}: the decoded fields are the sample's: {h:?}");
+            for (name, want) in w {
+                assert_value_equal(&format!("{path}.{name}"), &h[name], want);
+            }
+        }
+        (Value::Array(h), Value::Array(w)) => {
+            assert_eq!(h.len(), w.len(), "{path}: length");
+            for (i, (h, w)) in h.iter().zip(w).enumerate() {
+                assert_value_equal(&format!("{path}[{i}]"), h, w);
+            }
+        }
+        _ => assert_eq!(have, want, "{path}"),
     }
 }
 
@@ -98,6 +120,8 @@ fn pypi_mcap_ros2_decodes_every_recorded_sample_equal_to_the_one_published() {
     let telemetry = ipc.publisher_at::<TelemetrySample>(config.fin.id).unwrap();
     let params = ipc.publisher_at::<ParamSample>(config.fin.id).unwrap();
     let stall = ipc.publisher_at::<StallSample>(core as u32).unwrap();
+    let control = ipc.publisher_at::<ControlSample>(config.fin.id).unwrap();
+    let control_reply = ipc.publisher_at::<ControlReply>(config.fin.id).unwrap();
     std::thread::sleep(Duration::from_millis(300));
     let n = 40u64;
     let mut published = BTreeMap::<String, Vec<Box<dyn Fn(&serde_json::Value)>>>::new();
@@ -143,6 +167,22 @@ fn pypi_mcap_ros2_decodes_every_recorded_sample_equal_to_the_one_published() {
             source_id: core as u32,
         };
         stall.publish(st).unwrap();
+        let mut cs = ControlSample { seq: i, request_id: u64::MAX - i, issued_ns: i, command: 2, ..Default::default() };
+        cs.n_params = (i % 4) as u32;
+        for (j, p) in cs.params.iter_mut().enumerate() {
+            *p = ParamValue { param: j as u32 + 1, reserved: 0, value: special(i + j as u64) };
+        }
+        control.publish(cs).unwrap();
+        let cr = ControlReply {
+            seq: i,
+            request_id: u64::MAX - i,
+            k: i,
+            age_ns: u64::MAX,
+            answered_ns: i,
+            status: 3,
+            ..Default::default()
+        };
+        control_reply.publish(cr).unwrap();
         for (topic, check) in [
             ("state", Box::new(move |f: &serde_json::Value| assert_fields_equal("state", f, &s)) as Box<dyn Fn(&_)>),
             ("command", Box::new(move |f: &serde_json::Value| assert_fields_equal("command", f, &c))),
@@ -150,6 +190,8 @@ fn pypi_mcap_ros2_decodes_every_recorded_sample_equal_to_the_one_published() {
             ("telemetry", Box::new(move |f: &serde_json::Value| assert_fields_equal("telemetry", f, &t))),
             ("params", Box::new(move |f: &serde_json::Value| assert_fields_equal("params", f, &p))),
             ("stall", Box::new(move |f: &serde_json::Value| assert_fields_equal("stall", f, &st))),
+            ("control", Box::new(move |f: &serde_json::Value| assert_fields_equal("control", f, &cs))),
+            ("control_reply", Box::new(move |f: &serde_json::Value| assert_fields_equal("control_reply", f, &cr))),
         ] {
             published.entry(topic.to_string()).or_default().push(check);
         }
@@ -170,7 +212,7 @@ fn pypi_mcap_ros2_decodes_every_recorded_sample_equal_to_the_one_published() {
         published[topic][*i](fields);
         *i += 1;
     }
-    for topic in ["state", "command", "valve", "telemetry", "params", "stall"] {
+    for topic in ["state", "command", "valve", "telemetry", "params", "stall", "control", "control_reply"] {
         assert_eq!(seen.get(topic).copied(), Some(n as usize), "{topic}: every sample published is in the file");
     }
     let report = json(&out.join("logger.json"));

@@ -149,6 +149,8 @@ fn with_sample<R>(
         ParamSample::MESSAGE_TYPE => typed::<ParamSample, R>(data, &f),
         StallSample::MESSAGE_TYPE => typed::<StallSample, R>(data, &f),
         StealSample::MESSAGE_TYPE => typed::<StealSample, R>(data, &f),
+        ControlSample::MESSAGE_TYPE => typed::<ControlSample, R>(data, &f),
+        ControlReply::MESSAGE_TYPE => typed::<ControlReply, R>(data, &f),
         _ => None,
     }
 }

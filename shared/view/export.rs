@@ -255,8 +255,9 @@ fn schema_columns(channel: &mcap::Channel) -> Result<Vec<String>, ExportError> {
     };
     let text = std::str::from_utf8(&schema.data).map_err(|e| err(e.to_string()))?;
     if schema.encoding == "ros2msg" {
-        // `<type> <name>` per line
-        return Ok(text.lines().filter_map(|l| l.split_whitespace().nth(1)).map(str::to_string).collect());
+        // `<type> <name>` per line, up to the nested types' definitions (a `===` line)
+        let own = text.lines().take_while(|l| !l.starts_with("==="));
+        return Ok(own.filter_map(|l| l.split_whitespace().nth(1)).map(str::to_string).collect());
     }
     let properties = object_members(text).map_err(err)?.0.into_iter().find(|(k, _)| k == "properties");
     let Some((_, properties)) = properties else { return Ok(Vec::new()) };

@@ -113,7 +113,13 @@ pub fn json_schema<T: Encodable>() -> serde_json::Value {
     let sample = serde_json::to_value(T::default()).expect("samples serialise");
     let mut properties = serde_json::Map::new();
     for (name, value) in sample.as_object().expect("samples are structs") {
-        let ty = if value.is_f64() { "number" } else { "integer" };
+        let ty = if value.is_array() {
+            "array"
+        } else if value.is_f64() {
+            "number"
+        } else {
+            "integer"
+        };
         properties.insert(name.clone(), serde_json::json!({ "type": ty }));
     }
     serde_json::json!({
@@ -130,8 +136,50 @@ pub fn json_schema<T: Encodable>() -> serde_json::Value {
 /// unit test walks each).
 pub fn ros2msg_schema<T: Encodable>() -> String {
     let mut out = String::new();
+    NESTED.with(|n| n.borrow_mut().clear());
     T::default().serialize(MsgWriter { out: &mut out }).expect("recorded samples have primitive fields only");
+    // each nested type's definition once, after the message's own fields, as ROS 2 writes
+    // a message with its dependencies
+    for (name, fields) in NESTED.with(|n| std::mem::take(&mut *n.borrow_mut())) {
+        out.push_str(&"=".repeat(80));
+        out.push_str(&format!("\nMSG: {name}\n{fields}"));
+    }
     out
+}
+
+std::thread_local! {
+    /// The nested types [`ros2msg_schema`]'s walk met, in order: (name, field lines).
+    static NESTED: std::cell::RefCell<Vec<(String, String)>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// The fields of a struct inside a message (the parameters of a `ControlSample`): of
+/// primitive fields only, named `finstack/<Name>` and defined once after the message.
+struct NestedFields {
+    name: &'static str,
+    fields: String,
+}
+
+impl ser::SerializeStruct for NestedFields {
+    type Ok = String;
+    type Error = NotFlat;
+    fn serialize_field<V: ?Sized + Serialize>(&mut self, key: &'static str, v: &V) -> Result<(), NotFlat> {
+        let ty = v.serialize(FieldType)?;
+        if ty.contains('/') {
+            return not_flat("a struct nested twice");
+        }
+        self.fields.push_str(&format!("{ty} {key}\n"));
+        Ok(())
+    }
+    fn end(self) -> Result<String, NotFlat> {
+        let name = format!("finstack/{}", self.name);
+        NESTED.with(|n| {
+            let mut n = n.borrow_mut();
+            if !n.iter().any(|(known, _)| *known == name) {
+                n.push((name.clone(), self.fields));
+            }
+        });
+        Ok(name)
+    }
 }
 
 /// Serialises a struct as its `ros2msg` lines.
@@ -184,7 +232,7 @@ impl ser::Serializer for FieldType {
     type SerializeTupleStruct = Impossible<String, NotFlat>;
     type SerializeTupleVariant = Impossible<String, NotFlat>;
     type SerializeMap = Impossible<String, NotFlat>;
-    type SerializeStruct = Impossible<String, NotFlat>;
+    type SerializeStruct = NestedFields;
     type SerializeStructVariant = Impossible<String, NotFlat>;
 
     primitive! {
@@ -258,7 +306,7 @@ impl ser::Serializer for FieldType {
         not_flat("a map")
     }
     fn serialize_struct(self, name: &'static str, _: usize) -> Result<Self::SerializeStruct, NotFlat> {
-        not_flat(&format!("a nested struct ({name})"))
+        Ok(NestedFields { name, fields: String::new() })
     }
     fn serialize_struct_variant(
         self,
@@ -494,10 +542,19 @@ mod tests {
     }
 
     #[test]
-    fn a_nested_struct_has_no_flat_schema() {
+    fn a_nested_struct_is_defined_once_after_the_message_and_twice_nested_has_no_schema() {
+        let schema = ros2msg_schema::<ControlSample>();
+        let (own, rest) = schema.split_once(&"=".repeat(80)).expect("a dependency section");
+        assert!(own.lines().any(|l| l == format!("finstack/ParamValue[{MAX_PARAMS_PER_REQUEST}] params")), "{schema}");
+        assert_eq!(rest, "\nMSG: finstack/ParamValue\nuint32 param\nuint32 reserved\nfloat64 value\n");
+        assert_eq!(schema.matches("MSG:").count(), 1, "{schema}");
+        #[derive(serde::Serialize, serde::Deserialize, Default)]
+        struct Inner {
+            v: ParamValue,
+        }
         #[derive(serde::Serialize, serde::Deserialize, Default)]
         struct Nested {
-            inner: ParamValue,
+            inner: Inner,
         }
         impl Encodable for Nested {
             const MESSAGE_TYPE: &'static str = "finstack/msg/Nested";

@@ -9,7 +9,9 @@ use crate::encoding::Encodable;
 use finstack_rt::now_ns;
 
 use crate::ipc::TopicSample;
-use crate::samples::{CommandSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample};
+use crate::samples::{
+    CommandSample, ControlReply, ControlSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample,
+};
 
 /// How a sample type is recorded.
 pub trait Recordable: TopicSample + Encodable {
@@ -55,7 +57,17 @@ macro_rules! encodable {
     )*};
 }
 
-encodable!(StateSample, CommandSample, ValveSample, TelemetrySample, ParamSample, StallSample, StealSample);
+encodable!(
+    StateSample,
+    CommandSample,
+    ValveSample,
+    TelemetrySample,
+    ParamSample,
+    StallSample,
+    StealSample,
+    ControlSample,
+    ControlReply
+);
 
 impl Recordable for StallSample {
     fn seq(&self) -> u64 {
@@ -66,6 +78,33 @@ impl Recordable for StallSample {
     }
     fn stamp_ns(&self) -> u64 {
         self.release_ns + self.late_ns
+    }
+}
+
+/// An operator's request: its issuer has no producer id (`source_id` here is the source the
+/// request asks for), so it records as source 0, stamped when it was issued.
+impl Recordable for ControlSample {
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn source_id(&self) -> u32 {
+        0
+    }
+    fn stamp_ns(&self) -> u64 {
+        self.issued_ns
+    }
+}
+
+/// The controller's answer, stamped when it answered; source 0 as its request.
+impl Recordable for ControlReply {
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn source_id(&self) -> u32 {
+        0
+    }
+    fn stamp_ns(&self) -> u64 {
+        self.answered_ns
     }
 }
 
@@ -112,5 +151,26 @@ mod tests {
         }
         assert_eq!(ros2msg_schema::<StealSample>().lines().next(), Some("uint64 seq"));
         assert_eq!(StealSample::MESSAGE_TYPE, "finstack/msg/StealSample");
+    }
+
+    #[test]
+    fn an_operator_request_with_its_parameters_round_trips_in_both_encodings() {
+        let mut c =
+            ControlSample { seq: 3, request_id: 77, issued_ns: 9, command: 2, n_params: 2, ..Default::default() };
+        c.params[0] = crate::samples::ParamValue { param: 4, reserved: 0, value: -0.5 };
+        c.params[1] = crate::samples::ParamValue { param: 7, reserved: 0, value: f64::MAX };
+        let r = ControlReply {
+            seq: 1,
+            request_id: 77,
+            k: 5,
+            age_ns: u64::MAX,
+            answered_ns: 12,
+            status: 3,
+            ..Default::default()
+        };
+        for (encoding, name) in [(RecordingEncoding::Cdr, "cdr"), (RecordingEncoding::Json, "json")] {
+            assert_eq!(decode::<ControlSample>(&encode(&c, encoding), name).unwrap(), c);
+            assert_eq!(decode::<ControlReply>(&encode(&r, encoding), name).unwrap(), r);
+        }
     }
 }

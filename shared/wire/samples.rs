@@ -372,7 +372,7 @@ pub struct ControlSample {
 /// `fin/<id>/control_reply`: the controller's answer to a [`ControlSample`] — what it did, at
 /// which cycle, or why it refused.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, serde::Deserialize)]
-#[type_name("finstack.ControlReply.v2")]
+#[type_name("finstack.ControlReply.v3")]
 #[repr(C)]
 pub struct ControlReply {
     /// Per-controller sequence number.
@@ -383,6 +383,9 @@ pub struct ControlReply {
     pub k: u64,
     /// Age of the requested source's newest valid state at that cycle, ns (`u64::MAX`: none).
     pub age_ns: u64,
+    /// When the controller answered, CLOCK_MONOTONIC ns.
+    #[serde(default)]
+    pub answered_ns: u64,
     /// The command answered.
     pub command: u32,
     /// The source requested.

@@ -88,6 +88,7 @@ impl FinLoop {
                 request_id: c.request_id,
                 k: reply_k,
                 age_ns,
+                answered_ns: finstack_rt::now_ns(),
                 command: c.command,
                 source_id: c.source_id,
                 status,

@@ -3,7 +3,7 @@
 //! It is an ordinary subscriber with a deep buffer ([`finstack_wire::ipc::MAX_SUBSCRIBER_BUFFER`]
 //! samples per topic) that wakes on its own timer every [`DRAIN_INTERVAL`] (nobody notifies
 //! it: the controller's telemetry is sent without an event, which saves its cycle a
-//! cross-core wake-up) and drains every fin's five topics and the sentinels' `host/<core>/stall`,
+//! cross-core wake-up) and drains every fin's seven topics (with the operators' `control` requests and the controller's `control_reply`) and the sentinels' `host/<core>/stall`,
 //! so nothing is lost at 100 Hz or 1 kHz; safe overflow means a slow logger can never block a
 //! publisher. Once a second it also records each stack core's steal time from `/proc/stat`
 //! as `host/<core>/steal`. It writes
@@ -64,7 +64,9 @@ use finstack_rt::{alloc as rt_alloc, now_ns, termination_requested};
 use finstack_wire::encoding;
 use finstack_wire::ipc::{Ipc, MAX_SUBSCRIBER_BUFFER};
 use finstack_wire::recording::{epoch_offset_ns, Recordable, StealSample};
-use finstack_wire::samples::{CommandSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample};
+use finstack_wire::samples::{
+    CommandSample, ControlReply, ControlSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample,
+};
 
 use crate::origin::Sender;
 
@@ -97,7 +99,7 @@ struct StealChannel {
     counts: Option<SourceCounts>,
 }
 
-/// One fin's five subscriptions.
+/// One fin's seven subscriptions.
 struct FinRecording {
     id: u32,
     state: Channel<StateSample>,
@@ -106,6 +108,10 @@ struct FinRecording {
     telemetry: Channel<TelemetrySample>,
     /// The controller's live-parameter changes.
     params: Channel<ParamSample>,
+    /// Operators' requests to the controller (`finstack swap`, `finstack set`, the bridge).
+    control: Channel<ControlSample>,
+    /// The controller's answers to them.
+    control_reply: Channel<ControlReply>,
     trajectory: TrajectoryFile,
     /// Telemetry samples of any other publisher than the fin's controller, this segment.
     foreign_telemetry: u64,
@@ -133,7 +139,7 @@ pub struct Recorder {
 }
 
 impl Recorder {
-    /// Opens the five subscriptions of each of `cfg`'s fins (all without a listener: the
+    /// Opens the seven subscriptions of each of `cfg`'s fins (all without a listener: the
     /// logger drains on its own timer) and those of the sentinels of its cores, and creates
     /// the next segment's files in `dir`: `recording.mcap` and `trajectory.csv` for the first
     /// logger of a run, `recording.<n>.mcap` and `trajectory.<n>.csv` after a restart or a
@@ -156,6 +162,7 @@ impl Recorder {
         let (seg, ids) = open_segment(dir, n, &cfg.recording, rt.clone(), &fin_ids, &cores)?;
         let buf = MAX_SUBSCRIBER_BUFFER;
         let states = Sender::StateSource { registered: cfg.controller.state_nodes.clone() };
+        let operator = Sender::Operator { registered: cfg.controller.control_nodes.clone() };
         let several = fin_ids.len() > 1;
         let mut fins = Vec::new();
         for (&fin, ids) in fin_ids.iter().zip(&ids.fins) {
@@ -166,6 +173,8 @@ impl Recorder {
                 valve: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, Sender::ValveDriver),
                 telemetry: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, Sender::Controller),
                 params: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, Sender::Controller),
+                control: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, operator.clone()),
+                control_reply: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, Sender::Controller),
                 trajectory: open_trajectory(dir, fin, n, several)?,
                 foreign_telemetry: 0,
             };
@@ -240,6 +249,8 @@ impl Recorder {
             add(&mut topics, &f.valve);
             add(&mut topics, &f.telemetry);
             add(&mut topics, &f.params);
+            add(&mut topics, &f.control);
+            add(&mut topics, &f.control_reply);
         }
         for ch in &self.steal {
             if let Some(c) = &ch.counts {
@@ -319,6 +330,8 @@ impl Recorder {
             f.valve.counts.clear();
             f.telemetry.counts.clear();
             f.params.counts.clear();
+            f.control.counts.clear();
+            f.control_reply.counts.clear();
         }
         for ((stall, steal), &[stall_id, steal_id]) in self.stalls.iter_mut().zip(&mut self.steal).zip(&ids.cores) {
             stall.id = stall_id;
@@ -483,6 +496,8 @@ impl Recorder {
             drain_channel(&mut f.command, &mut out, |_, _| {})?;
             drain_channel(&mut f.valve, &mut out, |_, _| {})?;
             drain_channel(&mut f.params, &mut out, |_, _| {})?;
+            drain_channel(&mut f.control, &mut out, |_, _| {})?;
+            drain_channel(&mut f.control_reply, &mut out, |_, _| {})?;
             let t = &mut f.trajectory;
             let writing_rows = t.file.failed().is_none();
             let foreign = &mut f.foreign_telemetry;
@@ -527,8 +542,16 @@ impl Recorder {
 }
 
 impl FinRecording {
-    fn set_ids(&mut self, ids: &[u16; 5]) {
-        [self.state.id, self.command.id, self.valve.id, self.telemetry.id, self.params.id] = *ids;
+    fn set_ids(&mut self, ids: &[u16; 7]) {
+        [
+            self.state.id,
+            self.command.id,
+            self.valve.id,
+            self.telemetry.id,
+            self.params.id,
+            self.control.id,
+            self.control_reply.id,
+        ] = *ids;
     }
 }
 

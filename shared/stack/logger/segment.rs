@@ -14,7 +14,9 @@ use finstack_data::trajectory::TRAJECTORY_HEADER;
 use finstack_wire::encoding;
 use finstack_wire::ipc::TopicSample;
 use finstack_wire::recording::{fin_channel, StealSample};
-use finstack_wire::samples::{CommandSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample};
+use finstack_wire::samples::{
+    CommandSample, ControlReply, ControlSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample,
+};
 
 use super::{mcap_end_without_summary, CommitFile, LoggerReport, RecorderError, SharedFile, SourceCounts};
 
@@ -48,8 +50,8 @@ pub(super) struct Segment {
 
 /// The MCAP channel ids of one segment, in the order the recorder opens them.
 pub(super) struct ChannelIds {
-    /// Per fin: state, command, valve, telemetry, params.
-    pub(super) fins: Vec<[u16; 5]>,
+    /// Per fin: state, command, valve, telemetry, params, control, control_reply.
+    pub(super) fins: Vec<[u16; 7]>,
     /// Per core: stall, steal.
     pub(super) cores: Vec<[u16; 2]>,
 }
@@ -106,6 +108,8 @@ pub(super) fn open_segment(
             open(ch(ValveSample::TOPIC), encoding::schema::<ValveSample>(encoding))?,
             open(ch(TelemetrySample::TOPIC), encoding::schema::<TelemetrySample>(encoding))?,
             open(ch(ParamSample::TOPIC), encoding::schema::<ParamSample>(encoding))?,
+            open(ch(ControlSample::TOPIC), encoding::schema::<ControlSample>(encoding))?,
+            open(ch(ControlReply::TOPIC), encoding::schema::<ControlReply>(encoding))?,
         ]);
     }
     for &core in cores {
