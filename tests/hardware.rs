@@ -450,6 +450,26 @@ fn check_device_timing(s: &RunSummary, out: &Path, printed: &str) {
     assert!(out.join("device_read.hgrm").is_file() && out.join("device_write.hgrm").is_file());
 }
 
+/// Every loss counted in a hardware run: for every topic, recorded + lost = sent, and the
+/// states sent are the state sources' own counts (the hardware driver's report, and the
+/// emulator's in `--plant both`).
+fn assert_every_loss_counted(s: &RunSummary, out: &Path, emulator: Option<u32>) {
+    let f = s.faults.as_ref().unwrap();
+    let mut states = json(&out.join("hardware.json"))["counters"]["states"].as_u64().unwrap();
+    if let Some(id) = emulator {
+        states += json(&out.join(format!("plant-{id}.json")))["counters"]["states"].as_u64().unwrap();
+    }
+    assert_eq!(f.sent_samples.get("state").copied(), Some(states), "the state sources' own counts");
+    for topic in ["state", "command", "valve", "telemetry"] {
+        assert!(f.sent_samples.contains_key(topic), "{topic} is counted: {:?}", f.sent_samples);
+    }
+    for (topic, &sent) in &f.sent_samples {
+        let recorded = f.recorded_samples.get(topic).copied().unwrap_or(0);
+        let lost = f.lost_samples.get(topic).copied().unwrap_or(0);
+        assert_eq!(recorded + lost, sent, "{topic}: recorded {recorded} + lost {lost} = sent");
+    }
+}
+
 #[test]
 fn the_stack_tracks_the_paper_sine_through_modbus_tcp_on_loopback() {
     let _g = serial();
@@ -627,6 +647,8 @@ fn a_planned_device_stall_holds_the_controller_and_control_resumes_without_a_kic
         }
     }
     assert!(resumed >= 2, "control resumed after both outages ({resumed})");
+    // the outages lost no sample unseen: every state the driver sent is recorded or counted
+    assert_every_loss_counted(&s, &out, None);
     // … and the error is within the bound on every cycle outside the two planned outages.
     let checked = assert_tracks(cfg.fin.id, &tel, &windows);
     assert!(checked as u64 >= cfg.loop_.cycles() / 3, "{checked} cycles outside the planned outages");
@@ -790,6 +812,11 @@ fn finstack_swap_moves_the_controller_from_the_emulator_to_the_device_at_one_cyc
     let sources: std::collections::BTreeSet<u64> =
         of_fin(&messages, None, "state").iter().map(|s| u64_of(s, "source_id")).collect();
     assert_eq!(sources, [emulator, device].into_iter().collect());
+    // two state sources, each counted; and the swap's request, recorded with its answer
+    assert_every_loss_counted(&s, &out, Some(cfg.plant.source_id));
+    let f = s.faults.as_ref().unwrap();
+    assert!(f.sent_samples.get("control").is_some_and(|&n| n >= 1), "{:?}", f.sent_samples);
+    assert_eq!(f.recorded_samples.get("control_reply"), f.sent_samples.get("control_reply"));
     check_device_consistency(&cfg, &messages, &events, cfg.fin.id);
     assert_replays_exactly(&out);
 }

@@ -259,15 +259,25 @@ pub struct FaultSection {
     pub foreign_samples: BTreeMap<String, u64>,
     /// Lockstep: valve samples that did not match the plant's step.
     pub out_of_step: u64,
-    /// Samples published after the last logger's last checkpoint when it was killed and not
-    /// restarted, per topic (the producers' published counts less what was recorded or lost
-    /// before); included in `lost_samples`.
+    /// Samples the publishers sent that no segment recorded or counts in a gap, per topic:
+    /// before a publisher's first recorded sample or after its last (a logger that was killed
+    /// and not restarted, or stopped first); included in `lost_samples`. Without tallies, only
+    /// the tail after a killed last logger, of producers that were not restarted.
     #[serde(default)]
     pub unrecorded_tail: BTreeMap<String, u64>,
     /// Samples the last logger received but could not write (e.g. a full disk), per topic;
     /// included in `lost_samples`.
     #[serde(default)]
     pub unwritten_samples: BTreeMap<String, u64>,
+    /// Samples the stack's own publishers sent, per topic: each publisher's own count, a
+    /// killed or restarted one's included (`tally.json`). For every topic, `recorded_samples`
+    /// + `lost_samples` = `sent_samples`. Empty for a run without tallies.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub sent_samples: BTreeMap<String, u64>,
+    /// Publishers that went uncounted because their process's tally page was full (their
+    /// topics' `sent_samples` is short by what they sent).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub uncounted_publishers: u64,
     /// Why the recording or the run directory is incomplete (a full disk, say), one line per
     /// file; empty when everything was written.
     #[serde(default)]
@@ -618,4 +628,8 @@ pub struct DeviceOutage {
     pub outage_ms: Option<f64>,
     /// Why: `unplugged (fault plan)`, or the request error that broke the link.
     pub cause: String,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }

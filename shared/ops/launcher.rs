@@ -229,9 +229,17 @@ impl Launch<'_> {
         Ok(())
     }
 
-    /// Starts the sentinels (one per core the stack uses, unless `[sentinel] enabled = false`),
-    /// then the fin's processes in [`start_order`].
+    /// Starts the logger, then the sentinels (one per core the stack uses, unless `[sentinel]
+    /// enabled = false`), then the rest of the fin's processes in [`start_order`]. The logger
+    /// comes first so that nothing is published before its subscriptions exist: a sentinel's
+    /// stalls while the stack starts are recorded too, and `recorded + lost = sent` holds with
+    /// no loss in a clean run.
     fn start_all(&self, cfg: &Config, procs: &mut Vec<Proc>) -> Result<(), RunError> {
+        let (loggers, rest): (Vec<Role>, Vec<Role>) =
+            start_order(self.opts.plant).into_iter().partition(|r| *r == Role::Logger);
+        for role in loggers {
+            self.start_role(role, None, procs)?;
+        }
         if cfg.sentinel.enabled {
             for core in cfg.rt.stack_cores() {
                 procs.push(self.start_one_with(Role::Sentinel, None, &["--core".to_string(), core.to_string()])?);
@@ -251,7 +259,7 @@ impl Launch<'_> {
                 );
             }
         }
-        for role in start_order(self.opts.plant) {
+        for role in rest {
             self.start_role(role, None, procs)?;
         }
         Ok(())
@@ -514,17 +522,19 @@ fn sample_cpu(procs: &mut [Proc]) {
 }
 
 /// Stops the started processes in shutdown order: controller, valve, plant or hardware
-/// driver, logger, and the sentinels last, so that they watch the whole run.
+/// driver, bridge, the sentinels (they watch the whole run), then the logger, so that
+/// nothing is published after its last drain, and the readers last.
 fn stop_all(procs: &mut [Proc]) {
+    // Every publisher before the logger, so that its last drain records what they sent last.
     for name in [
         "fin-controller",
         "fin-valve",
         "fin-plant",
         "fin-hw",
-        "fin-logger",
         "fin-bridge",
-        "fin-foxglove",
         "fin-sentinel",
+        "fin-logger",
+        "fin-foxglove",
         "fin-tracer",
     ] {
         for p in procs.iter_mut().filter(|p| p.name == name) {
@@ -600,6 +610,8 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
         }
     }
     let mut procs: Vec<Proc> = Vec::new();
+    // what a killed launcher's stack left of its sent counts is no part of this run
+    finstack_wire::tally::clear(&cfg.ipc.prefix);
     let steal_before = finstack_rt::platform::steal_ns_per_cpu();
     let started = Instant::now();
     let outcome = launch.start_all(cfg, &mut procs).and_then(|()| launch.supervise(cfg, &mut procs));
@@ -613,6 +625,10 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
         eprintln!("finstack: warning: iceoryx2 clean-up of prefix {:?}: {e}", cfg.ipc.prefix);
     }
     drop(claims);
+    // every publisher's sent count, a killed one's included, beside the loggers' reports
+    if let Err(e) = finstack_wire::tally::collect(&cfg.ipc.prefix, &opts.out) {
+        eprintln!("finstack: warning: cannot copy the sent counts into {}: {e}", opts.out.display());
+    }
     let events = outcome?;
     let printed = launch.printed.snapshot();
     let mut summary = if opts.per_fin_processes && cfg.is_multi_fin() {

@@ -66,6 +66,10 @@ struct MergedSegments {
     per_topic: BTreeMap<String, (u64, u64)>,
     /// topic → samples recorded from foreign publishers (counted apart).
     foreign: BTreeMap<String, u64>,
+    /// (topic, publisher) → (recorded, lost) of each of the topic's own publishers.
+    per_publisher: BTreeMap<(String, String), (u64, u64)>,
+    /// The publishers whose samples were counted as foreign.
+    foreign_publishers: std::collections::BTreeSet<String>,
     /// The holes between segments.
     gaps: Vec<RecordingGap>,
     /// Segments that left no report, one line each.
@@ -103,8 +107,10 @@ fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
     }
     let mut per_topic: BTreeMap<String, (u64, u64)> = BTreeMap::new();
     let mut foreign: BTreeMap<String, u64> = BTreeMap::new();
+    let mut per_publisher = BTreeMap::new();
+    let mut foreign_publishers = std::collections::BTreeSet::new();
     let mut gaps = Vec::new();
-    for topic in ["state", "command", "valve", "telemetry", "params", "control", "stall", "steal"] {
+    for topic in RECORDED_TOPICS {
         // One producer instance (publisher) may span several logger segments.
         let mut by_publisher: BTreeMap<String, Vec<finstack_stack::logger::SourceCounts>> = BTreeMap::new();
         for seg in &segments {
@@ -112,13 +118,15 @@ fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
                 if c.foreign {
                     // a stranger's samples are in the file, but are no producer's of this fin
                     *foreign.entry(topic.to_string()).or_default() += c.recorded;
+                    foreign_publishers.insert(c.publisher.clone());
                     continue;
                 }
                 by_publisher.entry(c.publisher.clone()).or_default().push(c.clone());
             }
         }
         let (mut recorded, mut lost) = (0, 0);
-        for (_, mut parts) in by_publisher {
+        for (publisher, mut parts) in by_publisher {
+            let before = (recorded, lost);
             parts.sort_by_key(|c| c.first_stamp_ns);
             for (i, c) in parts.iter().enumerate() {
                 recorded += c.recorded;
@@ -140,6 +148,7 @@ fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
                     recorded -= (prev.last_seq - c.first_seq + 1).min(c.recorded);
                 }
             }
+            per_publisher.insert((topic.to_string(), publisher), (recorded - before.0, lost - before.1));
         }
         // What the last logger received but could not write (a full disk) is lost too. An
         // earlier segment's unwritten samples already lie in the gap to the next segment.
@@ -148,7 +157,64 @@ fn merge_logger_segments(dir: &Path) -> Result<MergedSegments, RunError> {
             per_topic.insert(topic.to_string(), (recorded, lost));
         }
     }
-    Ok(MergedSegments { segments, per_topic, foreign, gaps, notes })
+    Ok(MergedSegments { segments, per_topic, foreign, per_publisher, foreign_publishers, gaps, notes })
+}
+
+/// The topics a logger records, in the order the summary lists them.
+const RECORDED_TOPICS: [&str; 9] =
+    ["state", "command", "valve", "telemetry", "params", "control", "control_reply", "stall", "steal"];
+
+/// Every loss counted against what each publisher itself says it sent ([`finstack_wire::tally`]):
+/// per topic, the samples the stack's own publishers sent, and what of them no segment
+/// recorded nor counts in a gap (before a publisher's first recorded sample, or after its
+/// last: a logger that started late, was killed, or stopped first).
+struct SentCounts {
+    sent: BTreeMap<String, u64>,
+    unrecorded: BTreeMap<String, u64>,
+    /// Publishers that went uncounted (a full tally page): their topics' `sent` is short.
+    uncounted_publishers: u64,
+}
+
+/// [`SentCounts`] of the fins `cfg` covers from the run's tallies (`run_dir/tally.json`), or
+/// `None` when the run left none (a run directory from before tallies). A publisher counts
+/// when the logger recorded it as the topic's own sender, or, for one no segment saw, when
+/// its node and process are that sender's (what the logger would have checked).
+fn sent_counts(cfg: &Config, run_dir: &Path, merged: &MergedSegments) -> Option<SentCounts> {
+    use finstack_stack::origin::Sender;
+    let tally = finstack_wire::tally::read_run_file(run_dir)?;
+    let fins = cfg.fin_ids();
+    let cores = cfg.rt.stack_cores();
+    let sender = |topic: &str| match topic {
+        "command" | "telemetry" | "params" | "control_reply" => Some(Sender::Controller),
+        "valve" => Some(Sender::ValveDriver),
+        "state" => Some(Sender::StateSource { registered: cfg.controller.state_nodes.clone() }),
+        "stall" => Some(Sender::Sentinel),
+        "control" => Some(Sender::Operator { registered: cfg.controller.control_nodes.clone() }),
+        _ => None,
+    };
+    let mut out = SentCounts {
+        sent: BTreeMap::new(),
+        unrecorded: BTreeMap::new(),
+        uncounted_publishers: tally.uncounted_publishers,
+    };
+    for e in &tally.entries {
+        let covered = if e.topic == "stall" { cores.contains(&(e.id as usize)) } else { fins.contains(&e.id) };
+        if !covered || merged.foreign_publishers.contains(&e.publisher) {
+            continue;
+        }
+        let seen = merged.per_publisher.get(&(e.topic.clone(), e.publisher.clone()));
+        let own = seen.is_some() || sender(&e.topic).is_some_and(|s| s.is(&e.node, &e.process, e.id));
+        if !own {
+            continue;
+        }
+        let (recorded, lost) = seen.copied().unwrap_or_default();
+        *out.sent.entry(e.topic.clone()).or_default() += e.sent;
+        let unrecorded = e.sent.saturating_sub(recorded + lost);
+        if unrecorded > 0 {
+            *out.unrecorded.entry(e.topic.clone()).or_default() += unrecorded;
+        }
+    }
+    Some(out)
 }
 
 /// The trajectory rows of all logger segments, one per cycle, in k order: of the one fin, or
@@ -442,6 +508,12 @@ pub fn merge_per_fin_results(
             for (t, n) in &other.lost_samples {
                 *f.lost_samples.entry(t.clone()).or_default() += n;
             }
+            for (t, n) in &other.sent_samples {
+                *f.sent_samples.entry(t.clone()).or_default() += n;
+            }
+            for (t, n) in &other.unrecorded_tail {
+                *f.unrecorded_tail.entry(t.clone()).or_default() += n;
+            }
             f.recording_errors.extend(other.recording_errors.iter().cloned());
         }
     }
@@ -464,7 +536,9 @@ fn merge_in(
     let mut missing = Vec::new();
     let controller: ControllerReport = read_report(dir, "controller.json", printed, &mut missing)?;
     let valve: ValveReport = read_report(dir, "valve.json", printed, &mut missing)?;
-    let MergedSegments { segments, mut per_topic, foreign, gaps, notes } = merge_logger_segments(dir)?;
+    let merged = merge_logger_segments(dir)?;
+    let sent = sent_counts(cfg, sentinel_dir, &merged);
+    let MergedSegments { segments, mut per_topic, foreign, gaps, notes, .. } = merged;
     missing.extend(notes);
     // The plant emulators' reports: the one fin's, or each fin's in `fins/<id>/` (summed).
     let plant_file = format!("plant-{}.json", cfg.plant.source_id);
@@ -578,7 +652,20 @@ fn merge_in(
     let sentinel_reports = read_sentinel_reports(sentinel_dir, &cfg.rt.stack_cores());
     let tracer = finstack_stack::tracer::TracerReport::read(sentinel_dir);
     let deadline = attributed_deadline(cfg, &sentinel_reports, tracer.as_ref(), &controller, &valve, &recording);
-    let tail = unrecorded_tail(&segments, &per_topic, events, &controller, &valve, plant.as_ref());
+    let unwritten = segments.last().map(|seg| seg.unwritten.clone()).unwrap_or_default();
+    let tail = match &sent {
+        // what the publishers sent and no segment holds or counts, less what the last logger
+        // received but could not write (counted as unwritten)
+        Some(sent) => sent
+            .unrecorded
+            .iter()
+            .filter_map(|(t, &n)| {
+                let n = n.saturating_sub(unwritten.get(t).copied().unwrap_or(0));
+                (n > 0).then(|| (t.clone(), n))
+            })
+            .collect(),
+        None => unrecorded_tail(&segments, &per_topic, events, &controller, &valve, plant.as_ref()),
+    };
     for (topic, n) in &tail {
         per_topic.entry(topic.clone()).or_default().1 += n;
     }
@@ -624,7 +711,9 @@ fn merge_in(
         recording_gaps: gaps,
         logger_segments: segments.len() as u32,
         unrecorded_tail: tail,
-        unwritten_samples: segments.last().map(|seg| seg.unwritten.clone()).unwrap_or_default(),
+        unwritten_samples: unwritten,
+        sent_samples: sent.as_ref().map(|s| s.sent.clone()).unwrap_or_default(),
+        uncounted_publishers: sent.as_ref().map_or(0, |s| s.uncounted_publishers),
         recording_errors: segments
             .iter()
             .flat_map(|seg| seg.write_errors.iter().map(|e| dir.join(e).display().to_string()))
