@@ -84,7 +84,7 @@ fn strangers_on_the_valve_state_and_control_topics_move_no_fin_feed_no_controlle
     assert!(foreign > 0 && foreign <= sent, "control: {foreign} foreign samples recorded of {sent}: {faults}");
     assert_eq!(faults["recorded_samples"].get("control"), None, "{faults}");
     assert_eq!(faults["sent_samples"].get("control"), None, "{faults}");
-        let rejected = &faults["rejected_states"];
+    let rejected = &faults["rejected_states"];
     assert_eq!(rejected["sequence_backwards"].as_u64(), Some(0), "the plant's own states were all taken: {rejected}");
     assert_eq!(faults["invalid_valve_samples"].as_u64(), Some(0), "{faults}");
     // The plant emulator's own report says the same as the summary.

@@ -274,8 +274,9 @@ pub struct FaultSection {
     /// + `lost_samples` = `sent_samples`. Empty for a run without tallies.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub sent_samples: BTreeMap<String, u64>,
-    /// Publishers that went uncounted because their process's tally page was full (their
-    /// topics' `sent_samples` is short by what they sent).
+    /// Publishers that went uncounted because their process's tally page was full or could
+    /// not be made, while the logger recorded them (their topics' `sent_samples` is short by
+    /// what they sent).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub uncounted_publishers: u64,
     /// Why the recording or the run directory is incomplete (a full disk, say), one line per

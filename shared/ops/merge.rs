@@ -171,7 +171,8 @@ const RECORDED_TOPICS: [&str; 9] =
 struct SentCounts {
     sent: BTreeMap<String, u64>,
     unrecorded: BTreeMap<String, u64>,
-    /// Publishers that went uncounted (a full tally page): their topics' `sent` is short.
+    /// Publishers that went uncounted (a full tally page, or none made): their topics' `sent`
+    /// is short.
     uncounted_publishers: u64,
 }
 
@@ -214,6 +215,15 @@ fn sent_counts(cfg: &Config, run_dir: &Path, merged: &MergedSegments) -> Option<
             *out.unrecorded.entry(e.topic.clone()).or_default() += unrecorded;
         }
     }
+    // a publisher the logger recorded that kept no tally (its page could not be made): its
+    // topic's `sent` is short, and the summary says so
+    let tallied: std::collections::BTreeSet<(&str, &str)> =
+        tally.entries.iter().map(|e| (e.topic.as_str(), e.publisher.as_str())).collect();
+    out.uncounted_publishers += merged
+        .per_publisher
+        .keys()
+        .filter(|(t, p)| t != "steal" && !tallied.contains(&(t.as_str(), p.as_str())))
+        .count() as u64;
     Some(out)
 }
 

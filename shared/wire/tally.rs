@@ -87,9 +87,15 @@ impl Tally {
     pub fn create(dir: &Path, name: &str, fin_id: u32) -> std::io::Result<Arc<Self>> {
         std::fs::create_dir_all(dir)?;
         let pid = std::process::id();
-        let n = OPENED.fetch_add(1, Ordering::Relaxed);
-        let path = dir.join(format!("{name}-{pid}-{n}.tally"));
-        let file = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(true).open(&path)?;
+        // a new file, never one a dead process with the same pid left: its counts are evidence
+        let file = loop {
+            let n = OPENED.fetch_add(1, Ordering::Relaxed);
+            let path = dir.join(format!("{name}-{pid}-{n}.tally"));
+            match std::fs::OpenOptions::new().read(true).write(true).create_new(true).open(&path) {
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+                opened => break opened?,
+            }
+        };
         file.set_len(FILE_BYTES as u64)?;
         // SAFETY: the file is this process's own, fresh and never truncated while mapped; other
         // processes only read it.
@@ -254,14 +260,18 @@ fn read_all(dir: &Path) -> TallyFile {
 pub const RUN_FILE: &str = "tally.json";
 
 /// After a run: copies every tally of `prefix` into `run_dir/tally.json` and removes the
-/// tally files. Returns what was copied.
-pub fn collect(prefix: &str, run_dir: &Path) -> std::io::Result<TallyFile> {
+/// tally files. Returns what was copied; `None`, and no file, when the run left no tally
+/// folder (no tmpfs at `/dev/shm`): the merge then falls back to the producers' reports.
+pub fn collect(prefix: &str, run_dir: &Path) -> std::io::Result<Option<TallyFile>> {
     let dir = dir_for(prefix);
+    if !dir.is_dir() {
+        return Ok(None);
+    }
     let all = read_all(&dir);
     let text = serde_json::to_string_pretty(&all).map_err(std::io::Error::other)?;
     std::fs::write(run_dir.join(RUN_FILE), text)?;
     let _ = std::fs::remove_dir_all(&dir);
-    Ok(all)
+    Ok(Some(all))
 }
 
 /// Before a run: removes the tallies a stack of `prefix` left (a launcher that was killed).
@@ -314,9 +324,13 @@ mod tests {
         let t = Tally::create(&dir_for(&prefix), "fin-valve", 0).unwrap();
         t.entry("valve", 0, "ff").unwrap().bump();
         let run = tempfile::tempdir().unwrap();
-        let got = collect(&prefix, run.path()).unwrap();
+        let got = collect(&prefix, run.path()).unwrap().expect("a tally folder");
         assert_eq!(got.entries.len(), 1);
         assert_eq!(read_run_file(run.path()), Some(got));
         assert!(!dir_for(&prefix).exists());
+        // no folder, no file: the merge falls back instead of counting nothing as sent
+        let again = tempfile::tempdir().unwrap();
+        assert_eq!(collect(&prefix, again.path()).unwrap(), None);
+        assert!(read_run_file(again.path()).is_none());
     }
 }
