@@ -233,9 +233,9 @@ fn pypi_mcap_ros2_decodes_every_recorded_sample_equal_to_the_one_published() {
 fn a_1khz_run_reads_back_in_pypi_equal_to_its_trajectory_and_the_logger_allocates_per_chunk_only() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
-    // 6 s: the drains' start-up (the first receive of each of a fin's seven channels and the
-    // two stall channels connects it) is ~300 allocations once, which in 3 s of 1 kHz came
-    // within 2 % of one per 20 messages; each further 3 s adds ~170 (~14 per chunk)
+    // 6 s: the drains allocate ~300 times once, at the start (not split by cause; the first
+    // receives connect the subscriptions), which in 3 s of 1 kHz came within 2 % of one per
+    // 20 messages; each further 3 s adds ~170 (~14 per chunk)
     let cfg = write_cfg(dir.path(), "khz", "[loop]\nperiod_s = 0.001\nduration_s = 6.0\n");
     let config = Config::load(Some(&cfg)).unwrap();
     let out = dir.path().join("run");
