@@ -7,7 +7,8 @@
 //! - `loan_write_send`: loan, write and send one command sample to two subscribers (the valve
 //!   driver's and the logger's), without the event;
 //! - `evidence/thread_clock_read`: one read of the loop thread's own clocks (CPU time,
-//!   schedstat run delay, getrusage switches), made twice per cycle;
+//!   schedstat run delay, getrusage switches), made twice per cycle; and each of its three
+//!   calls alone (`evidence/cpu_time`, `evidence/schedstat_pread`, `evidence/getrusage`);
 //! - `notify/no_listener`: the command topic's notify with no listener attached;
 //! - `notify/listener_blocked_other_core`: the same notify while a listener in another process
 //!   (`finstack ipc-hop-receiver`, the valve driver's wait: core 0, SCHED_FIFO 70) is blocked
@@ -211,6 +212,19 @@ fn cycle_parts(c: &mut Criterion) {
         let hist = tails.hist("evidence/thread_clock_read");
         group.bench_function("evidence/thread_clock_read", |b| {
             b.iter_custom(|iters| timed(iters, hist, || {}, || clock.read(), || {}))
+        });
+        // … and its three system calls apart: which of them pays for itself
+        let hist = tails.hist("evidence/cpu_time");
+        group.bench_function("evidence/cpu_time", |b| {
+            b.iter_custom(|iters| timed(iters, hist, || {}, || clock.cpu_ns(), || {}))
+        });
+        let hist = tails.hist("evidence/schedstat_pread");
+        group.bench_function("evidence/schedstat_pread", |b| {
+            b.iter_custom(|iters| timed(iters, hist, || {}, || clock.run_delay_ns(), || {}))
+        });
+        let hist = tails.hist("evidence/getrusage");
+        group.bench_function("evidence/getrusage", |b| {
+            b.iter_custom(|iters| timed(iters, hist, || {}, || clock.switches(), || {}))
         });
         group.finish();
 

@@ -352,3 +352,85 @@ fn the_fins_bench_runs_both_layouts_of_each_fin_count_and_draws_the_growth() {
     let svg = std::fs::read_to_string(out.join("fins-growth.svg")).unwrap();
     assert!(svg.contains("response p99, one controller for all fins") && svg.contains("a process set per fin"));
 }
+
+#[test]
+fn the_pinning_and_sentinel_offset_comparisons_run_each_variant_as_named() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    for (compare, b) in [("pinning", "stack-launcher-unpinned"), ("sentinel-offset", "stack-sentinel-aligned")] {
+        let out = dir.path().join(compare);
+        let pfx = format!("fb{}{}_", std::process::id(), &compare[..3]);
+        let res = Command::new(env!("CARGO_BIN_EXE_finstack"))
+            .args(["bench", "--quiet", "--duration", "1", "--pairs", "1", "--ipc-samples", "0"])
+            .args(["--compare", compare, "--ipc-prefix", &pfx, "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(res.status.success(), "{compare}: {}", String::from_utf8_lossy(&res.stderr));
+        let r: BenchReport = serde_json::from_str(&std::fs::read_to_string(out.join("bench.json")).unwrap()).unwrap();
+        assert_eq!(r.compare.as_deref(), Some(compare));
+        let kinds: Vec<&str> = r.phases.iter().map(|p| p.kind.as_str()).collect();
+        assert_eq!(kinds, ["stack", b], "{compare}: A then B");
+        for p in &r.phases {
+            let cfg = finstack::Config::load(Some(&Path::new(&p.dir).join("config.toml"))).unwrap();
+            assert_eq!(cfg.sentinel.offset, p.kind != "stack-sentinel-aligned", "{}: [sentinel] offset", p.kind);
+        }
+        assert!(r.table["response"].contains_key("stack") && r.table["response"].contains_key(b));
+    }
+}
+
+#[test]
+fn a_traced_baseline_names_the_task_that_held_its_core_off() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let cfg_path = dir.path().join("trace.toml");
+    std::fs::write(&cfg_path, "[loop]\nperiod_s = 0.001\n[trace]\nenabled = true\n").unwrap();
+    let cfg = finstack::Config::load(Some(&cfg_path)).unwrap();
+    let out = dir.path().join("bench");
+    let pfx = format!("fb{}t_", std::process::id());
+    let mut bench = Command::new(env!("CARGO_BIN_EXE_finstack"))
+        .args(["bench", "--quiet", "--duration", "1", "--baseline-duration", "4", "--pairs", "1"])
+        .args(["--ipc-samples", "0", "--ipc-prefix", &pfx, "--config"])
+        .arg(&cfg_path)
+        .arg("--out")
+        .arg(&out)
+        .spawn()
+        .unwrap();
+    // the baseline phase comes first: once its folder is there, hold the controller's core
+    // with a 30 ms SCHED_FIFO 99 spinner (at the sentinels' priority, above the loop's 80)
+    let phase = out.join("pair-1-baseline");
+    let t = std::time::Instant::now();
+    while !phase.exists() && t.elapsed().as_secs() < 30 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    let core = cfg.rt.controller_core.to_string();
+    // `timeout` itself stays SCHED_OTHER and unpinned, so that it can stop the spinner
+    let hog = Command::new("timeout")
+        .args(["0.03", "chrt", "-f", "99", "taskset", "-c", &core, "sh", "-c", "while :; do :; done"])
+        .status()
+        .unwrap();
+    assert_eq!(hog.code(), Some(124), "the spinner ran until its time-out");
+    assert!(bench.wait().unwrap().success());
+    let r: BenchReport = serde_json::from_str(&std::fs::read_to_string(out.join("bench.json")).unwrap()).unwrap();
+    let base = r.phases.iter().find(|p| p.kind == "baseline").expect("a baseline phase");
+    let tracer: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(phase.join("tracer.json")).unwrap()).unwrap();
+    assert_eq!(tracer["available"], true, "this machine traces (root, tracefs): {tracer}");
+    assert_eq!(tracer["misses_seen"].as_u64(), Some(base.miss_events.len() as u64), "{tracer}");
+    assert_eq!(tracer["misses_written"], tracer["misses_seen"]);
+    // every late wake-up has its miss file and verdict; the spinner's are named
+    for e in &base.miss_events {
+        let text = std::fs::read_to_string(phase.join("misses").join(format!("k{}.txt", e.k))).unwrap();
+        assert_eq!(e.verdict.as_deref(), text.lines().find_map(|l| l.strip_prefix("verdict: ")), "k{}", e.k);
+        assert!(text.contains(" of fin-baseline on core "), "{text}");
+    }
+    // one process: chrt, which runs taskset, which runs sh (the trace names it as it was
+    // when last switched in)
+    let spinner = |by: &str| ["chrt (", "taskset (", "sh ("].iter().any(|n| by.starts_with(n));
+    let by_spinner: Vec<_> = base.miss_events.iter().filter(|e| e.by.as_deref().is_some_and(spinner)).collect();
+    assert!(!by_spinner.is_empty(), "the spinner's misses are named: {:?}", base.miss_events);
+    for e in by_spinner {
+        assert_eq!(e.detail(), "platform/preempted", "{e:?}");
+    }
+}

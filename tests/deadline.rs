@@ -115,6 +115,45 @@ fn each_known_cause_is_attributed_as_it_was_caused() {
 }
 
 #[test]
+fn a_valve_driver_preempted_on_its_own_core_is_the_platform_s_by_its_own_clocks() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    // 100 Hz with a 1 ms deadline: a hog on the valve driver's core ends at a random phase of
+    // the period, and the newest command it held back then misses unless it was written in
+    // the last 1 ms of the hog (one time in ten)
+    let path = write_cfg(
+        dir.path(),
+        "valvehog",
+        "[loop]\nduration_s = 3.5\ndeadline_s = 0.001\n[plant]\nmode = \"freerun\"\n",
+    );
+    let cfg = Config::load(Some(&path)).unwrap();
+    let valve_core = cfg.rt.valve_core();
+    assert_ne!(valve_core, cfg.rt.controller_core, "the default puts the valve driver on the I/O core");
+    // between the valve driver (70) and the sentinel (99): the sentinel sees no stall, so only
+    // the valve driver's own clocks can show whose the misses were
+    let faults: Vec<String> =
+        (0..4).map(|i| format!("hog:core{valve_core}@{}+30ms:fifo90", 1.0 + 0.5 * i as f64)).collect();
+    let refs: Vec<&str> = faults.iter().map(String::as_str).collect();
+    let summary = run(&path, &dir.path().join("run"), &prefix("vh"), &refs);
+    let d = summary.deadline.as_ref().unwrap();
+    let mut seen = Vec::new();
+    for i in 0..faults.len() {
+        seen.extend(in_window(&summary, i).0);
+    }
+    let hop_misses: Vec<_> = d
+        .actuation_miss_events
+        .iter()
+        .filter(|a| !d.miss_events.iter().any(|r| r.k == a.k))
+        .filter(|a| a.evidence.measured && a.evidence.woken_by_ns > a.release_ns)
+        .collect();
+    assert!(!hop_misses.is_empty(), "the hogs made actuation misses of on-time commands: {seen:?}");
+    assert!(!seen.is_empty(), "they lie in the hogs' windows");
+    for (detail, _) in &seen {
+        assert_eq!(detail, "platform/preempted", "every miss in a hog's window: {seen:?}");
+    }
+}
+
+#[test]
 fn short_stalls_at_1_khz_are_the_platform_s_not_the_stack_s() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();

@@ -501,6 +501,7 @@ pub fn main() -> ExitCode {
                     per_fin_processes,
                     bridge,
                     foxglove,
+                    launcher_unpinned: false,
                 };
                 let summary = finstack::ops::launcher::run_stack(&cfg, &opts).map_err(|e| match e {
                     finstack::ops::launcher::RunError::RtRequired(_)

@@ -492,11 +492,16 @@ pub struct SentinelConfig {
     pub threshold_us: f64,
     /// SCHED_FIFO priority, above `rt.controller_priority`.
     pub priority: i32,
+    /// Release half a sentinel period off the controller's releases (true, the default), so
+    /// that one timer interrupt never wakes both and the sentinel never runs in front of the
+    /// controller; false puts them together (for the A/B pair `finstack bench --compare
+    /// sentinel-offset`).
+    pub offset: bool,
 }
 
 impl Default for SentinelConfig {
     fn default() -> Self {
-        Self { enabled: true, rate_hz: 4000.0, threshold_us: 200.0, priority: 99 }
+        Self { enabled: true, rate_hz: 4000.0, threshold_us: 200.0, priority: 99, offset: true }
     }
 }
 

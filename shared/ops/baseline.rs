@@ -3,8 +3,11 @@
 //! `mlockall`, one latency sample per wake-up, missed periods skipped and counted). Whatever
 //! latency it shows is the machine's own floor; the stack cannot do better.
 
+use std::sync::mpsc::SyncSender;
+
 use finstack_rt::latency::{LatencyHistogram, Outlier, OutlierLog};
 use finstack_rt::{self as rt, now_ns, termination_requested, PeriodicClock, RtReport, RtRequest, RtSetupError};
+use finstack_stack::tracer::LateWake;
 
 /// What one baseline phase measured.
 #[derive(Debug, Clone)]
@@ -22,18 +25,25 @@ pub struct BaselineResult {
     pub samples: Vec<(u64, u64)>,
 }
 
-/// Runs `cycles` releases of a bare timer loop with period `period_ns` on a new thread set up
-/// by `request` (core, SCHED_FIFO priority, mlockall). Stops early on SIGINT/SIGTERM.
+/// The baseline loop's thread name, as a kernel trace shows it.
+pub const THREAD_NAME: &str = "fin-baseline";
+
+/// Runs `cycles` releases of a bare timer loop with period `period_ns` on a new thread
+/// ([`THREAD_NAME`]) set up by `request` (core, SCHED_FIFO priority, mlockall). Each wake-up
+/// later than `deadline_ns` goes to `late` too, when given (a kernel tracer's feed: a
+/// `try_send`, which neither blocks nor allocates). Stops early on SIGINT/SIGTERM.
 pub fn run_timer_baseline(
     request: &RtRequest,
     period_ns: u64,
     deadline_ns: u64,
     cycles: u64,
+    late: Option<SyncSender<LateWake>>,
 ) -> Result<BaselineResult, RtSetupError> {
     let request = request.clone();
     std::thread::scope(|scope| {
-        scope
-            .spawn(move || {
+        std::thread::Builder::new()
+            .name(THREAD_NAME.to_string())
+            .spawn_scoped(scope, move || {
                 let (rt_report, _guard) = rt::setup(&request)?;
                 let mut wake = LatencyHistogram::new();
                 let mut events = OutlierLog::with_capacity(4096);
@@ -47,13 +57,16 @@ pub fn run_timer_baseline(
                     if termination_requested() {
                         break;
                     }
-                    let late = r.wake_ns - r.release_ns;
-                    wake.record(late);
+                    let late_ns = r.wake_ns - r.release_ns;
+                    wake.record(late_ns);
                     if samples.len() < samples.capacity() {
-                        samples.push((r.release_ns, late));
+                        samples.push((r.release_ns, late_ns));
                     }
-                    if late > deadline_ns {
-                        events.push(Outlier::new(k, r.release_ns, late));
+                    if late_ns > deadline_ns {
+                        events.push(Outlier::new(k, r.release_ns, late_ns));
+                        if let Some(tx) = &late {
+                            let _ = tx.try_send((k, r.release_ns, r.wake_ns));
+                        }
                     }
                     clock.finish(now_ns());
                 }
@@ -66,6 +79,7 @@ pub fn run_timer_baseline(
                     samples,
                 })
             })
+            .expect("the baseline thread starts")
             .join()
             .expect("baseline thread does not panic")
     })

@@ -86,6 +86,10 @@ pub struct RunOptions {
     /// `--foxglove ADDR`: start `fin-foxglove` serving the live view there (not needed by the
     /// loop: its exit is reported, never fatal).
     pub foxglove: Option<finstack_stack::foxglove::LiveAddr>,
+    /// Leave the launcher (and what it starts without a core of its own: the tracer, the
+    /// tools) on every core instead of pinning it to the I/O core: only for the A/B pair
+    /// `finstack bench --compare pinning`.
+    pub launcher_unpinned: bool,
 }
 
 struct Proc {
@@ -575,6 +579,7 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     // tools), stay on the I/O core: off the controller's, where a process of the stack's own
     // in kernel code would hold the controller off (this kernel does not preempt kernel code).
     let _pinned = match finstack_rt::pin::ProcessPin::to_core(cfg.rt.io_core) {
+        _ if opts.launcher_unpinned => None,
         Ok(p) => Some(p),
         Err(e) => {
             eprintln!("finstack: WARNING: pinning the launcher to the I/O core {}: {e}", cfg.rt.io_core);

@@ -388,7 +388,8 @@ fn attributed_deadline(
         }
     }
     // A late command makes a late actuation: an actuation miss of a cycle whose response
-    // missed takes that miss's cause; the others have only the sentinels' evidence.
+    // missed takes that miss's cause; the others are the hop's, from the command's write on,
+    // split by the valve driver's own clocks (and the sentinels' stalls).
     let actuation_miss_events: Vec<MissEvent> = valve
         .miss_events
         .iter()

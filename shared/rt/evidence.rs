@@ -58,13 +58,30 @@ impl ThreadClock {
     /// The thread's clocks now: three system calls, no allocation.
     pub fn read(&self) -> ThreadTimes {
         let wall_ns = crate::now_ns();
+        let cpu_ns = self.cpu_ns();
+        let run_delay_ns = self.run_delay_ns();
+        let (voluntary, involuntary) = self.switches();
+        ThreadTimes { wall_ns, cpu_ns, run_delay_ns, voluntary, involuntary }
+    }
+
+    /// The thread's CPU time, ns (`CLOCK_THREAD_CPUTIME_ID`: one system call, or a vDSO read
+    /// where the kernel offers it).
+    pub fn cpu_ns(&self) -> u64 {
         let cpu = rustix::time::clock_gettime(rustix::time::ClockId::ThreadCPUTime);
-        let cpu_ns = cpu.tv_sec as u64 * 1_000_000_000 + cpu.tv_nsec as u64;
-        let run_delay_ns = self.schedstat.as_ref().map_or(0, |f| {
+        cpu.tv_sec as u64 * 1_000_000_000 + cpu.tv_nsec as u64
+    }
+
+    /// The thread's run delay so far, ns (one `pread` of its schedstat; 0 without it).
+    pub fn run_delay_ns(&self) -> u64 {
+        self.schedstat.as_ref().map_or(0, |f| {
             let mut buf = [0u8; 96];
             let n = f.read_at(&mut buf, 0).unwrap_or(0);
             parse_run_delay(&buf[..n]).unwrap_or(0)
-        });
+        })
+    }
+
+    /// The thread's voluntary and involuntary context switches so far (`getrusage`).
+    pub fn switches(&self) -> (u64, u64) {
         // Stays libc: rustix does not wrap getrusage.
         // SAFETY: getrusage fills the zeroed struct it is given.
         let usage = unsafe {
@@ -72,13 +89,7 @@ impl ThreadClock {
             libc::getrusage(libc::RUSAGE_THREAD, &mut u);
             u
         };
-        ThreadTimes {
-            wall_ns,
-            cpu_ns,
-            run_delay_ns,
-            voluntary: usage.ru_nvcsw as u64,
-            involuntary: usage.ru_nivcsw as u64,
-        }
+        (usage.ru_nvcsw as u64, usage.ru_nivcsw as u64)
     }
 }
 
@@ -119,6 +130,31 @@ pub struct CycleEvidence {
     pub involuntary_switches: u64,
     /// Wall time spent waiting for the lockstep plant's state in the cycle, ns.
     pub lockstep_wait_ns: u64,
+    /// For a thread woken by another's event rather than its own timer (the valve driver,
+    /// woken by the controller's notify): when the event's cause happened (the command's
+    /// write), CLOCK_MONOTONIC ns. `wake_late_ns` then counts from it, not from the release.
+    /// 0 for a timer release.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub woken_by_ns: u64,
+    /// Whether the clocks were read at the previous cycle's publish too, so that the
+    /// `since_publish_*` figures below are measured.
+    #[serde(default)]
+    pub since_publish_measured: bool,
+    /// From the previous cycle's publish to this wake-up (the previous cycle's end, the way
+    /// into the sleep, the sleep, the wake-up), wall time, ns…
+    #[serde(default)]
+    pub since_publish_ns: u64,
+    /// … the CPU time the thread got in it, ns …
+    #[serde(default)]
+    pub since_publish_cpu_ns: u64,
+    /// … and its voluntary switches: 0 means it never slept, so the release came while the
+    /// thread was still current.
+    #[serde(default)]
+    pub since_publish_voluntary: u64,
+}
+
+fn is_zero(v: &u64) -> bool {
+    *v == 0
 }
 
 impl CycleEvidence {
@@ -136,7 +172,24 @@ impl CycleEvidence {
             voluntary_switches: publish.voluntary.saturating_sub(wake.voluntary),
             involuntary_switches: publish.involuntary.saturating_sub(wake.involuntary),
             lockstep_wait_ns: 0,
+            woken_by_ns: 0,
+            since_publish_measured: before.is_some(),
+            since_publish_ns: before.map_or(0, |b| wake.wall_ns.saturating_sub(b.wall_ns)),
+            since_publish_cpu_ns: before.map_or(0, |b| wake.cpu_ns.saturating_sub(b.cpu_ns)),
+            since_publish_voluntary: before.map_or(0, |b| wake.voluntary.saturating_sub(b.voluntary)),
         }
+    }
+
+    /// The evidence of a wake-up of a thread that blocked on an event (`before`: its clocks
+    /// just before it blocked) and was woken by a cause at `woken_by_ns` (the command's
+    /// write), handled until `done`. The run delay since `before` counts as the wake-up's
+    /// only as far as the cause: a thread woken by an earlier event of the same wake-up (the
+    /// newest command supersedes older ones) waited runnable before it, for the older one.
+    pub fn woken(woken_by_ns: u64, before: &ThreadTimes, wake: &ThreadTimes, done: &ThreadTimes) -> Self {
+        let mut e = Self::between(woken_by_ns, Some(before), wake, done);
+        e.wake_run_delay_ns = e.wake_run_delay_ns.min(e.wake_late_ns);
+        e.woken_by_ns = woken_by_ns;
+        e
     }
 
     /// Whether nothing was measured (serde's `skip_serializing_if`).

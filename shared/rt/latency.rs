@@ -274,6 +274,22 @@ impl OutlierLog {
         &self.events
     }
 
+    /// Events logged so far: a mark for [`OutlierLog::amend_from`].
+    pub fn len(&self) -> usize {
+        self.events.len()
+    }
+
+    /// Whether none is logged.
+    pub fn is_empty(&self) -> bool {
+        self.events.is_empty()
+    }
+
+    /// Calls `f` on each event logged since the mark `from` (to add what was known only
+    /// after it was pushed: the evidence of the rest of its cycle). No allocation.
+    pub fn amend_from(&mut self, from: usize, f: impl FnMut(&mut Outlier)) {
+        self.events.iter_mut().skip(from).for_each(f);
+    }
+
     /// Events that did not fit.
     pub fn dropped(&self) -> u64 {
         self.dropped

@@ -48,14 +48,22 @@ pub fn rt_request(cfg: &Config, core: usize) -> RtRequest {
     }
 }
 
-/// The sentinel's first release after `now_ns`: its releases fall half a period off every
-/// multiple of its period, t = (n + ½)·period on CLOCK_MONOTONIC. The controller's releases
-/// fall on multiples of the loop period (`fin-controller` aligns its t₀), so when the loop
-/// period is a multiple of the sentinel's (4 kHz against 100 Hz or 1 kHz) the two are never
-/// due together: one timer interrupt never wakes both, and the sentinel (above the
-/// controller) never runs in front of it at a release.
-pub fn first_release_ns(now_ns: u64, period_ns: u64) -> u64 {
-    (now_ns / period_ns + 1) * period_ns + period_ns / 2
+/// The sentinel's first release, in the period after the one `now_ns` falls in. With `offset` (the default, `[sentinel]
+/// offset`) its releases fall half a period off every multiple of its period, t = (n + ½)·period
+/// on CLOCK_MONOTONIC. The controller's releases fall on multiples of the loop period
+/// (`fin-controller` aligns its t₀), so when the loop period is a multiple of the sentinel's
+/// (4 kHz against 100 Hz or 1 kHz) the two are never due together: one timer interrupt never
+/// wakes both, and the sentinel (above the controller) never runs in front of it at a release.
+/// Without, they fall on the multiples, with the controller's (`finstack bench --compare
+/// sentinel-offset` measures the difference).
+///
+/// ```
+/// use finstack_stack::sentinel::first_release_ns;
+/// assert_eq!(first_release_ns(1_000_100, 250_000, true), 1_375_000);
+/// assert_eq!(first_release_ns(1_000_100, 250_000, false), 1_250_000);
+/// ```
+pub fn first_release_ns(now_ns: u64, period_ns: u64, offset: bool) -> u64 {
+    (now_ns / period_ns + 1) * period_ns + if offset { period_ns / 2 } else { 0 }
 }
 
 /// What a sentinel leaves in the run directory.
@@ -99,6 +107,8 @@ pub struct SentinelReport {
 pub struct Sentinel {
     core: usize,
     period_ns: u64,
+    /// Releases half a period off the multiples of the period ([`first_release_ns`]).
+    offset: bool,
     threshold_ns: u64,
     rate_hz: f64,
     publisher: Option<TopicPublisher<StallSample>>,
@@ -128,6 +138,7 @@ impl Sentinel {
         Self {
             core,
             period_ns: cfg.sentinel.period_ns(),
+            offset: cfg.sentinel.offset,
             threshold_ns: cfg.sentinel.threshold_ns(),
             rate_hz: cfg.sentinel.rate_hz,
             publisher,
@@ -147,7 +158,7 @@ impl Sentinel {
     /// Wakes every period until SIGINT/SIGTERM. Nothing in the loop allocates: the stall list
     /// is allocated in [`Sentinel::new`], the histogram's counts before the first record.
     pub fn run(&mut self) {
-        let mut clock = PeriodicClock::new(first_release_ns(now_ns(), self.period_ns), self.period_ns);
+        let mut clock = PeriodicClock::new(first_release_ns(now_ns(), self.period_ns, self.offset), self.period_ns);
         finstack_rt::alloc::enter_rt();
         loop {
             let r = clock.wait();

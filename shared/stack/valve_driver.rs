@@ -11,6 +11,7 @@ use crate::origin::{Origins, Sender};
 use finstack_config::Config;
 use finstack_model::valve_channels::{ValveChannels, Watchdog};
 use finstack_rt::alloc::{RtAllocStats, SystemCalls};
+use finstack_rt::evidence::{CycleEvidence, ThreadClock, ThreadTimes};
 use finstack_rt::latency::{LatencyFigures, LatencyHistogram, Outlier, OutlierLog};
 use finstack_rt::{now_ns, termination_requested, RtReport};
 use finstack_wire::ipc::{Ipc, IpcError, TopicPublisher, TopicSubscriber};
@@ -106,6 +107,8 @@ pub struct ValveDriver {
     channels: ValveChannels,
     actuation: LatencyHistogram,
     miss_events: OutlierLog,
+    /// `miss_events`' length at the start of this wake-up's step.
+    mark: usize,
     counters: ValveCounters,
     sends_cost: SystemCalls,
 }
@@ -135,6 +138,7 @@ impl ValveDriver {
             channels: ValveChannels::VENTED,
             actuation: LatencyHistogram::new(),
             miss_events: OutlierLog::with_capacity(4096),
+            mark: 0,
             counters: ValveCounters::default(),
             sends_cost: SystemCalls::default(),
         })
@@ -144,6 +148,7 @@ impl ValveDriver {
     /// there is none. Commands of any other publisher are counted and dropped. Returns the
     /// `actuation` of the command applied, if one was (and it was a cycle's, not a stand-in).
     pub fn step(&mut self) -> Result<Option<u64>, IpcError> {
+        self.mark = self.miss_events.len();
         // The newest command wins, except that a lockstep-stall hold never supersedes a real
         // command of the same wake-up: it only stands in while no cycle could run, and the
         // lockstep plant steps on the real one.
@@ -215,7 +220,7 @@ impl ValveDriver {
         self.actuation.record(actuation);
         if actuation > self.deadline_ns {
             self.counters.misses += 1;
-            self.miss_events.push(Outlier::new(c.k, c.release_ns, actuation));
+            self.miss_events.push(Outlier::new(c.k, c.release_ns, actuation).with_evidence(woken_by(&c)));
         }
         Some(actuation)
     }
@@ -293,6 +298,12 @@ impl ValveDriver {
     }
 }
 
+/// A miss's evidence until the wake-up's clocks are read: when its command was written, the
+/// earliest its event could have woken the driver.
+fn woken_by(c: &CommandSample) -> CycleEvidence {
+    CycleEvidence { woken_by_ns: c.written_ns, ..CycleEvidence::default() }
+}
+
 /// `fin-valve` for the fins of its stack: one [`ValveDriver`] per fin, each with its own
 /// watchdog, in one process that blocks on its first fin's command event (the controller
 /// sends every fin's command before it notifies any), so that it wakes once per release.
@@ -304,6 +315,8 @@ pub struct ValveDrivers {
     /// Per wake-up with applied commands: the latest `actuation` among them.
     actuation: LatencyHistogram,
     miss_events: OutlierLog,
+    /// `miss_events`' length at the start of this wake-up's step.
+    mark: usize,
     misses: u64,
 }
 
@@ -322,6 +335,7 @@ impl ValveDrivers {
             deadline_ns: cfg.loop_.deadline_ns(),
             actuation: LatencyHistogram::new(),
             miss_events: OutlierLog::with_capacity(4096),
+            mark: 0,
             misses: 0,
         })
     }
@@ -340,19 +354,30 @@ impl ValveDrivers {
         for f in &mut self.fins {
             f.publishers.prime(&f.commands);
         }
+        // opened on the loop's thread, before the loop: its schedstat file is this thread's
+        let clock = ThreadClock::for_current_thread();
         finstack_rt::alloc::enter_rt();
-        let result = self.run_loop();
+        let result = self.run_loop(&clock);
         finstack_rt::alloc::leave_rt();
         result
     }
 
-    fn run_loop(&mut self) -> Result<(), IpcError> {
+    /// Blocks on the first fin's command event (or the next watchdog's due time) and steps,
+    /// reading the thread's clocks before it blocks, when it wakes and when the step is
+    /// done: each actuation miss carries where its hop's time went (two reads per wake-up,
+    /// the one before blocking being the last one's end).
+    fn run_loop(&mut self, clock: &ThreadClock) -> Result<(), IpcError> {
+        let mut before = clock.read();
         while !termination_requested() {
             let now = now_ns();
             let due = self.fins.iter().filter_map(ValveDriver::watchdog_due_ns).min();
             let wait_ns = due.map_or(self.period_ns, |d| d.saturating_sub(now).clamp(100_000, self.period_ns));
             self.fins[0].commands.wait(Duration::from_nanos(wait_ns))?;
+            let wake = clock.read();
             self.step()?;
+            let done = clock.read();
+            self.add_evidence(&before, &wake, &done);
+            before = done;
         }
         for f in &mut self.fins {
             f.vent(valve_flags::SHUTDOWN_VENTED);
@@ -362,6 +387,7 @@ impl ValveDrivers {
 
     /// One wake-up: every fin's step.
     pub fn step(&mut self) -> Result<(), IpcError> {
+        self.mark = self.miss_events.len();
         let mut latest: Option<(u64, CommandSample)> = None;
         for f in &mut self.fins {
             if let Some(a) = f.step()? {
@@ -375,10 +401,20 @@ impl ValveDrivers {
             self.actuation.record(a);
             if a > self.deadline_ns {
                 self.misses += 1;
-                self.miss_events.push(Outlier::new(c.k, c.release_ns, a));
+                self.miss_events.push(Outlier::new(c.k, c.release_ns, a).with_evidence(woken_by(&c)));
             }
         }
         Ok(())
+    }
+
+    /// Completes the evidence of the misses this wake-up logged (each holds its command's
+    /// write time): the thread's clocks `before` it blocked, at the `wake`-up and when `done`.
+    fn add_evidence(&mut self, before: &ThreadTimes, wake: &ThreadTimes, done: &ThreadTimes) {
+        let add = |o: &mut Outlier| o.evidence = CycleEvidence::woken(o.evidence.woken_by_ns, before, wake, done);
+        self.miss_events.amend_from(self.mark, add);
+        for f in &mut self.fins {
+            f.miss_events.amend_from(f.mark, add);
+        }
     }
 
     /// The `actuation` histogram: the fin's for one fin, per wake-up for several.

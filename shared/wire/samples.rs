@@ -298,6 +298,7 @@ impl TelemetrySample {
             voluntary_switches: u64::from(self.voluntary_switches),
             involuntary_switches: u64::from(self.involuntary_switches),
             lockstep_wait_ns: 0,
+            ..Default::default()
         }
     }
 

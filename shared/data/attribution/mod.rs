@@ -14,11 +14,15 @@
 //! | asleep in the lockstep wait for the plant | wall time of the wait | stack, `waiting` |
 //! | asleep otherwise (a voluntary switch) | cycle − CPU − run delay − wait | stack, `blocked` |
 //! | the timer's interrupt late (asleep past the release, not yet woken) | wake lateness − its run delay | platform, `timer_late`, as far as a sentinel stall of the core covers it; unexplained beyond |
+//! | never asleep since the previous publish (no voluntary switch): the release found it current | wake lateness − its run delay | stack, `compute`, for its CPU time certainly after the release; platform, `stolen`, for what even all its CPU time since the publish cannot cover; unexplained between |
 //!
 //! The miss goes to the bucket with the most time; a tie, or a miss without evidence that
-//! no sentinel stall covers, is `unexplained`. A miss with no evidence of its own (the valve
-//! driver's actuation, a miss past the kept events) is the platform's (`core_stalled`) when
-//! the sentinels' stalls on its cores cover its overrun, and unexplained otherwise.
+//! no sentinel stall covers, is `unexplained`. The valve driver's actuation miss of a command
+//! written on time is split the same way over its hop, from the command's write to the
+//! valve's publish, by the valve driver's own clocks; a late timer is then a late event
+//! (`woken_late`). A miss with no evidence of its own (a miss past the kept events, an older
+//! report) is the platform's (`core_stalled`) when the sentinels' stalls on its cores cover
+//! its overrun, and unexplained otherwise.
 //!
 //! A sentinel ([`finstack_stack::sentinel`]) is a timer loop above every stack process on a
 //! core: a stall it saw means the core ran nothing of lower priority meanwhile. Its stall is
@@ -94,6 +98,9 @@ pub enum PlatformKind {
     Interrupts,
     /// The timer's interrupt came late, and a sentinel saw the core stalled then.
     TimerLate,
+    /// The event that wakes the thread (the controller's notify, for the valve driver) reached
+    /// it late, and a sentinel saw the core stalled then.
+    WokenLate,
     /// A sentinel saw the core taken from every task; nothing finer is known.
     CoreStalled,
 }
@@ -106,6 +113,7 @@ impl PlatformKind {
             PlatformKind::Preempted => "preempted",
             PlatformKind::Interrupts => "interrupts",
             PlatformKind::TimerLate => "timer_late",
+            PlatformKind::WokenLate => "woken_late",
             PlatformKind::CoreStalled => "core_stalled",
         }
     }
@@ -326,6 +334,10 @@ const MAX_STALL_NS: u64 = 60_000_000_000;
 /// Attributes `miss` (over `limit_ns`: the deadline, or the period for a skip) on the cores
 /// its chain ran on (the late process's first), by the rules of this module.
 pub fn attribute(miss: &Outlier, limit_ns: u64, cores: &[u32], stalls: &CoreStalls) -> MissEvent {
+    let e = &miss.evidence;
+    if e.measured && e.woken_by_ns > miss.release_ns {
+        return attribute_woken(miss, limit_ns, cores, stalls);
+    }
     let (from, to) = (miss.release_ns, miss.release_ns + miss.value_ns);
     let (core, overlap) = stalls.best_overlap(cores, from, to);
     let mut event = MissEvent {
@@ -355,7 +367,20 @@ pub fn attribute(miss: &Outlier, limit_ns: u64, cores: &[u32], stalls: &CoreStal
         return event;
     }
     // the wake-up: asleep past the release until the timer's interrupt woke it, then runnable
-    let timer_late = e.wake_late_ns.saturating_sub(e.wake_run_delay_ns);
+    let mut timer_late = e.wake_late_ns.saturating_sub(e.wake_run_delay_ns);
+    // … unless it never slept since the previous publish: then the release found it still
+    // current, and that time was its CPU, or neither CPU nor runnable (stolen). Only what
+    // falls after the release for certain is charged: CPU beyond the time before it, and
+    // what even all its CPU cannot cover; the rest stays unexplained.
+    let (mut overran_cpu, mut overran_stolen) = (0, 0);
+    if e.since_publish_measured && e.since_publish_voluntary == 0 && timer_late > 0 {
+        let before_release = e.since_publish_ns.saturating_sub(e.wake_late_ns);
+        overran_cpu = e.since_publish_cpu_ns.saturating_sub(before_release).min(timer_late);
+        overran_stolen = timer_late.saturating_sub(e.since_publish_cpu_ns.min(timer_late));
+        timer_late = 0;
+    }
+    let overran_unknown =
+        e.wake_late_ns.saturating_sub(e.wake_run_delay_ns) - timer_late - overran_cpu - overran_stolen;
     let wake_stall = core.map_or_else(StallOverlap::default, |c| stalls.overlap(c, from, from + timer_late));
     let timer_late_shown = timer_late.min(wake_stall.bound_ns);
     // the cycle: on the CPU, runnable, or neither (asleep with a voluntary switch, else stolen)
@@ -368,17 +393,21 @@ pub fn attribute(miss: &Outlier, limit_ns: u64, cores: &[u32], stalls: &CoreStal
     };
     let platform = [
         (PlatformKind::Preempted, e.wake_run_delay_ns + e.run_delay_ns),
-        (PlatformKind::Stolen, stolen),
+        (PlatformKind::Stolen, stolen + overran_stolen),
         (PlatformKind::TimerLate, timer_late_shown),
     ];
-    let stack = [(StackReason::Compute, e.cpu_ns), (StackReason::Waiting, waiting), (StackReason::Blocked, blocked)];
+    let stack = [
+        (StackReason::Compute, e.cpu_ns + overran_cpu),
+        (StackReason::Waiting, waiting),
+        (StackReason::Blocked, blocked),
+    ];
     // A skip's value runs to the cycle's end, past the publish the record ends at: that
     // part has no evidence.
     let unrecorded = miss.value_ns.saturating_sub(e.wake_late_ns + e.cycle_ns);
     event.shares = Shares {
         platform_ns: platform.iter().map(|p| p.1).sum(),
         stack_ns: stack.iter().map(|p| p.1).sum(),
-        unexplained_ns: timer_late - timer_late_shown + unrecorded,
+        unexplained_ns: timer_late - timer_late_shown + overran_unknown + unrecorded,
     };
     let s = event.shares;
     if s.platform_ns > s.stack_ns && s.platform_ns > s.unexplained_ns {
@@ -388,6 +417,39 @@ pub fn attribute(miss: &Outlier, limit_ns: u64, cores: &[u32], stalls: &CoreStal
         event.cause = Cause::Stack;
         event.reason = stack.iter().max_by_key(|p| p.1).map(|p| p.0);
     }
+    event
+}
+
+/// A miss of a thread woken by another's event (the valve driver's actuation, [`CycleEvidence::
+/// woken`]): the time before the event's cause (the command's write) is the sender's, and
+/// when that stayed within the limit the whole overrun lies in the hop from the write to the
+/// end, which its own evidence splits as [`attribute`] splits a cycle (a wake-up late beyond
+/// the sentinels' stalls is `woken_late` as far as they cover it). A sender's part past the
+/// limit is not this evidence's to explain: unexplained.
+fn attribute_woken(miss: &Outlier, limit_ns: u64, cores: &[u32], stalls: &CoreStalls) -> MissEvent {
+    let sender_ns = miss.evidence.woken_by_ns - miss.release_ns;
+    let hop =
+        Outlier { release_ns: miss.evidence.woken_by_ns, value_ns: miss.value_ns.saturating_sub(sender_ns), ..*miss };
+    let mut event = attribute(
+        &Outlier { evidence: CycleEvidence { woken_by_ns: 0, ..miss.evidence }, ..hop },
+        limit_ns.saturating_sub(sender_ns),
+        cores,
+        stalls,
+    );
+    if event.kind == Some(PlatformKind::TimerLate) {
+        event.kind = Some(PlatformKind::WokenLate);
+    }
+    let late_sender = sender_ns.saturating_sub(limit_ns);
+    if late_sender > 0 {
+        event.shares.unexplained_ns += late_sender;
+        let s = event.shares;
+        if s.unexplained_ns >= s.platform_ns.max(s.stack_ns) {
+            (event.cause, event.kind, event.reason) = (Cause::Unexplained, None, None);
+        }
+    }
+    (event.release_ns, event.value_ns, event.evidence) = (miss.release_ns, miss.value_ns, miss.evidence);
+    let full = stalls.best_overlap(cores, miss.release_ns, miss.release_ns + miss.value_ns);
+    (event.core_stall_ns, event.core_stall_bound_ns) = (full.1.certain_ns, full.1.bound_ns);
     event
 }
 

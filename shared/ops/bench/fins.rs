@@ -13,14 +13,7 @@ use finstack_rt::latency::{LatencyFigures, LatencyHistogram};
 
 /// The two stack phases of `fins` fins, in the order of pair `pair`.
 pub(super) fn variants(fins: u32, pair: u32) -> [StackVariant; 2] {
-    let grouped = StackVariant {
-        kind: format!("fins-{fins}"),
-        sentinel: true,
-        valve_on_controller_core: false,
-        fins,
-        per_fin_processes: false,
-        trace: None,
-    };
+    let grouped = StackVariant { fins, ..StackVariant::named(&format!("fins-{fins}")) };
     let per_fin = StackVariant { kind: format!("fins-{fins}-per-fin"), per_fin_processes: true, ..grouped.clone() };
     if pair % 2 == 1 {
         [grouped, per_fin]

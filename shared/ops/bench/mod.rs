@@ -57,6 +57,13 @@ pub enum Compare {
     /// The stack without the kernel trace (`stack`) and with it (`stack-traced`, `fin-tracer`):
     /// what tracing the stack's cores costs it.
     Trace,
+    /// The launcher pinned to the I/O core (`stack`, the default) and left on every core
+    /// (`stack-launcher-unpinned`): what keeping the stack's own non-RT work off the
+    /// controller's core is worth.
+    Pinning,
+    /// The sentinels' releases half a period off the controller's (`stack`, the default) and
+    /// on them (`stack-sentinel-aligned`): what one interrupt waking both costs the controller.
+    SentinelOffset,
 }
 
 impl Compare {
@@ -66,6 +73,8 @@ impl Compare {
             Compare::Sentinel => "sentinel",
             Compare::ValvePlacement => "valve-placement",
             Compare::Trace => "trace",
+            Compare::Pinning => "pinning",
+            Compare::SentinelOffset => "sentinel-offset",
         }
     }
 
@@ -83,6 +92,14 @@ impl Compare {
             Compare::Trace => [
                 StackVariant::named("stack"),
                 StackVariant { trace: Some(true), ..StackVariant::named("stack-traced") },
+            ],
+            Compare::Pinning => [
+                StackVariant::named("stack"),
+                StackVariant { launcher_unpinned: true, ..StackVariant::named("stack-launcher-unpinned") },
+            ],
+            Compare::SentinelOffset => [
+                StackVariant::named("stack"),
+                StackVariant { sentinel_aligned: true, ..StackVariant::named("stack-sentinel-aligned") },
             ],
         }
     }
@@ -103,11 +120,15 @@ pub(crate) struct StackVariant {
     pub per_fin_processes: bool,
     /// `[trace] enabled` for this phase (`None`: the config's).
     pub trace: Option<bool>,
+    /// Leave the launcher unpinned (`RunOptions::launcher_unpinned`).
+    pub launcher_unpinned: bool,
+    /// The sentinels' releases on the controller's (`[sentinel] offset = false`).
+    pub sentinel_aligned: bool,
 }
 
 impl StackVariant {
     /// The bench's default stack phase, of the config's fins.
-    fn named(kind: &str) -> StackVariant {
+    pub(super) fn named(kind: &str) -> StackVariant {
         StackVariant {
             kind: kind.to_string(),
             sentinel: true,
@@ -115,6 +136,8 @@ impl StackVariant {
             fins: 0,
             per_fin_processes: false,
             trace: None,
+            launcher_unpinned: false,
+            sentinel_aligned: false,
         }
     }
 
@@ -128,6 +151,9 @@ impl StackVariant {
         }
         if let Some(trace) = self.trace {
             cfg.trace.enabled = trace;
+        }
+        if self.sentinel_aligned {
+            cfg.sentinel.offset = false;
         }
     }
 }

@@ -4,6 +4,9 @@
 
 use std::collections::BTreeMap;
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{channel, sync_channel, SyncSender};
+use std::sync::Arc;
 
 use super::cyclictest::Cyclictest;
 use super::recording::{hop_histogram, write_stack_interval_logs};
@@ -11,10 +14,14 @@ use super::schema::{MeasureFigures, PairRatios, Phase};
 use super::{out_err, Bench, BenchError, StackVariant};
 use crate::baseline::{run_timer_baseline, BaselineResult};
 use crate::launcher::{run_stack, RunOptions};
-use finstack_data::attribution::{attribute, ByCause, Cause, CoreStalls, MissEvent, PlatformKind, Shares};
+use finstack_config::Config;
+use finstack_data::attribution::{
+    apply_verdict, attribute, ByCause, Cause, CoreStalls, MissEvent, PlatformKind, Shares, TraceVerdict,
+};
 use finstack_data::summary::DeadlineSection;
-use finstack_rt::latency::{read_hist_file, write_hgrm_files, LatencyFigures, LatencyHistogram};
+use finstack_rt::latency::{read_hist_file, write_hgrm_files, LatencyFigures, LatencyHistogram, Outlier};
 use finstack_rt::RtReport;
+use finstack_stack::tracer::{LateWake, Tracer, TracerReport};
 
 /// The stack's measures, as its `.hist` files name them.
 const STACK_MEASURES: [&str; 7] = ["wake", "compute", "response", "actuation", "state_age", "wake_co", "response_co"];
@@ -48,28 +55,34 @@ impl Results {
 
 /// The platform baseline of pair `pair`: the bare timer loop alone on the controller's core
 /// and priority. Returns its wake figures, for the pair's ratios. Its late wake-ups are the
-/// platform's by definition: the loop is its own witness.
+/// platform's by definition: the loop is its own witness. With `[trace] enabled` each of
+/// them gets its window of the kernel trace and a verdict (`misses/k<k>.txt`, `tracer.json`),
+/// which names the kind: preempted (by whom), interrupts, or a late timer.
 pub(super) fn baseline_phase(b: &Bench, pair: u32, results: &mut Results) -> Result<LatencyFigures, BenchError> {
     let dir = b.opts.out.join(format!("pair-{pair}-baseline"));
     std::fs::create_dir_all(&dir).map_err(|e| out_err(&dir, e))?;
     let sentinels = BesideSentinels::start(b, &dir)?;
-    let base = run_timer_baseline(&b.request, b.period_ns, b.deadline_ns, b.baseline_cycles);
+    let tracer = b.cfg.trace.enabled.then(|| BaselineTracer::start(&b.cfg, &dir));
+    let late = tracer.as_ref().map(|t| t.late.clone());
+    let base = run_timer_baseline(&b.request, b.period_ns, b.deadline_ns, b.baseline_cycles, late);
+    let trace = tracer.map(BaselineTracer::finish);
     drop(sentinels);
     let base = base?;
+    if let Some(report) = &trace {
+        let path = dir.join(finstack_stack::tracer::REPORT_FILE);
+        let text = serde_json::to_string_pretty(report).map_err(|e| out_err(&path, e))?;
+        std::fs::write(&path, text).map_err(|e| out_err(&path, e))?;
+    }
     write_baseline_files(&dir, pair, &base)?;
     results.scheduling.insert("baseline".to_string(), base.rt.clone());
     results.merge("wake", "baseline", &base.wake);
     let measures = BTreeMap::from([("wake".to_string(), MeasureFigures::of(&base.wake, b.deadline_ns, "wake"))]);
     let core = b.cfg.rt.controller_core as u32;
+    let verdicts = trace.as_ref().map_or(&[][..], |t| t.verdicts.as_slice());
     let miss_events = base
         .miss_events
         .iter()
-        .map(|o| MissEvent {
-            cause: Cause::Platform,
-            kind: Some(PlatformKind::TimerLate),
-            shares: Shares { platform_ns: o.value_ns, ..Shares::default() },
-            ..attribute(o, b.deadline_ns, &[core], &CoreStalls::default())
-        })
+        .map(|o| baseline_event(o, b.deadline_ns, core, verdicts.iter().find(|v| v.k == o.k)))
         .collect();
     results.phases.push(Phase {
         pair,
@@ -82,6 +95,81 @@ pub(super) fn baseline_phase(b: &Bench, pair: u32, results: &mut Results) -> Res
         dir: dir.display().to_string(),
     });
     Ok(base.wake.figures())
+}
+
+/// A late wake-up of the bare timer loop: the platform's (nothing of the stack's runs in it),
+/// of the kind its trace `verdict` shows — `apply_verdict`'s rules: another task holding the
+/// core for the overrun is `preempted` (by it), a core with no event at all for it is a late
+/// timer — or interrupts covering the overrun; without a verdict, or when none of these
+/// covers the overrun, a late timer (`timer_late`). A process of the stack's own holding it
+/// (a sentinel beside the loop) stays what the verdict says: the stack's.
+fn baseline_event(o: &Outlier, deadline_ns: u64, core: u32, verdict: Option<&TraceVerdict>) -> MissEvent {
+    let mut e = attribute(o, deadline_ns, &[core], &CoreStalls::default());
+    if let Some(v) = verdict {
+        apply_verdict(&mut e, deadline_ns, v);
+        if e.cause == Cause::Unexplained
+            && e.overrun_ns(deadline_ns) > 0
+            && v.interrupts_ns >= e.overrun_ns(deadline_ns)
+        {
+            (e.cause, e.kind) = (Cause::Platform, Some(PlatformKind::Interrupts));
+        }
+    }
+    if e.cause == Cause::Unexplained {
+        (e.cause, e.kind) = (Cause::Platform, Some(PlatformKind::TimerLate));
+    }
+    let whose = o.value_ns;
+    e.shares = match e.cause {
+        Cause::Stack => Shares { stack_ns: whose, ..Shares::default() },
+        _ => Shares { platform_ns: whose, ..Shares::default() },
+    };
+    e
+}
+
+/// An in-process `fin-tracer` beside the baseline loop, on the I/O core: the loop's late
+/// wake-ups reach it through a channel.
+struct BaselineTracer {
+    late: SyncSender<LateWake>,
+    stop: Arc<AtomicBool>,
+    thread: std::thread::JoinHandle<TracerReport>,
+}
+
+impl BaselineTracer {
+    /// Starts it (its trace running) before it returns; without root or tracefs its report
+    /// says why, and the phase runs on untraced.
+    fn start(cfg: &Config, dir: &Path) -> Self {
+        let (late, feed) = sync_channel(4096);
+        let (ready_tx, ready) = channel();
+        let stop = Arc::new(AtomicBool::new(false));
+        let (cfg, dir, stopped) = (cfg.clone(), dir.to_path_buf(), stop.clone());
+        let thread = std::thread::Builder::new()
+            .name("fin-tracer".into())
+            .spawn(move || {
+                let _ = core_affinity::set_for_current(core_affinity::CoreId { id: cfg.rt.io_core });
+                match Tracer::for_thread(&cfg, &dir, crate::baseline::THREAD_NAME, feed) {
+                    Ok(mut t) => {
+                        let _ = ready_tx.send(());
+                        t.run_while(|| !stopped.load(Ordering::Relaxed));
+                        t.report()
+                    }
+                    Err(e) => {
+                        eprintln!("finstack bench: the baseline runs untraced: {e}");
+                        let _ = ready_tx.send(());
+                        finstack_stack::tracer::unavailable(&cfg, &e)
+                    }
+                }
+            })
+            .expect("a thread starts");
+        let _ = ready.recv();
+        Self { late, stop, thread }
+    }
+
+    /// Stops it once the trace has passed the loop's end, and returns its report.
+    fn finish(self) -> TracerReport {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        self.stop.store(true, Ordering::Relaxed);
+        drop(self.late);
+        self.thread.join().unwrap_or_default()
+    }
 }
 
 /// Debian's cyclictest as an external cross-check, in a phase of its own (run beside the
@@ -192,6 +280,7 @@ pub(super) fn stack_phase(
         exe: b.opts.finstack_exe.clone(),
         progress: false,
         per_fin_processes: variant.per_fin_processes,
+        launcher_unpinned: variant.launcher_unpinned,
         ..RunOptions::default()
     };
     let summary = run_stack(&cfg, &run_opts).map_err(|source| BenchError::Stack { pair, source })?;

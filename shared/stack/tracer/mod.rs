@@ -21,6 +21,7 @@ use std::fs::File;
 use std::io::Read;
 use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
+use std::sync::mpsc::Receiver;
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
@@ -189,13 +190,28 @@ struct PendingMiss {
     seen: Instant,
 }
 
+/// A late wake-up of a thread that is not the stack's controller (the bench's bare timer
+/// loop), for [`Tracer::for_thread`]: cycle index, release and the end of its window
+/// (the wake-up), CLOCK_MONOTONIC ns.
+pub type LateWake = (u64, u64, u64);
+
+/// Where the tracer learns of the misses it explains.
+enum MissFeed {
+    /// The controllers' telemetry (`DEADLINE_MISS`), from each fin's controller only.
+    Telemetry(Vec<(TopicSubscriber<TelemetrySample>, Origins)>),
+    /// A thread of the tracer's own process, through a channel.
+    Channel(Receiver<LateWake>),
+}
+
 /// The tracer: the instance, its pipe, the rolling window and the misses.
 pub struct Tracer {
     instance: Instance,
     pipe: File,
     partial: Vec<u8>,
     window: VecDeque<TraceLine>,
-    telemetry: Vec<(TopicSubscriber<TelemetrySample>, Origins)>,
+    feed: MissFeed,
+    /// The late thread's name in the trace.
+    thread: String,
     pending: Vec<PendingMiss>,
     last_k: Option<u64>,
     core: u32,
@@ -207,7 +223,6 @@ pub struct Tracer {
 impl Tracer {
     /// Starts tracing the stack's cores of `cfg` and subscribes to every fin's telemetry.
     pub fn start(cfg: &Config, ipc: &Ipc, out: &Path) -> Result<Self, TraceError> {
-        let cores = cfg.rt.stack_cores();
         let telemetry = cfg
             .fin_ids()
             .into_iter()
@@ -218,6 +233,19 @@ impl Tracer {
                 Ok((sub, origins))
             })
             .collect::<Result<Vec<_>, IpcError>>()?;
+        Self::open(cfg, out, MissFeed::Telemetry(telemetry), CONTROLLER)
+    }
+
+    /// Starts tracing the stack's cores of `cfg` for `thread` (its name in the trace), a
+    /// thread on the controller's core that sends its late wake-ups through `late` (the
+    /// bench's bare timer loop: `finstack bench` is then a cyclictest whose every spike has
+    /// its window and verdict). Its miss files go to `out/misses/`.
+    pub fn for_thread(cfg: &Config, out: &Path, thread: &str, late: Receiver<LateWake>) -> Result<Self, TraceError> {
+        Self::open(cfg, out, MissFeed::Channel(late), thread)
+    }
+
+    fn open(cfg: &Config, out: &Path, feed: MissFeed, thread: &str) -> Result<Self, TraceError> {
+        let cores = cfg.rt.stack_cores();
         let instance = Instance::create(&cores)?;
         let pipe_path = instance.dir.join("trace_pipe");
         let pipe = std::fs::OpenOptions::new()
@@ -238,7 +266,8 @@ impl Tracer {
             pipe,
             partial: Vec::new(),
             window: VecDeque::new(),
-            telemetry,
+            feed,
+            thread: thread.to_string(),
             pending: Vec::new(),
             last_k: None,
             core: cfg.rt.controller_core as u32,
@@ -251,7 +280,12 @@ impl Tracer {
     /// Reads the trace and the telemetry until SIGINT/SIGTERM, every 10 ms; then writes the
     /// misses still pending.
     pub fn run(&mut self) {
-        while !termination_requested() {
+        self.run_while(|| !termination_requested());
+    }
+
+    /// [`Tracer::run`] while `go` says so (a thread of another process's own: its stop flag).
+    pub fn run_while(&mut self, go: impl Fn() -> bool) {
+        while go() {
             let read = self.read_trace();
             self.take_misses();
             self.write_due(false);
@@ -302,12 +336,17 @@ impl Tracer {
     /// Takes the misses the controller's telemetry flags (one per cycle, whichever fin).
     fn take_misses(&mut self) {
         let mut found = Vec::new();
-        for (sub, origins) in &mut self.telemetry {
-            let _ = sub.drain_with_origin(|publisher, t| {
-                if origins.admits(publisher, sub) && t.flags & command_flags::DEADLINE_MISS != 0 {
-                    found.push((t.k, t.release_ns, t.publish_ns));
+        match &mut self.feed {
+            MissFeed::Telemetry(subs) => {
+                for (sub, origins) in subs {
+                    let _ = sub.drain_with_origin(|publisher, t| {
+                        if origins.admits(publisher, sub) && t.flags & command_flags::DEADLINE_MISS != 0 {
+                            found.push((t.k, t.release_ns, t.publish_ns));
+                        }
+                    });
                 }
-            });
+            }
+            MissFeed::Channel(late) => found.extend(late.try_iter()),
         }
         for (k, release_ns, end_ns) in found {
             if self.last_k == Some(k) || self.pending.iter().any(|p| p.k == k) {
@@ -330,12 +369,14 @@ impl Tracer {
             let from = p.release_ns.saturating_sub(self.period_ns);
             let lines: Vec<&TraceLine> =
                 self.window.iter().filter(|l| l.cpu == self.core && l.ts_ns <= p.end_ns).collect();
-            let analysis = timeline::analyse(&lines, from, p.end_ns, p.release_ns, CONTROLLER);
-            let verdict = analysis.verdict(p.k, self.core, CONTROLLER);
+            let analysis = timeline::analyse(&lines, from, p.end_ns, p.release_ns, &self.thread);
+            let verdict = analysis.verdict(p.k, self.core, &self.thread);
             let path = self.out.join(MISSES_DIR).join(format!("k{}.txt", p.k));
+            let what = if self.thread == CONTROLLER { "response" } else { "wake-up" };
             let mut text = format!(
-                "# miss k={} on core {}: release {} ns, response {:.3} ms\n# window [release - {:.3} ms, release + response]\nverdict: {}\n",
+                "# miss k={} of {} on core {}: release {} ns, {what} {:.3} ms\n# window [release - {:.3} ms, release + {what}]\nverdict: {}\n",
                 p.k,
+                self.thread,
                 self.core,
                 p.release_ns,
                 (p.end_ns - p.release_ns) as f64 / 1e6,
