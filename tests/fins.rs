@@ -68,12 +68,19 @@ fn twelve_fins_in_lockstep_each_equal_to_sim_byte_for_byte() {
         assert_eq!(f["cycles"].as_u64(), Some(cfg.loop_.cycles()), "{f}");
         assert_eq!(f["held_cycles"].as_u64(), Some(0), "{f}");
     }
-    // one controller process: one release per cycle, N commands per release
+    // one controller process: one release per cycle, N commands per release; a fin whose
+    // state came late (a lockstep stall: a hold went out) runs that cycle at a later release
+    // while the others go on, so each stall may add one release with a cycle of some fin
     let controller = json(&out.join("controller.json"));
-    assert_eq!(controller["counters"]["cycles"].as_u64(), Some(cfg.loop_.cycles()));
+    let stalls = controller["counters"]["lockstep_stalls"].as_u64().unwrap();
+    let releases = controller["counters"]["cycles"].as_u64().unwrap();
+    assert!(
+        (cfg.loop_.cycles()..=cfg.loop_.cycles() + stalls).contains(&releases),
+        "{releases} releases ran a cycle: {} cycles and {stalls} lockstep stalls",
+        cfg.loop_.cycles()
+    );
     assert_eq!(controller["fins"].as_array().unwrap().len(), cfg.fin_ids().len());
     let recorded = &summary["faults"]["recorded_samples"];
-    let stalls = controller["counters"]["lockstep_stalls"].as_u64().unwrap();
     assert_eq!(
         recorded["command"].as_u64(),
         Some(cfg.loop_.cycles() * u64::from(cfg.fins.count) + stalls),

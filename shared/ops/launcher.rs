@@ -624,16 +624,17 @@ pub fn run_stack(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError
     stop_all(&mut procs);
     settings.isolate = isolation.map(finstack_rt::platform::Isolation::restore);
     let steal = finstack_rt::platform::steal_delta(&steal_before, &finstack_rt::platform::steal_ns_per_cpu());
+    // every publisher's sent count, a killed one's included, beside the loggers' reports
+    // (before the clean-up, which removes them once no node is left)
+    if let Err(e) = finstack_wire::tally::collect(&cfg.ipc.prefix, &opts.out) {
+        eprintln!("finstack: warning: cannot copy the sent counts into {}: {e}", opts.out.display());
+    }
     // iceoryx2's per-prefix management segment goes only if finstack created it: with the
     // default prefix it may be shared with every other iceoryx2 application on the host.
     if let Err(e) = finstack_wire::ipc::clean_up_domain(&cfg.ipc.prefix) {
         eprintln!("finstack: warning: iceoryx2 clean-up of prefix {:?}: {e}", cfg.ipc.prefix);
     }
     drop(claims);
-    // every publisher's sent count, a killed one's included, beside the loggers' reports
-    if let Err(e) = finstack_wire::tally::collect(&cfg.ipc.prefix, &opts.out) {
-        eprintln!("finstack: warning: cannot copy the sent counts into {}: {e}", opts.out.display());
-    }
     let events = outcome?;
     let printed = launch.printed.snapshot();
     let mut summary = if opts.per_fin_processes && cfg.is_multi_fin() {

@@ -676,15 +676,41 @@ pub fn domain_created_by_finstack(prefix: &str) -> bool {
 /// After a stack has stopped: cleans up dead nodes and, when finstack created `prefix`'s
 /// management segment and no node of the prefix is alive, removes the segment too, so that a
 /// clean run leaves nothing in `/dev/shm` — but never a segment another iceoryx2 application
-/// on the host made (the default `iox2_` one of `iox2` tools, for instance).
+/// on the host made (the default `iox2_` one of `iox2` tools, for instance). Once no node of
+/// the prefix is alive, its publishers' sent counts ([`crate::tally`]) go too: a launcher
+/// collects them into its run directory before it cleans up, and nothing else reads them.
 pub fn clean_up_domain(prefix: &str) -> Result<(), IpcError> {
-    if !domain_exists(prefix) || !domain_created_by_finstack(prefix) {
-        return remove_dead_nodes(prefix).map(|_| ());
-    }
-    if remove_unused_domain(prefix)? {
-        let _ = std::fs::remove_file(domain_marker(prefix));
+    let none_alive = if !domain_exists(prefix) || !domain_created_by_finstack(prefix) {
+        remove_dead_nodes(prefix)?;
+        !any_node_alive(prefix)?
+    } else {
+        let removed = remove_unused_domain(prefix)?;
+        if removed {
+            let _ = std::fs::remove_file(domain_marker(prefix));
+        }
+        removed
+    };
+    if none_alive {
+        crate::tally::clear(prefix);
     }
     Ok(())
+}
+
+/// Whether any node of `prefix` is alive, this process's own included.
+fn any_node_alive(prefix: &str) -> Result<bool, IpcError> {
+    init_iceoryx2_logging();
+    let cfg = iceoryx2_config(prefix)?;
+    let mut alive = false;
+    Node::<ipc::Service>::list(&cfg, |state| {
+        alive |= matches!(state, NodeState::Alive(_));
+        if alive {
+            CallbackProgression::Stop
+        } else {
+            CallbackProgression::Continue
+        }
+    })
+    .map_err(|source| IpcError::NodeList { prefix: prefix.into(), source })?;
+    Ok(alive)
 }
 
 /// After a stack has stopped: removes what dead nodes under `prefix` left, and nothing else.

@@ -373,7 +373,13 @@ pub fn attribute(miss: &Outlier, limit_ns: u64, cores: &[u32], stalls: &CoreStal
     // falls after the release for certain is charged: CPU beyond the time before it, and
     // what even all its CPU cannot cover; the rest stays unexplained.
     let (mut overran_cpu, mut overran_stolen) = (0, 0);
-    if e.since_publish_measured && e.since_publish_voluntary == 0 && timer_late > 0 {
+    // (A thread woken by an event that came while it was still busy with its previous
+    // wake-up has no clocks over the part before they were read: the rule does not apply.)
+    if e.since_publish_measured
+        && e.since_publish_voluntary == 0
+        && timer_late > 0
+        && e.since_publish_ns >= e.wake_late_ns
+    {
         let before_release = e.since_publish_ns.saturating_sub(e.wake_late_ns);
         overran_cpu = e.since_publish_cpu_ns.saturating_sub(before_release).min(timer_late);
         overran_stolen = timer_late.saturating_sub(e.since_publish_cpu_ns.min(timer_late));

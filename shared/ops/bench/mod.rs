@@ -343,8 +343,6 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
     if let Err(e) = finstack_wire::ipc::clean_up_domain(&b.cfg.ipc.prefix) {
         eprintln!("finstack bench: warning: iceoryx2 clean-up of prefix {:?}: {e}", b.cfg.ipc.prefix);
     }
-    // the IPC phases' publishers counted their sends too; no run directory keeps them
-    finstack_wire::tally::clear(&b.cfg.ipc.prefix);
     progress.finish();
     let mut table = write_merged(&opts.out, &results.merged, b.deadline_ns)?;
     for ((kind, measure), by) in &results.by_cause {
