@@ -11,7 +11,7 @@ use crate::faults::{Fault, FaultAction, FaultEvent};
 use crate::run_error::{output_err, RunError};
 use finstack_config::Config;
 use finstack_data::attribution::{
-    apply_verdict, attribute, attribute_all, by_detail, ByCause, Cause, CoreStalls, MissEvent,
+    apply_verdict, attribute, attribute_all, by_detail, settle_with_sender, ByCause, Cause, CoreStalls, MissEvent,
 };
 use finstack_data::recording::{segment_file, RecordedMessage};
 use finstack_data::summary::{
@@ -22,7 +22,7 @@ use finstack_data::trajectory::read_trajectory;
 use finstack_model::live::LiveParam;
 use finstack_model::metrics::TrackingFigures;
 use finstack_model::reference::Reference;
-use finstack_rt::latency::LatencyFigures;
+use finstack_rt::latency::{LatencyFigures, Outlier};
 use finstack_rt::platform::HostInfo;
 use finstack_stack::controller::ControllerReport;
 use finstack_stack::hardware::HardwareReport;
@@ -30,7 +30,7 @@ use finstack_stack::logger::LoggerReport;
 use finstack_stack::plant::PlantReport;
 use finstack_stack::sentinel::{self, SentinelReport};
 use finstack_stack::valve_driver::ValveReport;
-use finstack_wire::samples::{ParamSample, StallSample};
+use finstack_wire::samples::{ParamSample, StallSample, TelemetrySample};
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, RunError> {
     let text = std::fs::read_to_string(path).map_err(|e| output_err(path, e))?;
@@ -389,7 +389,9 @@ fn attributed_deadline(
     }
     // A late command makes a late actuation: an actuation miss of a cycle whose response
     // missed takes that miss's cause; the others are the hop's, from the command's write on,
-    // split by the valve driver's own clocks (and the sentinels' stalls).
+    // split by the valve driver's own clocks (and the sentinels' stalls), and an ordinary hop
+    // after a response that spent the budget is settled with that response's own evidence
+    // (its telemetry).
     let actuation_miss_events: Vec<MissEvent> = valve
         .miss_events
         .iter()
@@ -397,6 +399,10 @@ fn attributed_deadline(
             let mut e = attribute(m, deadline_ns, &[valve_core, controller_core], &stalls);
             if let Some(r) = miss_events.iter().find(|r| r.k == m.k) {
                 (e.cause, e.kind, e.reason, e.shares) = (r.cause, r.kind, r.reason, r.shares);
+            } else if let Some(t) = e.evidence.woken_by_ns.gt(&0).then(|| cycle_telemetry(recording, m.k)).flatten() {
+                let response = Outlier::new(m.k, t.release_ns, t.publish_ns.saturating_sub(t.release_ns));
+                let sender = attribute(&response.with_evidence(t.evidence()), deadline_ns, &[controller_core], &stalls);
+                settle_with_sender(&mut e, &sender);
             }
             e
         })
@@ -422,6 +428,16 @@ fn attributed_deadline(
         sentinels,
         steal_ns_by_core: BTreeMap::new(),
     }
+}
+
+/// The controller's telemetry of cycle `k` in the recording (any fin's: every fin's sample of
+/// a cycle carries the same evidence), if it was recorded and kept.
+fn cycle_telemetry(recording: &[RecordedMessage], k: u64) -> Option<TelemetrySample> {
+    recording
+        .iter()
+        .filter(|m| m.topic == "telemetry" && m.u64("k") == k)
+        .find_map(|m| serde_json::from_value::<TelemetrySample>(m.value.clone()).ok())
+        .filter(|t| t.cpu_ns > 0)
 }
 
 /// Builds `summary.json` from what the processes left in `dir`: their report files, or the
@@ -596,9 +612,11 @@ fn merge_in(
     } else {
         Vec::new()
     };
-    // What the merge reads of the recording: the stalls, the held cycles, the live changes
-    // and, for a fault plan's reactions, everything. Without a plan only those messages are
-    // kept: a long run of many fins records tens of millions of samples.
+    // What the merge reads of the recording: the stalls, the held cycles, the live changes,
+    // the telemetry of the actuation misses' cycles and, for a fault plan's reactions,
+    // everything. Without a plan only those messages are kept: a long run of many fins records
+    // tens of millions of samples.
+    let actuation_miss_ks: std::collections::BTreeSet<u64> = valve.miss_events.iter().map(|m| m.k).collect();
     let recording = if events.is_empty() {
         let hold = u64::from(finstack_wire::samples::command_flags::HOLD);
         let mut kept = Vec::new();
@@ -606,7 +624,8 @@ fn merge_in(
             dir,
             |channel| channel.ends_with("/stall") || channel.ends_with("/telemetry") || channel.ends_with("/params"),
             |m| {
-                if m.topic == "stall" || m.topic == "params" || m.u64("flags") & hold != 0 {
+                let actuation_miss = m.topic == "telemetry" && actuation_miss_ks.contains(&m.u64("k"));
+                if m.topic == "stall" || m.topic == "params" || m.u64("flags") & hold != 0 || actuation_miss {
                     kept.push(m);
                 }
             },

@@ -459,6 +459,56 @@ fn attribute_woken(miss: &Outlier, limit_ns: u64, cores: &[u32], stalls: &CoreSt
     event
 }
 
+/// Settles an unexplained actuation miss of an on-time command (`event`, [`attribute`] of the
+/// valve driver's hop) with the command's own response (`sender`: [`attribute`] of the
+/// controller's cycle from its telemetry evidence, which every cycle records). An ordinary hop
+/// after a response that was late but within the deadline is a miss whose budget the response
+/// spent: the two are one chain, so their parts are summed and the bucket with the most time
+/// takes it, with the kind or reason of the larger part. A miss already shown the platform's or
+/// the stack's by its hop is left as it is.
+///
+/// ```
+/// use finstack_data::attribution::{settle_with_sender, Cause, MissEvent, PlatformKind, Shares};
+/// let hop = MissEvent {
+///     k: 9, release_ns: 0, value_ns: 10_050_000, cause: Cause::Unexplained, kind: None, reason: None,
+///     by: None, verdict: None, core_stall_ns: 0, core_stall_bound_ns: 0, core: Some(0),
+///     shares: Shares { platform_ns: 0, stack_ns: 30_000, unexplained_ns: 70_000 },
+///     evidence: Default::default(),
+/// };
+/// // the response: 9.95 ms, 9.9 ms of it a late timer a sentinel saw
+/// let response = MissEvent {
+///     value_ns: 9_950_000, cause: Cause::Platform, kind: Some(PlatformKind::TimerLate),
+///     shares: Shares { platform_ns: 9_900_000, stack_ns: 50_000, unexplained_ns: 0 },
+///     ..hop.clone()
+/// };
+/// let mut e = hop.clone();
+/// settle_with_sender(&mut e, &response);
+/// assert_eq!((e.cause, e.kind), (Cause::Platform, Some(PlatformKind::TimerLate)));
+/// assert_eq!(e.shares.platform_ns, 9_900_000);
+/// ```
+pub fn settle_with_sender(event: &mut MissEvent, sender: &MissEvent) {
+    if event.cause != Cause::Unexplained {
+        return;
+    }
+    let (hop, resp) = (event.shares, sender.shares);
+    let s = Shares {
+        platform_ns: hop.platform_ns + resp.platform_ns,
+        stack_ns: hop.stack_ns + resp.stack_ns,
+        unexplained_ns: hop.unexplained_ns + resp.unexplained_ns,
+    };
+    event.shares = s;
+    if s.platform_ns > s.stack_ns && s.platform_ns > s.unexplained_ns {
+        event.cause = Cause::Platform;
+        event.kind = if resp.platform_ns >= hop.platform_ns { sender.kind } else { event.kind };
+        if resp.platform_ns >= hop.platform_ns {
+            event.by.clone_from(&sender.by);
+        }
+    } else if s.stack_ns > s.platform_ns && s.stack_ns > s.unexplained_ns {
+        event.cause = Cause::Stack;
+        event.reason = if resp.stack_ns >= hop.stack_ns { sender.reason } else { event.reason };
+    }
+}
+
 /// [`attribute`] for each of `misses`.
 pub fn attribute_all(misses: &[Outlier], limit_ns: u64, cores: &[u32], stalls: &CoreStalls) -> Vec<MissEvent> {
     misses.iter().map(|m| attribute(m, limit_ns, cores, stalls)).collect()
