@@ -156,6 +156,20 @@ pub struct Shares {
     pub unexplained_ns: u64,
 }
 
+impl Shares {
+    /// The bucket with the most time: the platform's or the stack's when it has more than
+    /// each of the other two, else (a tie included) unexplained.
+    pub fn bucket(&self) -> Cause {
+        if self.platform_ns > self.stack_ns && self.platform_ns > self.unexplained_ns {
+            Cause::Platform
+        } else if self.stack_ns > self.platform_ns && self.stack_ns > self.unexplained_ns {
+            Cause::Stack
+        } else {
+            Cause::Unexplained
+        }
+    }
+}
+
 /// One miss (or skip), with its cause and the evidence.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct MissEvent {
@@ -415,13 +429,11 @@ pub fn attribute(miss: &Outlier, limit_ns: u64, cores: &[u32], stalls: &CoreStal
         stack_ns: stack.iter().map(|p| p.1).sum(),
         unexplained_ns: timer_late - timer_late_shown + overran_unknown + unrecorded,
     };
-    let s = event.shares;
-    if s.platform_ns > s.stack_ns && s.platform_ns > s.unexplained_ns {
-        event.cause = Cause::Platform;
-        event.kind = platform.iter().max_by_key(|p| p.1).map(|p| p.0);
-    } else if s.stack_ns > s.platform_ns && s.stack_ns > s.unexplained_ns {
-        event.cause = Cause::Stack;
-        event.reason = stack.iter().max_by_key(|p| p.1).map(|p| p.0);
+    event.cause = event.shares.bucket();
+    match event.cause {
+        Cause::Platform => event.kind = platform.iter().max_by_key(|p| p.1).map(|p| p.0),
+        Cause::Stack => event.reason = stack.iter().max_by_key(|p| p.1).map(|p| p.0),
+        Cause::Unexplained => {}
     }
     event
 }
@@ -497,15 +509,14 @@ pub fn settle_with_sender(event: &mut MissEvent, sender: &MissEvent) {
         unexplained_ns: hop.unexplained_ns + resp.unexplained_ns,
     };
     event.shares = s;
-    if s.platform_ns > s.stack_ns && s.platform_ns > s.unexplained_ns {
-        event.cause = Cause::Platform;
-        event.kind = if resp.platform_ns >= hop.platform_ns { sender.kind } else { event.kind };
-        if resp.platform_ns >= hop.platform_ns {
+    event.cause = s.bucket();
+    match event.cause {
+        Cause::Platform if resp.platform_ns >= hop.platform_ns => {
+            event.kind = sender.kind;
             event.by.clone_from(&sender.by);
         }
-    } else if s.stack_ns > s.platform_ns && s.stack_ns > s.unexplained_ns {
-        event.cause = Cause::Stack;
-        event.reason = if resp.stack_ns >= hop.stack_ns { sender.reason } else { event.reason };
+        Cause::Stack if resp.stack_ns >= hop.stack_ns => event.reason = sender.reason,
+        _ => {}
     }
 }
 
