@@ -111,7 +111,9 @@ fn a_short_bench_under_cpu_load_yields_well_formed_outputs() {
     let resp = r.table["response"]["stack"].by_cause.expect("table.response.stack.by_cause");
     let act = r.table["actuation"]["stack"].by_cause.expect("table.actuation.stack.by_cause");
     assert_eq!(resp.total() + act.total(), by.total());
-    assert!(h.cycles as f64 >= expected * 0.99, "{h:?}");
+    // the stack's cycles: every release ran, or was skipped (the load may stall the host)
+    let c = (h.cycles + stack.skipped_periods) as f64;
+    assert!((c - expected).abs() <= 0.01 * expected + 1.0, "{c} cycles + skips, expected ≈ {expected}: {h:?}");
     assert!(r.ratios[0].wake_p50 > 0.0);
     assert_eq!(r.ipc.len(), 4, "{:?}", r.ipc);
     for h in &r.ipc {

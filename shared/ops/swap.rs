@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 
 use finstack_config::Config;
 use finstack_rt::now_ns;
+use finstack_stack::logger::DRAIN_INTERVAL;
 use finstack_wire::ipc::{Ipc, IpcError};
 use finstack_wire::samples::{control_commands, control_status, ControlReply, ControlSample};
 
@@ -78,9 +79,17 @@ pub fn new_request_id() -> u64 {
     (u64::from(std::process::id()) << 32) ^ now_ns()
 }
 
+/// How long a tool keeps its `control` publisher after the answer. A live logger drains every
+/// [`DRAIN_INTERVAL`] without a listener, and it can read a sample only if the sample's
+/// publisher still exists when it next connects: a tool that left as soon as the controller
+/// answered (within a cycle) took its request out of the recording, counted lost. It stays for
+/// many drains, as a logger on a loaded I/O core drains late.
+pub const RECORDING_LINGER: Duration = DRAIN_INTERVAL.saturating_mul(25);
+
 /// Sends `request` to fin `cfg.fin.id`'s controller and waits for its answer (the reply with
 /// the request's id), resending it every 100 ms: the controller may connect late, and a
-/// request sent again with the same id gets the same answer.
+/// request sent again with the same id gets the same answer. After the answer it keeps its
+/// publisher for [`RECORDING_LINGER`], so that a live logger records the request.
 pub fn exchange(cfg: &Config, request: ControlSample, timeout: Duration) -> Result<ControlReply, SwapError> {
     let fin = cfg.fin.id;
     let ipc = Ipc::open(&cfg.ipc.prefix, finstack_stack::origin::OPERATOR_TOOL, fin)?;
@@ -103,6 +112,8 @@ pub fn exchange(cfg: &Config, request: ControlSample, timeout: Duration) -> Resu
             }
         })?;
         if let Some(r) = answer {
+            // `control` lives until the return
+            std::thread::sleep(RECORDING_LINGER);
             return Ok(r);
         }
     }
