@@ -60,7 +60,11 @@ use serde::{Deserialize, Serialize};
 
 use finstack_rt::evidence::CycleEvidence;
 use finstack_rt::latency::Outlier;
-use finstack_wire::samples::StallSample;
+
+mod stalls;
+mod verdict;
+pub use stalls::{CoreStalls, StallOverlap};
+pub use verdict::{apply_verdict, TraceHolder, TraceVerdict};
 
 /// Whose a miss was.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
@@ -280,71 +284,6 @@ pub fn by_detail<'a>(events: impl IntoIterator<Item = &'a MissEvent>) -> BTreeMa
     m
 }
 
-/// The sentinels' stalls, by core, in time order.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct CoreStalls {
-    by_core: BTreeMap<u32, Vec<StallSample>>,
-}
-
-/// Sentinel stalls inside a window, summed, ns.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct StallOverlap {
-    /// Certainly stalled (release to late wake-up).
-    pub certain_ns: u64,
-    /// At most (from the previous wake-up).
-    pub bound_ns: u64,
-}
-
-impl CoreStalls {
-    /// Sorts `stalls` by core and time; a stall given twice (a report and a recording) counts
-    /// once.
-    pub fn from_samples(stalls: impl IntoIterator<Item = StallSample>) -> Self {
-        let mut by_core: BTreeMap<u32, Vec<StallSample>> = BTreeMap::new();
-        for s in stalls {
-            by_core.entry(s.core).or_default().push(s);
-        }
-        for v in by_core.values_mut() {
-            v.sort_by_key(|s| (s.release_ns, s.seq));
-            v.dedup_by_key(|s| (s.release_ns, s.late_ns));
-        }
-        Self { by_core }
-    }
-
-    /// The stalls of `core`.
-    pub fn of(&self, core: u32) -> &[StallSample] {
-        self.by_core.get(&core).map_or(&[], Vec::as_slice)
-    }
-
-    /// The stalls of `core` inside `[from_ns, to_ns]`, summed. One sentinel's stalls never
-    /// overlap each other (each ends at a wake-up, the next begins after it).
-    pub fn overlap(&self, core: u32, from_ns: u64, to_ns: u64) -> StallOverlap {
-        let stalls = self.of(core);
-        // stalls that start after to_ns cannot overlap; those before may be long: scan back
-        // from the first that starts after the window's end
-        let end = stalls.partition_point(|s| s.release_ns <= to_ns);
-        let mut o = StallOverlap::default();
-        for s in stalls[..end].iter().rev().take_while(|s| s.release_ns + MAX_STALL_NS >= from_ns) {
-            o.certain_ns += s.overlap_ns(from_ns, to_ns);
-            o.bound_ns += s.overlap_bound_ns(from_ns, to_ns);
-        }
-        o
-    }
-
-    /// The stalls inside the window on the core of `cores` where they cover most, with it.
-    fn best_overlap(&self, cores: &[u32], from_ns: u64, to_ns: u64) -> (Option<u32>, StallOverlap) {
-        cores
-            .iter()
-            .map(|&c| (Some(c), self.overlap(c, from_ns, to_ns)))
-            .max_by_key(|(_, o)| (o.bound_ns, o.certain_ns))
-            .filter(|(_, o)| o.bound_ns > 0)
-            .unwrap_or((cores.first().copied(), StallOverlap::default()))
-    }
-}
-
-/// Stalls longer than this are not looked for before a window (a minute: far beyond any
-/// real one; it only bounds the backward scan).
-const MAX_STALL_NS: u64 = 60_000_000_000;
-
 /// Attributes `miss` (over `limit_ns`: the deadline, or the period for a skip) on the cores
 /// its chain ran on (the late process's first), by the rules of this module.
 pub fn attribute(miss: &Outlier, limit_ns: u64, cores: &[u32], stalls: &CoreStalls) -> MissEvent {
@@ -523,78 +462,6 @@ pub fn settle_with_sender(event: &mut MissEvent, sender: &MissEvent) {
 /// [`attribute`] for each of `misses`.
 pub fn attribute_all(misses: &[Outlier], limit_ns: u64, cores: &[u32], stalls: &CoreStalls) -> Vec<MissEvent> {
     misses.iter().map(|m| attribute(m, limit_ns, cores, stalls)).collect()
-}
-
-/// What a kernel trace showed on a miss's core ([`apply_verdict`]).
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct TraceVerdict {
-    /// Cycle index of the miss.
-    pub k: u64,
-    /// The core traced.
-    pub core: u32,
-    /// The one-line verdict.
-    pub verdict: String,
-    /// The task that held the core longest while the late thread was runnable or woken
-    /// late, with its time there, ns.
-    pub holder: Option<TraceHolder>,
-    /// Interrupt handlers (hard and soft) in the window, ns.
-    pub interrupts_ns: u64,
-    /// The longest stretch of the window with no event at all on the core, ns.
-    #[serde(default)]
-    pub silence_ns: u64,
-}
-
-/// A task that held a core.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct TraceHolder {
-    /// Its command name.
-    pub comm: String,
-    /// Its thread id.
-    pub pid: u32,
-    /// Whether it is a process of the stack's own (launcher, logger, bridge, tools).
-    pub own: bool,
-    /// How long it held the core in the window, ns.
-    pub ns: u64,
-}
-
-/// Refines `event` with the trace's `verdict` on its window: a preemption by a process of the
-/// stack's own that covers the overrun becomes the stack's (`own_process`); a preemption names
-/// its preemptor when it held the core for at least half the preempted time; an unexplained
-/// miss becomes the platform's when another task held the core, or the core recorded nothing
-/// at all, for the overrun; interrupt
-/// time that covers the overrun, charged to the thread's CPU time (this kernel accounts
-/// interrupts to the task they interrupt), makes a compute miss the platform's (`interrupts`).
-pub fn apply_verdict(event: &mut MissEvent, limit_ns: u64, verdict: &TraceVerdict) {
-    event.verdict = Some(verdict.verdict.clone());
-    let overrun = event.overrun_ns(limit_ns);
-    if let Some(h) = &verdict.holder {
-        let preempted = event.kind == Some(PlatformKind::Preempted) || event.cause == Cause::Unexplained;
-        let e = &event.evidence;
-        let preempted_ns = if e.measured { e.wake_run_delay_ns + e.run_delay_ns } else { overrun };
-        if preempted && h.ns >= preempted_ns / 2 {
-            event.by = Some(format!("{} ({})", h.comm, h.pid));
-        }
-        if h.own && preempted && h.ns >= overrun {
-            event.cause = Cause::Stack;
-            event.kind = None;
-            event.reason = Some(StackReason::OwnProcess);
-        } else if !h.own && event.cause == Cause::Unexplained && overrun > 0 && h.ns >= overrun {
-            event.cause = Cause::Platform;
-            event.kind = Some(PlatformKind::Preempted);
-            event.by = Some(format!("{} ({})", h.comm, h.pid));
-        }
-    }
-    // a core with no event at all (no interrupt, no switch) for the overrun, though the
-    // controller's timer was due: the vCPU was not running
-    if event.cause == Cause::Unexplained && overrun > 0 && verdict.silence_ns >= overrun {
-        event.cause = Cause::Platform;
-        event.kind = Some(PlatformKind::TimerLate);
-    }
-    if event.reason == Some(StackReason::Compute) && overrun > 0 && verdict.interrupts_ns >= overrun {
-        event.cause = Cause::Platform;
-        event.reason = None;
-        event.kind = Some(PlatformKind::Interrupts);
-    }
 }
 
 #[cfg(test)]

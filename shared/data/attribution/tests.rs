@@ -1,6 +1,7 @@
 //! The attribution's rules, case by case.
 
 use super::*;
+use finstack_wire::samples::StallSample;
 
 const MS: u64 = 1_000_000;
 
