@@ -185,14 +185,6 @@ fn sent_counts(cfg: &Config, run_dir: &Path, merged: &MergedSegments) -> Option<
     let tally = finstack_wire::tally::read_run_file(run_dir)?;
     let fins = cfg.fin_ids();
     let cores = cfg.rt.stack_cores();
-    let sender = |topic: &str| match topic {
-        "command" | "telemetry" | "params" | "control_reply" => Some(Sender::Controller),
-        "valve" => Some(Sender::ValveDriver),
-        "state" => Some(Sender::StateSource { registered: cfg.controller.state_nodes.clone() }),
-        "stall" => Some(Sender::Sentinel),
-        "control" => Some(Sender::Operator { registered: cfg.controller.control_nodes.clone() }),
-        _ => None,
-    };
     let mut out = SentCounts {
         sent: BTreeMap::new(),
         unrecorded: BTreeMap::new(),
@@ -204,7 +196,8 @@ fn sent_counts(cfg: &Config, run_dir: &Path, merged: &MergedSegments) -> Option<
             continue;
         }
         let seen = merged.per_publisher.get(&(e.topic.clone(), e.publisher.clone()));
-        let own = seen.is_some() || sender(&e.topic).is_some_and(|s| s.is(&e.node, &e.process, e.id));
+        let own = seen.is_some()
+            || Sender::of_topic(&e.topic, &cfg.controller).is_some_and(|s| s.is(&e.node, &e.process, e.id));
         if !own {
             continue;
         }

@@ -331,7 +331,7 @@ impl HardwareDriver {
                     ipc.quiet_subscriber_at::<ValveSample>(id, VALVE_BUFFER)?
                 };
                 // The valve driver starts first: it is identified now, before the loop.
-                let mut valve_drivers = Origins::new(id, Sender::ValveDriver);
+                let mut valve_drivers = Origins::new(id, Sender::of::<ValveSample>(&cfg.controller));
                 valve_drivers.prime(&valve);
                 Ok(FinLink {
                     id,

@@ -8,6 +8,11 @@
 //! | `fin/<id>/state` | controller | the fin's plant emulators and hardware driver, and the nodes an operator registered (`[controller] state_nodes`) |
 //! | `fin/<id>/telemetry` | logger (trajectory rows) | the fin's controller |
 //! | `fin/<id>/control` | controller (`swap`, `set`) | the `finstack` command line's tool node, the bridge, and the nodes an operator registered (`[controller] control_nodes`) |
+//! | `fin/<id>/params`, `fin/<id>/control_reply` | logger, live view | the fin's controller |
+//! | `host/<core>/stall` | logger, live view | the core's sentinel |
+//!
+//! Every reader takes this table from one place, [`Sender::of_topic`]; the merge checks each
+//! publisher's tally by it too.
 //!
 //! A node's name says which role it plays for which fins: `<role>-<id>` for one fin,
 //! `<role>-<first>-<last>` for a consecutive range ([`node_name`]). A node name is what its
@@ -23,8 +28,12 @@
 //! counts what a look-up inside it costs apart ([`Origins::lookup_cost`]): the documented
 //! peer-connect cost. The loop's own count must stay 0.
 
+use finstack_config::ControllerConfig;
 use finstack_rt::alloc::{count_system_calls, SystemCalls};
 use finstack_wire::ipc::{PublisherId, TopicSample, TopicSubscriber};
+use finstack_wire::samples::{
+    CommandSample, ControlReply, ControlSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample,
+};
 
 /// Node-name prefix of a controller.
 pub const CONTROLLER: &str = "fin-controller";
@@ -113,6 +122,36 @@ pub enum Sender {
 }
 
 impl Sender {
+    /// The sender whose samples every reader (controller, valve driver, logger, live view,
+    /// merge) takes on `topic`, a [`TopicSample::TOPIC`], under `cfg`; `None` for a topic no
+    /// process of the stack publishes. The module's table, in code, and its one place.
+    ///
+    /// ```
+    /// use finstack_stack::origin::Sender;
+    /// let cfg = finstack_config::ControllerConfig { state_nodes: vec!["lab-driver".into()], ..Default::default() };
+    /// assert_eq!(Sender::of_topic("valve", &cfg), Some(Sender::ValveDriver));
+    /// assert_eq!(Sender::of_topic("state", &cfg), Some(Sender::StateSource { registered: vec!["lab-driver".into()] }));
+    /// assert_eq!(Sender::of_topic("steal", &cfg), None); // the logger's own reading
+    /// ```
+    pub fn of_topic(topic: &str, cfg: &ControllerConfig) -> Option<Self> {
+        Some(match topic {
+            <StateSample as TopicSample>::TOPIC => Sender::StateSource { registered: cfg.state_nodes.clone() },
+            <ValveSample as TopicSample>::TOPIC => Sender::ValveDriver,
+            <CommandSample as TopicSample>::TOPIC
+            | <TelemetrySample as TopicSample>::TOPIC
+            | <ParamSample as TopicSample>::TOPIC
+            | <ControlReply as TopicSample>::TOPIC => Sender::Controller,
+            <ControlSample as TopicSample>::TOPIC => Sender::Operator { registered: cfg.control_nodes.clone() },
+            <StallSample as TopicSample>::TOPIC => Sender::Sentinel,
+            _ => return None,
+        })
+    }
+
+    /// [`Sender::of_topic`] of `T`'s topic: every sample type has its sender.
+    pub fn of<T: TopicSample>(cfg: &ControllerConfig) -> Self {
+        Self::of_topic(T::TOPIC, cfg).expect("every TopicSample's topic is in Sender::of_topic")
+    }
+
     /// Whether the node `name`, whose process is named `process`, is this sender for `fin`.
     ///
     /// ```

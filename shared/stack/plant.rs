@@ -111,7 +111,7 @@ impl PlantEmulator {
             source_id: cfg.plant.source_id,
             tick_ns: (step_s * 1e9).round() as u64,
             valve: ipc.subscriber::<ValveSample>(VALVE_BUFFER)?,
-            valve_drivers: Origins::new(cfg.fin.id, Sender::ValveDriver),
+            valve_drivers: Origins::new(cfg.fin.id, Sender::of::<ValveSample>(&cfg.controller)),
             max_v: cfg.valve.max_v,
             last_k: cfg.loop_.last_k(),
             state: ipc.publisher::<StateSample>()?,

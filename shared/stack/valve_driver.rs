@@ -126,7 +126,7 @@ impl ValveDriver {
         Ok(Self {
             fin: id,
             commands,
-            publishers: Origins::new(id, Sender::Controller),
+            publishers: Origins::new(id, Sender::of::<CommandSample>(&cfg.controller)),
             output: ipc.publisher_at::<ValveSample>(id)?,
             max_v: cfg.valve.max_v,
             deadline_ns: cfg.loop_.deadline_ns(),

@@ -7,7 +7,7 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use finstack_config::Config;
+use finstack_config::{Config, ControllerConfig};
 use finstack_rt::termination_requested;
 use finstack_wire::ipc::{Ipc, IpcError, TopicSample, TopicSubscriber, MAX_SUBSCRIBER_BUFFER};
 use finstack_wire::recording::Recordable;
@@ -31,9 +31,17 @@ struct Sub<T: Recordable> {
 }
 
 impl<T: Recordable> Sub<T> {
-    fn open(ipc: &Ipc, server: &mut LiveServer, id: u32, sender: Sender, topic: String) -> Result<Self, FoxgloveError> {
+    /// `T`'s subscription for `id`, taking its sender's samples only ([`Sender::of`]), served
+    /// on `topic`.
+    fn open(
+        ipc: &Ipc,
+        server: &mut LiveServer,
+        id: u32,
+        cfg: &ControllerConfig,
+        topic: String,
+    ) -> Result<Self, FoxgloveError> {
         let sub = ipc.quiet_subscriber_at(id, MAX_SUBSCRIBER_BUFFER)?;
-        let mut origins = Origins::new(id, sender);
+        let mut origins = Origins::new(id, Sender::of::<T>(cfg));
         origins.prime(&sub);
         Ok(Self { sub, origins, ch: server.add::<T>(topic)? })
     }
@@ -77,17 +85,17 @@ impl LocalFeed {
     /// core, and opens their subscriptions on `ipc`.
     pub fn new(cfg: &Config, ipc: Ipc, addr: &LiveAddr) -> Result<Self, FoxgloveError> {
         let mut server = LiveServer::start(addr)?;
-        let states = Sender::StateSource { registered: cfg.controller.state_nodes.clone() };
+        let c = &cfg.controller;
         let mut fins = Vec::new();
         for fin in cfg.fin_ids() {
             let ch = |topic: &str| finstack_wire::recording::fin_channel(fin, topic);
             let s = &mut server;
             fins.push(FinFeed {
-                state: Sub::open(&ipc, s, fin, states.clone(), ch(StateSample::TOPIC))?,
-                command: Sub::open(&ipc, s, fin, Sender::Controller, ch(CommandSample::TOPIC))?,
-                valve: Sub::open(&ipc, s, fin, Sender::ValveDriver, ch(ValveSample::TOPIC))?,
-                telemetry: Sub::open(&ipc, s, fin, Sender::Controller, ch(TelemetrySample::TOPIC))?,
-                params: Sub::open(&ipc, s, fin, Sender::Controller, ch(ParamSample::TOPIC))?,
+                state: Sub::open(&ipc, s, fin, c, ch(StateSample::TOPIC))?,
+                command: Sub::open(&ipc, s, fin, c, ch(CommandSample::TOPIC))?,
+                valve: Sub::open(&ipc, s, fin, c, ch(ValveSample::TOPIC))?,
+                telemetry: Sub::open(&ipc, s, fin, c, ch(TelemetrySample::TOPIC))?,
+                params: Sub::open(&ipc, s, fin, c, ch(ParamSample::TOPIC))?,
                 deadline_miss: s.add::<TelemetrySample>(ch(DEADLINE_MISS_TOPIC))?,
             });
         }
@@ -95,7 +103,7 @@ impl LocalFeed {
         if cfg.sentinel.enabled {
             for core in cfg.rt.stack_cores() {
                 let topic = format!("/host/{core}/stall");
-                stalls.push(Sub::open(&ipc, &mut server, core as u32, Sender::Sentinel, topic)?);
+                stalls.push(Sub::open(&ipc, &mut server, core as u32, c, topic)?);
             }
         }
         let report = FoxgloveReport {

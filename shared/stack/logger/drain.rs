@@ -1,7 +1,7 @@
 //! The drains: every waiting sample of a subscription encoded into one buffer, counted in
 //! its publisher's entry and written to the open chunk, without an allocation per message.
 
-use finstack_config::RecordingEncoding;
+use finstack_config::{ControllerConfig, RecordingEncoding};
 use finstack_rt::alloc as rt_alloc;
 use finstack_wire::encoding::{self, Encodable};
 use finstack_wire::ipc::{PublisherId, TopicSubscriber};
@@ -25,8 +25,10 @@ pub(super) struct Channel<T: Recordable> {
 }
 
 impl<T: Recordable> Channel<T> {
-    pub(super) fn new(sub: TopicSubscriber<T>, fin: u32, sender: Sender) -> Self {
-        Self { sub, id: 0, origins: Origins::new(fin, sender), counts: Vec::with_capacity(PUBLISHERS_PER_CHANNEL) }
+    /// `sub`, taking the samples of `T`'s sender ([`Sender::of`]) for `fin` only.
+    pub(super) fn new(sub: TopicSubscriber<T>, fin: u32, cfg: &ControllerConfig) -> Self {
+        let origins = Origins::new(fin, Sender::of::<T>(cfg));
+        Self { sub, id: 0, origins, counts: Vec::with_capacity(PUBLISHERS_PER_CHANNEL) }
     }
 }
 

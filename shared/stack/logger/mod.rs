@@ -68,8 +68,6 @@ use finstack_wire::samples::{
     CommandSample, ControlReply, ControlSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample,
 };
 
-use crate::origin::Sender;
-
 mod commit_file;
 mod drain;
 mod report;
@@ -161,20 +159,18 @@ impl Recorder {
         let cores = cfg.rt.stack_cores();
         let (seg, ids) = open_segment(dir, n, &cfg.recording, rt.clone(), &fin_ids, &cores)?;
         let buf = MAX_SUBSCRIBER_BUFFER;
-        let states = Sender::StateSource { registered: cfg.controller.state_nodes.clone() };
-        let operator = Sender::Operator { registered: cfg.controller.control_nodes.clone() };
         let several = fin_ids.len() > 1;
         let mut fins = Vec::new();
         for (&fin, ids) in fin_ids.iter().zip(&ids.fins) {
             let mut f = FinRecording {
                 id: fin,
-                state: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, states.clone()),
-                command: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, Sender::Controller),
-                valve: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, Sender::ValveDriver),
-                telemetry: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, Sender::Controller),
-                params: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, Sender::Controller),
-                control: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, operator.clone()),
-                control_reply: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, Sender::Controller),
+                state: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, &cfg.controller),
+                command: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, &cfg.controller),
+                valve: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, &cfg.controller),
+                telemetry: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, &cfg.controller),
+                params: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, &cfg.controller),
+                control: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, &cfg.controller),
+                control_reply: Channel::new(ipc.quiet_subscriber_at(fin, buf)?, fin, &cfg.controller),
                 trajectory: open_trajectory(dir, fin, n, several)?,
                 foreign_telemetry: 0,
             };
@@ -186,7 +182,7 @@ impl Recorder {
         let mut steal = Vec::new();
         for (&core, &[stall, steal_id]) in cores.iter().zip(&ids.cores) {
             let sub = ipc.quiet_subscriber_at(core as u32, MAX_SUBSCRIBER_BUFFER)?;
-            let mut ch = Channel::new(sub, core as u32, Sender::Sentinel);
+            let mut ch = Channel::new(sub, core as u32, &cfg.controller);
             ch.id = stall;
             stalls.push(ch);
             let start_ns = steal_now.get(&core).copied().unwrap_or(0);

@@ -228,7 +228,7 @@ impl Tracer {
             .into_iter()
             .map(|id| {
                 let sub = ipc.quiet_subscriber_at::<TelemetrySample>(id, finstack_wire::ipc::MAX_SUBSCRIBER_BUFFER)?;
-                let mut origins = Origins::new(id, Sender::Controller);
+                let mut origins = Origins::new(id, Sender::of::<TelemetrySample>(&cfg.controller));
                 origins.prime(&sub);
                 Ok((sub, origins))
             })
