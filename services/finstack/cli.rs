@@ -234,8 +234,8 @@ enum Cmd {
         csv: bool,
     },
     /// Jitter benchmark: platform baseline (built-in timer loop, then cyclictest) and the full
-    /// stack in alternating pairs, every stack miss attributed to the stack or the platform,
-    /// optional stress-ng load, the IPC hop comparison and the IPC ping-pong.
+    /// stack in alternating pairs, every miss the platform's, the stack's or unexplained, with
+    /// its evidence, optional stress-ng load, the IPC hop comparison and the IPC ping-pong.
     Bench {
         #[command(flatten)]
         cfg: ConfigArg,
@@ -250,7 +250,9 @@ enum Cmd {
         baseline_duration: Option<f64>,
         /// Instead of baseline/stack pairs, A/B pairs of two stack variants: `sentinel` (with
         /// and without the sentinels: their cost), `valve-placement` (valve driver on the I/O
-        /// core or on the controller's) or `trace` (without and with `fin-tracer`: its cost).
+        /// core or on the controller's), `trace` (without and with `fin-tracer`: its cost),
+        /// `pinning` (the launcher on the I/O core or on every core) or `sentinel-offset` (the
+        /// sentinels' releases off the controller's or on them).
         #[arg(long, value_enum)]
         compare: Option<finstack::ops::bench::Compare>,
         /// Loop rate, Hz (the plant emulator free-runs at the same rate).
