@@ -347,7 +347,7 @@ pub fn run_bench(cfg: &Config, opts: &BenchOptions) -> Result<BenchReport, Bench
     let mut table = write_merged(&opts.out, &results.merged, b.deadline_ns)?;
     for ((kind, measure), by) in &results.by_cause {
         if let Some(f) = table.get_mut(measure).and_then(|kinds| kinds.get_mut(kind)) {
-            f.by_cause = Some(*by);
+            *f = f.with_causes(*by);
         }
     }
     let headline = headline(&results, &table);

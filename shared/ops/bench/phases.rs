@@ -308,7 +308,7 @@ pub(super) fn stack_phase(
         let counted = if measure == "response" { deadline.response_misses } else { deadline.actuation_misses };
         by.add(Cause::Unexplained, counted.saturating_sub(by.total()));
         if let Some(m) = measures.get_mut(measure) {
-            m.by_cause = Some(by);
+            *m = m.with_causes(by);
         }
         results.by_cause.entry((kind.to_string(), measure.to_string())).or_default().merge(&by);
     }

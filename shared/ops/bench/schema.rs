@@ -19,6 +19,10 @@ pub struct MeasureFigures {
     #[serde(flatten)]
     pub latency: LatencyFigures,
     /// Values above the deadline (deadline-bound measures only, see [`DEADLINE_MEASURES`]).
+    /// For the stack's `response` and `actuation` this is the exact count of its late cycles,
+    /// the total of `by_cause` ([`MeasureFigures::with_causes`]); for the other measures it is
+    /// read from the histogram, at its resolution (3 significant digits: a value up to 0.1 %
+    /// under the deadline shares the deadline's bucket and counts).
     pub misses: u64,
     /// `misses` per million values.
     pub misses_per_million: f64,
@@ -40,8 +44,19 @@ impl MeasureFigures {
         } else {
             0
         };
-        let mpm = if f.count == 0 { 0.0 } else { misses as f64 * 1e6 / f.count as f64 };
-        Self { latency: f, misses, misses_per_million: mpm, by_cause: None }
+        Self { latency: f, misses, misses_per_million: 0.0, by_cause: None }.with_misses(misses)
+    }
+
+    /// These figures with the misses `by` cause, counted from the run's own per-cycle values:
+    /// `misses` becomes their total, so that a late cycle is never counted in the table
+    /// without a cause.
+    pub fn with_causes(self, by: ByCause) -> Self {
+        Self { by_cause: Some(by), ..self.with_misses(by.total()) }
+    }
+
+    fn with_misses(self, misses: u64) -> Self {
+        let n = self.latency.count;
+        Self { misses, misses_per_million: if n == 0 { 0.0 } else { misses as f64 * 1e6 / n as f64 }, ..self }
     }
 }
 
@@ -212,4 +227,27 @@ pub struct Headline {
     pub stack_skips: u64,
     /// Late wake-ups of the bare timer loop (baseline phases), per million.
     pub baseline_misses_per_million: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use finstack_rt::latency::LatencyHistogram;
+
+    #[test]
+    fn a_measure_with_causes_counts_its_late_cycles_exactly_not_by_histogram_bucket() {
+        // 9.999 ms is on time at a 10 ms deadline, but shares the deadline's histogram bucket
+        // (8 192 ns wide there), so the histogram alone counts it late
+        let mut h = LatencyHistogram::new();
+        for ns in [60_000, 9_999_000, 10_500_000, 12_000_000] {
+            h.record(ns);
+        }
+        let f = MeasureFigures::of(&h, 10_000_000, "response");
+        assert_eq!(f.misses, 3);
+        let exact = ByCause { platform: 1, stack: 0, unexplained: 1 };
+        let f = f.with_causes(exact);
+        assert_eq!((f.misses, f.by_cause), (2, Some(exact)));
+        assert_eq!(f.misses_per_million, 500_000.0);
+        assert_eq!(f.latency.count, 4);
+    }
 }
