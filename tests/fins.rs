@@ -86,7 +86,8 @@ fn twelve_fins_in_lockstep_each_equal_to_sim_byte_for_byte() {
         Some(cfg.loop_.cycles() * u64::from(cfg.fins.count) + stalls),
         "one command per fin and cycle (plus a hold per lockstep stall)"
     );
-    assert_eq!(summary["latency_ns"]["response"]["count"].as_u64(), Some(cfg.loop_.cycles()));
+    // a response is timed per release, so a stall's extra release has one too
+    assert_eq!(summary["latency_ns"]["response"]["count"].as_u64(), Some(releases), "one response per release");
     // the stack's processes: one controller, one valve driver, one logger, a plant per fin
     let processes = summary["platform"]["processes"].as_object().unwrap();
     assert!(processes.contains_key("fin-controller") && processes.contains_key("fin-valve"));
