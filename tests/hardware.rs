@@ -705,8 +705,16 @@ fn twelve_fins_track_through_two_devices_and_one_unplugged_device_holds_its_fin_
         eprintln!("an outage before the first release, no cycle affected: {o:?}");
         stalls.push(Window { from_ns: o.lost_ns, to_ns: o.lost_ns });
     }
-    let own: Vec<&DeviceOutage> =
-        hw.outages.iter().filter(|o| !stalls.iter().any(|w| w.from_ns <= o.lost_ns && o.lost_ns <= w.to_ns)).collect();
+    // a brief unplanned outage (the simulator late by a time-out or two; seen: 9.5 ms of the
+    // other device) is excused and printed by `planned_or_platform_windows` below, at most
+    // BRIEF_OUTAGES_MAX of them, as in the one-fin tests
+    let brief =
+        |o: &DeviceOutage| !o.cause.contains("unplugged") && o.outage_ms.is_some_and(|ms| ms <= BRIEF_OUTAGE_MS);
+    let own: Vec<&DeviceOutage> = hw
+        .outages
+        .iter()
+        .filter(|o| !stalls.iter().any(|w| w.from_ns <= o.lost_ns && o.lost_ns <= w.to_ns) && !brief(o))
+        .collect();
     assert_eq!(own.len(), 1, "{:?}", hw.outages);
     assert_eq!(own[0].fins, vec![last]);
     assert!(own[0].cause.contains("unplugged") && own[0].restored_ns.is_some(), "{:?}", hw.outages);
