@@ -305,6 +305,11 @@ const BRIEF_OUTAGE_MS: f64 = 100.0;
 /// Brief unplanned outages tolerated per device map and run (each is printed).
 const BRIEF_OUTAGES_MAX: usize = 3;
 
+/// Whether `o` was restored within [`BRIEF_OUTAGE_MS`].
+fn is_brief(o: &DeviceOutage) -> bool {
+    o.outage_ms.is_some_and(|ms| ms <= BRIEF_OUTAGE_MS)
+}
+
 /// The planned outages of `fin`: the simulator's silences of its device and the outages the
 /// fault plan caused (unplugged), each from its start to [`RESUME_CYCLES`] after the link was
 /// back. Fails the test on any outage of any device that was not planned, with its cause,
@@ -350,7 +355,7 @@ fn planned_or_platform_windows(
         });
         let platform = stalls.iter().any(|w| w.from_ns <= o.lost_ns && o.lost_ns <= w.to_ns);
         let explained = unplugged || silence.is_some() || platform;
-        if !explained && o.outage_ms.is_some_and(|ms| ms <= BRIEF_OUTAGE_MS) {
+        if !explained && is_brief(o) {
             brief += 1;
             eprintln!(
                 "brief unplanned outage of {} (fins {:?}): {} — lost at {} ns, restored after {:.1} ms (excused: at most {BRIEF_OUTAGES_MAX} of at most {BRIEF_OUTAGE_MS} ms)",
@@ -362,7 +367,7 @@ fn planned_or_platform_windows(
             );
         }
         assert!(
-            explained || (brief <= BRIEF_OUTAGES_MAX && o.outage_ms.is_some_and(|ms| ms <= BRIEF_OUTAGE_MS)),
+            explained || (brief <= BRIEF_OUTAGES_MAX && is_brief(o)),
             "accidental outage of {} (fins {:?}): {} — lost at {} ns, {}; planned silences: {silences:?}; no sentinel-seen stall covers it ({} stalls of a period or more)",
             o.device,
             o.fins,
@@ -708,8 +713,7 @@ fn twelve_fins_track_through_two_devices_and_one_unplugged_device_holds_its_fin_
     // a brief unplanned outage (the simulator late by a time-out or two; seen: 9.5 ms of the
     // other device) is excused and printed by `planned_or_platform_windows` below, at most
     // BRIEF_OUTAGES_MAX of them, as in the one-fin tests
-    let brief =
-        |o: &DeviceOutage| !o.cause.contains("unplugged") && o.outage_ms.is_some_and(|ms| ms <= BRIEF_OUTAGE_MS);
+    let brief = |o: &DeviceOutage| !o.cause.contains("unplugged") && is_brief(o);
     let own: Vec<&DeviceOutage> = hw
         .outages
         .iter()
