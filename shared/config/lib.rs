@@ -201,7 +201,8 @@ impl Config {
     /// Fin `id`'s reference: the sine's phase less `id · phase_step_rad` (the travelling
     /// wave); a step reference is the same for every fin. Fin 0 tracks `[reference]` itself.
     /// A reference file gives fin `id` its `fin_<id>` column, or the `z_mm` column to every
-    /// fin; `phase_step_rad` does not apply to a file (a per-fin file holds its own wave).
+    /// fin; `phase_step_rad` does not apply to a file (a per-fin file holds its own wave). A
+    /// chirp is every fin's, its sweep the run's length unless `sweep_s` says otherwise.
     ///
     /// ```
     /// use finstack_config::{Config, ReferenceConfig};
@@ -217,6 +218,9 @@ impl Config {
             ReferenceConfig::Sine { phase_rad, .. } => *phase_rad -= f64::from(id) * self.fins.phase_step_rad,
             ReferenceConfig::File { table: Some(table), .. } if matches!(table.columns, TableColumns::PerFin(_)) => {
                 *table = std::sync::Arc::new(table.for_fin(id));
+            }
+            ReferenceConfig::Chirp { sweep_s, .. } => {
+                sweep_s.get_or_insert(self.loop_.duration_s);
             }
             ReferenceConfig::Steps { .. } | ReferenceConfig::File { .. } => {}
         }

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use finstack_model::params::{AdrcGains, Discretization, FinParams, FnSpec};
-use finstack_model::reference::Reference;
+use finstack_model::reference::{Chirp, Reference};
 use finstack_model::reference_table::{Interpolation, Table};
 
 use crate::reference_file::ReferenceTable;
@@ -82,6 +82,24 @@ pub enum ReferenceConfig {
         /// `[t_s, z_mm]` pairs, strictly increasing in time.
         steps: Vec<[f64; 2]>,
     },
+    /// An identification sweep (docs/identify.md): z_d(t) = offset_mm + amplitude_mm · w(t) ·
+    /// sin φ(t), φ sweeping linearly from f0_hz to f1_hz over sweep_s, w a fade-in from zero
+    /// with zero slope (`finstack_model::reference::Chirp`). Every fin tracks the same sweep.
+    Chirp {
+        /// Amplitude in mm.
+        amplitude_mm: f64,
+        /// The first frequency, Hz.
+        f0_hz: f64,
+        /// The last frequency, Hz.
+        f1_hz: f64,
+        /// Offset in mm.
+        #[serde(default)]
+        offset_mm: f64,
+        /// The sweep's length in seconds; absent, the run's `loop.duration_s`
+        /// ([`crate::Config::fin_reference`] fills it in).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        sweep_s: Option<f64>,
+    },
     /// Rows of a CSV file (`t_s` and `z_mm` or one `fin_<id>` per fin; docs/references.md),
     /// read when the config is loaded.
     File {
@@ -115,6 +133,14 @@ impl From<&ReferenceConfig> for Reference {
                 Reference::sine(*amplitude_mm, *frequency_hz, *phase_rad, *offset_mm)
             }
             ReferenceConfig::Steps { steps } => Reference::Steps(steps.iter().map(|s| (s[0], s[1])).collect()),
+            // `Config::fin_reference` fills in an absent sweep length with the run's.
+            ReferenceConfig::Chirp { amplitude_mm, f0_hz, f1_hz, offset_mm, sweep_s } => Reference::Chirp(Chirp {
+                amplitude_mm: *amplitude_mm,
+                f0_hz: *f0_hz,
+                f1_hz: *f1_hz,
+                offset_mm: *offset_mm,
+                sweep_s: sweep_s.expect("a chirp's sweep_s: take the reference from Config::fin_reference"),
+            }),
             // A validated config's table keeps every rule of `Table::new` (`Config::validate`
             // checks them with the file's lines); a file reference that was never read or
             // broke a rule is a config `validate` refused, so using it is a bug in the caller.
@@ -204,6 +230,12 @@ impl ControllerConfig {
             discretization: self.discretization,
         }
     }
+
+    /// Sets the six tuned gains ξ1, ξ2, k, α, δ and b0 (`finstack tune`); the saturation and
+    /// the discretisation stay as configured.
+    pub fn set_gains(&mut self, g: &AdrcGains) {
+        (self.xi1, self.xi2, self.k, self.alpha, self.delta, self.b0) = (g.xi1, g.xi2, g.k, g.alpha, g.delta, g.b0);
+    }
 }
 
 /// How the plant emulator advances.
@@ -228,6 +260,9 @@ pub struct PlantConfig {
     pub l_mm: f64,
     /// First-order actuator lag τ in seconds; 0 is the paper's static model.
     pub actuator_lag_s: f64,
+    /// Measurement dead time in seconds: the measurement published at t_k is the model's
+    /// output at t_k − delay_s, held between the emulator's own steps; 0 is the paper's model.
+    pub delay_s: f64,
     /// Standard deviation of Gaussian measurement noise in mm; 0 disables it.
     pub noise_std_mm: f64,
     /// Seed of the noise generator.
@@ -256,6 +291,7 @@ impl Default for PlantConfig {
             s_mm,
             l_mm,
             actuator_lag_s,
+            delay_s,
             noise_std_mm,
             seed,
             f_mm,
@@ -268,6 +304,7 @@ impl Default for PlantConfig {
             s_mm,
             l_mm,
             actuator_lag_s,
+            delay_s,
             noise_std_mm,
             seed,
             f_mm,
@@ -283,12 +320,32 @@ impl Default for PlantConfig {
 }
 
 impl PlantConfig {
+    /// This `[plant]` with the fin model's parameters `p` (the emulator's mode, rate and
+    /// source id kept): what `finstack fit` writes.
+    pub fn with_params(&self, p: &FinParams) -> PlantConfig {
+        PlantConfig {
+            s_mm: p.s_mm,
+            l_mm: p.l_mm,
+            actuator_lag_s: p.actuator_lag_s,
+            delay_s: p.delay_s,
+            noise_std_mm: p.noise_std_mm,
+            seed: p.seed,
+            f_mm: p.f_mm,
+            f_theta_deg: p.f_theta_deg,
+            f_psi_deg: p.f_psi_deg,
+            f_s1_mm: p.f_s1_mm,
+            f_s2_mm: p.f_s2_mm,
+            ..self.clone()
+        }
+    }
+
     /// The fin model's parameters.
     pub fn params(&self) -> FinParams {
         FinParams {
             s_mm: self.s_mm,
             l_mm: self.l_mm,
             actuator_lag_s: self.actuator_lag_s,
+            delay_s: self.delay_s,
             noise_std_mm: self.noise_std_mm,
             seed: self.seed,
             f_mm: self.f_mm,

@@ -48,6 +48,9 @@ impl Config {
                 v.finite("reference.offset_mm", *offset_mm);
             }
             ReferenceConfig::Steps { steps } => check_steps(v, steps),
+            ReferenceConfig::Chirp { amplitude_mm, f0_hz, f1_hz, offset_mm, sweep_s } => {
+                check_chirp(v, [*amplitude_mm, *f0_hz, *f1_hz, *offset_mm], *sweep_s, l.period_s)
+            }
             // checked below, with the fins
             ReferenceConfig::File { .. } => {}
         }
@@ -102,6 +105,7 @@ impl Config {
             v.push("plant.s_mm", &p.s_mm.to_string(), "must satisfy 0 <= s_mm <= 3·L_mm");
         }
         v.non_negative("plant.actuator_lag_s", p.actuator_lag_s);
+        v.non_negative("plant.delay_s", p.delay_s);
         v.non_negative("plant.noise_std_mm", p.noise_std_mm);
         v.positive("plant.rate_hz", p.rate_hz);
         for (name, spec) in [
@@ -213,6 +217,34 @@ impl Config {
                 ),
             }
         }
+    }
+}
+
+/// A chirp: finite amplitude and offset, both frequencies positive and at most a quarter of
+/// the sampling rate (four samples a cycle at f1), and a positive sweep.
+fn check_chirp(
+    v: &mut Validator,
+    [amplitude_mm, f0_hz, f1_hz, offset_mm]: [f64; 4],
+    sweep_s: Option<f64>,
+    period_s: f64,
+) {
+    v.finite("reference.amplitude_mm", amplitude_mm);
+    v.finite("reference.offset_mm", offset_mm);
+    let max_hz = 0.25 / period_s;
+    for (field, f) in [("reference.f0_hz", f0_hz), ("reference.f1_hz", f1_hz)] {
+        if v.finite(field, f) && !(f > 0.0 && f <= max_hz) {
+            v.push(
+                field,
+                &f.to_string(),
+                &format!(
+                    "must satisfy 0 < {} <= 0.25 / loop.period_s = {max_hz} Hz (four samples a cycle)",
+                    &field[10..]
+                ),
+            );
+        }
+    }
+    if let Some(t) = sweep_s {
+        v.positive("reference.sweep_s", t);
     }
 }
 

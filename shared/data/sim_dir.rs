@@ -25,7 +25,7 @@ fn write_rows(path: &std::path::Path, rows: &[TrajectoryRow]) -> std::io::Result
 pub fn write(cfg: &Config, out: &std::path::Path, mut progress: impl FnMut(u64, u64)) -> std::io::Result<RunSummary> {
     std::fs::create_dir_all(out)?;
     std::fs::write(out.join("config.toml"), cfg.to_toml_string())?;
-    let steps = Reference::from(&cfg.reference).steps();
+    let steps = Reference::from(&cfg.fin_reference(0)).steps();
     let mut fins = Vec::new();
     let mut single = None;
     let mut live_changes = Vec::new();

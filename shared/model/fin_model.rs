@@ -119,17 +119,28 @@ pub struct PlantOutput {
     pub k: u64,
     /// Model time t_k = k·period in seconds.
     pub t_s: f64,
-    /// True position z(u_eff, t_k) in mm.
+    /// True position z(u_eff, t_k) in mm, now (not delayed).
     pub z_mm: f64,
-    /// Measured position: z plus noise, in mm.
+    /// Measured position: the true position `delay_steps` steps ago, plus noise, in mm.
     pub y_mm: f64,
     /// Effective input driving the model at t_k, in volts.
     pub u_eff_v: f64,
 }
 
-/// The fin advanced over fixed periods: the model plus the optional first-order actuator lag
-/// and seeded Gaussian measurement noise. `finstack sim` and the lockstep plant emulator both
-/// drive exactly this type, which is what makes their trajectories bit-identical.
+/// The number of whole model steps a dead time of `delay_s` holds the measurement back:
+/// the measurement at t_k is the output of the last step at or before t_k − delay_s, step
+/// `k − ⌈delay_s / step_s⌉` (a 1 ns tolerance keeps a delay of exactly n steps at n).
+pub fn delay_steps(delay_s: f64, step_s: f64) -> usize {
+    if delay_s <= 0.0 {
+        return 0;
+    }
+    (delay_s / step_s - 1e-9 / step_s).ceil().max(0.0) as usize
+}
+
+/// The fin advanced over fixed periods: the model plus the optional first-order actuator lag,
+/// the measurement dead time and seeded Gaussian measurement noise. `finstack sim` and the
+/// lockstep plant emulator both drive exactly this type, which is what makes their
+/// trajectories bit-identical.
 #[derive(Debug, Clone)]
 pub struct FinPlant {
     model: FinModel,
@@ -139,6 +150,12 @@ pub struct FinPlant {
     noise: Option<(ChaCha8Rng, Normal<f64>)>,
     k: u64,
     u_eff_v: f64,
+    /// The true outputs of the last `delay_steps + 1` steps, a ring indexed by k mod its
+    /// length; sized once in [`FinPlant::new`], so a step never allocates.
+    history: Vec<f64>,
+    /// Whether `history` holds a step's output yet (a plant holds its first output until
+    /// the dead time has passed).
+    primed: bool,
 }
 
 impl FinPlant {
@@ -149,7 +166,8 @@ impl FinPlant {
             let normal = Normal::new(0.0, cfg.noise_std_mm).expect("validated noise_std_mm");
             (ChaCha8Rng::seed_from_u64(cfg.seed), normal)
         });
-        Self { model: FinModel::new(cfg), period_s, lag_decay, noise, k: 0, u_eff_v: 0.0 }
+        let history = vec![0.0; delay_steps(cfg.delay_s, period_s) + 1];
+        Self { model: FinModel::new(cfg), period_s, lag_decay, noise, k: 0, u_eff_v: 0.0, history, primed: false }
     }
 
     /// The model this plant evaluates.
@@ -162,21 +180,45 @@ impl FinPlant {
         self.k
     }
 
-    /// Moves the model clock to sample `k` (keeping the input state): a plant joining a
-    /// running controller.
-    pub fn jump_to(&mut self, k: u64) {
-        self.k = k;
+    /// The measurement's dead time in whole steps.
+    pub fn delay_steps(&self) -> usize {
+        self.history.len() - 1
     }
 
-    /// Measures the output at the current sample (draws noise when enabled).
+    /// Moves the model clock to sample `k` (keeping the input state): a plant joining a
+    /// running controller. Its measurement history starts again at k.
+    pub fn jump_to(&mut self, k: u64) {
+        self.k = k;
+        self.primed = false;
+    }
+
+    /// Measures the output at the current sample (draws noise when enabled). Calling it
+    /// again at the same sample measures the same delayed position.
     pub fn output(&mut self) -> PlantOutput {
         let t_s = sample_time_s(self.k, self.period_s);
         let z_mm = self.model.z_mm(self.u_eff_v, t_s);
+        let delayed_mm = self.delayed(z_mm);
         let y_mm = match &mut self.noise {
-            Some((rng, normal)) => z_mm + normal.sample(rng),
-            None => z_mm,
+            Some((rng, normal)) => delayed_mm + normal.sample(rng),
+            None => delayed_mm,
         };
         PlantOutput { k: self.k, t_s, z_mm, y_mm, u_eff_v: self.u_eff_v }
+    }
+
+    /// Records step k's true output and returns step k − d's, d = `delay_steps` (the first
+    /// recorded output while fewer than d steps have passed). With the ring's length d + 1,
+    /// step k − d sits in the slot after step k's.
+    fn delayed(&mut self, z_mm: f64) -> f64 {
+        let n = self.history.len() as u64;
+        if n == 1 {
+            return z_mm;
+        }
+        if !self.primed {
+            self.history.fill(z_mm);
+            self.primed = true;
+        }
+        self.history[(self.k % n) as usize] = z_mm;
+        self.history[((self.k + 1) % n) as usize]
     }
 
     /// Applies `u_v` over one period (held constant, through the lag when configured) and

@@ -100,7 +100,7 @@ impl Default for AdrcGains {
 }
 
 /// The fin's kinematic model (paper eqs. 1–5) and what the emulated plant adds to it: the
-/// actuator lag and the sensor noise. The default is the paper's first simulation (§V).
+/// actuator lag, the measurement dead time and the sensor noise. The default is the paper's first simulation (§V).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FinParams {
     /// Point on the fin, mm from its root (paper: 105).
@@ -109,6 +109,10 @@ pub struct FinParams {
     pub l_mm: f64,
     /// First-order actuator lag τ in seconds; 0 is the paper's static model.
     pub actuator_lag_s: f64,
+    /// Measurement dead time in seconds (DESIGN.md §4): the measurement published at t_k is
+    /// the model's output at t_k − delay_s, held between the model's own steps; 0 is the
+    /// paper's model.
+    pub delay_s: f64,
     /// Standard deviation of Gaussian measurement noise in mm; 0 disables it.
     pub noise_std_mm: f64,
     /// Seed of the noise generator.
@@ -133,6 +137,7 @@ impl Default for FinParams {
             s_mm: 105.0,
             l_mm: 35.0,
             actuator_lag_s: 0.0,
+            delay_s: 0.0,
             noise_std_mm: 0.0,
             seed: 1,
             f_mm: FnSpec::literal(4.0, Wave::Cos, 0.8 * PI),

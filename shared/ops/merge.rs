@@ -627,7 +627,7 @@ fn merge_in(
     } else {
         finstack_data::recording::read_run_recording(dir)
     };
-    let steps = Reference::from(&cfg.reference).steps();
+    let steps = Reference::from(&cfg.fin_reference(0)).steps();
     let fin_tracking = |fin: Option<u32>| -> Result<(u64, TrackingFigures), RunError> {
         let rows = merged_trajectory(dir, &segments, fin)?;
         let held = held_cycles(&recording, fin);
