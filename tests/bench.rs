@@ -13,8 +13,6 @@ use finstack::ops::bench::{BenchReport, Load};
 use finstack::ops::ipc_bench::{self, Placement};
 use finstack::rt::latency::parse_hgrm;
 
-mod common;
-
 static SERIAL: Mutex<()> = Mutex::new(());
 
 /// `--ipc-samples`: hops timed per IPC transport.
@@ -153,7 +151,7 @@ fn a_short_bench_under_cpu_load_yields_well_formed_outputs() {
     let mut logs = vec![Path::new(&base.dir).join("wake.hlog")];
     let measures = ["wake", "compute", "response", "actuation", "state_age"];
     logs.extend(measures.iter().map(|m| sdir.join(format!("{m}.hlog"))));
-    let read = common::run_python(common::PY_HLOG, &logs.iter().map(|p| p.as_path()).collect::<Vec<_>>());
+    let read = crate::common::run_python(crate::common::PY_HLOG, &logs.iter().map(|p| p.as_path()).collect::<Vec<_>>());
     let lost = |topic: &str| -> u64 {
         let s = finstack::RunSummary::read(&sdir.join("summary.json")).unwrap();
         s.faults.expect("a run has a faults section").lost_samples.get(topic).copied().unwrap_or(0)

@@ -18,8 +18,7 @@ use std::time::{Duration, Instant};
 use finstack::config::Config;
 use finstack::data::recording::{read_recording, read_run_recording, RecordedMessage};
 
-mod common;
-use common::{bin, json, python, serial, wait_exit, write_cfg, Guard};
+use crate::common::{bin, json, python, serial, wait_exit, write_cfg, Guard};
 
 /// The recorded topics compared between the stack's recording and the remote one.
 const TOPICS: [&str; 5] = ["state", "command", "valve", "telemetry", "stall"];
@@ -123,7 +122,7 @@ fn wait_for_rows(path: &Path, rows: usize, timeout: Duration) {
 
 fn sim_trajectory(cfg: &Path, dir: &Path) -> Vec<u8> {
     let out = dir.join("sim");
-    common::run_ok(common::finstack(&["sim", "--no-report", "--config"]).arg(cfg).arg("--out").arg(&out));
+    crate::common::run_ok(crate::common::finstack(&["sim", "--no-report", "--config"]).arg(cfg).arg("--out").arg(&out));
     std::fs::read(out.join("trajectory.csv")).unwrap()
 }
 

@@ -60,11 +60,34 @@ fn default_toml_documents_every_field_with_a_comment() {
 }
 
 #[test]
-fn the_paper_configs_are_valid() {
-    for name in ["paper-sine", "paper-step", "default"] {
-        let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("config/{name}.toml"));
-        Config::load(Some(&path)).unwrap_or_else(|e| panic!("{name}: {e}"));
+fn every_shipped_config_is_valid() {
+    let dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config");
+    let mut names = Vec::new();
+    for e in std::fs::read_dir(&dir).unwrap().flatten() {
+        let path = e.path();
+        if path.extension().is_some_and(|x| x == "toml") {
+            Config::load(Some(&path)).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            names.push(path.file_stem().unwrap().to_string_lossy().into_owned());
+        }
     }
+    for name in ["paper-sine", "paper-step", "default", "identify"] {
+        assert!(names.iter().any(|n| n == name), "config/{name}.toml is read: {names:?}");
+    }
+}
+
+/// `config/identify.toml` is the identification experiment docs/identify.md names: the
+/// paper's fin and gains on a chirp, the sweep as long as the run.
+#[test]
+fn the_identification_config_sweeps_over_the_whole_run() {
+    let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/identify.toml");
+    let cfg = Config::load(Some(&path)).unwrap();
+    let finstack::ReferenceConfig::Chirp { sweep_s, f0_hz, f1_hz, .. } = cfg.fin_reference(0) else {
+        panic!("identify.toml is a chirp: {:?}", cfg.reference)
+    };
+    assert_eq!(sweep_s, Some(cfg.loop_.duration_s));
+    assert!(f0_hz < f1_hz);
+    let paper = Config::load(Some(&path.with_file_name("paper-sine.toml"))).unwrap();
+    assert_eq!((cfg.plant.params(), cfg.controller.gains()), (paper.plant.params(), paper.controller.gains()));
 }
 
 #[test]
@@ -78,6 +101,19 @@ fn each_rule_names_field_value_and_rule() {
         ("[loop]\ndeadline_s = 0.02", "loop.deadline_s = 0.02: must satisfy 0 < deadline_s <= period_s"),
         ("[loop]\ndeadline_s = 0.0", "loop.deadline_s = 0: must satisfy 0 < deadline_s <= period_s"),
         ("[controller]\nxi1 = 0.0", "controller.xi1 = 0: must satisfy xi1 > 0"),
+        ("[plant]\ndelay_s = -0.01", "plant.delay_s = -0.01: must satisfy delay_s >= 0"),
+        (
+            "[reference]\nkind = \"chirp\"\namplitude_mm = 40.0\nf0_hz = 0.0\nf1_hz = 2.0",
+            "reference.f0_hz = 0: must satisfy 0 < f0_hz <= 0.25 / loop.period_s = 25 Hz (four samples a cycle)",
+        ),
+        (
+            "[reference]\nkind = \"chirp\"\namplitude_mm = 40.0\nf0_hz = 0.1\nf1_hz = 30.0",
+            "reference.f1_hz = 30: must satisfy 0 < f1_hz <= 0.25 / loop.period_s = 25 Hz (four samples a cycle)",
+        ),
+        (
+            "[reference]\nkind = \"chirp\"\namplitude_mm = 40.0\nf0_hz = 0.1\nf1_hz = 2.0\nsweep_s = 0.0",
+            "reference.sweep_s = 0: must satisfy sweep_s > 0",
+        ),
         ("[controller]\nxi2 = -5.0", "controller.xi2 = -5: must satisfy xi2 > 0"),
         ("[controller]\nk = 0.0", "controller.k = 0: must satisfy k > 0"),
         ("[controller]\nb0 = -1.0", "controller.b0 = -1: must satisfy b0 > 0"),

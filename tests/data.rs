@@ -13,8 +13,7 @@ use finstack::config::Config;
 use finstack::data::summary::FaultSection;
 use finstack::RunSummary;
 
-mod common;
-use common::*;
+use crate::common::*;
 
 fn faults_of(dir: &Path) -> FaultSection {
     let s = RunSummary::read(&dir.join("summary.json")).unwrap();
@@ -331,7 +330,7 @@ fn a_full_run_directory_fails_the_run_with_one_line_and_the_summary_on_stdout() 
     let dir = tempfile::tempdir().unwrap();
     let (mnt, _mounted) = small_tmpfs(dir.path());
     let (cfg_path, cfg) = sine_cfg(dir.path(), "fullrun", 8.0);
-    let pfx = prefix("fr");
+    let pfx = prefix("dfr");
     let out = finstack(&["run", "--quiet", "--ipc-prefix", &pfx, "--config"])
         .arg(&cfg_path)
         .arg("--out")

@@ -15,8 +15,7 @@ use std::path::Path;
 
 use finstack::{Config, RunSummary};
 
-mod common;
-use common::*;
+use crate::common::*;
 
 /// A freerun sine at 100 Hz for `duration_s`.
 fn freerun_cfg(dir: &Path, name: &str, duration_s: f64) -> (std::path::PathBuf, Config) {

@@ -11,8 +11,7 @@ use std::process::Command;
 
 use finstack::view::export::{export_csv, ExportError, TIME_COLUMNS};
 
-mod common;
-use common::{serial, shm_left};
+use crate::common::{serial, shm_left};
 
 /// Header and rows of a CSV file.
 fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {

@@ -17,8 +17,7 @@ use finstack::wire::ipc::Ipc;
 use finstack::wire::samples::{command_flags, valve_flags, CommandSample, StateSample};
 use finstack::RunSummary;
 
-mod common;
-use common::*;
+use crate::common::*;
 
 const HOLD: u64 = command_flags::HOLD as u64;
 
@@ -312,7 +311,7 @@ fn bad_state_samples_are_rejected_and_never_reach_the_valves() {
         "[loop]\nduration_s = 2.0\n[plant]\nmode = \"freerun\"\n[controller]\nstate_nodes = [\"test-driver\"]\n",
     );
     let cfg = finstack::Config::load(Some(&cfg_path)).unwrap();
-    let pfx = prefix("bs");
+    let pfx = prefix("fbs");
     let out = dir.path().join("run");
     let args = [
         OsStr::new("--config"),

@@ -160,3 +160,29 @@ fn noise_is_seeded_and_has_the_configured_spread() {
     assert!((std - 0.5).abs() < 0.03, "σ̂ = {std}");
     assert!(mean.abs() < 0.05, "mean = {mean}");
 }
+
+/// DESIGN.md §4: with `delay_s`, the measurement at t_k is the model's output at
+/// t_k − delay_s, held between the model's steps: step k − ⌈delay_s/h⌉, and the first output
+/// until that many steps have passed. The true position is not delayed.
+#[test]
+fn a_dead_time_publishes_the_output_of_ceil_delay_over_h_steps_before() {
+    let h = 0.01;
+    let lagged = PlantConfig { actuator_lag_s: 0.05, ..PlantConfig::default() };
+    for (delay_s, steps) in [(0.03, 3usize), (0.025, 3), (0.01, 1), (0.0, 0)] {
+        let mut now = FinPlant::new(&lagged.params(), h);
+        let mut late = FinPlant::new(&PlantConfig { delay_s, ..lagged.clone() }.params(), h);
+        assert_eq!(late.delay_steps(), steps, "delay_s = {delay_s}");
+        let mut truth = vec![now.output().z_mm];
+        assert_eq!(late.output().y_mm, truth[0]);
+        for k in 1..200usize {
+            let u = 8.0 * (k as f64 * 0.07).sin();
+            let z = now.advance(u).z_mm;
+            let out = late.advance(u);
+            truth.push(z);
+            assert_eq!(out.z_mm, z, "the true position is not delayed");
+            assert_eq!(out.y_mm, truth[k.saturating_sub(steps)], "k = {k}, delay_s = {delay_s}");
+        }
+    }
+    // A freerun emulator steps at its own rate: 20 ms is 20 of its 1 ms steps.
+    assert_eq!(finstack::model::fin_model::delay_steps(0.02, 0.001), 20);
+}

@@ -4,13 +4,11 @@
 //! plant holds that fin only, and a swap moves that fin only. Real processes throughout;
 //! every expected count comes from the config.
 
-mod common;
-
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use finstack::config::Config;
 
 fn run_cmd(cfg: &Path, out: &Path, pfx: &str) -> Command {

@@ -2,14 +2,12 @@
 //! a swap follows what its predecessor followed (`following.json` in the run directory), and
 //! when that source is gone it holds and says why — it never falls back by itself.
 
-mod common;
-
 use std::ffi::{OsStr, OsString};
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use finstack::wire::samples::command_flags;
 
 /// `finstack run` of `cfg` with `faults`, its stderr captured.

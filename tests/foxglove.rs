@@ -6,8 +6,6 @@
 //! samples dropped, a read-only server bound to localhost, and the same view fed from a
 //! remote stack's Zenoh bridge. No latency is asserted.
 
-mod common;
-
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
@@ -15,7 +13,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use finstack::wire::encoding::{ros2msg_schema, Encodable};
 use finstack::wire::samples::{
     command_flags, CommandSample, ParamSample, StallSample, StateSample, TelemetrySample, ValveSample,

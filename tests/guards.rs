@@ -3,12 +3,10 @@
 //! the CLI's own node name, and under the name of the stack's valve driver, plant or operator
 //! tool — move no emulated fin, feed no controller, retune nothing, and are counted.
 
-mod common;
-
 use std::process::Stdio;
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use finstack::model::live::LiveParam;
 use finstack::wire::samples::{
     control_commands, valve_flags, ControlSample, ParamValue, StateSample, ValveSample, MAX_PARAMS_PER_REQUEST,

@@ -23,26 +23,19 @@
 //! Bounds are wide (the simulator is Python on a shared machine); latencies are reported,
 //! never judged.
 
-use std::io::{BufRead, Write};
-use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::path::Path;
+use std::process::Stdio;
 use std::time::Duration;
 
 use finstack::data::summary::{DeviceOutage, HardwareSection};
-use finstack::rt::alloc::{self as rt_alloc, RtAllocator};
+use finstack::rt::alloc as rt_alloc;
 use finstack::wire::samples::{command_flags, valve_flags, StateSample, ValveSample};
 use finstack::RunSummary;
 
-mod common;
-use common::*;
-
-#[global_allocator]
-static ALLOC: RtAllocator = RtAllocator;
+use crate::common::device::*;
+use crate::common::*;
 
 const HOLD: u64 = command_flags::HOLD as u64;
-/// The request time-out the tests give the driver: the Python simulator on a shared 2-core
-/// machine answers in ~1 ms, with a p99 of ~5 ms under load (a real module is faster).
-const TIMEOUT_MS: u64 = 8;
 /// |r| bound after the first second, outside planned outages: the paper's 5 mm with a wide
 /// margin for a Python device on a loaded VM (measured here: 4–5 mm max, 2.2 mm rms). It must
 /// stay well below the reference's amplitude, or a fin that did not move would pass
@@ -51,115 +44,6 @@ const WIDE_ERROR_MM: f64 = 15.0;
 /// Cycles after a planned outage's link came back in which the error may still exceed the
 /// bound (the reference moved on while the fin was held).
 const RESUME_CYCLES: u64 = 50;
-
-/// A free TCP port on loopback (bound and released).
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-/// The device simulator, stopped (SIGTERM) when dropped.
-struct Sim {
-    child: Guard,
-    log: PathBuf,
-    control: PathBuf,
-}
-
-impl Sim {
-    /// The simulator of `cfg`'s map for `fins` fins (the config's count when `None`).
-    fn start(cfg: &Path, fins: Option<u32>, log: &Path) -> Sim {
-        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests").join("device_sim.py");
-        let control = log.with_extension("sock");
-        let mut cmd = Command::new(python());
-        cmd.arg(&script).arg("--config").arg(cfg).arg("--log").arg(log).arg("--control").arg(&control);
-        if let Some(n) = fins {
-            cmd.arg("--fins").arg(n.to_string());
-        }
-        cmd.stdout(Stdio::piped()).stderr(Stdio::piped());
-        let mut child = Guard(
-            finstack::ops::child::spawn(&mut cmd, finstack::ops::child::Signal::KILL)
-                .unwrap_or_else(|e| panic!("cannot run {} (set FINSTACK_PYTHON): {e}", python())),
-        );
-        let mut line = String::new();
-        let _ = std::io::BufReader::new(child.0.stdout.take().unwrap()).read_line(&mut line);
-        if !line.starts_with("READY") {
-            let _ = child.0.kill();
-            let mut err = String::new();
-            let _ = std::io::Read::read_to_string(&mut child.0.stderr.take().unwrap(), &mut err);
-            panic!(
-                "device simulator did not start ({line:?}): {err}\nIt needs PyPI pymodbus: .ci/venv/bin/pip install \
-                 pymodbus==3.16.1, then FINSTACK_PYTHON=.ci/venv/bin/python (bash .ci/run does this)"
-            );
-        }
-        Sim { child, log: log.to_path_buf(), control }
-    }
-
-    fn signal(&self, sig: i32) {
-        signal(&self.child.0, sig);
-    }
-
-    /// A planned stall: the device of `fin` goes silent (`true`) or answers again, once the
-    /// simulator confirms it.
-    fn set_silent(&self, fin: u32, silent: bool) {
-        let mut s = std::os::unix::net::UnixStream::connect(&self.control).expect("the simulator's control socket");
-        writeln!(s, "{} {fin}", if silent { "silent" } else { "back" }).unwrap();
-        let mut answer = String::new();
-        std::io::BufReader::new(&s).read_line(&mut answer).unwrap();
-        assert_eq!(answer.trim(), "ok", "the simulator took the command");
-    }
-
-    fn stop(mut self) -> Vec<Event> {
-        signal(&self.child.0, libc::SIGTERM);
-        wait_exit(&mut self.child.0, Duration::from_secs(10));
-        read_log(&self.log)
-    }
-}
-
-/// One line of the simulator's log.
-#[derive(Debug, Clone, PartialEq)]
-enum Event {
-    Read { t_ns: u64, counts: i64, fin: u32 },
-    Write { t_ns: u64, lower: u64, upper: u64, fin: u32 },
-    Silent { t_ns: u64, fins: Vec<u32> },
-    Back { t_ns: u64, fins: Vec<u32> },
-}
-
-fn read_log(path: &Path) -> Vec<Event> {
-    std::fs::read_to_string(path)
-        .unwrap()
-        .lines()
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            let t_ns = f[1].parse().unwrap();
-            let fins = |s: &str| s.split('+').map(|x| x.parse().unwrap()).collect();
-            match f[0] {
-                "read" => Event::Read { t_ns, counts: f[2].parse().unwrap(), fin: f[3].parse().unwrap() },
-                "write" => Event::Write {
-                    t_ns,
-                    lower: f[2].parse().unwrap(),
-                    upper: f[3].parse().unwrap(),
-                    fin: f[4].parse().unwrap(),
-                },
-                "silent" => Event::Silent { t_ns, fins: fins(f[2]) },
-                "back" => Event::Back { t_ns, fins: fins(f[2]) },
-                other => panic!("unknown simulator event {other}"),
-            }
-        })
-        .collect()
-}
-
-/// The paper's sine for `duration_s`, on the device at `port`, with `extra` TOML after the
-/// `[hardware]` table's keys (more keys, or `[[hardware.fins]]` tables).
-fn hw_config(dir: &Path, name: &str, port: u16, duration_s: f64, extra: &str) -> PathBuf {
-    let base = std::fs::read_to_string(config("paper-sine.toml"))
-        .unwrap()
-        .replace("name = \"paper-sine\"", "")
-        .replace("duration_s = 10.0", &format!("duration_s = {duration_s}"));
-    write_cfg(
-        dir,
-        name,
-        &format!("{base}\n[hardware]\naddress = \"127.0.0.1:{port}\"\ntimeout_ms = {TIMEOUT_MS}\n{extra}"),
-    )
-}
 
 fn summary(out: &Path) -> RunSummary {
     RunSummary::read(&out.join("summary.json")).unwrap()

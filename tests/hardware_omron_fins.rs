@@ -16,17 +16,13 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use finstack::config::{AnalogRange, OmronFinsConfig};
-use finstack::rt::alloc::{self as rt_alloc, RtAllocator};
+use finstack::rt::alloc as rt_alloc;
 use finstack::stack::device::omron_fins::{unit_word, AnalogScale};
 use finstack::stack::device::{Health, Position};
 use finstack::wire::samples::{valve_flags, StateSample, ValveSample};
 use finstack::RunSummary;
 
-mod common;
-use common::*;
-
-#[global_allocator]
-static ALLOC: RtAllocator = RtAllocator;
+use crate::common::*;
 
 /// The request time-out the tests give the driver (the simulator is Python on a shared 2-core
 /// machine, as in tests/hardware.rs).

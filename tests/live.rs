@@ -2,13 +2,11 @@
 //! cycle boundary, the change is recorded (`/fin/<id>/params`, `summary.json`), and a lockstep
 //! run stays byte-equal to `finstack sim` with the same changes at the same cycles.
 
-mod common;
-
 use std::path::Path;
 use std::process::Stdio;
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use finstack::config::Config;
 use finstack::model::live::{first_cycle_at, LiveParam};
 
@@ -180,7 +178,7 @@ fn replay_reproduces_a_freerun_run_with_a_schedule_and_shows_another_gain_open_l
         "[loop]\nduration_s = 4.0\n[plant]\nmode = \"freerun\"\n[[schedule]]\nt_s = 1.0\ncontroller.k = 80.0\nreference.frequency_hz = 0.4\n",
     );
     let out = dir.path().join("run");
-    run_ok(&mut run_cmd(&cfg_path, &out, &prefix("fr")));
+    run_ok(&mut run_cmd(&cfg_path, &out, &prefix("lfr")));
     let replay = assert_replays_exactly(&out);
     assert_eq!(replay["fins"][0]["live_changes"], 2, "{replay}");
 
@@ -275,7 +273,7 @@ fn a_restarted_controller_takes_over_its_predecessors_live_parameters() {
     let cfg_path =
         write_cfg(dir.path(), "restarted", "[loop]\nduration_s = 6.0\n[[schedule]]\nt_s = 1.0\ncontroller.k = 80.0\n");
     let out = dir.path().join("run");
-    let pfx = prefix("rs");
+    let pfx = prefix("lrs");
     let mut c = run_cmd(&cfg_path, &out, &pfx);
     c.args(["--fault", "kill:controller@3", "--fault", "restart:controller@3.5"]);
     let mut stack = Guard(c.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap());

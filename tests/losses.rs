@@ -23,8 +23,7 @@ use finstack::wire::samples::{
 };
 use finstack::RunSummary;
 
-mod common;
-use common::*;
+use crate::common::*;
 
 /// What the witness saw of one publisher.
 #[derive(Debug, Default, Clone, Copy)]

@@ -35,7 +35,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
 use finstack::model::live::LiveParam;
-use finstack::rt::alloc::{self as rt_alloc, RtAllocator};
+use finstack::rt::alloc as rt_alloc;
 use finstack::rt::now_ns;
 use finstack::stack::controller::{ControllerLoop, ControllerPorts};
 use finstack::wire::ipc::{Ipc, TopicPublisher};
@@ -44,9 +44,6 @@ use finstack::wire::samples::{
     StateSample, TelemetrySample, MAX_PARAMS_PER_REQUEST,
 };
 use finstack::{Config, FinPlant, PlantMode};
-
-#[global_allocator]
-static ALLOC: RtAllocator = RtAllocator;
 
 static SERIAL: Mutex<()> = Mutex::new(());
 

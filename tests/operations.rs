@@ -4,13 +4,11 @@
 //! unprivileged run warns and works. Real processes throughout; wherever a lockstep run
 //! allows, the fin's safety is shown as `finstack run` ≡ `finstack sim`, byte for byte.
 
-mod common;
-
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use finstack::config::Config;
 use finstack::wire::ipc::Ipc;
 use finstack::wire::samples::{valve_flags, CommandSample, TelemetrySample};
@@ -193,7 +191,7 @@ fn a_swap_to_a_source_that_is_not_delivering_is_refused_and_the_fin_stays_contro
     let dir = tempfile::tempdir().unwrap();
     let cfg_path = write_cfg(dir.path(), "badswap", "[loop]\nduration_s = 4.0\n");
     let cfg = Config::load(Some(&cfg_path)).unwrap();
-    let pfx = prefix("bs");
+    let pfx = prefix("obs");
     let out = dir.path().join("run");
     let mut stack = Guard(run_cmd(&cfg_path, &out, &pfx).stdout(Stdio::null()).spawn().unwrap());
     wait_for_file(&out.join("trajectory.csv"), 2000, Duration::from_secs(30));
@@ -242,7 +240,7 @@ fn a_restarted_controller_resumes_the_run_instead_of_starting_again() {
     let dir = tempfile::tempdir().unwrap();
     let cfg_path = write_cfg(dir.path(), "resume", "[loop]\nduration_s = 4.0\n");
     let cfg = Config::load(Some(&cfg_path)).unwrap();
-    let pfx = prefix("rs");
+    let pfx = prefix("ors");
     let out = dir.path().join("run");
     let res = run_cmd(&cfg_path, &out, &pfx)
         .args(["--fault", "kill:controller@1.5", "--fault", "restart:controller@2"])

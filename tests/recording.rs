@@ -16,8 +16,7 @@ use finstack::wire::samples::{
     ValveSample,
 };
 
-mod common;
-use common::*;
+use crate::common::*;
 
 /// Prints every message of one MCAP file as `[topic, {field: int | {"bits": u64}}]`, floats
 /// by their IEEE bits, decoded by [`PY_DECODE`] (PyPI `mcap-ros2-support` for CDR).

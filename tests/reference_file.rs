@@ -4,19 +4,14 @@
 //! each fin gets its column; and the shipped twelve-fin gait runs in lockstep equal to
 //! `finstack sim` byte for byte. Every expected value comes from the file or the config.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 
-use common::*;
+use crate::common::*;
 use finstack::config::{Config, ConfigError, ReferenceConfig};
-use finstack::rt::alloc::{self as rt_alloc, RtAllocator};
+use finstack::rt::alloc as rt_alloc;
 
 /// The controller's allocator, so that a thread marked real-time counts its allocations (the
 /// other tests' threads go straight to the system allocator).
-#[global_allocator]
-static ALLOC: RtAllocator = RtAllocator;
-
 /// A config in `dir` whose reference is the file `csv_name` holding `csv`, plus `extra` TOML
 /// (whole tables after `[reference]`'s keys).
 fn file_cfg(dir: &Path, csv_name: &str, csv: &str, reference_keys: &str, extra: &str) -> PathBuf {

@@ -14,8 +14,7 @@ use finstack::rt::latency::LatencyHistogram;
 use finstack::view::report::{write_report, FigureFile, ReportError, ReportFiles};
 use finstack::RunSummary;
 
-mod common;
-use common::{config, finstack, run_ok, shm_left};
+use crate::common::{config, finstack, run_ok, shm_left};
 
 /// Smallest figure size a figure must have, px.
 const MIN_SIZE_PX: (u32, u32) = (600, 400);

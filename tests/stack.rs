@@ -15,8 +15,7 @@ use finstack::rt::latency::parse_hgrm;
 use finstack::wire::samples::valve_flags;
 use finstack::RunSummary;
 
-mod common;
-use common::*;
+use crate::common::*;
 
 /// Messages per topic in an MCAP file, and the last valve sample.
 fn mcap_contents(path: &Path) -> (BTreeMap<String, u64>, Option<serde_json::Value>) {
@@ -160,6 +159,30 @@ fn lockstep_run_at_1_khz_loses_nothing() {
                 [controller]\nstale_after_periods = 250\n[valve]\nwatchdog_periods = 250\n";
     std::fs::write(&cfg, toml).unwrap();
     check_lockstep_run(&cfg, "k");
+}
+
+/// DESIGN.md §4's dead time (`[plant] delay_s`), with the lag and the noise of a lab's fin and
+/// the identification chirp: the lockstep emulator holds its measurement back exactly as
+/// `finstack sim`'s plant does (byte-equal trajectories), and the recording replays with
+/// Δu = 0 on every cycle. The delay (25 ms, 3 periods by the ⌈delay/h⌉ rule) is not a whole
+/// number of periods, so the rounding is exercised too.
+#[test]
+fn lockstep_run_reproduces_sim_with_a_dead_time_a_lag_and_noise_on_a_chirp() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = write_cfg(
+        dir.path(),
+        "delay",
+        "[loop]\nduration_s = 3.0\n\
+         [reference]\nkind = \"chirp\"\namplitude_mm = 40.0\nf0_hz = 0.5\nf1_hz = 2.0\n\
+         [plant]\ndelay_s = 0.025\nactuator_lag_s = 0.08\nnoise_std_mm = 0.1\n",
+    );
+    let plant = finstack::Config::load(Some(&cfg)).unwrap().plant.params();
+    assert_eq!(finstack::FinPlant::new(&plant, 0.01).delay_steps(), 3);
+    check_lockstep_run(&cfg, "dly");
+    let out = dir.path().join("replayed");
+    run_ok(&mut run_cmd(&cfg, &out, &prefix("dlr")));
+    assert_replays_exactly(&out);
 }
 
 /// Our processes still running with `needle` in their command line.

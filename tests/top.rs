@@ -20,8 +20,7 @@ use finstack::view::top::{
 use finstack::wire::ipc::{Ipc, TopicPublisher, MAX_SUBSCRIBER_BUFFER};
 use finstack::wire::samples::{command_flags, ParamSample, TelemetrySample};
 
-mod common;
-use common::{serial, shm_left};
+use crate::common::{serial, shm_left};
 
 /// Relative resolution of a 3-significant-digit hdrhistogram.
 const HDR_RESOLUTION: f64 = 1e-3;
@@ -343,7 +342,7 @@ const SIGN_MARGIN: f64 = 0.35;
 #[test]
 fn twelve_fins_fit_80x24_with_a_row_each_and_the_wave_as_a_heat_map() {
     let _serial = serial();
-    let text = std::fs::read_to_string(common::config("paper-sine.toml")).unwrap();
+    let text = std::fs::read_to_string(crate::common::config("paper-sine.toml")).unwrap();
     let cfg = finstack::Config::from_toml_str(&format!("{text}\n[fins]\ncount = 12\n")).unwrap();
     let ids = cfg.fin_ids();
     let prefix = format!("tw{}_", std::process::id());
@@ -352,7 +351,9 @@ fn twelve_fins_fit_80x24_with_a_row_each_and_the_wave_as_a_heat_map() {
     let cfg_path = dir.path().join("wave.toml");
     std::fs::write(&cfg_path, cfg.to_toml_string()).unwrap();
     let sim = dir.path().join("sim");
-    common::run_ok(common::finstack(&["sim", "--no-report", "--config"]).arg(&cfg_path).arg("--out").arg(&sim));
+    crate::common::run_ok(
+        crate::common::finstack(&["sim", "--no-report", "--config"]).arg(&cfg_path).arg("--out").arg(&sim),
+    );
     let trajectories: Vec<Vec<_>> = ids
         .iter()
         .map(|id| {

@@ -8,6 +8,8 @@ use std::time::{Duration, Instant};
 
 use finstack::ops::child;
 
+pub mod device;
+
 static SERIAL: Mutex<()> = Mutex::new(());
 
 /// Serialises the real-time tests of one test binary: they pin to the same cores.
