@@ -11,6 +11,7 @@
 //!
 //! - [`model`] — the fin, the controller and one cycle as pure math, with its own parameters;
 //! - [`config`] — the TOML configuration, its sections and rules;
+//! - [`ident`] — a lab's fin identified from a run (`fit`), the gains tuned on its twin (`tune`);
 //! - [`rt`] — clock, absolute-time releases, scheduling, the RT allocator, histograms;
 //! - [`wire`] — the sample types and the iceoryx2 services that carry them;
 //! - [`data`] — `summary.json`, the recording's reader and the run directory every reader agrees on;
@@ -20,6 +21,7 @@
 
 pub use finstack_config as config;
 pub use finstack_data as data;
+pub use finstack_ident as ident;
 pub use finstack_model as model;
 pub use finstack_ops as ops;
 pub use finstack_rt as rt;

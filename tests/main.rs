@@ -33,6 +33,7 @@ mod foxglove;
 mod guards;
 mod hardware;
 mod hardware_omron_fins;
+mod identify;
 mod live;
 mod losses;
 mod no_alloc;

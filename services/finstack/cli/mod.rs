@@ -16,6 +16,7 @@ use finstack::config::{Config, ConfigError};
 mod bench;
 mod check;
 mod export;
+mod fit;
 mod foxglove;
 mod ipc_hop_receiver;
 mod ipc_pong;
@@ -28,6 +29,7 @@ mod set;
 mod sim;
 mod swap;
 mod top;
+mod tune;
 
 #[derive(Parser)]
 #[command(name = "finstack", version, about = "ESO + NLEF real-time control stack for a pneumatic soft bionic fin")]
@@ -46,6 +48,8 @@ enum Cmd {
     Swap(swap::Args),
     Set(set::Args),
     Replay(replay::Args),
+    Fit(fit::Args),
+    Tune(tune::Args),
     Report(report::Args),
     Top(top::Args),
     Record(record::Args),
@@ -69,6 +73,8 @@ pub fn main() -> ExitCode {
         Cmd::Swap(args) => swap::run(args),
         Cmd::Set(args) => set::run(args),
         Cmd::Replay(args) => replay::run(args),
+        Cmd::Fit(args) => fit::run(args),
+        Cmd::Tune(args) => tune::run(args),
         Cmd::Report(args) => report::run(args),
         Cmd::Top(args) => top::run(args),
         Cmd::Record(args) => record::run(args),
