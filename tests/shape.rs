@@ -275,3 +275,19 @@ fn a_planted_circle_and_a_planted_long_file_are_caught() {
     assert_eq!(found.len(), 1, "{found:?}");
     assert!(found[0].contains("long.rs"), "{found:?}");
 }
+
+/// The most bytes README.md may have (issue 35): the README holds today's figures, and
+/// docs/history.md the rest (older runs, older builds' figures, timed re-runs).
+const MAX_README_BYTES: usize = 25 * 1024;
+
+#[test]
+fn the_readme_stays_under_25_kb() {
+    let readme = Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md");
+    let bytes = std::fs::read(&readme).unwrap().len();
+    assert!(
+        bytes < MAX_README_BYTES,
+        "{}: {bytes} bytes, not under {MAX_README_BYTES}: keep the current build's figures there and move \
+         older runs, older builds' figures and timed re-runs to docs/history.md",
+        readme.display()
+    );
+}
