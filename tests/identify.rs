@@ -110,8 +110,10 @@ fn fit_recovers_the_map_lag_and_delay_of_an_emulated_lab_fin() {
 fn fit_refuses_a_flat_reference_by_name_and_writes_nothing() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
+    // The paper's fin, which the paper's gains settle on a step within half a second (a lagged
+    // fin would ring around it, and a ringing fin is excitation the fit can use).
     let held = "[loop]\nduration_s = 6.0\n[reference]\nkind = \"steps\"\nsteps = [[0.0, 20.0]]\n";
-    let cfg_path = write_cfg(dir.path(), "flat", &format!("{held}{LAB_PLANT}"));
+    let cfg_path = write_cfg(dir.path(), "flat", &format!("{held}[plant]\nnoise_std_mm = 0.1\n"));
     let run = dir.path().join("run");
     run_ok(&mut run_cmd(&cfg_path, &run, &prefix("idr")));
     let (code, stdout, stderr) = fit(&run, &[]);
