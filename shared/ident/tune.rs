@@ -175,6 +175,36 @@ pub struct PlantSpread {
     pub sigmas: f64,
 }
 
+impl PlantSpread {
+    /// The spread a fit reports: its five constants' standard errors (0 where one is not
+    /// determined), their correlations, and the static map's band over the applied range.
+    pub fn from_fit(fit: &crate::fit::FitReport) -> Self {
+        let se = fit.std_errors;
+        const MAP: [&str; 5] = ["f_mm", "f_theta_deg", "f_psi_deg", "f_s1_mm", "f_s2_mm"];
+        let c = &fit.correlations;
+        let index = MAP.map(|k| c.names.iter().position(|n| n == k));
+        let correlations = (|| {
+            let mut out = [[0.0; 5]; 5];
+            for (i, a) in index.iter().enumerate() {
+                for (j, b) in index.iter().enumerate() {
+                    out[i][j] = *c.rows.get((*a)?)?.get((*b)?).filter(|x| x.is_finite())?;
+                }
+            }
+            Some(out)
+        })();
+        Self {
+            f_mm: se.f_mm.unwrap_or(0.0),
+            f_theta_deg: se.f_theta_deg.unwrap_or(0.0),
+            f_psi_deg: se.f_psi_deg.unwrap_or(0.0),
+            f_s1_mm: se.f_s1_mm.unwrap_or(0.0),
+            f_s2_mm: se.f_s2_mm.unwrap_or(0.0),
+            correlations,
+            map_band: fit.map_std_mm.map(|band| (band, fit.applied_u_signed_range_v)),
+            ..Self::default()
+        }
+    }
+}
+
 impl Default for PlantSpread {
     fn default() -> Self {
         Self {

@@ -10,6 +10,7 @@
 use std::path::{Path, PathBuf};
 
 use finstack_config::{Config, ConfigError};
+use finstack_ident::fit::FitReport;
 use finstack_ident::tune::{tune, Objective, PlantSpread, TuneError, TuneOptions, TuneProgress, TuneReport};
 use finstack_model::params::AdrcGains;
 use finstack_model::sim::simulate;
@@ -85,51 +86,15 @@ pub struct TuneOutcome {
     pub set_line: String,
 }
 
-/// The five model constants, as `fit.json` names them.
-const MAP_CONSTANTS: [&str; 5] = ["f_mm", "f_theta_deg", "f_psi_deg", "f_s1_mm", "f_s2_mm"];
-
-/// The robust set's spread: the five constants' standard errors of `fit.json` (0 where the
-/// fit could not determine one) and their correlations.
+/// The robust set's spread from a `finstack fit` `fit.json`: the fit's standard errors, their
+/// correlations and the map's band ([`PlantSpread::from_fit`]).
 fn spread_from_fit(path: &Path) -> Result<PlantSpread, TuneRunError> {
     let err = |detail: String| TuneRunError::Fit { path: path.to_path_buf(), detail };
     let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
-    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
-    let fit = &v["fit"];
-    if !fit["std_errors"].is_object() {
-        return Err(err("it has no fit.std_errors: is it a `finstack fit` fit.json?".into()));
-    }
-    let se = MAP_CONSTANTS.map(|k| fit["std_errors"][k].as_f64().unwrap_or(0.0));
-    let [f_mm, f_theta_deg, f_psi_deg, f_s1_mm, f_s2_mm] = se;
-    Ok(PlantSpread {
-        f_mm,
-        f_theta_deg,
-        f_psi_deg,
-        f_s1_mm,
-        f_s2_mm,
-        correlations: correlations(&fit["correlations"]),
-        map_band: map_band(fit),
-        ..PlantSpread::default()
-    })
-}
-
-/// The static map's band and the applied range it holds over, from fit.json.
-fn map_band(fit: &serde_json::Value) -> Option<(f64, (f64, f64))> {
-    let band = fit["map_std_mm"].as_f64()?;
-    let range = &fit["applied_u_signed_range_v"];
-    Some((band, (range[0].as_f64()?, range[1].as_f64()?)))
-}
-
-/// The five constants' correlation matrix from fit.json's named one, if every entry is there.
-fn correlations(c: &serde_json::Value) -> Option<[[f64; 5]; 5]> {
-    let names: Vec<&str> = c["names"].as_array()?.iter().filter_map(serde_json::Value::as_str).collect();
-    let index = MAP_CONSTANTS.map(|k| names.iter().position(|n| *n == k));
-    let mut out = [[0.0; 5]; 5];
-    for (i, a) in index.iter().enumerate() {
-        for (j, b) in index.iter().enumerate() {
-            out[i][j] = c["rows"][(*a)?][(*b)?].as_f64().filter(|x| x.is_finite())?;
-        }
-    }
-    Some(out)
+    let mut v: serde_json::Value = serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
+    let report: FitReport = serde_json::from_value(v["fit"].take())
+        .map_err(|e| err(format!("its \"fit\" is not a `finstack fit` report: {e}")))?;
+    Ok(PlantSpread::from_fit(&report))
 }
 
 /// `finstack tune`: searches, then writes the tuned config, `tune.json` and the figure.
