@@ -49,19 +49,7 @@ impl Sim {
         let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests").join("omron_fins_sim.py");
         let mut cmd = Command::new(python());
         cmd.arg(&script).arg("--config").arg(cfg).arg("--port").arg(port.to_string()).arg("--log").arg(log);
-        cmd.stdout(Stdio::piped()).stderr(Stdio::piped());
-        let mut child = Guard(
-            finstack::ops::child::spawn(&mut cmd, finstack::ops::child::Signal::KILL)
-                .unwrap_or_else(|e| panic!("cannot run {} (set FINSTACK_PYTHON): {e}", python())),
-        );
-        let mut line = String::new();
-        let _ = std::io::BufReader::new(child.0.stdout.take().unwrap()).read_line(&mut line);
-        if !line.starts_with("READY") {
-            let _ = child.0.kill();
-            let mut err = String::new();
-            let _ = std::io::Read::read_to_string(&mut child.0.stderr.take().unwrap(), &mut err);
-            panic!("FINS simulator did not start ({line:?}): {err}");
-        }
+        let child = crate::common::device::spawn_ready(&mut cmd, "FINS simulator", "");
         Sim { child, log: log.to_path_buf() }
     }
 

@@ -78,32 +78,43 @@ fn assert_recovers(fit: &serde_json::Value, truth: &Config, delay_s: f64, delay_
     assert!((fitted_noise - noise).abs() < 0.5 * noise + 0.05, "noise {fitted_noise} against {noise}");
 }
 
+/// Two fins in one stack, so `--fin` picks each one's recording: both are the lab fin (fin 1's
+/// noise has a seed of its own, `Config::fin_plant`).
 #[test]
-fn fit_recovers_the_map_lag_and_delay_of_an_emulated_lab_fin() {
+fn fit_recovers_the_map_lag_and_delay_of_each_fin_of_an_emulated_run() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
-    let cfg_path = write_cfg(dir.path(), "labfin", &format!("{}{LAB_PLANT}delay_s = 0.02\n", chirp(30.0)));
+    let text = format!("{}[fins]\ncount = 2\n{LAB_PLANT}delay_s = 0.02\n", chirp(30.0));
+    let cfg_path = write_cfg(dir.path(), "labfin", &text);
     let truth = Config::load(Some(&cfg_path)).unwrap();
     let run = dir.path().join("run");
     run_ok(&mut run_cmd(&cfg_path, &run, &prefix("idf")));
-    let (code, stdout, stderr) = fit(&run, &[]);
-    assert_eq!(code, Some(0), "{stdout}{stderr}");
-    let report = json(&run.join("fit").join("fit.json"));
-    // Lockstep: the model clock is exact, so the delay is resolved to its standard error.
-    assert_recovers(&report, &truth, truth.plant.delay_s, 0.002);
-    assert_eq!(report["data"]["clock"], "model");
-    for f in ["fit.svg", "fit.png", "fit-map.svg", "fit-map.png"] {
-        assert!(std::fs::metadata(run.join("fit").join(f)).unwrap().len() > 1000, "{f}");
+    for fin in truth.fin_ids() {
+        let (code, stdout, stderr) = fit(&run, &["--fin", &fin.to_string()]);
+        assert_eq!(code, Some(0), "{stdout}{stderr}");
+        let out = run.join("fit").join(format!("fin-{fin}"));
+        let report = json(&out.join("fit.json"));
+        assert_eq!(report["fin"], fin);
+        // Lockstep: the model clock is exact, so the delay is resolved to its standard error.
+        assert_recovers(&report, &truth, truth.plant.delay_s, 0.002);
+        assert_eq!(report["data"]["clock"], "model");
+        for f in ["fit.svg", "fit.png", "fit-map.svg", "fit-map.png"] {
+            assert!(std::fs::metadata(out.join(f)).unwrap().len() > 1000, "{f}");
+        }
+        // The fitted config is the run's own with the fitted [plant]; `finstack check` accepts it.
+        let fitted = out.join("fitted.toml");
+        run_ok(finstack(&["check", "--config"]).arg(&fitted));
+        let fitted = Config::load(Some(&fitted)).unwrap();
+        assert_eq!(fitted.controller, truth.controller);
+        // Its delay is the fitted one on the lockstep emulator's grid of whole periods.
+        let (fitted_delay, h) = (report["fit"]["plant"]["delay_s"].as_f64().unwrap(), truth.loop_.period_s);
+        assert_eq!(fitted.plant.delay_s, (fitted_delay / h).round() * h);
+        assert!(stdout.contains("fitted.toml"), "the summary names what it wrote: {stdout}");
     }
-    // The fitted config is the run's own with the fitted [plant]; `finstack check` accepts it.
-    let fitted = run.join("fit").join("fitted.toml");
-    run_ok(finstack(&["check", "--config"]).arg(&fitted));
-    let fitted = Config::load(Some(&fitted)).unwrap();
-    assert_eq!(fitted.controller, truth.controller);
-    // Its delay is the fitted one on the lockstep emulator's grid of whole periods.
-    let (fitted_delay, h) = (report["fit"]["plant"]["delay_s"].as_f64().unwrap(), truth.loop_.period_s);
-    assert_eq!(fitted.plant.delay_s, (fitted_delay / h).round() * h);
-    assert!(stdout.contains("fitted.toml"), "the summary names what it wrote: {stdout}");
+    // A fin the run does not have is refused by name.
+    let (code, _, stderr) = fit(&run, &["--fin", "7"]);
+    assert_eq!(code, Some(1));
+    assert!(stderr.contains("fin 7"), "{stderr}");
 }
 
 #[test]

@@ -34,22 +34,9 @@ impl Sim {
         if let Some(n) = fins {
             cmd.arg("--fins").arg(n.to_string());
         }
-        cmd.stdout(Stdio::piped()).stderr(Stdio::piped());
-        let mut child = Guard(
-            finstack::ops::child::spawn(&mut cmd, finstack::ops::child::Signal::KILL)
-                .unwrap_or_else(|e| panic!("cannot run {} (set FINSTACK_PYTHON): {e}", python())),
-        );
-        let mut line = String::new();
-        let _ = std::io::BufReader::new(child.0.stdout.take().unwrap()).read_line(&mut line);
-        if !line.starts_with("READY") {
-            let _ = child.0.kill();
-            let mut err = String::new();
-            let _ = std::io::Read::read_to_string(&mut child.0.stderr.take().unwrap(), &mut err);
-            panic!(
-                "device simulator did not start ({line:?}): {err}\nIt needs PyPI pymodbus: .ci/venv/bin/pip install \
-                 pymodbus==3.16.1, then FINSTACK_PYTHON=.ci/venv/bin/python (bash .ci/run does this)"
-            );
-        }
+        let hint = "It needs PyPI pymodbus: .ci/venv/bin/pip install pymodbus==3.16.1, then \
+                    FINSTACK_PYTHON=.ci/venv/bin/python (bash .ci/run does this)";
+        let child = spawn_ready(&mut cmd, "device simulator", hint);
         Sim { child, log: log.to_path_buf(), control }
     }
 
@@ -119,4 +106,23 @@ pub fn hw_config(dir: &Path, name: &str, port: u16, duration_s: f64, extra: &str
         name,
         &format!("{base}\n[hardware]\naddress = \"127.0.0.1:{port}\"\ntimeout_ms = {TIMEOUT_MS}\n{extra}"),
     )
+}
+
+/// Starts a Python simulator and waits for its first line, `READY…`; panics with its stderr
+/// and `hint` when it says anything else (a missing module, a port in use).
+pub fn spawn_ready(cmd: &mut Command, what: &str, hint: &str) -> Guard {
+    cmd.stdout(Stdio::piped()).stderr(Stdio::piped());
+    let mut child = Guard(
+        finstack::ops::child::spawn(cmd, finstack::ops::child::Signal::KILL)
+            .unwrap_or_else(|e| panic!("cannot run {} (set FINSTACK_PYTHON): {e}", python())),
+    );
+    let mut line = String::new();
+    let _ = std::io::BufReader::new(child.0.stdout.take().unwrap()).read_line(&mut line);
+    if !line.starts_with("READY") {
+        let _ = child.0.kill();
+        let mut err = String::new();
+        let _ = std::io::Read::read_to_string(&mut child.0.stderr.take().unwrap(), &mut err);
+        panic!("{what} did not start ({line:?}): {err}\n{hint}");
+    }
+    child
 }
