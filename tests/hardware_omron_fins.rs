@@ -10,9 +10,8 @@
 //! unreachable PLC stops the run before anything starts; the driver's loop makes no allocator
 //! call through an outage and a reconnect. Latencies are reported, never judged.
 
-use std::io::BufRead;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::Duration;
 
 use finstack::config::{AnalogRange, OmronFinsConfig};
